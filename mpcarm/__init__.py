@@ -1,0 +1,21 @@
+"""mpcarm: model predictive control of a 5-DOF robot arm posed as convex optimisation."""
+
+from mpcarm.arm import Arm, ArmParameters
+from mpcarm.exceptions import (
+    MpcarmError,
+    ParameterError,
+    ProblemFileError,
+    UnreachableError,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Arm",
+    "ArmParameters",
+    "MpcarmError",
+    "ParameterError",
+    "ProblemFileError",
+    "UnreachableError",
+    "__version__",
+]

@@ -1,0 +1,192 @@
+"""The arm: kinematics (eq. 1-3), inverse kinematics (eq. 4-9) and dynamics (eq. 10-12)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mpcarm.arm.dynamics import RigidBodyModel
+from mpcarm.arm.inverse_kinematics import inverse_kinematics
+from mpcarm.arm.kinematics import (
+    DHTable,
+    as_joint_array,
+    check_point,
+    point_offset,
+    tool_angles,
+)
+from mpcarm.arm.parameters import NJ, ArmParameters
+from mpcarm.exceptions import ParameterError
+
+
+def _vector(x: object, name: str) -> np.ndarray:
+    arr = as_joint_array(x, name)
+    if arr.shape != (NJ,):
+        raise ParameterError(name, f"must have shape (5,), got {arr.shape}", x)
+    return arr
+
+
+class Arm:
+    """The 5-DOF articulated arm of the paper.
+
+    Parameters
+    ----------
+    params : ArmParameters
+        Geometry, inertia, limits and payload.
+
+    Examples
+    --------
+    >>> arm = Arm.default()
+    >>> q = arm.ik([0.5, 0.1, 0.4, -0.3, 0.0], point="T")
+    >>> y = arm.operation_coordinates(q, point="T")
+    """
+
+    def __init__(self, params: ArmParameters) -> None:
+        if not isinstance(params, ArmParameters):
+            raise ParameterError("params", f"must be ArmParameters, got {type(params).__name__}", params)
+        self.params = params
+        self.dh = DHTable.from_parameters(params)
+        self._rb = RigidBodyModel(params)
+
+    @classmethod
+    def default(cls) -> Arm:
+        """The documented default arm, :meth:`ArmParameters.default`."""
+        return cls(ArmParameters.default())
+
+    def with_payload(self, mass: float) -> Arm:
+        """A new arm carrying a point mass ``mass`` (kg) at P."""
+        return Arm(self.params.replace(payload=mass))
+
+    def __repr__(self) -> str:
+        p = self.params
+        return (
+            f"Arm(h0={p.h0}, l1..l6=({p.l1}, {p.l2}, {p.l3}, {p.l4}, {p.l5}, {p.l6}) m, "
+            f"mass={p.total_mass:.3f} kg incl. payload {p.payload} kg)"
+        )
+
+    # -- direct kinematics (eq. 1-3) ----------------------------------------------------
+    def frames(self, q: object) -> np.ndarray:
+        """DH frames 0..5 in the base frame, shape (..., 6, 4, 4) (eq. 2)."""
+        return self.dh.frames(as_joint_array(q))
+
+    def fk(self, q: object, point: str = "F", s: float = 0.0) -> np.ndarray:
+        """Homogeneous transform of an operating point in the base frame x0, y0, z0.
+
+        Parameters
+        ----------
+        q : array_like, shape (..., 5)
+            Joint angles (rad).
+        point : {"E", "F", "T", "P", "U", "V"}
+            E returns frame 3 (the wrist); the others have the orientation of DH frame 5
+            and the origin at the point.
+        s : float
+            Gripper stroke (m), for U and V.
+
+        Returns
+        -------
+        numpy.ndarray, shape (..., 4, 4)
+        """
+        point, s = check_point(point, s)
+        frames = self.frames(q)
+        if point == "E":
+            return frames[..., 3, :, :].copy()
+        T = frames[..., NJ, :, :].copy()
+        T[..., :3, 3] += T[..., :3, :3] @ point_offset(self.params, point, s)
+        return T
+
+    def operation_coordinates(self, q: object, point: str = "T", s: float = 0.0) -> np.ndarray:
+        """Operation coordinates ``y = [x, y, z, b_y, c_x]`` of eq. (1).
+
+        Returns
+        -------
+        numpy.ndarray, shape (..., 5)
+            Position (m) of the point and the tool angles (rad), with
+            ``R_tool = Rz(q1) Ry(-b_y) Rx(c_x)``.
+        """
+        point, s = check_point(point, s)
+        frames = self.frames(q)
+        if point == "E":
+            pos = frames[..., 3, :3, 3]
+        else:
+            pos = frames[..., NJ, :3, 3] + frames[..., NJ, :3, :3] @ point_offset(self.params, point, s)
+        b, c = tool_angles(frames)
+        return np.concatenate([pos, b[..., None], c[..., None]], axis=-1)
+
+    def jacobian(self, q: object, point: str = "T", s: float = 0.0) -> np.ndarray:
+        """Jacobian ``dy/dq`` of the operation coordinates, shape (..., 5, 5).
+
+        Rows are x, y, z (m/rad), b_y and c_x (rad/rad); columns are joints 1..5.
+        """
+        point, s = check_point(point, s)
+        frames = self.frames(q)
+        axes, origins = self.dh.joint_axes(frames)
+        if point == "E":
+            pos = frames[..., 3, :3, 3]
+            axes = axes * (np.arange(NJ) < 3)[:, None]  # joints 4, 5 do not move E
+        else:
+            pos = frames[..., NJ, :3, 3] + frames[..., NJ, :3, :3] @ point_offset(self.params, point, s)
+        lin = np.cross(axes, pos[..., None, :] - origins)  # (..., 5 joints, 3)
+        J = np.zeros(lin.shape[:-2] + (5, NJ))
+        J[..., :3, :] = np.swapaxes(lin, -1, -2)
+        # b_y is the sum of the in-plane DH angles of links 2-4, c_x the roll of link 5.
+        J[..., 3, 1:4] = self.dh.theta_gain[1:4]
+        J[..., 4, :] = self.dh.alpha_gain
+        return J
+
+    # -- inverse kinematics (eq. 4-9) ---------------------------------------------------
+    def ik(self, y: object, point: str = "T", s: float = 0.0, elbow: str = "up") -> np.ndarray:
+        """Joint angles (rad), shape (..., 5), for targets ``y`` (..., 5); eq. (4)-(9).
+
+        Raises :class:`mpcarm.UnreachableError` for a target outside the reach or one
+        whose solution leaves the joint ranges. See
+        :func:`mpcarm.arm.inverse_kinematics.inverse_kinematics`.
+        """
+        return inverse_kinematics(self.params, np.asarray(y, dtype=float) if not isinstance(y, np.ndarray) else y,
+                                  point=point, s=s, elbow=elbow)
+
+    # -- dynamics (eq. 10-12) -----------------------------------------------------------
+    def dynamics(self, q: object, qd: object) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(M, N, g) of eq. (11) at one state.
+
+        Parameters
+        ----------
+        q, qd : array_like, shape (5,)
+            Joint angles (rad) and speeds (rad/s).
+
+        Returns
+        -------
+        M : numpy.ndarray, shape (5, 5)
+            Mass matrix (kg m^2), symmetric positive definite.
+        N : numpy.ndarray, shape (5, 5)
+            Christoffel-form Coriolis matrix (kg m^2/s): ``N @ qd`` is the Coriolis and
+            centrifugal torque (N m) and ``dM/dt - 2 N`` is skew-symmetric.
+        g : numpy.ndarray, shape (5,)
+            Gravity torque (N m).
+        """
+        return self._rb.terms(_vector(q, "q"), _vector(qd, "qd"))
+
+    def mass_matrix(self, q: object) -> np.ndarray:
+        """M(q), shape (5, 5) (kg m^2)."""
+        return self._rb.mass_matrix(_vector(q, "q"))
+
+    def mass_matrix_gradient(self, q: object) -> np.ndarray:
+        """dM/dq, shape (5, 5, 5), ``[k, i, j] = dM_ij/dq_k`` (kg m^2/rad)."""
+        return self._rb.mass_matrix_gradient(_vector(q, "q"))
+
+    def forward_dynamics(self, q: object, qd: object, tau: object) -> np.ndarray:
+        """Joint accelerations (rad/s^2), eq. (12): ``qdd = M^-1 (tau - N qd - g)``."""
+        qd = _vector(qd, "qd")
+        tau = _vector(tau, "tau")
+        M, N, g = self._rb.terms(_vector(q, "q"), qd)
+        return np.linalg.solve(M, tau - N @ qd - g)
+
+    def inverse_dynamics(self, q: object, qd: object, qdd: object) -> np.ndarray:
+        """Joint torques (N m), eq. (11): ``tau = M qdd + N qd + g``."""
+        qd = _vector(qd, "qd")
+        M, N, g = self._rb.terms(_vector(q, "q"), qd)
+        return M @ _vector(qdd, "qdd") + N @ qd + g
+
+    def energy(self, q: object, qd: object) -> float:
+        """Kinetic plus potential energy (J), potential zero at z = 0."""
+        q = _vector(q, "q")
+        qd = _vector(qd, "qd")
+        M = self._rb.mass_matrix(q)
+        return float(0.5 * qd @ M @ qd + self._rb.potential_energy(q))

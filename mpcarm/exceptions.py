@@ -1,0 +1,86 @@
+"""Exceptions of mpcarm.
+
+Every error the package raises derives from :class:`MpcarmError` and also from the
+built-in exception it refines (``ParameterError`` is a ``ValueError``), so callers may
+catch either. Each exception carries its context as attributes, so a caller can act on
+it rather than parse the message.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+
+class MpcarmError(Exception):
+    """Base class of every error raised by mpcarm."""
+
+
+class ParameterError(MpcarmError, ValueError):
+    """An arm parameter (or another numeric input) is missing, malformed or out of range.
+
+    Attributes
+    ----------
+    field : str
+        Name of the offending field, e.g. ``"masses"`` or ``"inertias[2]"``.
+    value : Any
+        The value that was given (may be ``None`` when the field is missing).
+    """
+
+    def __init__(self, field: str, message: str, value: Any = None) -> None:
+        self.field = field
+        self.value = value
+        super().__init__(f"{field}: {message}")
+
+
+class ProblemFileError(MpcarmError, ValueError):
+    """A problem file is invalid.
+
+    Attributes
+    ----------
+    key : str
+        Dotted key of the offending entry, e.g. ``"mpc.horizon"``.
+    path : str or None
+        The file, when the problem was read from one.
+    """
+
+    def __init__(self, key: str, message: str, path: str | None = None) -> None:
+        self.key = key
+        self.path = path
+        where = f"{path}: " if path else ""
+        super().__init__(f"{where}{key}: {message}")
+
+
+class UnreachableError(MpcarmError, ValueError):
+    """An operation-space target has no inverse-kinematics solution.
+
+    Attributes
+    ----------
+    target : numpy.ndarray
+        The target ``[x, y, z, b_y, c_x]`` (m, m, m, rad, rad) that failed.
+    reason : str
+        Why: ``"outside reach"``, ``"joint range"``, ``"too close to the base axis"``.
+    point : str
+        Operating point the target refers to.
+    joint : int or None
+        For ``reason == "joint range"``: the 1-based joint that left its range.
+    index : tuple or None
+        For a batch: the index of the first failing target.
+    """
+
+    def __init__(
+        self,
+        target: Any,
+        reason: str,
+        detail: str,
+        *,
+        point: str = "",
+        joint: int | None = None,
+        index: tuple[int, ...] | None = None,
+    ) -> None:
+        self.target = target
+        self.reason = reason
+        self.point = point
+        self.joint = joint
+        self.index = index
+        at = f" at batch index {index}" if index is not None and index != () else ""
+        super().__init__(f"target {target} at point {point}{at} is unreachable ({reason}): {detail}")
