@@ -4,6 +4,7 @@ from mpcarm.arm import Arm, ArmParameters
 from mpcarm.exceptions import (
     MpcarmError,
     ParameterError,
+    PathError,
     ProblemFileError,
     UnreachableError,
 )
@@ -15,6 +16,7 @@ __all__ = [
     "ArmParameters",
     "MpcarmError",
     "ParameterError",
+    "PathError",
     "ProblemFileError",
     "UnreachableError",
     "__version__",

@@ -84,3 +84,55 @@ class UnreachableError(MpcarmError, ValueError):
         self.index = index
         at = f" at batch index {index}" if index is not None and index != () else ""
         super().__init__(f"target {target} at point {point}{at} is unreachable ({reason}): {detail}")
+
+
+class PathError(MpcarmError, ValueError):
+    """A reference path leaves the workspace or the joint ranges, or is malformed.
+
+    Attributes
+    ----------
+    segment : int
+        0-based index of the offending segment.
+    s : float or None
+        Path parameter (m from the segment start) where it fails.
+    target : numpy.ndarray or None
+        The operation-space sample ``[x, y, z, b_y, c_x]`` that failed.
+    reason : str
+        Short reason, e.g. ``"outside reach"`` or ``"joint range"``.
+    """
+
+    def __init__(
+        self,
+        segment: int,
+        message: str,
+        *,
+        s: float | None = None,
+        target: Any = None,
+        reason: str = "",
+    ) -> None:
+        self.segment = segment
+        self.s = s
+        self.target = target
+        self.reason = reason
+        at = f" at s = {s:.6g} m" if s is not None else ""
+        super().__init__(f"path segment {segment}{at}: {message}")
+
+
+class SolverNotFound(MpcarmError, LookupError):
+    """The requested solver backend is unknown or not installed.
+
+    Attributes
+    ----------
+    solver : str
+        The name that was asked for.
+    available : list of str
+        The backends that are installed.
+    """
+
+    def __init__(self, solver: str, available: list[str], hint: str = "") -> None:
+        self.solver = solver
+        self.available = list(available)
+        extra = f" {hint}" if hint else ""
+        super().__init__(
+            f"solver {solver!r} is not available; installed backends: {', '.join(self.available)}.{extra}"
+        )

@@ -20,12 +20,15 @@ Conventions (see ``docs/kinematics.md``):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from mpcarm.arm.parameters import NJ, ArmParameters
 from mpcarm.exceptions import ParameterError
+
+_ONE_ONE = np.array([0.0, 1.0, 1.0])
+_SHIFT = np.array([0.0, 0.0, -np.pi / 2])  # cos(x - pi/2) = sin(x)
 
 POINTS = ("E", "F", "T", "P", "U", "V")
 """Operating points of Fig. 2 and Fig. 5."""
@@ -44,6 +47,28 @@ class DHTable:
     alpha_off: np.ndarray
     alpha_gain: np.ndarray
     h0: float
+    base: np.ndarray = field(init=False, repr=False)
+    entry_map: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        base = np.eye(4)
+        base[2, 3] = self.h0
+        object.__setattr__(self, "base", base)
+        # Entries of eq. (3) as a map from f = [1, ca, sa, ct, ct ca, ct sa, st, st ca, st sa].
+        emap = np.zeros((NJ, 9, 4, 4))
+        emap[:, 3, 0, 0] = 1.0  # ct
+        emap[:, 7, 0, 1] = -1.0  # -ca st
+        emap[:, 8, 0, 2] = 1.0  # sa st
+        emap[:, 3, 0, 3] = self.a  # a ct
+        emap[:, 6, 1, 0] = 1.0  # st
+        emap[:, 4, 1, 1] = 1.0  # ca ct
+        emap[:, 5, 1, 2] = -1.0  # -sa ct
+        emap[:, 6, 1, 3] = self.a  # a st
+        emap[:, 2, 2, 1] = 1.0  # sa
+        emap[:, 1, 2, 2] = 1.0  # ca
+        emap[:, 0, 2, 3] = self.d  # d
+        emap[:, 0, 3, 3] = 1.0
+        object.__setattr__(self, "entry_map", emap.reshape(NJ, 9, 16))
 
     @classmethod
     def from_parameters(cls, p: ArmParameters) -> DHTable:
@@ -59,23 +84,12 @@ class DHTable:
 
     def link_transforms(self, q: np.ndarray) -> np.ndarray:
         """Eq. (3) for every link: ``T_{i-1}^i``, shape (..., 5, 4, 4)."""
-        th = q * self.theta_gain
-        al = self.alpha_off + q * self.alpha_gain
-        ct, st, ca, sa = np.cos(th), np.sin(th), np.cos(al), np.sin(al)
-        T = np.zeros(q.shape + (4, 4))
-        T[..., 0, 0] = ct
-        T[..., 0, 1] = -ca * st
-        T[..., 0, 2] = sa * st
-        T[..., 0, 3] = self.a * ct
-        T[..., 1, 0] = st
-        T[..., 1, 1] = ca * ct
-        T[..., 1, 2] = -sa * ct
-        T[..., 1, 3] = self.a * st
-        T[..., 2, 1] = sa
-        T[..., 2, 2] = ca
-        T[..., 2, 3] = self.d
-        T[..., 3, 3] = 1.0
-        return T
+        # Every entry of eq. (3) is linear in the 9 products [1, ct, st] x [1, ca, sa],
+        # so the 5 transforms are one batched product with a constant (5, 9, 16) map.
+        u = np.cos((q * self.theta_gain)[..., None] * _ONE_ONE + _SHIFT)  # [1, ct, st]
+        w = np.cos((self.alpha_off + q * self.alpha_gain)[..., None] * _ONE_ONE + _SHIFT)
+        f = (u[..., :, None] * w[..., None, :]).reshape(q.shape + (1, 9))
+        return (f @ self.entry_map).reshape(q.shape + (4, 4))
 
     def frames(self, q: np.ndarray) -> np.ndarray:
         """Frames 0..5 in the local base frame x0, y0, z0, shape (..., 6, 4, 4).
@@ -84,10 +98,9 @@ class DHTable:
         """
         links = self.link_transforms(q)
         out = np.empty(q.shape[:-1] + (NJ + 1, 4, 4))
-        out[..., 0, :, :] = np.eye(4)
-        out[..., 0, 2, 3] = self.h0
-        for i in range(NJ):  # a chain product: 5 batched 4x4 products
-            out[..., i + 1, :, :] = out[..., i, :, :] @ links[..., i, :, :]
+        out[..., 0, :, :] = self.base
+        for i in range(NJ):  # the chain product of eq. (2): 5 (batched) 4x4 products
+            np.matmul(out[..., i, :, :], links[..., i, :, :], out=out[..., i + 1, :, :])
         return out
 
     def joint_axes(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,315 @@
+"""Problem files: one TOML file describes a whole closed-loop run.
+
+The schema is documented in ``docs/problem_files.md``. Every key is checked: an unknown or
+missing key, a wrong type or an invalid value raises :class:`mpcarm.ProblemFileError`
+naming the dotted key (``mpc.horizon``) and the file.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path as FsPath
+from typing import Any
+
+import numpy as np
+
+from mpcarm.arm.parameters import NJ, ArmParameters
+from mpcarm.control.mpc import Weights
+from mpcarm.exceptions import MpcarmError, ProblemFileError
+from mpcarm.references import Arc, Line, Path, PathLimits
+
+_MISSING = object()
+
+
+@dataclass(frozen=True)
+class LimitSettings:
+    """Limits of the run: which groups are enforced and their values.
+
+    Values default to the arm's; a problem may set tighter ones (a safety envelope).
+    ``tau_max`` (N m), ``qd_max`` (rad/s), ``q_min``/``q_max`` (rad), all shape (5,).
+    ``du_max`` (rad/s^2 per step) is the optional rate limit on u; ``None`` disables it.
+    """
+
+    torque: bool = True
+    velocity: bool = True
+    position: bool = True
+    tau_max: np.ndarray | None = None
+    qd_max: np.ndarray | None = None
+    q_min: np.ndarray | None = None
+    q_max: np.ndarray | None = None
+    du_max: np.ndarray | None = None
+
+    def resolved(self, arm: ArmParameters) -> LimitSettings:
+        """Fill the values the problem left out from the arm's parameters."""
+        return replace(
+            self,
+            tau_max=arm.tau_max.copy() if self.tau_max is None else self.tau_max,
+            qd_max=arm.qd_max.copy() if self.qd_max is None else self.qd_max,
+            q_min=arm.q_min.copy() if self.q_min is None else self.q_min,
+            q_max=arm.q_max.copy() if self.q_max is None else self.q_max,
+        )
+
+
+@dataclass(frozen=True)
+class SimulationSettings:
+    """Plant options.
+
+    Attributes
+    ----------
+    payload : float
+        Payload at P carried by the plant (kg), 0..0.25 in the paper.
+    controller_payload : float
+        Payload the controller's model assumes (kg).
+    mass_scale : float
+        Plant link masses and inertias are the model's times this (model mismatch).
+    noise_q, noise_qd : float
+        Standard deviation of Gaussian measurement noise (rad, rad/s).
+    seed : int
+        Seed of the noise generator.
+    substeps : int
+        RK4 substeps per sampling period.
+    """
+
+    payload: float = 0.0
+    controller_payload: float = 0.0
+    mass_scale: float = 1.0
+    noise_q: float = 0.0
+    noise_qd: float = 0.0
+    seed: int = 0
+    substeps: int = 4
+
+
+@dataclass(frozen=True)
+class Problem:
+    """A closed-loop run: arm, path, references, controller, limits and plant options."""
+
+    name: str
+    arm: ArmParameters
+    path: Path
+    path_limits: PathLimits
+    Ts: float = 0.01
+    horizon: int = 20
+    weights: Weights = field(default_factory=Weights)
+    solver: str = "qr"
+    limits: LimitSettings = field(default_factory=LimitSettings)
+    simulation: SimulationSettings = field(default_factory=SimulationSettings)
+    hold_start: float = 0.2
+    hold_end: float = 0.5
+    description: str = ""
+    source: str | None = None
+
+    def plant_arm(self) -> ArmParameters:
+        """Parameters of the simulated arm (payload and mass mismatch applied)."""
+        s = self.simulation
+        return self.arm.replace(
+            masses=self.arm.masses * s.mass_scale,
+            inertias=self.arm.inertias * s.mass_scale,
+            payload=s.payload,
+        )
+
+    def controller_arm(self) -> ArmParameters:
+        """Parameters of the controller's model of the arm."""
+        return self.arm.replace(payload=self.simulation.controller_payload)
+
+
+# -- reading ---------------------------------------------------------------------------
+class _Table:
+    """A TOML table that records which keys were read, to reject unknown ones."""
+
+    def __init__(self, data: Any, key: str, src: str | None) -> None:
+        if not isinstance(data, dict):
+            raise ProblemFileError(key or "(top level)", f"must be a table, got {type(data).__name__}", src)
+        self.data, self.key, self.src, self.used = data, key, src, set()
+
+    def _k(self, name: str) -> str:
+        return f"{self.key}.{name}" if self.key else name
+
+    def error(self, name: str, message: str) -> ProblemFileError:
+        return ProblemFileError(self._k(name), message, self.src)
+
+    def get(self, name: str, default: Any = _MISSING) -> Any:
+        self.used.add(name)
+        if name not in self.data:
+            if default is _MISSING:
+                raise self.error(name, "missing key")
+            return default
+        return self.data[name]
+
+    def table(self, name: str, required: bool = False) -> _Table:
+        return _Table(self.get(name, _MISSING if required else {}), self._k(name), self.src)
+
+    def number(self, name: str, default: Any = _MISSING, lo: float | None = None, hi: float | None = None,
+               strict_lo: bool = False) -> float:
+        value = self.get(name, default)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise self.error(name, f"must be a number, got {value!r}")
+        value = float(value)
+        if not np.isfinite(value):
+            raise self.error(name, f"must be finite, got {value}")
+        if lo is not None and (value <= lo if strict_lo else value < lo):
+            raise self.error(name, f"must be {'>' if strict_lo else '>='} {lo}, got {value}")
+        if hi is not None and value > hi:
+            raise self.error(name, f"must be <= {hi}, got {value}")
+        return value
+
+    def integer(self, name: str, default: Any = _MISSING, lo: int | None = None, hi: int | None = None) -> int:
+        value = self.get(name, default)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.error(name, f"must be an integer, got {value!r}")
+        if (lo is not None and value < lo) or (hi is not None and value > hi):
+            raise self.error(name, f"must lie in [{lo}, {hi}], got {value}")
+        return value
+
+    def boolean(self, name: str, default: Any = _MISSING) -> bool:
+        value = self.get(name, default)
+        if not isinstance(value, bool):
+            raise self.error(name, f"must be true or false, got {value!r}")
+        return value
+
+    def string(self, name: str, default: Any = _MISSING, choices: tuple[str, ...] | None = None) -> str:
+        value = self.get(name, default)
+        if not isinstance(value, str):
+            raise self.error(name, f"must be a string, got {value!r}")
+        if choices is not None and value not in choices:
+            raise self.error(name, f"must be one of {choices}, got {value!r}")
+        return value
+
+    def vector(self, name: str, size: int, default: Any = _MISSING, scalar_ok: bool = False,
+               positive: bool = False) -> np.ndarray | None:
+        value = self.get(name, default)
+        if value is None:
+            return None
+        if scalar_ok and isinstance(value, (int, float)) and not isinstance(value, bool):
+            value = [value] * size
+        if (not isinstance(value, list) or len(value) != size
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
+            raise self.error(name, f"must be a list of {size} numbers{' or one number' if scalar_ok else ''}, "
+                                   f"got {value!r}")
+        arr = np.array(value, dtype=float)
+        if not np.all(np.isfinite(arr)):
+            raise self.error(name, "must be finite")
+        if positive and np.any(arr <= 0.0):
+            raise self.error(name, f"every entry must be > 0, got {value}")
+        return arr
+
+    def finish(self) -> None:
+        unknown = sorted(set(self.data) - self.used)
+        if unknown:
+            raise self.error(unknown[0], f"unknown key (known here: {', '.join(sorted(self.used))})")
+
+
+def _read_path(t: _Table) -> tuple[Path, PathLimits, float, float]:
+    point = t.string("point", "T", choices=("F", "T", "P", "U", "V"))
+    s = t.number("s", 0.0, lo=0.0)
+    start = t.vector("start", 5)
+    raw = t.get("segments")
+    if not isinstance(raw, list) or not raw:
+        raise t.error("segments", "must be a non-empty array of tables [[path.segments]]")
+    segments: list[Line | Arc] = []
+    for i, item in enumerate(raw):
+        seg = _Table(item, f"{t.key}.segments[{i}]", t.src)
+        kind = seg.string("type", choices=("line", "arc"))
+        to = seg.vector("to", 5)
+        segments.append(Line(to=to) if kind == "line" else Arc(via=seg.vector("via", 3), to=to))
+        seg.finish()
+    lim = t.table("limits", required=True)
+    limits = PathLimits(
+        v_max=lim.number("v_max", lo=0.0, strict_lo=True),
+        a_max=lim.number("a_max", lo=0.0, strict_lo=True),
+        j_max=lim.number("j_max", lo=0.0, strict_lo=True),
+    )
+    lim.finish()
+    hold_start = t.number("hold_start", 0.2, lo=0.0, hi=60.0)
+    hold_end = t.number("hold_end", 0.5, lo=0.0, hi=60.0)
+    t.finish()
+    return Path(start=start, segments=segments, point=point, s=s), limits, hold_start, hold_end
+
+
+def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir: FsPath | None = None) -> Problem:
+    """Build a :class:`Problem` from parsed TOML (see ``docs/problem_files.md``)."""
+    top = _Table(data, "", source)
+    name = top.string("name")
+    description = top.string("description", "")
+    arm_t = top.table("arm")
+    arm_file = arm_t.string("file", "default")
+    arm_t.finish()
+    if arm_file == "default":
+        arm = ArmParameters.default()
+    else:
+        arm_path = FsPath(arm_file)
+        if not arm_path.is_absolute() and base_dir is not None:
+            arm_path = base_dir / arm_path
+        try:
+            arm = ArmParameters.load(arm_path)
+        except MpcarmError as exc:
+            raise ProblemFileError("arm.file", str(exc), source) from exc
+
+    path, path_limits, hold_start, hold_end = _read_path(top.table("path", required=True))
+
+    mpc = top.table("mpc", required=True)
+    Ts = mpc.number("Ts", 0.01, lo=1e-5, hi=1.0)
+    horizon = mpc.integer("horizon", 20, lo=1, hi=1000)
+    solver = mpc.string("solver", "qr")
+    wt = mpc.table("weights")
+    try:
+        weights = Weights(qy=wt.vector("qy", NJ, 1.0, scalar_ok=True), qu=wt.vector("qu", NJ, 0.01, scalar_ok=True))
+    except MpcarmError as exc:
+        raise ProblemFileError("mpc.weights", str(exc), source) from exc
+    wt.finish()
+    mpc.finish()
+
+    lt = top.table("limits")
+    limits = LimitSettings(
+        torque=lt.boolean("torque", True),
+        velocity=lt.boolean("velocity", True),
+        position=lt.boolean("position", True),
+        tau_max=lt.vector("tau_max", NJ, None, positive=True),
+        qd_max=lt.vector("qd_max", NJ, None, positive=True),
+        q_min=lt.vector("q_min", NJ, None),
+        q_max=lt.vector("q_max", NJ, None),
+        du_max=lt.vector("du_max", NJ, None, scalar_ok=True, positive=True),
+    )
+    lt.finish()
+    lim = limits.resolved(arm)
+    if np.any(lim.q_min >= lim.q_max):
+        raise ProblemFileError("limits.q_min", "every q_min must be below q_max", source)
+
+    st = top.table("simulation")
+    sim = SimulationSettings(
+        payload=st.number("payload", 0.0, lo=0.0, hi=100.0),
+        controller_payload=st.number("controller_payload", 0.0, lo=0.0, hi=100.0),
+        mass_scale=st.number("mass_scale", 1.0, lo=0.0, hi=10.0, strict_lo=True),
+        noise_q=st.number("noise_q", 0.0, lo=0.0),
+        noise_qd=st.number("noise_qd", 0.0, lo=0.0),
+        seed=st.integer("seed", 0, lo=0),
+        substeps=st.integer("substeps", 4, lo=1, hi=1000),
+    )
+    st.finish()
+    top.finish()
+    return Problem(
+        name=name, arm=arm, path=path, path_limits=path_limits, Ts=Ts, horizon=horizon, weights=weights,
+        solver=solver, limits=limits, simulation=sim, hold_start=hold_start, hold_end=hold_end,
+        description=description, source=source,
+    )
+
+
+def load_problem(path: str | FsPath) -> Problem:
+    """Read a problem file.
+
+    Raises
+    ------
+    ProblemFileError
+        The file is missing, not TOML, or breaks the schema (the key is named).
+    """
+    path = FsPath(path)
+    try:
+        with path.open("rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError as exc:
+        raise ProblemFileError("(file)", "no such problem file", str(path)) from exc
+    except IsADirectoryError as exc:
+        raise ProblemFileError("(file)", "is a directory, not a problem file", str(path)) from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ProblemFileError("(file)", f"not valid TOML: {exc}", str(path)) from exc
+    return problem_from_dict(data, source=str(path), base_dir=path.parent)

@@ -1,0 +1,232 @@
+"""Closed-loop simulation: reference, controller, saturated actuators, nonlinear plant."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from dataclasses import dataclass, field
+from pathlib import Path as FsPath
+from typing import Any
+
+import numpy as np
+
+from mpcarm.arm.arm import Arm
+from mpcarm.arm.parameters import NJ
+from mpcarm.control.mpc import MPC
+from mpcarm.exceptions import ParameterError
+from mpcarm.problem import LimitSettings, Problem
+from mpcarm.references import JointReference, make_reference
+from mpcarm.simulation.plant import Plant
+
+
+def _atomic_write(path: FsPath, write: Any) -> None:
+    """Write through a temporary file in the same folder, then rename over ``path``."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+@dataclass
+class SimulationResult:
+    """Everything a closed-loop run produced.
+
+    Arrays have K + 1 samples for states (t = 0 .. K Ts) and K for per-step quantities.
+
+    Attributes
+    ----------
+    problem : Problem
+    solver : str
+    t : numpy.ndarray, shape (K + 1,)
+        Time (s).
+    q, qd : numpy.ndarray, shape (K + 1, 5)
+        Plant joint angles (rad) and speeds (rad/s).
+    q_ref, qd_ref : numpy.ndarray, shape (K + 1, 5)
+        Joint references.
+    y, y_ref : numpy.ndarray, shape (K + 1, 5)
+        Operation coordinates of the operating point, actual and reference.
+    tau_planned, tau_applied : numpy.ndarray, shape (K, 5)
+        Controller torque before and after actuator saturation (N m).
+    step_times : numpy.ndarray, shape (K, 4)
+        Controller timings (s): model, build, solve, total.
+    status : numpy.ndarray of str, shape (K,)
+        Controller status per step.
+    cost : numpy.ndarray, shape (K,)
+    integration_error : numpy.ndarray, shape (K,)
+        Estimated local RK4 error per step (inf-norm of the state).
+    reference : JointReference
+    """
+
+    problem: Problem
+    solver: str
+    horizon: int
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    q_ref: np.ndarray
+    qd_ref: np.ndarray
+    y: np.ndarray
+    y_ref: np.ndarray
+    tau_planned: np.ndarray
+    tau_applied: np.ndarray
+    step_times: np.ndarray
+    status: np.ndarray
+    cost: np.ndarray
+    integration_error: np.ndarray
+    reference: JointReference
+    limits: LimitSettings
+    wall_time: float = 0.0
+    fallbacks: int = 0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    TIMING_PARTS = ("model", "build", "solve", "total")
+
+    # -- metrics ------------------------------------------------------------------------
+    def cartesian_error(self) -> np.ndarray:
+        """Distance of the operating point from its reference (m), shape (K + 1,)."""
+        return np.linalg.norm(self.y[:, :3] - self.y_ref[:, :3], axis=1)
+
+    def summary(self) -> dict[str, Any]:
+        """The run in numbers; the keys are documented in ``docs/simulation.md``."""
+        e_cart = self.cartesian_error()
+        e_joint = self.q - self.q_ref
+        lim = self.limits
+        step_ms = self.step_times[:, 3] * 1e3
+        tau_excess = np.max(np.abs(self.tau_planned) - lim.tau_max)
+        qd_excess = np.max(np.abs(self.qd) - lim.qd_max)
+        q_excess = np.max(np.maximum(self.q - lim.q_max, lim.q_min - self.q))
+        parts = {
+            name: {"median": float(np.median(self.step_times[:, i]) * 1e3),
+                   "p99": float(np.percentile(self.step_times[:, i], 99) * 1e3)}
+            for i, name in enumerate(self.TIMING_PARTS)
+        }
+        statuses, counts = np.unique(self.status, return_counts=True)
+        return {
+            "problem": self.problem.name,
+            "solver": self.solver,
+            "horizon": self.horizon,
+            "Ts": self.problem.Ts,
+            "point": self.problem.path.point,
+            "steps": int(len(self.t) - 1),
+            "duration_s": float(self.t[-1]),
+            "cartesian_rms_mm": float(np.sqrt(np.mean(e_cart**2)) * 1e3),
+            "cartesian_max_mm": float(np.max(e_cart) * 1e3),
+            "joint_rms_rad": float(np.sqrt(np.mean(e_joint**2))),
+            "joint_max_rad": float(np.max(np.abs(e_joint))),
+            "max_abs_tau": np.max(np.abs(self.tau_planned), axis=0).tolist(),
+            "max_abs_tau_applied": np.max(np.abs(self.tau_applied), axis=0).tolist(),
+            "tau_limit_excess": float(tau_excess),
+            "qd_limit_excess": float(qd_excess),
+            "q_limit_excess": float(q_excess),
+            "step_ms": {
+                "median": float(np.median(step_ms)),
+                "p99": float(np.percentile(step_ms, 99)),
+                "max": float(np.max(step_ms)),
+            },
+            "step_ms_parts": parts,
+            "deadline_misses": int(np.sum(self.step_times[:, 3] > self.problem.Ts)),
+            "fallbacks": int(self.fallbacks),
+            "statuses": {str(s): int(c) for s, c in zip(statuses, counts, strict=True)},
+            "integration_error_max": float(np.max(self.integration_error)) if len(self.integration_error) else 0.0,
+            "energy_tau2_Ts": float(np.sum(self.tau_applied**2) * self.problem.Ts),
+            "payload_kg": self.problem.simulation.payload,
+            "controller_payload_kg": self.problem.simulation.controller_payload,
+            "wall_time_s": float(self.wall_time),
+            "machine": {"python": platform.python_version(), "platform": platform.platform()},
+        }
+
+    # -- files --------------------------------------------------------------------------
+    def save(self, out_dir: str | FsPath) -> tuple[FsPath, FsPath]:
+        """Write ``result.npz`` and ``summary.json`` into ``out_dir`` (atomically)."""
+        out = FsPath(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        arrays = {
+            name: getattr(self, name)
+            for name in ("t", "q", "qd", "q_ref", "qd_ref", "y", "y_ref", "tau_planned", "tau_applied",
+                         "step_times", "cost", "integration_error")
+        }
+        arrays["status"] = self.status.astype("U32")
+        npz, summ = out / "result.npz", out / "summary.json"
+
+        def _npz(tmp: FsPath) -> None:
+            with tmp.open("wb") as fh:
+                np.savez_compressed(fh, **arrays)
+
+        _atomic_write(npz, _npz)
+        _atomic_write(summ, lambda tmp: tmp.write_text(json.dumps(self.summary(), indent=2) + "\n"))
+        return npz, summ
+
+
+def simulate(
+    problem: Problem,
+    solver: str | None = None,
+    horizon: int | None = None,
+    reference: JointReference | None = None,
+) -> SimulationResult:
+    """Run the closed loop of a problem.
+
+    Parameters
+    ----------
+    problem : Problem
+        The run (see :func:`mpcarm.problem.load_problem`).
+    solver : str, optional
+        Overrides the problem's solver.
+    horizon : int, optional
+        Overrides the problem's horizon N.
+    reference : JointReference, optional
+        A precomputed reference for this problem (saves planning it again).
+
+    Returns
+    -------
+    SimulationResult
+    """
+    if not isinstance(problem, Problem):
+        raise ParameterError("problem", f"must be a Problem, got {type(problem).__name__}", problem)
+    solver = problem.solver if solver is None else solver
+    horizon = problem.horizon if horizon is None else horizon
+    sim = problem.simulation
+    ctrl_arm = Arm(problem.controller_arm())
+    plant = Plant(Arm(problem.plant_arm()), problem.Ts, sim.substeps)
+    ctrl = MPC(ctrl_arm, horizon=horizon, Ts=problem.Ts, weights=problem.weights, solver=solver)
+    if reference is None:
+        reference = make_reference(ctrl_arm, problem.path, problem.path_limits, Ts=problem.Ts,
+                                   hold_start=problem.hold_start, hold_end=problem.hold_end)
+    limits = problem.limits.resolved(problem.arm)
+    rng = np.random.default_rng(sim.seed)
+    noise = np.concatenate([np.full(NJ, sim.noise_q), np.full(NJ, sim.noise_qd)])
+
+    K = len(reference) - 1
+    X = np.empty((K + 1, 2 * NJ))
+    X[0] = reference.x0
+    tau_planned = np.empty((K, NJ))
+    tau_applied = np.empty((K, NJ))
+    step_times = np.empty((K, 4))
+    cost = np.empty(K)
+    err = np.empty(K)
+    status = np.empty(K, dtype="U32")
+    t_wall = time.perf_counter()
+    for k in range(K):
+        x_meas = X[k] + noise * rng.standard_normal(2 * NJ) if sim.noise_q or sim.noise_qd else X[k]
+        res = ctrl.step(x_meas, reference.window(k, horizon))
+        tau_planned[k] = res.tau
+        tau_applied[k] = np.clip(res.tau, -limits.tau_max, limits.tau_max)  # actuator saturation
+        X[k + 1], err[k] = plant.step(X[k], tau_applied[k])
+        step_times[k] = [res.timings[p] for p in SimulationResult.TIMING_PARTS]
+        cost[k] = res.cost
+        status[k] = res.status
+    wall = time.perf_counter() - t_wall
+
+    q = X[:, :NJ]
+    y = plant.arm.operation_coordinates(q, point=problem.path.point, s=problem.path.s)
+    return SimulationResult(
+        problem=problem, solver=solver, horizon=horizon, t=reference.t[: K + 1].copy(), q=q.copy(),
+        qd=X[:, NJ:].copy(), q_ref=reference.q[: K + 1].copy(), qd_ref=reference.qd[: K + 1].copy(),
+        y=y, y_ref=reference.y[: K + 1].copy(), tau_planned=tau_planned, tau_applied=tau_applied,
+        step_times=step_times, status=status, cost=cost, integration_error=err, reference=reference,
+        limits=limits, wall_time=wall,
+    )
