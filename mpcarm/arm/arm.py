@@ -139,8 +139,7 @@ class Arm:
         whose solution leaves the joint ranges. See
         :func:`mpcarm.arm.inverse_kinematics.inverse_kinematics`.
         """
-        return inverse_kinematics(self.params, np.asarray(y, dtype=float) if not isinstance(y, np.ndarray) else y,
-                                  point=point, s=s, elbow=elbow)
+        return inverse_kinematics(self.params, y, point=point, s=s, elbow=elbow)
 
     # -- dynamics (eq. 10-12) -----------------------------------------------------------
     def dynamics(self, q: object, qd: object) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

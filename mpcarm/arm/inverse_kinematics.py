@@ -14,7 +14,9 @@ do not (see ``docs/kinematics.md``):
   the rotated frame of the arm plane the point has radial coordinate ``rho + m`` and
   tangential coordinate ``n`` (both known from s, b_y, c_x), so the quadratic is
   ``(rho + m)^2 + n^2 = x^2 + y^2``; we take its positive root and
-  ``q1 = atan2(y, x) - atan2(n, rho + m)``. For ``c_x = 0`` it equals eq. (8).
+  ``q1 = atan2(y, x) - atan2(n, rho + m)``. For ``c_x = 0`` the "+" root of eq. (8) as
+  printed equals ``sin q1`` of this solution, not ``cos q1``: the printed arccos measures
+  q1 from the other axis (a test pins this down).
 
 The documented branch is the paper's: the operating point in front of the base axis
 (positive radial distance) and the elbow up (``q3 = pi - beta`` in [0, pi]); ``elbow="down"``
@@ -44,7 +46,7 @@ def _fail(y: np.ndarray, bad: np.ndarray, reason: str, detail: str, point: str, 
 
 def inverse_kinematics(
     params: ArmParameters,
-    y: np.ndarray,
+    y: object,
     point: str = "T",
     s: float = 0.0,
     elbow: str = "up",
@@ -95,7 +97,7 @@ def inverse_kinematics(
         n = sigma * s * cc  # tangential offset, across the plane
         dz = sigma * s * cb * sc
         disc = r_xy**2 - n**2
-        bad = disc < 0.0
+        bad = disc < -_REACH_TOL * max(s, _REACH_TOL)  # round-off on the base-axis circle
         if np.any(bad):
             _fail(y, bad, "too close to the base axis",
                   f"|(x, y)| must be at least the gripper offset |s cos c_x| = {np.max(np.abs(n)):.6g} m",

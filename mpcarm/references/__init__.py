@@ -1,0 +1,44 @@
+"""Reference paths and their joint references (issue: path references).
+
+* :mod:`mpcarm.references.path` -- lines and arcs in operation space at an operating
+  point (:class:`Line`, :class:`Arc`, :class:`Path`).
+* :mod:`mpcarm.references.timing` -- the time law: one rest-to-rest Ruckig profile of the
+  path parameter per segment (:class:`PathLimits`).
+* :mod:`mpcarm.references.joint_reference` -- validation of the whole path and the
+  mapping to joint references by the analytic inverse kinematics
+  (:func:`make_reference`, :class:`JointReference`).
+
+Examples
+--------
+>>> from mpcarm import Arm
+>>> from mpcarm.references import PathLimits, make_reference, paper_demo_path
+>>> ref = make_reference(Arm.default(), paper_demo_path(), PathLimits(0.08, 0.3, 3.0),
+...                      Ts=0.01, hold_start=0.2, hold_end=0.5)
+>>> ref.window(0, 10).shape
+(10, 5)
+"""
+
+from mpcarm.references.joint_reference import (
+    JointReference,
+    SegmentSamples,
+    check_path,
+    make_reference,
+)
+from mpcarm.references.path import Arc, Line, Path, SegmentGeometry, paper_demo_path
+from mpcarm.references.timing import PathLimits, SegmentProfile, paper_demo_limits, plan_segment
+
+__all__ = [
+    "Arc",
+    "JointReference",
+    "Line",
+    "Path",
+    "PathLimits",
+    "SegmentGeometry",
+    "SegmentProfile",
+    "SegmentSamples",
+    "check_path",
+    "make_reference",
+    "paper_demo_limits",
+    "paper_demo_path",
+    "plan_segment",
+]

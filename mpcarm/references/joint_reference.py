@@ -1,0 +1,469 @@
+"""Joint references: the timed path mapped to the joints by the analytic inverse kinematics.
+
+:func:`make_reference` builds a :class:`JointReference` sampled at ``Ts``:
+
+1. :func:`check_path` validates the whole path before anything is timed: each segment is
+   sampled every ``ds`` (2 mm by default), at least every 0.005 rad of orientation
+   change, and at both ends; the batch goes through :meth:`mpcarm.Arm.ik`. A sample that
+   is outside the reach or outside the joint ranges becomes a :class:`mpcarm.PathError`
+   whose ``segment`` is the segment index, ``s`` the path parameter from the segment
+   start (m), ``target`` the pose and ``reason`` the IK's reason. Samples close to a
+   kinematic singularity (``cond(J) > 1e8``) or where the joint solution jumps are
+   reported the same way (``reason`` ``"singular"`` or ``"joint jump"``).
+2. Each segment gets a velocity limit: ``v_max``; on arcs at most ``sqrt(a_max R)`` (normal
+   acceleration); and, with ``respect_joint_speed=True`` (the default), at most
+   ``0.98 min_j qd_max_j / max_sigma |dq_j/dsigma|`` with ``dq/dsigma = J^-1 dg/dsigma``
+   taken over the dense samples of step 1. Since ``qd = (dq/dsigma) sigma_dot``, this
+   keeps every joint within its speed limit.
+3. Each segment is timed by a rest-to-rest Ruckig profile
+   (:mod:`mpcarm.references.timing`); the path stops at every junction.
+4. At the samples: ``y = g(sigma)``, ``y_dot = g' sigma_dot``,
+   ``y_ddot = g'' sigma_dot^2 + g' sigma_ddot``,
+   ``y_dddot = g''' sigma_dot^3 + 3 g'' sigma_dot sigma_ddot + g' sigma_dddot``;
+   ``q = ik(y)``, ``qd = J^-1 y_dot`` and ``qdd = J^-1 (y_ddot - Jdot qd)`` (batched
+   ``numpy.linalg.solve``). ``Jdot qd`` is the directional derivative of the analytic
+   Jacobian along ``qd`` by a central difference,
+   ``Jdot = |qd| (J(q + eta u) - J(q - eta u)) / (2 eta)``, ``u = qd / |qd|``,
+   ``eta = 1e-5 rad`` (truncation error ~1e-10 relative).
+5. The sampled joint speeds are checked against ``qd_max``. If one exceeds it, with
+   ``respect_joint_speed=True`` the offending segment's velocity limit is scaled by
+   ``0.98 qd_max / |qd|`` and the reference rebuilt (up to 5 times; in practice step 2
+   already suffices); with ``respect_joint_speed=False`` a :class:`mpcarm.PathError`
+   names the segment, the time and the joint (lower ``v_max``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from mpcarm.arm.arm import Arm
+from mpcarm.exceptions import MpcarmError, ParameterError, PathError, UnreachableError
+from mpcarm.references.path import Path, SegmentGeometry
+from mpcarm.references.timing import PathLimits, SegmentProfile, plan_segment
+
+VALIDATION_STEP = 0.002
+"""Default spacing (m) of the samples :func:`check_path` checks along each segment."""
+
+ORIENTATION_STEP = 0.005
+"""Largest orientation change (rad) between two samples of :func:`check_path`."""
+
+MAX_COND = 1e8
+"""Condition number of the Jacobian above which a sample counts as singular."""
+
+SPEED_MARGIN = 0.98
+"""Fraction of ``qd_max`` the velocity caps aim at."""
+
+_JDOT_STEP = 1e-5  # rad, central-difference step of Jdot qd
+_REPLANS = 5
+
+
+def _fmt(v: np.ndarray) -> str:
+    return "[" + ", ".join(f"{x:.6g}" for x in np.ravel(v)) + "]"
+
+
+@dataclass(frozen=True, eq=False)
+class SegmentSamples:
+    """Dense validation samples of one segment (from :func:`check_path`).
+
+    Attributes
+    ----------
+    sigma : numpy.ndarray, shape (n,)
+        Path parameter from the segment start (m), from 0 to the length.
+    y : numpy.ndarray, shape (n, 5)
+        Poses (m, m, m, rad, rad).
+    q : numpy.ndarray, shape (n, 5)
+        Joint angles (rad).
+    dq_dsigma : numpy.ndarray, shape (n, 5)
+        ``J^-1 dg/dsigma`` (rad/m): joint speed per unit path speed.
+    """
+
+    sigma: np.ndarray
+    y: np.ndarray
+    q: np.ndarray
+    dq_dsigma: np.ndarray
+
+
+def _unreachable(
+    err: UnreachableError, segment: int, sigma: np.ndarray, y: np.ndarray
+) -> PathError:
+    k = int(err.index[0]) if err.index else 0
+    where = "joint ranges" if err.reason == "joint range" else "workspace"
+    joint = f", joint {err.joint}" if err.joint is not None else ""
+    detail = str(err).split(f"({err.reason}): ", 1)[-1]  # drop the IK's batch index
+    return PathError(
+        segment,
+        f"leaves the {where} at y = {_fmt(y[k])} ({err.reason}{joint}): {detail}",
+        s=float(sigma[k]),
+        target=np.array(y[k]),
+        reason=err.reason,
+    )
+
+
+def _check_segment(
+    arm: Arm, path: Path, geo: SegmentGeometry, elbow: str, ds: float
+) -> SegmentSamples:
+    turn = float(np.max(np.abs(geo.end[3:] - geo.start[3:])))
+    n = max(2, math.ceil(geo.length / ds) + 1, math.ceil(turn / ORIENTATION_STEP) + 1)
+    sigma = np.linspace(0.0, geo.length, n)
+    y, g1, _, _ = geo.evaluate(sigma)
+    try:
+        q = arm.ik(y, point=path.point, s=path.s, elbow=elbow)
+    except UnreachableError as err:
+        raise _unreachable(err, geo.index, sigma, y) from err
+    J = arm.jacobian(q, point=path.point, s=path.s)
+    cond = np.linalg.cond(J)
+    bad = ~np.isfinite(cond) | (cond > MAX_COND)
+    if np.any(bad):
+        k = int(np.argmax(bad))
+        raise PathError(
+            geo.index,
+            f"passes through a kinematic singularity at y = {_fmt(y[k])}, q = {_fmt(q[k])} "
+            f"(cond(J) = {cond[k]:.3g})",
+            s=float(sigma[k]), target=y[k].copy(), reason="singular",
+        )
+    dq = np.linalg.solve(J, g1[..., None])[..., 0]
+    step = np.abs(np.diff(q, axis=0))
+    expected = np.maximum(np.abs(dq[:-1]), np.abs(dq[1:])) * np.diff(sigma)[:, None]
+    jump = step > 0.05 + 3.0 * expected
+    if np.any(jump):
+        k = int(np.argwhere(jump)[0, 0]) + 1
+        raise PathError(
+            geo.index,
+            f"the inverse-kinematics solution jumps at y = {_fmt(y[k])} "
+            f"(from q = {_fmt(q[k - 1])} to {_fmt(q[k])}): the path crosses a singularity",
+            s=float(sigma[k]), target=y[k].copy(), reason="joint jump",
+        )
+    return SegmentSamples(sigma, y, q, dq)
+
+
+def check_path(
+    arm: Arm, path: Path, elbow: str = "up", ds: float = VALIDATION_STEP
+) -> list[SegmentSamples]:
+    """Check that the whole path is reachable inside the joint ranges.
+
+    Parameters
+    ----------
+    arm : Arm
+        The arm.
+    path : Path
+        The path.
+    elbow : {"up", "down"}
+        IK branch.
+    ds : float
+        Sample spacing along each segment (m), > 0. Both ends are always sampled.
+
+    Returns
+    -------
+    list of SegmentSamples
+        One per segment.
+
+    Raises
+    ------
+    PathError
+        With ``segment`` (0-based), ``s`` (m from the segment start), ``target`` (the
+        pose) and ``reason`` (``"outside reach"``, ``"joint range"``,
+        ``"too close to the base axis"``, ``"singular"`` or ``"joint jump"``).
+    """
+    if not isinstance(arm, Arm):
+        raise ParameterError("arm", f"must be an Arm, got {type(arm).__name__}", arm)
+    if not isinstance(path, Path):
+        raise ParameterError("path", f"must be a Path, got {type(path).__name__}", path)
+    ds = _finite("ds", ds, positive=True)
+    return [_check_segment(arm, path, geo, elbow, ds) for geo in path.geometry]
+
+
+def _finite(name: str, value: object, positive: bool) -> float:
+    if isinstance(value, bool):
+        raise ParameterError(name, f"must be a number, got {value!r}", value)
+    try:
+        v = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError) as exc:
+        raise ParameterError(name, f"must be a number, got {value!r}", value) from exc
+    if not math.isfinite(v) or (v <= 0.0 if positive else v < 0.0):
+        bound = "> 0" if positive else ">= 0"
+        raise ParameterError(name, f"must be finite and {bound}, got {value!r}", value)
+    return v
+
+
+def _whole_samples(duration: float, Ts: float) -> int:
+    return max(0, math.ceil(duration / Ts - 1e-9))
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a = np.ascontiguousarray(a)
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class JointReference:
+    """A timed path at sample period ``Ts``, in operation and joint coordinates.
+
+    Built by :func:`make_reference`. All arrays are read-only, with ``K = len(self)``
+    samples at ``t = k Ts``.
+
+    Attributes
+    ----------
+    Ts : float
+        Sample period (s).
+    t : numpy.ndarray, shape (K,)
+        Sample times (s), ``t[k] = k Ts``.
+    y, yd, ydd, yddd : numpy.ndarray, shape (K, 5)
+        Operation coordinates ``[x, y, z, b_y, c_x]`` (m, rad) and their first three
+        time derivatives (per s, s^2, s^3). ``yddd`` is piecewise continuous.
+    q, qd, qdd : numpy.ndarray, shape (K, 5)
+        Joint references (rad, rad/s, rad/s^2).
+    segment : numpy.ndarray of int, shape (K,)
+        Index of the segment being traversed: segment ``i`` covers its start sample up to
+        (not including) the start sample of segment ``i + 1``; the last segment includes
+        its end sample. ``-1`` during the holds before and after the path.
+    sigma, sigmad, sigmadd, sigmaddd : numpy.ndarray, shape (K,)
+        Path parameter from the *path* start (m, cumulative over segments) and its
+        derivatives (m/s, m/s^2, m/s^3).
+    segment_times : numpy.ndarray, shape (n_segments, 2)
+        Start and end time of each segment (s).
+    segment_v_max : numpy.ndarray, shape (n_segments,)
+        Velocity limit each segment was planned with (m/s), after the arc and joint
+        speed caps.
+    point : str
+        Operating point of ``y``.
+    s : float
+        Gripper stroke (m).
+    elbow : str
+        IK branch of ``q``.
+    path : Path
+        The path.
+    limits : PathLimits
+        The limits it was timed with.
+    """
+
+    Ts: float
+    t: np.ndarray
+    y: np.ndarray
+    yd: np.ndarray
+    ydd: np.ndarray
+    yddd: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    segment: np.ndarray
+    sigma: np.ndarray
+    sigmad: np.ndarray
+    sigmadd: np.ndarray
+    sigmaddd: np.ndarray
+    segment_times: np.ndarray
+    segment_v_max: np.ndarray
+    point: str
+    s: float
+    elbow: str
+    path: Path
+    limits: PathLimits
+
+    def __post_init__(self) -> None:
+        for name in ("t", "y", "yd", "ydd", "yddd", "q", "qd", "qdd", "segment", "sigma",
+                     "sigmad", "sigmadd", "sigmaddd", "segment_times", "segment_v_max"):
+            object.__setattr__(self, name, _readonly(getattr(self, name)))
+
+    def __len__(self) -> int:
+        return int(self.t.shape[0])
+
+    @property
+    def duration(self) -> float:
+        """Time of the last sample (s)."""
+        return float(self.t[-1])
+
+    @property
+    def x0(self) -> np.ndarray:
+        """Initial state ``[q[0], qd[0]]``, shape (10,) (rad, rad/s)."""
+        return np.concatenate([self.q[0], self.qd[0]])
+
+    def window(self, k: int, N: int, which: str = "q") -> np.ndarray:
+        """Return the references at samples ``k+1 .. k+N``, shape (N, 5).
+
+        Parameters
+        ----------
+        k : int
+            Current sample, >= 0.
+        N : int
+            Horizon length, >= 1.
+        which : {"q", "qd", "qdd", "y", "yd", "ydd"}
+            Which reference (default the joint angles q, rad).
+
+        Returns
+        -------
+        numpy.ndarray, shape (N, 5)
+            A copy. Samples past the end repeat the last sample.
+        """
+        for name, val, low in (("k", k, 0), ("N", N, 1)):
+            if isinstance(val, bool) or not isinstance(val, int | np.integer) or val < low:
+                raise ParameterError(name, f"must be an integer >= {low}, got {val!r}", val)
+        if which not in ("q", "qd", "qdd", "y", "yd", "ydd"):
+            raise ParameterError("which", f"unknown reference {which!r}", which)
+        idx = np.minimum(np.arange(int(k) + 1, int(k) + int(N) + 1), len(self) - 1)
+        return np.array(getattr(self, which)[idx])
+
+    def __repr__(self) -> str:
+        return (f"JointReference(K={len(self)}, Ts={self.Ts}, duration={self.duration:.6g} s, "
+                f"point={self.point!r}, segments={len(self.segment_times)})")
+
+
+def _jdot_qd(arm: Arm, q: np.ndarray, qd: np.ndarray, point: str, s: float) -> np.ndarray:
+    """``Jdot qd`` (..., 5) by a central difference of J along ``qd``."""
+    nq = np.linalg.norm(qd, axis=-1, keepdims=True)
+    u = qd / np.where(nq > 0.0, nq, 1.0)
+    Jp = arm.jacobian(q + _JDOT_STEP * u, point=point, s=s)
+    Jm = arm.jacobian(q - _JDOT_STEP * u, point=point, s=s)
+    Jdot = nq[..., None] * (Jp - Jm) / (2.0 * _JDOT_STEP)
+    return (Jdot @ qd[..., None])[..., 0]
+
+
+def _sample(path: Path, profiles: list[SegmentProfile], Ts: float, n_start: int, n_end: int
+            ) -> dict[str, np.ndarray]:
+    """Operation-space samples of the timed path."""
+    n_path = sum(p.n_samples for p in profiles)
+    K = n_start + n_path + 1 + n_end
+    y = np.empty((K, 5))
+    yd, ydd, yddd = np.zeros((K, 5)), np.zeros((K, 5)), np.zeros((K, 5))
+    seg = np.full(K, -1, dtype=int)
+    sig, sigd, sigdd, sigddd = np.zeros(K), np.zeros(K), np.zeros(K), np.zeros(K)
+    times = np.zeros((len(profiles), 2))
+    y[: n_start + 1] = path.start
+    k0 = n_start
+    offset = 0.0
+    for i, (geo, prof) in enumerate(zip(path.geometry, profiles, strict=True)):
+        last = i == len(profiles) - 1
+        n = prof.n_samples + (1 if last else 0)
+        ks = np.arange(k0, k0 + n)
+        tau = (ks - k0) * Ts
+        if last:
+            tau[-1] = prof.duration  # exactly at rest at the end
+        s0, s1, s2, s3 = prof.evaluate(tau)
+        g, g1, g2, g3 = geo.evaluate(s0)
+        y[ks] = g
+        yd[ks] = g1 * s1[:, None]
+        ydd[ks] = g2 * (s1**2)[:, None] + g1 * s2[:, None]
+        yddd[ks] = g3 * (s1**3)[:, None] + 3.0 * g2 * (s1 * s2)[:, None] + g1 * s3[:, None]
+        seg[ks] = i
+        sig[ks], sigd[ks], sigdd[ks], sigddd[ks] = offset + s0, s1, s2, s3
+        times[i] = (k0 * Ts, (k0 + prof.n_samples) * Ts)
+        offset += geo.length
+        k0 += prof.n_samples
+    y[k0 + 1:] = path.end
+    sig[k0 + 1:] = offset
+    return {"t": np.arange(K) * Ts, "y": y, "yd": yd, "ydd": ydd, "yddd": yddd, "segment": seg,
+            "sigma": sig, "sigmad": sigd, "sigmadd": sigdd, "sigmaddd": sigddd,
+            "segment_times": times}
+
+
+def make_reference(
+    arm: Arm,
+    path: Path,
+    limits: PathLimits,
+    Ts: float = 0.01,
+    hold_start: float = 0.0,
+    hold_end: float = 0.0,
+    *,
+    respect_joint_speed: bool = True,
+    elbow: str = "up",
+    ds: float = VALIDATION_STEP,
+) -> JointReference:
+    """Time a path with Ruckig and map it to joint references sampled at ``Ts``.
+
+    Parameters
+    ----------
+    arm : Arm
+        The arm (geometry, joint ranges, ``params.qd_max``).
+    path : Path
+        The path in operation space.
+    limits : PathLimits
+        Velocity, acceleration and jerk limits on the path parameter.
+    Ts : float
+        Sample period (s), > 0.
+    hold_start, hold_end : float
+        Time at rest at the start and at the end of the path (s), >= 0; rounded up to a
+        whole number of samples.
+    respect_joint_speed : bool
+        Lower each segment's velocity limit so that the joint speeds stay within
+        ``arm.params.qd_max`` (default). If False, a path that exceeds them raises.
+    elbow : {"up", "down"}
+        IK branch.
+    ds : float
+        Spacing of the validation samples (m).
+
+    Returns
+    -------
+    JointReference
+
+    Raises
+    ------
+    PathError
+        The path leaves the workspace or the joint ranges, crosses a singularity (see
+        :func:`check_path`), or, with ``respect_joint_speed=False``, exceeds a joint speed
+        limit (``reason == "joint speed"``; the message names the segment, the time and
+        the joint).
+    ParameterError
+        Malformed arguments.
+    """
+    if not isinstance(limits, PathLimits):
+        raise ParameterError("limits", f"must be PathLimits, got {type(limits).__name__}", limits)
+    Ts = _finite("Ts", Ts, positive=True)
+    hold_start = _finite("hold_start", hold_start, positive=False)
+    hold_end = _finite("hold_end", hold_end, positive=False)
+    samples = check_path(arm, path, elbow=elbow, ds=ds)
+    qd_max = np.asarray(arm.params.qd_max, dtype=float)
+
+    v_seg = np.full(len(path), limits.v_max)
+    for i, geo in enumerate(path.geometry):
+        if geo.kind == "arc":
+            v_seg[i] = min(v_seg[i], math.sqrt(limits.a_max * geo.radius))
+        if respect_joint_speed:
+            sens = np.max(np.abs(samples[i].dq_dsigma), axis=0)  # rad/m per joint
+            with np.errstate(divide="ignore"):
+                cap = SPEED_MARGIN * float(np.min(qd_max / sens))
+            v_seg[i] = min(v_seg[i], cap)
+
+    n_start = _whole_samples(hold_start, Ts)
+    n_end = _whole_samples(hold_end, Ts)
+    for _ in range(_REPLANS + 1):
+        profiles = [plan_segment(g.length, v, limits.a_max, limits.j_max, Ts)
+                    for g, v in zip(path.geometry, v_seg, strict=True)]
+        data = _sample(path, profiles, Ts, n_start, n_end)
+        y, seg = data["y"], data["segment"]
+        try:
+            q = arm.ik(y, point=path.point, s=path.s, elbow=elbow)
+        except UnreachableError as err:  # pragma: no cover - check_path samples densely
+            k = int(err.index[0]) if err.index else 0
+            i = max(int(seg[k]), 0)
+            local = data["sigma"] - np.concatenate([[0.0], np.cumsum(path.lengths)])[i]
+            raise _unreachable(err, i, local, y) from err
+        J = arm.jacobian(q, point=path.point, s=path.s)
+        qd = np.linalg.solve(J, data["yd"][..., None])[..., 0]
+        ratio = np.abs(qd) / qd_max
+        worst = np.array([ratio[seg == i].max(initial=0.0) for i in range(len(path))])
+        if np.all(worst <= 1.0 + 1e-9):
+            break
+        if not respect_joint_speed:
+            k, j = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
+            i = int(seg[k])
+            start = float(np.sum(path.lengths[:i]))
+            raise PathError(
+                i,
+                f"joint {j + 1} speed {qd[k, j]:.6g} rad/s exceeds qd_max = {qd_max[j]:.6g} rad/s "
+                f"at t = {data['t'][k]:.6g} s, y = {_fmt(y[k])}: lower v_max "
+                "(or use respect_joint_speed=True)",
+                s=float(data["sigma"][k] - start), target=y[k].copy(), reason="joint speed",
+            )
+        over = worst > 1.0 + 1e-9
+        v_seg[over] *= SPEED_MARGIN / worst[over]
+    else:  # pragma: no cover - the a-priori cap already suffices
+        raise MpcarmError("could not bring the joint speeds within qd_max by lowering v_max")
+
+    rhs = data["ydd"] - _jdot_qd(arm, q, qd, path.point, path.s)
+    qdd = np.linalg.solve(J, rhs[..., None])[..., 0]
+    return JointReference(
+        Ts=Ts, q=q, qd=qd, qdd=qdd, segment_v_max=v_seg.copy(), point=path.point, s=path.s,
+        elbow=elbow, path=path, limits=limits, **data,
+    )

@@ -1,0 +1,125 @@
+"""Closed-loop simulation: plant accuracy, energy, saturation, summary, files, paper targets."""
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from mpcarm import Arm
+from mpcarm.problem import load_problem
+from mpcarm.simulation import Plant, simulate
+
+PROBLEMS = Path(__file__).resolve().parents[1] / "problems"
+REQUIRED_KEYS = {
+    "solver", "horizon", "Ts", "cartesian_rms_mm", "cartesian_max_mm", "joint_rms_rad", "joint_max_rad",
+    "max_abs_tau", "tau_limit_excess", "qd_limit_excess", "q_limit_excess", "step_ms", "fallbacks",
+}
+
+
+@pytest.fixture(scope="module")
+def demo():
+    return load_problem(PROBLEMS / "paper_demo.toml")
+
+
+@pytest.fixture(scope="module")
+def demo_run(demo):
+    return simulate(demo)
+
+
+def test_plant_matches_a_tight_adaptive_integrator():
+    arm = Arm.default()
+    plant = Plant(arm, Ts=0.01, substeps=4)
+    x = np.concatenate([[0.2, -0.5, 1.1, 0.3, 0.1], [0.3, -0.2, 0.4, 0.1, 0.5]])
+    tau = np.array([1.0, -20.0, 8.0, 1.0, 0.1])
+    xs, est = [x], []
+    for _ in range(20):
+        x, e = plant.step(x, tau)
+        xs.append(x)
+        est.append(e)
+
+    def f(t, z):
+        return np.concatenate([z[5:], arm.forward_dynamics(z[:5], z[5:], tau)])
+
+    ref = solve_ivp(f, (0, 0.2), xs[0], method="DOP853", rtol=1e-12, atol=1e-13, t_eval=[0.2])
+    err = np.max(np.abs(xs[-1] - ref.y[:, -1]))
+    assert err < 1e-7
+    # The Richardson estimate is of the right size: the accumulated true error lies
+    # within an order of magnitude of the summed local estimates.
+    assert 0.1 * sum(est) <= err <= 10 * sum(est)
+
+
+def test_plant_conserves_energy_in_free_motion():
+    # tau = 0, no friction: energy is conserved up to the integrator's error, which falls
+    # with the fourth power of the substep (RK4).
+    arm = Arm.default().with_payload(0.25)
+    x0 = np.concatenate([[0.0, -0.3, 0.9, 0.0, 0.0], [0.8, -0.6, 0.9, 1.0, 1.5]])
+    e0 = arm.energy(x0[:5], x0[5:])
+    drift = []
+    for substeps in (2, 4):
+        plant = Plant(arm, Ts=0.01, substeps=substeps)
+        x = x0
+        for _ in range(100):  # 1 s of free swinging under gravity, speeds up to ~9 rad/s
+            x, _ = plant.step(x, np.zeros(5))
+        drift.append(abs(arm.energy(x[:5], x[5:]) - e0))
+    assert drift[1] < 1e-7 * abs(e0)
+    assert drift[1] < drift[0] / 8
+
+
+def test_paper_demo_meets_the_tracking_targets(demo_run):
+    s = demo_run.summary()
+    assert s["cartesian_rms_mm"] <= 0.5
+    assert s["cartesian_max_mm"] <= 2.0
+    assert s["integration_error_max"] < 1e-8
+    assert s["tau_limit_excess"] <= 0 and s["qd_limit_excess"] <= 0 and s["q_limit_excess"] <= 0
+    assert REQUIRED_KEYS <= set(s)
+    # independent recomputation of the Cartesian error from the saved joint trajectory
+    arm = Arm.default()
+    y = arm.operation_coordinates(demo_run.q, "T")
+    e = np.linalg.norm(y[:, :3] - demo_run.reference.y[: len(y), :3], axis=1)
+    assert s["cartesian_max_mm"] == pytest.approx(1e3 * e.max(), rel=1e-9)
+
+
+@pytest.mark.slow
+def test_paper_demo_with_unknown_payload_stays_within_5mm():
+    p = load_problem(PROBLEMS / "paper_demo_payload.toml")
+    assert p.simulation.payload == 0.25 and p.simulation.controller_payload == 0.0
+    s = simulate(p).summary()
+    assert s["cartesian_max_mm"] <= 5.0
+
+
+def test_saturation_and_limit_excess(demo, demo_run):
+    # Tight torque limits: the plan exceeds them, the applied torque is clipped to them.
+    tau_max = np.array([216.0, 8.0, 81.5, 20.7, 15.0])
+    p = replace(demo, limits=replace(demo.limits, tau_max=tau_max))
+    r = simulate(p, horizon=10, reference=demo_run.reference)
+    s = r.summary()
+    assert s["tau_limit_excess"] > 0
+    assert np.all(np.abs(r.tau_applied) <= tau_max + 1e-12)
+    assert s["tau_limit_excess"] == pytest.approx(np.max(np.abs(r.tau_planned) - tau_max))
+
+
+def test_noise_is_seeded_and_mismatch_changes_the_plant(demo, demo_run):
+    noisy = replace(demo, simulation=replace(demo.simulation, noise_q=1e-4, seed=3))
+    a = simulate(noisy, horizon=5, reference=demo_run.reference)
+    b = simulate(noisy, horizon=5, reference=demo_run.reference)
+    np.testing.assert_array_equal(a.q, b.q)
+    c = simulate(replace(noisy, simulation=replace(noisy.simulation, seed=4)), horizon=5,
+                 reference=demo_run.reference)
+    assert not np.array_equal(a.q, c.q)
+    heavy = replace(demo, simulation=replace(demo.simulation, mass_scale=1.2))
+    assert heavy.plant_arm().masses[0] == pytest.approx(1.2 * demo.arm.masses[0])
+    assert heavy.controller_arm().masses[0] == demo.arm.masses[0]
+
+
+def test_save_writes_npz_and_summary(demo_run, tmp_path):
+    npz, summ = demo_run.save(tmp_path / "out")
+    data = np.load(npz)
+    np.testing.assert_array_equal(data["q"], demo_run.q)
+    assert data["tau_planned"].shape == (len(demo_run.t) - 1, 5)
+    s = json.loads(summ.read_text())
+    assert REQUIRED_KEYS <= set(s)
+    assert set(s["step_ms"]) >= {"median", "p99", "max"}
+    assert not list((tmp_path / "out").glob("*.tmp"))
