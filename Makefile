@@ -26,7 +26,7 @@ test: $(STAMP) lint
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)
-	OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 $(BIN)/python -m solvers_bench.dynamics
+	$(BIN)/python -m solvers_bench.micro
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -308,8 +308,8 @@ def load_problem(path: str | FsPath) -> Problem:
             data = tomllib.load(fh)
     except FileNotFoundError as exc:
         raise ProblemFileError("(file)", "no such problem file", str(path)) from exc
-    except IsADirectoryError as exc:
-        raise ProblemFileError("(file)", "is a directory, not a problem file", str(path)) from exc
-    except tomllib.TOMLDecodeError as exc:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ProblemFileError("(file)", f"not valid TOML: {exc}", str(path)) from exc
+    except OSError as exc:  # a directory, no permission, ...
+        raise ProblemFileError("(file)", f"cannot read: {exc.strerror or exc}", str(path)) from exc
     return problem_from_dict(data, source=str(path), base_dir=path.parent)

@@ -168,3 +168,25 @@ def test_bad_inputs_raise_parameter_error(arm):
         ctrl.step(np.zeros(10), np.zeros((4, 5)))
     with pytest.raises(ParameterError, match="state"):
         ctrl.step(np.full(10, np.nan), np.zeros((5, 5)))
+
+
+@pytest.mark.parametrize("N", [1, 3, 20, 60])
+def test_structured_qr_equals_dense_qr(arm, N):
+    from mpcarm.control.square_root import solve_mpc_square_root
+
+    x = random_state()
+    model = linear_like_model(*arm.dynamics(x[:5], x[5:]))
+    A, B = discretize(model, 0.01)
+    F, G = prediction_matrices(A, B, model.C, N)
+    W = RNG.uniform(-1, 1, 5 * N)
+    qyw = np.tile(RNG.uniform(0.5, 2.0, 5), N)
+    qu = np.tile(RNG.uniform(1e-3, 0.1, 5), N)
+    dense = solve_square_root(*stacked_system(F, G, x, W, qyw, qu))
+    fast = solve_mpc_square_root(F, G, x, W, qyw, qu, nu=5)
+    np.testing.assert_allclose(fast.U, dense.U, rtol=1e-9, atol=1e-9 * np.abs(dense.U).max())
+    assert fast.cost == pytest.approx(dense.cost, rel=1e-9)
+    # |R| is the same factor up to the permutation and row signs: R'R equals P A'A P
+    As, _ = stacked_system(F, G, x, W, qyw, qu)
+    H = As.T @ As
+    P = np.arange(5 * N)[::-1]
+    np.testing.assert_allclose(fast.R1.T @ fast.R1, H[np.ix_(P, P)], rtol=1e-9, atol=1e-9 * np.abs(H).max())

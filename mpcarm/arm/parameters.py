@@ -256,8 +256,10 @@ class ArmParameters:
                 data = tomllib.load(fh)
         except FileNotFoundError as exc:
             raise ParameterError("file", f"no such arm file: {path}", str(path)) from exc
-        except tomllib.TOMLDecodeError as exc:
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
             raise ParameterError("file", f"{path} is not valid TOML: {exc}", str(path)) from exc
+        except OSError as exc:  # a directory, no permission, ...
+            raise ParameterError("file", f"cannot read arm file {path}: {exc.strerror or exc}", str(path)) from exc
         return cls.from_dict(data)
 
     def save(self, path: str | Path) -> None:

@@ -65,7 +65,7 @@ def linear_like_model(M: np.ndarray, N: np.ndarray, g: np.ndarray) -> LinearLike
     """Build the model of eq. (13) from the dynamics terms (M, N, g) of eq. (11)."""
     A = np.zeros((NX, NX))
     A[:NJ, NJ:] = np.eye(NJ)
-    A[NJ:, NJ:] = -scipy.linalg.solve(M, N, assume_a="pos", check_finite=False)
+    A[NJ:, NJ:] = -np.linalg.solve(M, N)
     return LinearLikeModel(A=A, B=B_CONT, C=C_OUT, M=M, g=g)
 
 

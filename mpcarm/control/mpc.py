@@ -20,7 +20,7 @@ from mpcarm.arm.arm import Arm
 from mpcarm.arm.parameters import NJ
 from mpcarm.control.linear_like import NX, discretize, linear_like_model
 from mpcarm.control.prediction import block_toeplitz_index, prediction_matrices
-from mpcarm.control.square_root import solve_square_root, stacked_system
+from mpcarm.control.square_root import solve_mpc_square_root
 from mpcarm.exceptions import ParameterError, SolverNotFound
 
 SOLVERS = ("qr",)
@@ -173,9 +173,8 @@ class MPC:
         Ad, Bd = discretize(model, self.Ts)
         t1 = time.perf_counter()
         F, G = prediction_matrices(Ad, Bd, model.C, self.horizon, self._index)
-        A, b = stacked_system(F, G, x, w.ravel(), self._qyw, self._qu)
         t2 = time.perf_counter()
-        sol = solve_square_root(A, b)
+        sol = solve_mpc_square_root(F, G, x, w.ravel(), self._qyw, self._qu, NJ)
         t3 = time.perf_counter()
         u = sol.U[:NJ]
         tau = model.torque(u)

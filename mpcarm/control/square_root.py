@@ -5,9 +5,12 @@ residual of the stacked linear system (27),
 
     [Q_YW G; Q_U] U = [Q_YW (W - F x); 0],        i.e.  A U = b.
 
-With the orthogonal-triangular factorisation ``A = Q R`` (Householder, LAPACK ``geqrf``)
-and ``c = Q' b`` (``ormqr``), ``R_1 U = c_1`` is solved by back-substitution and the rest
-of ``c``, ``c_z``, is the square root of the minimum: ``J_min = c_z' c_z`` (eq. 28).
+With the orthogonal-triangular factorisation ``A = Q R`` and ``c = Q' b``, ``R_1 U = c_1``
+is solved by back-substitution and the rest of ``c``, ``c_z``, is the square root of the
+minimum: ``J_min = c_z' c_z`` (eq. 28). :func:`solve_square_root` does it with a dense
+Householder QR (LAPACK ``geqrf``/``ormqr``); :func:`solve_mpc_square_root`, used by the
+controller, does the same with LAPACK's triangular-pentagonal QR (``tpqrt``/``tpmqrt``),
+which skips the structural zeros of eq. (27).
 """
 
 from __future__ import annotations
@@ -46,7 +49,7 @@ class SquareRootSolution:
 def stacked_system(
     F: np.ndarray, G: np.ndarray, x: np.ndarray, W: np.ndarray, qyw: np.ndarray, qu: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Eq. (27) for diagonal weights.
+    """Eq. (27) for diagonal weights, as printed: ``A = [Q_YW G; Q_U]``, ``b = [Q_YW (W - F x); 0]``.
 
     Parameters
     ----------
@@ -68,19 +71,67 @@ def stacked_system(
 
 
 def solve_square_root(A: np.ndarray, b: np.ndarray) -> SquareRootSolution:
-    """Minimise ``||A U - b||`` by QR and back-substitution (eq. 28).
+    """Minimise ``||A U - b||`` by a dense Householder QR and back-substitution (eq. 28).
 
-    ``A`` (m, n) must have full column rank (it does when Q_U is positive definite).
-    ``A`` is overwritten when it is Fortran-ordered float64.
+    The general form, for any stacked matrix; :func:`solve_mpc_square_root` exploits the
+    structure of eq. (27). ``A`` (m, n) must have full column rank.
     """
     n = A.shape[1]
-    qr, tau, _, info = lapack.dgeqrf(A, overwrite_a=True)
+    qr, tau, _, info = lapack.dgeqrf(A)
     if info != 0:
         raise np.linalg.LinAlgError(f"dgeqrf failed with info={info}")
-    c, _, info = lapack.dormqr("L", "T", qr, tau, b[:, None], lwork=max(1, b.shape[0]), overwrite_c=True)
+    c, _, info = lapack.dormqr("L", "T", qr, tau, b[:, None], lwork=max(1, b.shape[0]))
     if info != 0:
         raise np.linalg.LinAlgError(f"dormqr failed with info={info}")
     c = c[:, 0]
     R1 = np.triu(qr[:n, :n])
     U = scipy.linalg.solve_triangular(R1, c[:n], lower=False, check_finite=False)
     return SquareRootSolution(U=U, c_z=c[n:], R1=R1)
+
+
+def solve_mpc_square_root(
+    F: np.ndarray, G: np.ndarray, x: np.ndarray, W: np.ndarray, qyw: np.ndarray, qu: np.ndarray,
+    nu: int, block: int = 8,
+) -> SquareRootSolution:
+    """Eq. (27)-(28) by a QR that exploits the structure of the stacked matrix.
+
+    ``Q_U`` is diagonal and ``G`` block lower-triangular. Reversing the order of the
+    unknowns and of the output rows (a permutation, which changes neither the minimum
+    nor ``J``) makes ``G`` block upper-triangular, and the stacked matrix
+    ``[Q_U; Q_YW G]`` becomes "triangular over pentagonal": exactly the form LAPACK's
+    ``dtpqrt`` factorises, skipping the zeros of both blocks (about 3x fewer flops than a
+    dense QR at N = 20). ``dtpmqrt`` applies ``Q'`` to the right-hand side, the
+    back-substitution gives U, and ``c_z`` is returned as in eq. (28). The R factor and
+    c_z refer to the permuted (reversed) ordering.
+
+    Parameters
+    ----------
+    F, G, x, W, qyw, qu
+        As in :func:`stacked_system`; ``G`` must be square block lower-triangular
+        (ny = nu), as eq. (24) is for the arm.
+    nu : int
+        Block size (inputs per step).
+    block : int
+        Blocking factor of ``dtpqrt``.
+    """
+    m, n = G.shape
+    if m != n:
+        return solve_square_root(*stacked_system(F, G, x, W, qyw, qu))
+    # Reversed rows and columns, scaled by Q_YW, written straight into Fortran order.
+    B = np.empty((m, n), order="F")
+    np.multiply(G[::-1, ::-1], qyw[::-1, None], out=B)
+    top = np.zeros((n, n), order="F")
+    top[np.arange(n), np.arange(n)] = qu[::-1]
+    rows_rect = nu - 1  # rows of G' above its upper-trapezoidal part
+    l = m - rows_rect
+    R, V, T, info = lapack.dtpqrt(l, min(block, n), top, B, overwrite_a=1, overwrite_b=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"dtpqrt failed with info={info}")
+    rhs_top = np.zeros((n, 1), order="F")
+    rhs_bot = np.asfortranarray((qyw * (W - F @ x))[::-1, None])
+    c1, cz, info = lapack.dtpmqrt(l, V, T, rhs_top, rhs_bot, side="L", trans="T", overwrite_a=1, overwrite_b=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"dtpmqrt failed with info={info}")
+    R1 = np.triu(R)
+    U = scipy.linalg.solve_triangular(R1, c1[:, 0], lower=False, check_finite=False)[::-1]
+    return SquareRootSolution(U=np.ascontiguousarray(U), c_z=cz[:, 0], R1=R1)

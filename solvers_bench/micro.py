@@ -1,0 +1,135 @@
+"""Micro-benchmarks of the per-step work: dynamics (M, N, g) and the qr controller step.
+
+Run ``python -m solvers_bench.micro`` (``make bench``). Timings are wall-clock
+``time.perf_counter`` over many repetitions after a warm-up, with one BLAS thread (small
+dense matrices are fastest that way, and it keeps the numbers comparable): the thread
+count is set before numpy loads and checked with threadpoolctl. Reported: median, p99 and
+max in microseconds, and the machine's CPU, BLAS and versions.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from importlib import metadata  # noqa: E402
+
+import numpy as np  # noqa: E402
+from threadpoolctl import threadpool_info, threadpool_limits  # noqa: E402
+
+
+def machine_info() -> dict[str, object]:
+    """CPU, cores, BLAS libraries with their thread counts, and package versions."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    versions = {}
+    for pkg in ("mpcarm", "numpy", "scipy", "osqp", "clarabel", "qpsolvers", "cvxpy", "ruckig"):
+        try:
+            versions[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            versions[pkg] = None
+    blas = [
+        {k: lib.get(k) for k in ("internal_api", "version", "num_threads", "architecture")}
+        for lib in threadpool_info()
+    ]
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "blas": blas,
+            "versions": versions}
+
+
+def time_call(fn: Callable[[], object], repeats: int, warmup: int = 200) -> dict[str, float]:
+    """Time ``fn`` ``repeats`` times after ``warmup`` discarded calls; microseconds."""
+    for _ in range(warmup):
+        fn()
+    samples = np.empty(repeats)
+    clock = time.perf_counter
+    for i in range(repeats):
+        t0 = clock()
+        fn()
+        samples[i] = clock() - t0
+    samples *= 1e6
+    return {"median_us": float(np.median(samples)), "p99_us": float(np.percentile(samples, 99)),
+            "max_us": float(samples.max()), "repeats": repeats}
+
+
+def bench_dynamics(repeats: int) -> dict[str, object]:
+    """``Arm.dynamics(q, qd)``: M, N and g together, at random states (public API)."""
+    from mpcarm import Arm
+
+    arm = Arm.default()
+    rng = np.random.default_rng(0)
+    states = rng.uniform(-1.0, 1.0, (64, 10))
+    it = iter(range(10**9))
+
+    def call() -> None:
+        x = states[next(it) % 64]
+        arm.dynamics(x[:5], x[5:])
+
+    return time_call(call, repeats)
+
+
+def bench_qr_step(horizon: int, repeats: int) -> dict[str, object]:
+    """``MPC.step`` with solver "qr": model, discretisation, build, QR, torque; split by part."""
+    from mpcarm import Arm
+    from mpcarm.control import MPC, Weights
+
+    arm = Arm.default()
+    ctrl = MPC(arm, horizon=horizon, Ts=0.01, weights=Weights(qy=1.0, qu=0.001))
+    rng = np.random.default_rng(1)
+    q = np.array([0.1, -0.5, 1.2, 0.3, 0.0])
+    xs = [np.concatenate([q + rng.uniform(-0.1, 0.1, 5), rng.uniform(-0.3, 0.3, 5)]) for _ in range(64)]
+    ws = [np.tile(x[:5] + 0.01, (horizon, 1)) for x in xs]
+    for i in range(200):
+        ctrl.step(xs[i % 64], ws[i % 64])
+    parts: dict[str, list[float]] = {"model": [], "build": [], "solve": [], "total": []}
+    for i in range(repeats):
+        res = ctrl.step(xs[i % 64], ws[i % 64])
+        for k in parts:
+            parts[k].append(res.timings[k] * 1e6)
+    return {
+        k: {"median_us": float(np.median(v)), "p99_us": float(np.percentile(v, 99)), "max_us": float(np.max(v))}
+        for k, v in parts.items()
+    } | {"horizon": horizon, "repeats": repeats}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the micro-benchmarks and print a table and JSON."""
+    parser = argparse.ArgumentParser(prog="python -m solvers_bench.micro", description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5000)
+    parser.add_argument("--json", help="also write the results to this file")
+    args = parser.parse_args(argv)
+    with threadpool_limits(limits=1):
+        results = {
+            "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+            "machine": machine_info(),
+            "dynamics": bench_dynamics(args.repeats),
+            "qr_step": {str(n): bench_qr_step(n, args.repeats // 2) for n in (10, 20)},
+        }
+    d = results["dynamics"]
+    print(f"Arm.dynamics (M, N, g): median {d['median_us']:.1f} us, p99 {d['p99_us']:.1f} us, max {d['max_us']:.1f} us")
+    for n, r in results["qr_step"].items():
+        row = ", ".join(f"{k} {r[k]['median_us']:.1f}/{r[k]['p99_us']:.1f}" for k in ("model", "build", "solve", "total"))
+        print(f"qr step N={n} (median/p99 us): {row}")
+    print(f"machine: {results['machine']['cpu']}, {results['machine']['cores']} cores, "
+          f"BLAS {[(b['internal_api'], b['num_threads']) for b in results['machine']['blas']]}")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(results, fh, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,232 @@
+"""The ``mpcarm`` command line: real runs, in process and as a subprocess."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import mpcarm
+from mpcarm.cli import main
+from mpcarm.exceptions import ProblemFileError
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMO = ROOT / "problems" / "paper_demo.toml"
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+SUMMARY_KEYS = {
+    "solver", "horizon", "Ts", "cartesian_rms_mm", "cartesian_max_mm", "joint_rms_rad",
+    "joint_max_rad", "max_abs_tau", "tau_limit_excess", "qd_limit_excess", "q_limit_excess",
+    "step_ms", "fallbacks",
+}
+
+# A very short run (one 1 cm line, short holds): about 60 steps, well under a second.
+TINY = """\
+name = "tiny"
+
+[path]
+point = "T"
+start = [0.45, -0.15, 0.45, -0.3, 0.0]
+hold_start = 0.02
+hold_end = 0.05
+
+[[path.segments]]
+type = "line"
+to = [0.45, -0.14, 0.45, -0.3, 0.0]
+
+[path.limits]
+v_max = 0.08
+a_max = 0.3
+j_max = 3.0
+
+[mpc]
+Ts = 0.01
+horizon = {horizon}
+"""
+
+
+def tiny_problem(folder: Path, horizon: str = "5", extra: str = "") -> Path:
+    path = folder / "tiny.toml"
+    path.write_text(TINY.replace("{horizon}", horizon) + extra)
+    return path
+
+
+def error_lines(err: str) -> list[str]:
+    lines = err.splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("error: "), err
+    assert "Traceback" not in err
+    return lines
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[int, Path, str]:
+    """``mpcarm run problems/paper_demo.toml --horizon 10`` into a fresh folder."""
+    out = tmp_path_factory.mktemp("cli") / "demo"
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        code = main(["run", str(DEMO), "--horizon", "10", "--out", str(out)])
+    return code, out, buf.getvalue()
+
+
+def test_run_writes_result_summary_and_figure(demo_run: tuple[int, Path, str]) -> None:
+    code, out, stdout = demo_run
+    assert code == 0
+    assert sorted(p.name for p in out.iterdir()) == ["fig6.png", "result.npz", "summary.json"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert SUMMARY_KEYS <= set(summary)
+    assert summary["horizon"] == 10
+    assert summary["solver"] == "qr"
+    assert set(summary["step_ms"]) >= {"median", "p99", "max"}
+    png = (out / "fig6.png").read_bytes()
+    assert png.startswith(PNG_MAGIC)
+    assert len(png) > 10_000
+    assert (out / "result.npz").read_bytes()[:2] == b"PK"  # a zip archive
+    # The printed table has the key numbers and the written files.
+    assert "Cartesian error RMS" in stdout
+    assert "horizon N" in stdout
+    for name in ("result.npz", "summary.json", "fig6.png"):
+        assert str((out / name).resolve()) in stdout
+
+
+def test_refuses_non_empty_output_folder(demo_run: tuple[int, Path, str], capsys) -> None:
+    _, out, _ = demo_run
+    before = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
+    code = main(["run", str(DEMO), "--horizon", "10", "--out", str(out)])
+    assert code == 2
+    captured = capsys.readouterr()
+    (line,) = error_lines(captured.err)
+    assert "not empty" in line and "--force" in line
+    assert captured.out == ""
+    assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before
+
+
+def test_force_overwrites_non_empty_folder(tmp_path: Path, capsys) -> None:
+    problem = tiny_problem(tmp_path)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "notes.txt").write_text("kept\n")
+    assert main(["run", str(problem), "--out", str(out)]) == 2
+    error_lines(capsys.readouterr().err)
+    assert main(["run", str(problem), "--out", str(out), "--force"]) == 0
+    captured = capsys.readouterr()
+    assert captured.err == ""
+    assert {"result.npz", "summary.json", "fig6.png", "notes.txt"} == {p.name for p in out.iterdir()}
+    assert (out / "notes.txt").read_text() == "kept\n"  # --force overwrites only the run's files
+    # Again: our own files are replaced, no temporary files are left behind.
+    assert main(["run", str(problem), "--out", str(out), "--force", "--horizon", "6"]) == 0
+    assert json.loads((out / "summary.json").read_text())["horizon"] == 6
+    assert {p.name for p in out.iterdir()} == {"result.npz", "summary.json", "fig6.png", "notes.txt"}
+
+
+def test_default_output_folder_is_runs_problem_name(tmp_path: Path, monkeypatch, capsys) -> None:
+    problem = tiny_problem(tmp_path)
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", str(problem)]) == 0
+    out = tmp_path / "runs" / "tiny"
+    assert {p.name for p in out.iterdir()} == {"result.npz", "summary.json", "fig6.png"}
+    assert str(out / "fig6.png") in capsys.readouterr().out
+
+
+def test_missing_problem_file(tmp_path: Path, capsys) -> None:
+    missing = tmp_path / "nope.toml"
+    assert main(["run", str(missing), "--out", str(tmp_path / "out")]) == 2
+    (line,) = error_lines(capsys.readouterr().err)
+    assert "nope.toml" in line
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    ("horizon", "extra", "key"),
+    [
+        ("5", "horizonn = 3\n", "mpc.horizonn"),
+        ("-3", "", "mpc.horizon"),
+        ("5", "\n[simulation]\npayload = -1.0\n", "simulation.payload"),
+    ],
+)
+def test_invalid_problem_file_names_the_key(tmp_path: Path, capsys, horizon: str, extra: str,
+                                            key: str) -> None:
+    problem = tiny_problem(tmp_path, horizon=horizon, extra=extra)
+    assert main(["run", str(problem), "--out", str(tmp_path / "out")]) == 2
+    (line,) = error_lines(capsys.readouterr().err)
+    assert key in line
+    assert not (tmp_path / "out").exists()
+
+
+def test_not_toml(tmp_path: Path, capsys) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("name = [unclosed\n")
+    assert main(["run", str(bad)]) == 2
+    (line,) = error_lines(capsys.readouterr().err)
+    assert "TOML" in line
+
+
+def test_unknown_solver(tmp_path: Path, capsys) -> None:
+    problem = tiny_problem(tmp_path)
+    out = tmp_path / "out"
+    assert main(["run", str(problem), "--solver", "no-such-solver", "--out", str(out)]) == 2
+    (line,) = error_lines(capsys.readouterr().err)
+    assert "no-such-solver" in line
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("value", ["0", "-3", "ten", "2000"])
+def test_bad_horizon_option(tmp_path: Path, capsys, value: str) -> None:
+    problem = tiny_problem(tmp_path)
+    assert main(["run", str(problem), "--horizon", value, "--out", str(tmp_path / "out")]) == 2
+    (line,) = error_lines(capsys.readouterr().err)
+    assert "horizon" in line
+
+
+def test_output_path_is_a_file(tmp_path: Path, capsys) -> None:
+    problem = tiny_problem(tmp_path)
+    target = tmp_path / "file.txt"
+    target.write_text("x")
+    assert main(["run", str(problem), "--out", str(target)]) == 2
+    (line,) = error_lines(capsys.readouterr().err)
+    assert "not a folder" in line
+
+
+def test_usage_errors_are_one_line(capsys) -> None:
+    for argv in ([], ["run"], ["frobnicate"], ["run", "x.toml", "--bogus"]):
+        assert main(argv) == 2
+        error_lines(capsys.readouterr().err)
+
+
+def test_debug_reraises(tmp_path: Path) -> None:
+    with pytest.raises(ProblemFileError):
+        main(["run", str(tmp_path / "nope.toml"), "--debug"])
+
+
+def test_version_and_help(capsys) -> None:
+    assert main(["--version"]) == 0
+    assert mpcarm.__version__ in capsys.readouterr().out
+    assert main(["run", "--help"]) == 0
+    assert "--force" in capsys.readouterr().out
+
+
+def test_demo_entry_points_at_the_shipped_problem() -> None:
+    from mpcarm import demo
+
+    assert demo.DEMO_PROBLEM == DEMO
+    assert demo.DEMO_PROBLEM.is_file()
+    assert demo.DEMO_OUT == Path("runs") / "paper_demo"
+
+
+def test_module_entry_point_subprocess(tmp_path: Path) -> None:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH", "")) if p)
+    proc = subprocess.run(
+        [sys.executable, "-m", "mpcarm", "run", "nonexistent.toml"],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 2
+    assert proc.stdout == ""
+    (line,) = error_lines(proc.stderr)
+    assert "nonexistent.toml" in line
+    assert not (tmp_path / "runs").exists()
