@@ -121,7 +121,8 @@ def main(argv: list[str] | None = None) -> int:
     d = results["dynamics"]
     print(f"Arm.dynamics (M, N, g): median {d['median_us']:.1f} us, p99 {d['p99_us']:.1f} us, max {d['max_us']:.1f} us")
     for n, r in results["qr_step"].items():
-        row = ", ".join(f"{k} {r[k]['median_us']:.1f}/{r[k]['p99_us']:.1f}" for k in ("model", "build", "solve", "total"))
+        parts = ("model", "build", "solve", "total")
+        row = ", ".join(f"{k} {r[k]['median_us']:.1f}/{r[k]['p99_us']:.1f}" for k in parts)
         print(f"qr step N={n} (median/p99 us): {row}")
     print(f"machine: {results['machine']['cpu']}, {results['machine']['cores']} cores, "
           f"BLAS {[(b['internal_api'], b['num_threads']) for b in results['machine']['blas']]}")

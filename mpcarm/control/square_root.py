@@ -123,13 +123,13 @@ def solve_mpc_square_root(
     top = np.zeros((n, n), order="F")
     top[np.arange(n), np.arange(n)] = qu[::-1]
     rows_rect = nu - 1  # rows of G' above its upper-trapezoidal part
-    l = m - rows_rect
-    R, V, T, info = lapack.dtpqrt(l, min(block, n), top, B, overwrite_a=1, overwrite_b=1)
+    n_trap = m - rows_rect
+    R, V, T, info = lapack.dtpqrt(n_trap, min(block, n), top, B, overwrite_a=1, overwrite_b=1)
     if info != 0:
         raise np.linalg.LinAlgError(f"dtpqrt failed with info={info}")
     rhs_top = np.zeros((n, 1), order="F")
     rhs_bot = np.asfortranarray((qyw * (W - F @ x))[::-1, None])
-    c1, cz, info = lapack.dtpmqrt(l, V, T, rhs_top, rhs_bot, side="L", trans="T", overwrite_a=1, overwrite_b=1)
+    c1, cz, info = lapack.dtpmqrt(n_trap, V, T, rhs_top, rhs_bot, side="L", trans="T", overwrite_a=1, overwrite_b=1)
     if info != 0:
         raise np.linalg.LinAlgError(f"dtpmqrt failed with info={info}")
     R1 = np.triu(R)

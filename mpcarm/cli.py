@@ -1,0 +1,322 @@
+"""Command line of mpcarm: ``mpcarm run PROBLEM``.
+
+``mpcarm run PROBLEM [--solver S] [--horizon N] [--out DIR] [--force] [--debug]`` loads a
+problem file (:func:`mpcarm.problem.load_problem`), runs the closed loop
+(:func:`mpcarm.simulation.simulate`), prints a summary table and writes ``result.npz``,
+``summary.json`` and ``fig6.png`` into ``DIR`` (default ``runs/<problem name>``).
+
+Exit codes
+----------
+0
+    Success (also ``--help`` and ``--version``).
+1
+    The run failed on an unexpected error: one line ``error: run failed: ...``.
+2
+    A user error: a bad command line, a missing or invalid problem file, an unknown
+    solver, an unreachable path, an output folder that is not empty (without
+    ``--force``); any :class:`mpcarm.MpcarmError`. One line ``error: <message>``.
+130
+    Interrupted (Ctrl-C).
+
+Errors never print a traceback unless ``--debug`` is given, which re-raises them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, NoReturn, TextIO
+
+from mpcarm import __version__
+from mpcarm.exceptions import MpcarmError
+
+PROG = "mpcarm"
+
+OUTPUT_FILES = ("result.npz", "summary.json", "fig6.png")
+"""Files ``mpcarm run`` writes into its output folder."""
+
+
+class UsageError(MpcarmError):
+    """A user error found by the command line itself (arguments, output folder)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """An argument parser that raises :class:`UsageError` instead of printing usage."""
+
+    def error(self, message: str) -> NoReturn:
+        raise UsageError(f"{message} (see '{self.prog} --help')")
+
+
+def _horizon(text: str) -> int:
+    """``--horizon``: an integer >= 1 (the upper bound is the controller's)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``mpcarm``.
+
+    Returns
+    -------
+    argparse.ArgumentParser
+    """
+    parser = _Parser(
+        prog=PROG,
+        description="Model predictive control of a 5-DOF robot arm posed as convex optimisation.",
+    )
+    parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    run = sub.add_parser(
+        "run",
+        help="run the closed loop of a problem file",
+        description="Run the closed loop of a problem file; write result.npz, summary.json "
+                    "and fig6.png into the output folder.",
+    )
+    run.add_argument("problem", metavar="PROBLEM", help="problem file (TOML)")
+    run.add_argument("--solver", metavar="S", default=None,
+                     help="solver backend (overrides the problem's mpc.solver)")
+    run.add_argument("--horizon", metavar="N", type=_horizon, default=None,
+                     help="prediction horizon (overrides the problem's mpc.horizon)")
+    run.add_argument("--out", metavar="DIR", default=None,
+                     help="output folder (default: runs/<problem name>)")
+    run.add_argument("--force", action="store_true",
+                     help="write into DIR even if it is not empty (overwrites the run's files)")
+    run.add_argument("--debug", action="store_true",
+                     help="show the traceback of an error instead of a one-line message")
+    return parser
+
+
+# -- output folder ---------------------------------------------------------------------
+def _slug(name: str) -> str:
+    """A folder name made from a problem name."""
+    slug = re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._")
+    return slug or "run"
+
+
+def check_output_dir(out: Path, force: bool) -> None:
+    """Refuse an output folder that is a file, or not empty without ``force``.
+
+    Parameters
+    ----------
+    out : pathlib.Path
+        The folder (it may not exist yet).
+    force : bool
+        Allow a non-empty folder (the run's files in it are overwritten).
+
+    Raises
+    ------
+    UsageError
+        ``out`` exists and is not a folder, or is a non-empty folder and ``force`` is
+        false.
+    """
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise UsageError(f"output path {out} exists and is not a folder")
+    if force:
+        return
+    entries = sorted(p.name for p in out.iterdir())
+    if entries:
+        shown = ", ".join(entries[:3]) + (", ..." if len(entries) > 3 else "")
+        raise UsageError(
+            f"output folder {out} is not empty (holds {shown}); "
+            "use --force to overwrite it or --out to choose another"
+        )
+
+
+# -- summary ---------------------------------------------------------------------------
+def _g(value: Any, digits: int = 3) -> str:
+    return f"{float(value):.{digits}g}"
+
+
+def _limit(excess: Any, unit: str, what: str) -> str:
+    excess = float(excess)
+    if excess > 0.0:
+        return f"EXCEEDED by {_g(excess)} {unit} ({what})"
+    return f"within (margin {_g(-excess)} {unit})"
+
+
+def format_summary(summary: dict[str, Any], files: dict[str, Path] | None = None) -> str:
+    """A readable, aligned table of the key numbers of a run.
+
+    Parameters
+    ----------
+    summary : dict
+        :meth:`mpcarm.simulation.SimulationResult.summary`. Missing keys are skipped.
+    files : dict of str to pathlib.Path, optional
+        Written files by label, listed under the table.
+
+    Returns
+    -------
+    str
+        The table (no trailing newline).
+    """
+    s = summary
+    rows: list[tuple[str, str]] = []
+
+    def add(label: str, *keys: str, fmt: Any = None) -> None:
+        if all(k in s for k in keys):
+            values = [s[k] for k in keys]
+            rows.append((label, fmt(*values) if fmt else " ".join(str(v) for v in values)))
+
+    add("solver", "solver")
+    add("horizon N", "horizon")
+    add("Ts", "Ts", fmt=lambda v: f"{v:g} s")
+    add("operating point", "point")
+    add("payload", "payload_kg", "controller_payload_kg",
+        fmt=lambda p, c: f"{p:g} kg (controller model {c:g} kg)")
+    add("steps", "steps", "duration_s", fmt=lambda k, d: f"{k} ({d:g} s simulated)")
+    add("Cartesian error RMS", "cartesian_rms_mm", fmt=lambda v: f"{_g(v)} mm")
+    add("Cartesian error max", "cartesian_max_mm", fmt=lambda v: f"{_g(v)} mm")
+    add("joint error RMS", "joint_rms_rad", fmt=lambda v: f"{_g(v)} rad")
+    add("joint error max", "joint_max_rad", fmt=lambda v: f"{_g(v)} rad")
+    add("max |tau| per joint", "max_abs_tau",
+        fmt=lambda v: ", ".join(_g(x) for x in v) + " N m")
+    add("torque limit", "tau_limit_excess", fmt=lambda v: _limit(v, "N m", "planned, saturated"))
+    add("speed limit", "qd_limit_excess", fmt=lambda v: _limit(v, "rad/s", "plant"))
+    add("position limit", "q_limit_excess", fmt=lambda v: _limit(v, "rad", "plant"))
+    if isinstance(s.get("step_ms"), dict):
+        st = s["step_ms"]
+        text = ", ".join(f"{k} {_g(st[k])}" for k in ("median", "p99", "max") if k in st) + " ms"
+        if "deadline_misses" in s and "Ts" in s:
+            text += f" ({s['deadline_misses']} steps over Ts = {_g(float(s['Ts']) * 1e3)} ms)"
+        rows.append(("controller step time", text))
+    add("fallbacks", "fallbacks")
+    if isinstance(s.get("statuses"), dict):
+        rows.append(("statuses", ", ".join(f"{k} {v}" for k, v in s["statuses"].items())))
+    add("wall time", "wall_time_s", fmt=lambda v: f"{v:.2f} s")
+
+    width = max((len(label) for label, _ in rows), default=0)
+    head = f"run '{s.get('problem', '?')}'"
+    lines = [head, "-" * len(head)]
+    lines += [f"  {label:<{width}}  {value}" for label, value in rows]
+    if files:
+        fw = max(len(k) for k in files)
+        lines += ["", "files"]
+        lines += [f"  {label:<{fw}}  {path}" for label, path in files.items()]
+    return "\n".join(lines)
+
+
+# -- commands --------------------------------------------------------------------------
+def run_command(
+    problem_file: str | Path,
+    *,
+    solver: str | None = None,
+    horizon: int | None = None,
+    out: str | Path | None = None,
+    force: bool = False,
+    stdout: TextIO | None = None,
+) -> dict[str, Path]:
+    """Load, simulate, save and summarise one problem (the body of ``mpcarm run``).
+
+    Parameters
+    ----------
+    problem_file : str or pathlib.Path
+        Problem file (TOML).
+    solver : str, optional
+        Overrides the problem's solver.
+    horizon : int, optional
+        Overrides the problem's horizon.
+    out : str or pathlib.Path, optional
+        Output folder; default ``runs/<problem name>`` under the working directory.
+    force : bool
+        Write into a non-empty output folder.
+    stdout : file, optional
+        Where the summary goes (default ``sys.stdout``).
+
+    Returns
+    -------
+    dict of str to pathlib.Path
+        The written files (absolute paths) by name: ``result.npz``, ``summary.json``,
+        ``fig6.png``.
+
+    Raises
+    ------
+    MpcarmError
+        A user error (see the module docstring); nothing is written then.
+    """
+    from mpcarm.problem import load_problem
+    from mpcarm.report.figure6 import save_figure6
+    from mpcarm.simulation import simulate
+
+    stream = sys.stdout if stdout is None else stdout
+    problem = load_problem(problem_file)
+    out_dir = Path(out) if out is not None else Path("runs") / _slug(problem.name)
+    check_output_dir(out_dir, force)
+    result = simulate(problem, solver=solver, horizon=horizon)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    npz, summ = result.save(out_dir)
+    fig = save_figure6(result, out_dir / "fig6.png")
+    files = {p.name: p.resolve() for p in (npz, summ, fig)}
+    print(format_summary(result.summary(), files), file=stream)
+    return files
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split("\n")).strip()
+    return text or type(exc).__name__
+
+
+def _error(message: str) -> None:
+    print(f"error: {message}", file=sys.stderr)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``mpcarm`` console script.
+
+    Parameters
+    ----------
+    argv : sequence of str, optional
+        Arguments without the program name (default ``sys.argv[1:]``).
+
+    Returns
+    -------
+    int
+        Exit code: 0 success, 1 failed run, 2 user error, 130 interrupted.
+    """
+    args_list = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in args_list
+    parser = build_parser()
+    try:
+        try:
+            args = parser.parse_args(args_list)
+        except SystemExit as exc:  # --help, --version
+            return exc.code if isinstance(exc.code, int) else 0
+        if args.command is None:
+            raise UsageError(f"missing command, e.g. '{PROG} run PROBLEM' (see '{PROG} --help')")
+        run_command(args.problem, solver=args.solver, horizon=args.horizon, out=args.out,
+                    force=args.force)
+        return 0
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        _error("interrupted")
+        return 130
+    except MpcarmError as exc:
+        if debug:
+            raise
+        _error(_one_line(exc))
+        return 2
+    except OSError as exc:  # a file that cannot be read or written
+        if debug:
+            raise
+        where = f"{exc.filename}: " if exc.filename else ""
+        _error(f"{where}{exc.strerror or _one_line(exc)}")
+        return 2
+    except Exception as exc:
+        if debug:
+            raise
+        _error(f"run failed: {type(exc).__name__}: {_one_line(exc)} (rerun with --debug for the traceback)")
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -1,0 +1,327 @@
+"""The paper's Fig. 6: time histories of a closed-loop run.
+
+Layout (6 rows x 2 columns; the left column holds positions, the right orientations):
+
+1. Cartesian coordinates of the operating point: ``x, y, z`` (m) left, ``b_y, c_x``
+   (rad) right.
+2. Their velocities, 3. accelerations and 4. jerks. The reference values come from the
+   :class:`~mpcarm.references.JointReference` (analytic derivatives of the timed path);
+   the actual ones are finite differences (:func:`numpy.gradient`) of the simulated
+   coordinates.
+5. Joint coordinates ``q1 .. q5`` (rad) left; tracking errors right (joint errors in mrad,
+   norm of the Cartesian position error in mm).
+6. Control actions ``tau`` (N m) designed by the MPC left (planned, and applied after
+   actuator saturation when the two differ); the MPC parameters used right.
+
+Throughout, the reference is drawn solid and the actual (simulated) trajectory dashed,
+one colour per coordinate. The caption under the axes repeats the MPC parameters
+(horizon N, Ts, the diagonals of Q_yW and Q_u, solver), the operating point, the payload
+and the tracking numbers (RMS and maximum Cartesian error, mm).
+
+The figure is built on a bare :class:`matplotlib.figure.Figure` with an Agg canvas, so
+no pyplot global state is touched and no display is needed.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+
+    from mpcarm.simulation.simulate import SimulationResult
+
+FIGSIZE = (12.0, 14.0)
+"""Size of the figure (inches)."""
+
+DPI = 120
+"""Resolution of the saved PNG (dots per inch)."""
+
+_POS = ("x", "y", "z")
+_ORI = ("b_y", "c_x")
+_ORI_TEX = (r"$b_y$", r"$c_x$")
+_POS_COLOURS = ("tab:blue", "tab:orange", "tab:green")
+_ORI_COLOURS = ("tab:purple", "tab:brown")
+_JOINT_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple")
+_REF = {"linestyle": "-", "linewidth": 1.6}
+_ACT = {"linestyle": "--", "linewidth": 1.2}
+_DERIV_NAMES = ("coordinates", "velocities", "accelerations", "jerks")
+_POS_UNITS = ("m", "m/s", r"m/s$^2$", r"m/s$^3$")
+_ORI_UNITS = ("rad", "rad/s", r"rad/s$^2$", r"rad/s$^3$")
+_JERK_CLIP = 2.0  # the actual jerk axis is clipped to this many times the reference range
+
+
+def _diag(values: Any) -> str:
+    """``diag(a, b, ...)`` of a weight vector, compact number format."""
+    return "diag(" + ", ".join(f"{float(v):g}" for v in np.ravel(values)) + ")"
+
+
+def _derivatives(t: np.ndarray, y: np.ndarray) -> list[np.ndarray]:
+    """``[y, y', y'', y''']`` of sampled data by repeated :func:`numpy.gradient`.
+
+    Returns NaN arrays for the derivatives when there are too few samples.
+    """
+    out = [y]
+    for _ in range(3):
+        prev = out[-1]
+        if len(t) < 3:
+            out.append(np.full_like(prev, np.nan))
+        else:
+            out.append(np.gradient(prev, t, axis=0, edge_order=2))
+    return out
+
+
+def _tracking(result: SimulationResult) -> dict[str, float]:
+    """RMS and maximum Cartesian (mm) and joint (rad) tracking errors."""
+    e_cart = np.linalg.norm(result.y[:, :3] - result.y_ref[:, :3], axis=1) * 1e3
+    e_joint = np.abs(result.q - result.q_ref)
+    return {
+        "cart_rms": float(np.sqrt(np.mean(e_cart**2))),
+        "cart_max": float(np.max(e_cart)),
+        "joint_rms": float(np.sqrt(np.mean(e_joint**2))),
+        "joint_max": float(np.max(e_joint)),
+    }
+
+
+def _payload_text(result: SimulationResult) -> str:
+    sim = result.problem.simulation
+    text = f"payload {sim.payload:g} kg (controller model {sim.controller_payload:g} kg)"
+    if getattr(sim, "mass_scale", 1.0) != 1.0:
+        text += f", plant masses x{sim.mass_scale:g}"
+    if getattr(sim, "noise_q", 0.0) or getattr(sim, "noise_qd", 0.0):
+        text += f", noise q {sim.noise_q:g} rad / qd {sim.noise_qd:g} rad/s"
+    return text
+
+
+def figure6_caption(result: SimulationResult) -> str:
+    """The caption of :func:`figure6`: MPC parameters, operating point, payload, errors.
+
+    Parameters
+    ----------
+    result : SimulationResult
+        A closed-loop run.
+
+    Returns
+    -------
+    str
+        Two lines of text, e.g. ``"MPC: N = 20, Ts = 0.01 s, ..."``.
+    """
+    p = result.problem
+    err = _tracking(result)
+    return (
+        f"MPC: N = {result.horizon}, Ts = {p.Ts:g} s, Q_yW = {_diag(p.weights.qy)}, "
+        f"Q_u = {_diag(p.weights.qu)}, solver {result.solver}.  "
+        f"Operating point {p.path.point}, {_payload_text(result)}.\n"
+        f"Tracking of point {p.path.point}: Cartesian error RMS {err['cart_rms']:.3g} mm, "
+        f"max {err['cart_max']:.3g} mm; joint error RMS {err['joint_rms']:.3g} rad, "
+        f"max {err['joint_max']:.3g} rad.  "
+        "Reference: solid lines; actual (simulated): dashed lines."
+    )
+
+
+def _parameter_text(result: SimulationResult) -> str:
+    """The MPC parameters block of the bottom-right panel."""
+    p = result.problem
+    err = _tracking(result)
+    tau_changed = bool(np.any(np.abs(result.tau_planned - result.tau_applied) > 0.0))
+    rows = [
+        ("problem", p.name),
+        ("horizon N", f"{result.horizon}"),
+        ("Ts", f"{p.Ts:g} s"),
+        ("Q_yW", _diag(p.weights.qy)),
+        ("Q_u", _diag(p.weights.qu)),
+        ("solver", result.solver),
+        ("point", p.path.point),
+        ("payload", f"{p.simulation.payload:g} kg (model {p.simulation.controller_payload:g} kg)"),
+        ("Cart. error", f"RMS {err['cart_rms']:.3g} mm, max {err['cart_max']:.3g} mm"),
+        ("joint error", f"RMS {err['joint_rms']:.3g} rad, max {err['joint_max']:.3g} rad"),
+        ("saturation", "active" if tau_changed else "never active"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
+
+
+def _style_axes(ax: Axes, ylabel: str, show_x: bool) -> None:
+    ax.set_ylabel(ylabel, fontsize=9)
+    ax.grid(True, linewidth=0.4, alpha=0.6)
+    ax.tick_params(labelsize=8)
+    ax.margins(x=0.0)
+    if show_x:
+        ax.set_xlabel("t (s)", fontsize=9)
+    else:
+        ax.tick_params(labelbottom=False)
+
+
+def _plot_pair(
+    ax: Axes,
+    t: np.ndarray,
+    ref: np.ndarray,
+    act: np.ndarray,
+    names: tuple[str, ...],
+    colours: tuple[str, ...],
+    clip: bool = False,
+) -> bool:
+    """Plot reference (solid) and actual (dashed) columns; return True when clipped."""
+    for j, (name, colour) in enumerate(zip(names, colours, strict=True)):
+        ax.plot(t, ref[:, j], color=colour, label=name, **_REF)
+        ax.plot(t, act[:, j], color=colour, **_ACT)
+    if not clip:
+        return False
+    lo, hi = float(np.min(ref)), float(np.max(ref))
+    span = max(hi - lo, 1e-12)
+    a_lo, a_hi = np.nanmin(act), np.nanmax(act)
+    if np.isfinite(a_lo) and (a_lo < lo - _JERK_CLIP * span or a_hi > hi + _JERK_CLIP * span):
+        pad = 0.5 * span
+        ax.set_ylim(lo - pad, hi + pad)
+        return True
+    return False
+
+
+def figure6(result: SimulationResult, path: str | os.PathLike[str] | None = None) -> Figure:
+    """Draw the paper's Fig. 6 for a closed-loop run.
+
+    Parameters
+    ----------
+    result : SimulationResult
+        The run, from :func:`mpcarm.simulation.simulate`.
+    path : str or os.PathLike, optional
+        When given, the figure is also written there as PNG (see :func:`save_figure6`).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        A 12 x 14 inch figure with a 6 x 2 grid of axes (the bottom-right one holds the
+        parameter text and has its frame turned off); the caption is a figure text
+        under the axes, the title the figure's suptitle.
+    """
+    fig = Figure(figsize=FIGSIZE, dpi=DPI)
+    FigureCanvasAgg(fig)
+    grid = fig.add_gridspec(6, 2, left=0.075, right=0.985, top=0.945, bottom=0.075,
+                            hspace=0.28, wspace=0.17)
+    n = len(result.t)
+    t = np.asarray(result.t)
+    ref = result.reference
+    ref_y = [np.asarray(a)[:n] for a in (ref.y, ref.yd, ref.ydd, ref.yddd)]
+    act_y = _derivatives(t, np.asarray(result.y))
+
+    axes: list[list[Axes]] = [[None, None] for _ in range(6)]  # type: ignore[list-item]
+    for row in range(6):
+        for col in range(2):
+            share = axes[0][col] if row > 0 and not (row == 5 and col == 1) else None
+            axes[row][col] = fig.add_subplot(grid[row, col], sharex=share)
+
+    # Rows 1-4: Cartesian coordinates and their derivatives.
+    for k in range(4):
+        left, right = axes[k]
+        clipped = _plot_pair(left, t, ref_y[k][:, :3], act_y[k][:, :3], _POS, _POS_COLOURS, clip=k == 3)
+        clipped |= _plot_pair(right, t, ref_y[k][:, 3:], act_y[k][:, 3:], _ORI_TEX, _ORI_COLOURS,
+                              clip=k == 3)
+        note = "\n(actual clipped)" if clipped else ""
+        _style_axes(left, f"position {_DERIV_NAMES[k]}\n({_POS_UNITS[k]}){note}", show_x=False)
+        _style_axes(right, f"orientation {_DERIV_NAMES[k]}\n({_ORI_UNITS[k]}){note}", show_x=False)
+    axes[0][0].legend(loc="best", framealpha=0.85, ncol=3, fontsize=8, frameon=True)
+    axes[0][1].legend(loc="best", framealpha=0.85, ncol=2, fontsize=8, frameon=True)
+    axes[0][0].set_title(f"Position of point {result.problem.path.point}", fontsize=10)
+    axes[0][1].set_title(f"Orientation of point {result.problem.path.point}", fontsize=10)
+
+    # Row 5: joint coordinates and tracking errors.
+    q_names = tuple(f"$q_{j + 1}$" for j in range(5))
+    ax_q, ax_e = axes[4]
+    _plot_pair(ax_q, t, np.asarray(result.q_ref), np.asarray(result.q), q_names, _JOINT_COLOURS)
+    _style_axes(ax_q, "joint coordinates\n(rad)", show_x=False)
+    ax_q.legend(loc="best", framealpha=0.85, ncol=5, fontsize=8, frameon=True)
+    e_q = (np.asarray(result.q) - np.asarray(result.q_ref)) * 1e3
+    for j in range(5):
+        ax_e.plot(t, e_q[:, j], color=_JOINT_COLOURS[j], linewidth=1.0,
+                  label=f"$q_{j + 1} - q_{{{j + 1},ref}}$")
+    e_cart = np.linalg.norm(np.asarray(result.y)[:, :3] - np.asarray(result.y_ref)[:, :3], axis=1) * 1e3
+    ax_e.plot(t, e_cart, color="black", linewidth=1.6, label=r"$\|e_{xyz}\|$ (mm)")
+    _style_axes(ax_e, "tracking errors\n(mrad; mm)", show_x=False)
+    ax_e.legend(loc="best", framealpha=0.85, ncol=3, fontsize=7, frameon=True)
+
+    # Row 6: control actions and the MPC parameters.
+    ax_u, ax_p = axes[5]
+    tu = t[: len(result.tau_planned)]
+    saturated = bool(np.any(np.abs(result.tau_planned - result.tau_applied) > 0.0))
+    for j in range(5):
+        ax_u.step(tu, result.tau_planned[:, j], where="post", color=_JOINT_COLOURS[j],
+                  linewidth=1.3, label=rf"$\tau_{j + 1}$")
+        if saturated:
+            ax_u.step(tu, result.tau_applied[:, j], where="post", color=_JOINT_COLOURS[j],
+                      linestyle="--", linewidth=1.0)
+    _style_axes(ax_u, "control actions\n(N m)", show_x=True)
+    ax_u.legend(loc="best", framealpha=0.85, ncol=5, fontsize=8, frameon=True)
+    ax_u.set_title("planned (solid)" + (", applied after saturation (dashed)" if saturated
+                                        else " = applied (no saturation)"), fontsize=9)
+    for row in range(4):
+        axes[row][1].tick_params(labelbottom=False)
+    axes[4][1].tick_params(labelbottom=True)
+    axes[4][1].set_xlabel("t (s)", fontsize=9)
+
+    ax_p.set_axis_off()
+    ax_p.set_title("MPC parameters", fontsize=10, loc="left")
+    ax_p.text(0.0, 1.0, _parameter_text(result), transform=ax_p.transAxes, va="top", ha="left",
+              family="monospace", fontsize=8.5)
+
+    style_legend = [
+        Line2D([], [], color="0.2", label="reference", **_REF),
+        Line2D([], [], color="0.2", label="actual (simulated)", **_ACT),
+    ]
+    fig.legend(handles=style_legend, loc="upper right", ncol=2, fontsize=9, frameon=False,
+               bbox_to_anchor=(0.985, 0.995))
+    p = result.problem
+    title = f"Fig. 6 - closed-loop run '{p.name}'"
+    if p.description:
+        title += f"\n{p.description}"
+    fig.suptitle(title, x=0.075, ha="left", y=0.995, va="top", fontsize=11)
+    fig.text(0.075, 0.012, figure6_caption(result), ha="left", va="bottom", fontsize=8.5, wrap=True)
+    if path is not None:
+        save_figure6(result, path, figure=fig)
+    return fig
+
+
+def save_figure6(
+    result: SimulationResult,
+    path: str | os.PathLike[str],
+    figure: Figure | None = None,
+) -> Path:
+    """Write Fig. 6 of a run as PNG, atomically.
+
+    The image goes to a temporary file in the destination folder, which is then renamed
+    over ``path`` (:func:`os.replace`), so a reader never sees a half-written file.
+
+    Parameters
+    ----------
+    result : SimulationResult
+        The run.
+    path : str or os.PathLike
+        Destination file; its folder must exist.
+    figure : matplotlib.figure.Figure, optional
+        An already drawn :func:`figure6` of ``result`` (saves drawing it again).
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+    """
+    dest = Path(path)
+    fig = figure6(result) if figure is None else figure
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
+    tmp = Path(tmp_name)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fig.savefig(fh, format="png", dpi=DPI)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, dest)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return dest
