@@ -115,8 +115,11 @@ class RigidBodyModel:
         # Which frame column is each joint's axis, and through which frame origin.
         rolls = self.dh.alpha_gain != 0.0
         self._ax_frame = np.where(rolls, _AR + 1, _AR)
-        self._ax_col = np.where(rolls, 0, 2)
-        self._ax_gain = np.where(rolls, self.dh.alpha_gain, self.dh.theta_gain)[:, None]
+        col = np.where(rolls, 0, 2)[:, None]
+        # Flat indices into a 4x4 frame of the axis (column col, rows 0-2) and of the origin.
+        self._ax_entries = np.concatenate([np.arange(3)[None, :] * 4 + col, np.arange(3)[None, :] * 4 + 3 + 0 * col], 1)
+        gain = np.where(rolls, self.dh.alpha_gain, self.dh.theta_gain)[:, None]
+        self._ax_gain = np.concatenate([np.repeat(gain, 3, axis=1), np.ones((NJ, 3))], axis=1)
         self._mass_col = self.masses[:, None]
         self._coms_col = self.coms[:, :, None]
 
@@ -124,8 +127,8 @@ class RigidBodyModel:
     def _bodies(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Joint twists S (5, 6), composite inertias Ic (5, 6, 6), body COMs (5, 3)."""
         frames = self.dh.frames(q)
-        w = frames[self._ax_frame, :3, self._ax_col] * self._ax_gain  # joint axes (5, 3)
-        o = frames[self._ax_frame, :3, 3]  # a point on each axis
+        wo = frames.reshape(NJ + 1, 16)[self._ax_frame[:, None], self._ax_entries] * self._ax_gain
+        w, o = wo[:, :3], wo[:, 3:]  # joint axes and a point on each, (5, 3)
         v = (o[:, :, None] * w[:, None, :]).reshape(NJ, 9) @ _CROSS  # o x w
         S = np.concatenate([w, v], axis=1)
         R = frames[1:, :3, :3]

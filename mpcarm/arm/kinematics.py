@@ -27,9 +27,6 @@ import numpy as np
 from mpcarm.arm.parameters import NJ, ArmParameters
 from mpcarm.exceptions import ParameterError
 
-_ONE_ONE = np.array([0.0, 1.0, 1.0])
-_SHIFT = np.array([0.0, 0.0, -np.pi / 2])  # cos(x - pi/2) = sin(x)
-
 POINTS = ("E", "F", "T", "P", "U", "V")
 """Operating points of Fig. 2 and Fig. 5."""
 
@@ -49,6 +46,8 @@ class DHTable:
     h0: float
     base: np.ndarray = field(init=False, repr=False)
     entry_map: np.ndarray = field(init=False, repr=False)
+    trig_gain: np.ndarray = field(init=False, repr=False)
+    trig_offset: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         base = np.eye(4)
@@ -69,6 +68,11 @@ class DHTable:
         emap[:, 0, 2, 3] = self.d  # d
         emap[:, 0, 3, 3] = 1.0
         object.__setattr__(self, "entry_map", emap.reshape(NJ, 9, 16))
+        zero = np.zeros(NJ)
+        gain = np.stack([zero, self.theta_gain, self.theta_gain, zero, self.alpha_gain, self.alpha_gain], axis=1)
+        offset = np.stack([zero, zero, zero - np.pi / 2, zero, self.alpha_off, self.alpha_off - np.pi / 2], axis=1)
+        object.__setattr__(self, "trig_gain", gain)
+        object.__setattr__(self, "trig_offset", offset)
 
     @classmethod
     def from_parameters(cls, p: ArmParameters) -> DHTable:
@@ -86,9 +90,9 @@ class DHTable:
         """Eq. (3) for every link: ``T_{i-1}^i``, shape (..., 5, 4, 4)."""
         # Every entry of eq. (3) is linear in the 9 products [1, ct, st] x [1, ca, sa],
         # so the 5 transforms are one batched product with a constant (5, 9, 16) map.
-        u = np.cos((q * self.theta_gain)[..., None] * _ONE_ONE + _SHIFT)  # [1, ct, st]
-        w = np.cos((self.alpha_off + q * self.alpha_gain)[..., None] * _ONE_ONE + _SHIFT)
-        f = (u[..., :, None] * w[..., None, :]).reshape(q.shape + (1, 9))
+        # cos of [0, th, th - pi/2, 0, al, al - pi/2] gives [1, ct, st, 1, ca, sa] at once.
+        z = np.cos(q[..., None] * self.trig_gain + self.trig_offset)
+        f = (z[..., :3, None] * z[..., None, 3:]).reshape(q.shape + (1, 9))
         return (f @ self.entry_map).reshape(q.shape + (4, 4))
 
     def frames(self, q: np.ndarray) -> np.ndarray:

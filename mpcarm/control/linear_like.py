@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
+from scipy.linalg import lapack
 
 from mpcarm.arm.parameters import NJ
 
@@ -63,10 +64,22 @@ class LinearLikeModel:
 
 def linear_like_model(M: np.ndarray, N: np.ndarray, g: np.ndarray) -> LinearLikeModel:
     """Build the model of eq. (13) from the dynamics terms (M, N, g) of eq. (11)."""
-    A = np.zeros((NX, NX))
-    A[:NJ, NJ:] = np.eye(NJ)
-    A[NJ:, NJ:] = -np.linalg.solve(M, N)
+    A = _A_TEMPLATE.copy()
+    # M is symmetric positive definite: Cholesky solve (LAPACK posv) of M K = -N.
+    _, K, info = lapack.dposv(M, N)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"mass matrix is not positive definite (dposv info={info})")
+    A[NJ:, NJ:] = -K
     return LinearLikeModel(A=A, B=B_CONT, C=C_OUT, M=M, g=g)
+
+
+_A_TEMPLATE = np.zeros((NX, NX))
+_A_TEMPLATE[:NJ, NJ:] = np.eye(NJ)
+_VAN_LOAN = np.zeros((3 * NJ, 3 * NJ))
+_VAN_LOAN[:NJ, NJ : 2 * NJ] = np.eye(NJ)
+_VAN_LOAN[NJ : 2 * NJ, 2 * NJ :] = np.eye(NJ)
+_AD_TEMPLATE = np.zeros((NX, NX))
+_AD_TEMPLATE[:NJ, :NJ] = np.eye(NJ)
 
 
 def discretize(model: LinearLikeModel, Ts: float) -> tuple[np.ndarray, np.ndarray]:
@@ -85,15 +98,11 @@ def discretize(model: LinearLikeModel, Ts: float) -> tuple[np.ndarray, np.ndarra
     A_d : numpy.ndarray, shape (10, 10)
     B_d : numpy.ndarray, shape (10, 5)
     """
-    Z = np.zeros((3 * NJ, 3 * NJ))
+    Z = _VAN_LOAN * Ts
     Z[:NJ, :NJ] = model.K * Ts
-    Z[:NJ, NJ : 2 * NJ] = np.eye(NJ) * Ts
-    Z[NJ : 2 * NJ, 2 * NJ :] = np.eye(NJ) * Ts
     E = scipy.linalg.expm(Z)
-    eK, phi1, phi2 = E[:NJ, :NJ], E[:NJ, NJ : 2 * NJ], E[:NJ, 2 * NJ :]
-    Ad = np.zeros((NX, NX))
-    Ad[:NJ, :NJ] = np.eye(NJ)
-    Ad[:NJ, NJ:] = phi1
-    Ad[NJ:, NJ:] = eK
-    Bd = np.vstack([phi2, phi1])
+    Ad = _AD_TEMPLATE.copy()
+    Ad[:NJ, NJ:] = E[:NJ, NJ : 2 * NJ]  # Phi1
+    Ad[NJ:, NJ:] = E[:NJ, :NJ]  # e^{K Ts}
+    Bd = np.concatenate([E[:NJ, 2 * NJ :], E[:NJ, NJ : 2 * NJ]])  # [Phi2; Phi1]
     return Ad, Bd

@@ -168,7 +168,7 @@ class MPC:
         """
         t0 = time.perf_counter()
         x, w = self.check_inputs(x, w)
-        M, N, g = self.arm.dynamics(x[:NJ], x[NJ:])
+        M, N, g = self.arm._rb.terms(x[:NJ], x[NJ:])  # x was validated above
         model = linear_like_model(M, N, g)
         Ad, Bd = discretize(model, self.Ts)
         t1 = time.perf_counter()

@@ -132,6 +132,7 @@ def solve_mpc_square_root(
     c1, cz, info = lapack.dtpmqrt(n_trap, V, T, rhs_top, rhs_bot, side="L", trans="T", overwrite_a=1, overwrite_b=1)
     if info != 0:
         raise np.linalg.LinAlgError(f"dtpmqrt failed with info={info}")
-    R1 = np.triu(R)
-    U = scipy.linalg.solve_triangular(R1, c1[:, 0], lower=False, check_finite=False)[::-1]
-    return SquareRootSolution(U=np.ascontiguousarray(U), c_z=cz[:, 0], R1=R1)
+    U, info = lapack.dtrtrs(R, c1[:, 0], lower=0)  # back-substitution R1 U = c1
+    if info != 0:
+        raise np.linalg.LinAlgError(f"singular triangular factor (dtrtrs info={info})")
+    return SquareRootSolution(U=U[::-1].copy(), c_z=cz[:, 0], R1=np.triu(R))
