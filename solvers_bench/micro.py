@@ -109,14 +109,27 @@ def main(argv: list[str] | None = None) -> int:
     """Run the micro-benchmarks and print a table and JSON."""
     parser = argparse.ArgumentParser(prog="python -m solvers_bench.micro", description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5000)
+    parser.add_argument("--rounds", type=int, default=3,
+                        help="repeat each measurement this often and keep the round with the lowest median "
+                             "(the machine is shared; the spread of the round medians is reported)")
     parser.add_argument("--json", help="also write the results to this file")
     args = parser.parse_args(argv)
+    def best(measure: Callable[[], dict], key: Callable[[dict], float]) -> dict:
+        rounds = [measure() for _ in range(max(1, args.rounds))]
+        out = min(rounds, key=key)
+        out["round_medians_us"] = [round(key(r), 1) for r in rounds]
+        return out
+
     with threadpool_limits(limits=1):
         results = {
             "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
             "machine": machine_info(),
-            "dynamics": bench_dynamics(args.repeats),
-            "qr_step": {str(n): bench_qr_step(n, args.repeats // 2) for n in (10, 20)},
+            "rounds": args.rounds,
+            "dynamics": best(lambda: bench_dynamics(args.repeats), lambda r: r["median_us"]),
+            "qr_step": {
+                str(n): best(lambda n=n: bench_qr_step(n, args.repeats // 2), lambda r: r["total"]["median_us"])
+                for n in (10, 20)
+            },
         }
     d = results["dynamics"]
     print(f"Arm.dynamics (M, N, g): median {d['median_us']:.1f} us, p99 {d['p99_us']:.1f} us, max {d['max_us']:.1f} us")
@@ -126,10 +139,37 @@ def main(argv: list[str] | None = None) -> int:
         print(f"qr step N={n} (median/p99 us): {row}")
     print(f"machine: {results['machine']['cpu']}, {results['machine']['cores']} cores, "
           f"BLAS {[(b['internal_api'], b['num_threads']) for b in results['machine']['blas']]}")
+    print()
+    print(markdown(results))
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(results, fh, indent=2)
     return 0
+
+
+def markdown(results: dict) -> str:
+    """The results as the markdown tables quoted in docs/dynamics.md and docs/mpc.md."""
+    m = results["machine"]
+    blas = ", ".join(f"{b['internal_api']} {b['version']} ({b['num_threads']} thread)" for b in m["blas"])
+    lines = [
+        f"Measured {results['date']} with `python -m solvers_bench.micro` on {m['cpu']}, {m['cores']} cores, "
+        f"Python {m['python']}, numpy {m['versions']['numpy']}, scipy {m['versions']['scipy']}, BLAS {blas}. "
+        f"Each row is the best of {results['rounds']} rounds (lowest median); the medians of all rounds were "
+        f"{results['dynamics']['round_medians_us']} µs (dynamics), "
+        + ", ".join(f"{r['round_medians_us']} µs (qr step total, N = {n})" for n, r in results["qr_step"].items())
+        + ".",
+        "",
+        "| call | part | median (µs) | p99 (µs) | max (µs) |",
+        "|---|---|---|---|---|",
+    ]
+    d = results["dynamics"]
+    lines.append(f"| `Arm.dynamics(q, qd)` | M, N, g | {d['median_us']:.1f} | {d['p99_us']:.1f} | {d['max_us']:.1f} |")
+    for n, r in results["qr_step"].items():
+        for part in ("model", "build", "solve", "total"):
+            p = r[part]
+            lines.append(f"| qr `MPC.step`, N = {n} | {part} | {p['median_us']:.1f} | {p['p99_us']:.1f} "
+                         f"| {p['max_us']:.1f} |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

@@ -189,4 +189,42 @@ def test_structured_qr_equals_dense_qr(arm, N):
     As, _ = stacked_system(F, G, x, W, qyw, qu)
     H = As.T @ As
     P = np.arange(5 * N)[::-1]
-    np.testing.assert_allclose(fast.R1.T @ fast.R1, H[np.ix_(P, P)], rtol=1e-9, atol=1e-9 * np.abs(H).max())
+    np.testing.assert_allclose(fast.R.T @ fast.R, H[np.ix_(P, P)], rtol=1e-9, atol=1e-9 * np.abs(H).max())
+
+
+@pytest.mark.parametrize("Ts", [1e-4, 0.01, 0.5])
+def test_compiled_zoh_and_markov_kernels_match_the_general_forms(arm, Ts):
+    from mpcarm.control import _kernel
+
+    for scale in (1.0, 300.0):  # the second one forces scaling and squaring
+        x = random_state()
+        model = linear_like_model(*arm.dynamics(x[:5], x[5:]))
+        K = model.K * scale
+        E, phi1, phi2 = _kernel.zoh_blocks(K, Ts)
+        big = np.zeros((15, 15))
+        big[:5, :5] = K * Ts
+        big[:5, 5:10] = np.eye(5) * Ts
+        big[5:10, 10:] = np.eye(5) * Ts
+        ref = scipy.linalg.expm(big)
+        np.testing.assert_allclose(E, ref[:5, :5], rtol=1e-11, atol=1e-13)
+        np.testing.assert_allclose(phi1, ref[:5, 5:10], rtol=1e-11, atol=1e-15 * Ts)
+        np.testing.assert_allclose(phi2, ref[:5, 10:], rtol=1e-11, atol=1e-15 * Ts**2)
+    # Markov parameters against the general prediction matrices of eq. (24)
+    N = 9
+    model = linear_like_model(*arm.dynamics(x[:5], x[5:]))
+    A, B = discretize(model, Ts)
+    E, phi1, phi2 = _kernel.zoh_blocks(model.K, Ts)
+    W, Hq, Ek, Hv = _kernel.markov(E, phi1, phi2, N)
+    F, G = prediction_matrices(A, B, model.C, N)
+    np.testing.assert_allclose(_kernel.toeplitz(Hq), G, rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(_kernel.free_response(x, W), F @ x, rtol=1e-10, atol=1e-14)
+    Cv = np.hstack([np.zeros((5, 5)), np.eye(5)])
+    Fv, Gv = prediction_matrices(A, B, Cv, N)
+    np.testing.assert_allclose(_kernel.toeplitz(Hv), Gv, rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(Ek.reshape(-1, 5), Fv[:, 5:], rtol=1e-10, atol=1e-14)
+    U = RNG.uniform(-1, 1, 5 * N)
+    np.testing.assert_allclose(_kernel.forced_response(Hq, U), G @ U, rtol=1e-10, atol=1e-14)
+    qyw = RNG.uniform(0.5, 2, 5 * N)
+    Brev = _kernel.reversed_scaled_toeplitz(Hq, qyw).T
+    assert Brev.flags.f_contiguous
+    np.testing.assert_allclose(Brev, (qyw[:, None] * G)[::-1, ::-1], rtol=1e-12, atol=1e-16)

@@ -7,6 +7,10 @@ At every step the controller
 3. builds the predictions F, G (eq. 23-24), frozen over the horizon as in the paper,
 4. minimises the criterion (17)-(22) by the square-root method (25)-(28),
 5. applies the first move ``u_k`` as torque ``tau = M u + g`` (eq. 15).
+
+The step uses the compiled kernels of :mod:`mpcarm.control._kernel`, which evaluate steps 2-3
+through the block structure of eq. (13); the general forms in ``linear_like.py``,
+``prediction.py`` and ``square_root.py`` are what the tests compare them with.
 """
 
 from __future__ import annotations
@@ -15,12 +19,13 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.linalg import lapack
 
 from mpcarm.arm.arm import Arm
 from mpcarm.arm.parameters import NJ
-from mpcarm.control.linear_like import NX, discretize, linear_like_model
-from mpcarm.control.prediction import block_toeplitz_index, prediction_matrices
-from mpcarm.control.square_root import solve_mpc_square_root
+from mpcarm.control import _kernel
+from mpcarm.control.linear_like import NX
+from mpcarm.control.square_root import solve_reversed
 from mpcarm.exceptions import ParameterError, SolverNotFound
 
 SOLVERS = ("qr",)
@@ -140,9 +145,8 @@ class MPC:
         if not isinstance(self.weights, Weights):
             raise ParameterError("weights", "must be a Weights instance", weights)
         self.solver = solver
-        self._index = block_toeplitz_index(self.horizon)
         self._qyw = np.tile(self.weights.qy, self.horizon)
-        self._qu = np.tile(self.weights.qu, self.horizon)
+        self._qu_rev = np.tile(self.weights.qu, self.horizon)[::-1].copy()
 
     def check_inputs(self, x: object, w: object) -> tuple[np.ndarray, np.ndarray]:
         """Validate a state (10,) and a reference window (N, 5)."""
@@ -168,17 +172,24 @@ class MPC:
         """
         t0 = time.perf_counter()
         x, w = self.check_inputs(x, w)
+        # Model (eq. 11, 13-16): dynamics at x_k, K = -M^-1 N, exact ZOH blocks of A_d, B_d.
         M, N, g = self.arm._rb.terms(x[:NJ], x[NJ:])  # x was validated above
-        model = linear_like_model(M, N, g)
-        Ad, Bd = discretize(model, self.Ts)
+        _, K, info = lapack.dposv(M, N)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"mass matrix is not positive definite (dposv info={info})")
+        E, phi1, phi2 = _kernel.zoh_blocks(-K, self.Ts)
         t1 = time.perf_counter()
-        F, G = prediction_matrices(Ad, Bd, model.C, self.horizon, self._index)
+        # Build (eq. 23-24, 27): Markov parameters, F x, and Q_YW G reversed for the QR.
+        Wk, Hq, _, _ = _kernel.markov(E, phi1, phi2, self.horizon)
+        Fx = _kernel.free_response(x, Wk)
+        B = _kernel.reversed_scaled_toeplitz(Hq, self._qyw).T
+        rhs = (self._qyw * (w.ravel() - Fx))[::-1]
         t2 = time.perf_counter()
-        sol = solve_mpc_square_root(F, G, x, w.ravel(), self._qyw, self._qu, NJ)
+        sol = solve_reversed(B, self._qu_rev, rhs, NJ)  # eq. (28)
         t3 = time.perf_counter()
         u = sol.U[:NJ]
-        tau = model.torque(u)
-        Y = (F @ x + G @ sol.U).reshape(self.horizon, NJ)
+        tau = M @ u + g  # eq. (15)
+        Y = (Fx + _kernel.forced_response(Hq, sol.U)).reshape(self.horizon, NJ)
         t4 = time.perf_counter()
         timings = {"model": t1 - t0, "build": t2 - t1, "solve": t3 - t2, "total": t4 - t0}
         return StepResult(

@@ -33,12 +33,17 @@ class SquareRootSolution:
     c_z : numpy.ndarray, shape (m - N nu,)
         ``J_min = c_z' c_z``.
     R1 : numpy.ndarray, shape (N nu, N nu)
-        Upper-triangular factor.
+        Upper-triangular factor (only its upper triangle is meaningful; see :attr:`R`).
     """
 
     U: np.ndarray
     c_z: np.ndarray
     R1: np.ndarray
+
+    @property
+    def R(self) -> np.ndarray:
+        """The upper-triangular factor with the lower triangle zeroed."""
+        return np.triu(self.R1)
 
     @property
     def cost(self) -> float:
@@ -117,22 +122,40 @@ def solve_mpc_square_root(
     m, n = G.shape
     if m != n:
         return solve_square_root(*stacked_system(F, G, x, W, qyw, qu))
-    # Reversed rows and columns, scaled by Q_YW, written straight into Fortran order.
     B = np.empty((m, n), order="F")
     np.multiply(G[::-1, ::-1], qyw[::-1, None], out=B)
+    return solve_reversed(B, qu[::-1], (qyw * (W - F @ x))[::-1], nu, block)
+
+
+def solve_reversed(
+    B: np.ndarray, qu_rev: np.ndarray, rhs_rev: np.ndarray, nu: int, block: int = 8
+) -> SquareRootSolution:
+    """The core of :func:`solve_mpc_square_root` on already reversed data.
+
+    Parameters
+    ----------
+    B : numpy.ndarray, shape (m, n), Fortran order
+        ``Q_YW G`` with rows and columns reversed; overwritten.
+    qu_rev : numpy.ndarray, shape (n,)
+        Diagonal of ``Q_U``, reversed.
+    rhs_rev : numpy.ndarray, shape (m,)
+        ``Q_YW (W - F x)``, reversed.
+    nu : int
+        Inputs per step (the pentagonal part starts ``nu - 1`` rows down).
+    """
+    m, n = B.shape
     top = np.zeros((n, n), order="F")
-    top[np.arange(n), np.arange(n)] = qu[::-1]
-    rows_rect = nu - 1  # rows of G' above its upper-trapezoidal part
-    n_trap = m - rows_rect
+    top[np.arange(n), np.arange(n)] = qu_rev
+    n_trap = m - (nu - 1)  # rows of the upper-trapezoidal part of the reversed G
     R, V, T, info = lapack.dtpqrt(n_trap, min(block, n), top, B, overwrite_a=1, overwrite_b=1)
     if info != 0:
         raise np.linalg.LinAlgError(f"dtpqrt failed with info={info}")
     rhs_top = np.zeros((n, 1), order="F")
-    rhs_bot = np.asfortranarray((qyw * (W - F @ x))[::-1, None])
+    rhs_bot = np.asfortranarray(rhs_rev[:, None])
     c1, cz, info = lapack.dtpmqrt(n_trap, V, T, rhs_top, rhs_bot, side="L", trans="T", overwrite_a=1, overwrite_b=1)
     if info != 0:
         raise np.linalg.LinAlgError(f"dtpmqrt failed with info={info}")
     U, info = lapack.dtrtrs(R, c1[:, 0], lower=0)  # back-substitution R1 U = c1
     if info != 0:
         raise np.linalg.LinAlgError(f"singular triangular factor (dtrtrs info={info})")
-    return SquareRootSolution(U=U[::-1].copy(), c_z=cz[:, 0], R1=np.triu(R))
+    return SquareRootSolution(U=U[::-1].copy(), c_z=cz[:, 0], R1=R)

@@ -1,0 +1,172 @@
+"""Compiled kernels of the controller step for the block structure of eq. (13).
+
+With ``K = -M^-1 N`` the discrete model (16) is
+
+    A_d = [[I, Phi1], [0, E]],   B_d = [[Phi2], [Phi1]],   E = e^{K Ts},
+
+and its powers keep the form ``A_d^k = [[I, W_k], [0, E^k]]`` with
+``W_k = Phi1 (I + E + ... + E^{k-1})``, ``W_{k+1} = Phi1 + W_k E``. The Markov parameters
+of eq. (24) are then ``C A^{k-1} B = Phi2 + W_{k-1} Phi1`` for the joint angles and
+``E^{k-1} Phi1`` for the joint speeds. These kernels evaluate that recursion and the
+exponential blocks with 5x5 products only; :mod:`mpcarm.control.linear_like` and
+:mod:`mpcarm.control.prediction` hold the general forms the tests compare them with.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+NJ = 5
+
+
+@njit(cache=True)
+def _matmul(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    n, m, p = A.shape[0], A.shape[1], B.shape[1]
+    out = np.zeros((n, p))
+    for i in range(n):
+        for k in range(m):
+            a = A[i, k]
+            for j in range(p):
+                out[i, j] += a * B[k, j]
+    return out
+
+
+@njit(cache=True)
+def zoh_blocks(K: np.ndarray, Ts: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``E = e^{K Ts}``, ``Phi1 = int_0^Ts e^{K s} ds``, ``Phi2 = int_0^Ts int_0^s e^{K r} dr ds``.
+
+    These are the blocks of ``expm([[K, I, 0], [0, 0, I], [0, 0, 0]] Ts)``. The series is
+    summed to round-off on ``h = Ts / 2^s`` with ``||K h||_1 <= 1/2`` (degree 18: the
+    truncation error is below 1e-20 relative), then doubled ``s`` times with the exact
+    relations of the block exponential ``E(2h) = E^2``, ``Phi1(2h) = E Phi1 + Phi1``,
+    ``Phi2(2h) = E Phi2 + h Phi1 + Phi2``.
+    """
+    n = K.shape[0]
+    norm = 0.0
+    for j in range(n):
+        col = 0.0
+        for i in range(n):
+            col += abs(K[i, j])
+        norm = max(norm, col)
+    norm *= Ts
+    s = 0
+    while norm > 0.5:
+        norm *= 0.5
+        s += 1
+    h = Ts / 2.0**s
+    P = K * h
+    # sum_n P^n / n!,  h sum_n P^n / (n+1)!,  h^2 sum_n P^n / (n+2)!
+    E = np.eye(n)
+    F1 = np.eye(n) * h
+    F2 = np.eye(n) * (0.5 * h * h)
+    term = np.eye(n)
+    fact = 1.0
+    for k in range(1, 19):
+        term = _matmul(term, P)
+        fact *= k
+        E += term / fact
+        F1 += term * (h / (fact * (k + 1)))
+        F2 += term * (h * h / (fact * (k + 1) * (k + 2)))
+    for _ in range(s):
+        # [[E, F1, F2], [0, I, hI], [0, 0, I]]^2
+        F2 = _matmul(E, F2) + F1 * h + F2
+        F1 = _matmul(E, F1) + F1
+        E = _matmul(E, E)
+        h *= 2.0
+    return E, F1, F2
+
+
+@njit(cache=True)
+def markov(
+    E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray, N: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Blocks of eq. (24) for k = 1..N, each (N, 5, 5).
+
+    Returns ``W`` (``C A^k = [I, W_k]``), ``Hq`` (``C A^{k-1} B``), ``Ek`` (``E^k``: the speed rows
+    of ``A^k`` are ``[0, E^k]``) and ``Hv`` (``E^{k-1} Phi1``: speed Markov parameters).
+    """
+    n = E.shape[0]
+    W = np.empty((N, n, n))
+    Hq = np.empty((N, n, n))
+    Ek = np.empty((N, n, n))
+    Hv = np.empty((N, n, n))
+    Wk = phi1.copy()  # W_1 = Phi1
+    Epow = E.copy()  # E^1
+    prev_pow = np.eye(n)  # E^0
+    Wprev = np.zeros((n, n))  # W_0
+    for k in range(N):
+        W[k] = Wk
+        Ek[k] = Epow
+        Hq[k] = phi2 + _matmul(Wprev, phi1)
+        Hv[k] = _matmul(prev_pow, phi1)
+        Wprev = Wk
+        Wk = phi1 + _matmul(Wk, E)
+        prev_pow = Epow
+        Epow = _matmul(Epow, E)
+    return W, Hq, Ek, Hv
+
+
+@njit(cache=True)
+def toeplitz(H: np.ndarray) -> np.ndarray:
+    """Block lower-triangular Toeplitz matrix (N ny, N nu) with ``H[i - j]`` in block (i, j)."""
+    N, ny, nu = H.shape
+    G = np.zeros((N * ny, N * nu))
+    for i in range(N):
+        for j in range(i + 1):
+            blk = H[i - j]
+            for a in range(ny):
+                for b in range(nu):
+                    G[i * ny + a, j * nu + b] = blk[a, b]
+    return G
+
+
+@njit(cache=True)
+def reversed_scaled_toeplitz(H: np.ndarray, row_scale: np.ndarray) -> np.ndarray:
+    """``diag(row_scale) G`` with rows and columns reversed, in Fortran order (for ``tpqrt``).
+
+    Returned as the transpose of a C-ordered array, i.e. an F-ordered (N ny, N nu) view.
+    """
+    N, ny, nu = H.shape
+    m, n = N * ny, N * nu
+    Bt = np.zeros((n, m))  # Bt[c', r'] = B[r', c'],  B[r', c'] = s[r] G[r, c], r = m-1-r', c = n-1-c'
+    for i in range(N):
+        for j in range(i + 1):
+            blk = H[i - j]
+            for a in range(ny):
+                r = i * ny + a
+                sr = row_scale[r]
+                for b in range(nu):
+                    c = j * nu + b
+                    Bt[n - 1 - c, m - 1 - r] = sr * blk[a, b]
+    return Bt
+
+
+@njit(cache=True)
+def free_response(x: np.ndarray, W: np.ndarray) -> np.ndarray:
+    """``F x`` of eq. (24) for the joint angles: ``q + W_k qd`` for k = 1..N, shape (N ny,)."""
+    N, n, _ = W.shape
+    out = np.empty(N * n)
+    for k in range(N):
+        for a in range(n):
+            acc = x[a]
+            for b in range(n):
+                acc += W[k, a, b] * x[n + b]
+            out[k * n + a] = acc
+    return out
+
+
+@njit(cache=True)
+def forced_response(H: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """``G U`` of eq. (24) from the Markov parameters, shape (N ny,)."""
+    N, ny, nu = H.shape
+    out = np.zeros(N * ny)
+    for i in range(N):
+        for j in range(i + 1):
+            blk = H[i - j]
+            for a in range(ny):
+                acc = 0.0
+                for b in range(nu):
+                    acc += blk[a, b] * U[j * nu + b]
+                out[i * ny + a] += acc
+    return out
