@@ -8,47 +8,19 @@ naming the dotted key (``mpc.horizon``) and the file.
 from __future__ import annotations
 
 import tomllib
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path as FsPath
 from typing import Any
 
 import numpy as np
 
 from mpcarm.arm.parameters import NJ, ArmParameters
+from mpcarm.control.constraints import GROUPS, LimitSettings
 from mpcarm.control.mpc import Weights
 from mpcarm.exceptions import MpcarmError, ProblemFileError
 from mpcarm.references import Arc, Line, Path, PathLimits
 
 _MISSING = object()
-
-
-@dataclass(frozen=True)
-class LimitSettings:
-    """Limits of the run: which groups are enforced and their values.
-
-    Values default to the arm's; a problem may set tighter ones (a safety envelope).
-    ``tau_max`` (N m), ``qd_max`` (rad/s), ``q_min``/``q_max`` (rad), all shape (5,).
-    ``du_max`` (rad/s^2 per step) is the optional rate limit on u; ``None`` disables it.
-    """
-
-    torque: bool = True
-    velocity: bool = True
-    position: bool = True
-    tau_max: np.ndarray | None = None
-    qd_max: np.ndarray | None = None
-    q_min: np.ndarray | None = None
-    q_max: np.ndarray | None = None
-    du_max: np.ndarray | None = None
-
-    def resolved(self, arm: ArmParameters) -> LimitSettings:
-        """Fill the values the problem left out from the arm's parameters."""
-        return replace(
-            self,
-            tau_max=arm.tau_max.copy() if self.tau_max is None else self.tau_max,
-            qd_max=arm.qd_max.copy() if self.qd_max is None else self.qd_max,
-            q_min=arm.q_min.copy() if self.q_min is None else self.q_min,
-            q_max=arm.q_max.copy() if self.q_max is None else self.q_max,
-        )
 
 
 @dataclass(frozen=True)
@@ -260,18 +232,29 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
     mpc.finish()
 
     lt = top.table("limits")
-    limits = LimitSettings(
-        torque=lt.boolean("torque", True),
-        velocity=lt.boolean("velocity", True),
-        position=lt.boolean("position", True),
-        tau_max=lt.vector("tau_max", NJ, None, positive=True),
-        qd_max=lt.vector("qd_max", NJ, None, positive=True),
-        q_min=lt.vector("q_min", NJ, None),
-        q_max=lt.vector("q_max", NJ, None),
-        du_max=lt.vector("du_max", NJ, None, scalar_ok=True, positive=True),
-    )
+    soft_t = lt.table("soft")
+    soft = {g: soft_t.boolean(g, LimitSettings().soft[g]) for g in GROUPS}
+    soft_t.finish()
+    try:
+        limits = LimitSettings(
+            torque=lt.boolean("torque", True),
+            velocity=lt.boolean("velocity", True),
+            position=lt.boolean("position", True),
+            tau_max=lt.vector("tau_max", NJ, None, positive=True),
+            qd_max=lt.vector("qd_max", NJ, None, positive=True),
+            q_min=lt.vector("q_min", NJ, None),
+            q_max=lt.vector("q_max", NJ, None),
+            du_max=lt.vector("du_max", NJ, None, scalar_ok=True, positive=True),
+            soft=soft,
+            soft_l1=lt.number("soft_l1", 1e3, lo=0.0, strict_lo=True),
+            soft_l2=lt.number("soft_l2", 1.0, lo=0.0, strict_lo=True),
+        )
+        lim = limits.resolved(arm)
+    except ProblemFileError:
+        raise
+    except MpcarmError as exc:
+        raise ProblemFileError(getattr(exc, "field", "limits"), str(exc), source) from exc
     lt.finish()
-    lim = limits.resolved(arm)
     if np.any(lim.q_min >= lim.q_max):
         raise ProblemFileError("limits.q_min", "every q_min must be below q_max", source)
 

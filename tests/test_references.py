@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
+from scipy.integrate import quad
 
 from mpcarm import Arm, ParameterError, PathError, UnreachableError
 from mpcarm.references import (
@@ -17,6 +18,7 @@ from mpcarm.references import (
     Path,
     PathLimits,
     check_path,
+    default_smoothing,
     make_reference,
     paper_demo_limits,
     paper_demo_path,
@@ -25,6 +27,7 @@ from mpcarm.references import (
 
 TS = 0.01
 LIMITS = PathLimits(v_max=0.08, a_max=0.3, j_max=3.0)
+T_F = 0.1  # default smoothing for LIMITS at TS: min(a_max / j_max, 0.1 s)
 
 
 @pytest.fixture(scope="module")
@@ -40,6 +43,37 @@ def demo() -> Path:
 @pytest.fixture(scope="module")
 def ref(arm: Arm, demo: Path) -> JointReference:
     return make_reference(arm, demo, LIMITS, Ts=TS, hold_start=0.2, hold_end=0.5)
+
+
+@pytest.fixture(scope="module")
+def ref_raw(arm: Arm, demo: Path) -> JointReference:
+    """The demo reference without smoothing (Ruckig's profiles as they are)."""
+    return make_reference(arm, demo, LIMITS, Ts=TS, hold_start=0.2, hold_end=0.5, smoothing=0)
+
+
+def junction_samples(ref: JointReference) -> np.ndarray:
+    """Sample indices of every segment start and end."""
+    return np.unique(np.round(ref.segment_times.ravel() / ref.Ts).astype(int))
+
+
+def jerk_rate_bound(path: Path, limits: PathLimits, T_f: float) -> float:
+    """Chain-rule bound on each component of the Cartesian snap ``d/dt y_dddot``.
+
+    ``y'''' = g'''' sd^4 + 6 g''' sd^2 sdd + 3 g'' sdd^2 + 4 g'' sd sddd + g' sdddd`` with
+    ``|g^(n)| <= 1 / R^(n-1)`` for the position on an arc, the orientation rate for the
+    angles, and ``|sdddd| <= 2 j_max / T_f``.
+    """
+    v, a, j = limits.v_max, limits.a_max, limits.j_max
+    snap = 2.0 * j / T_f
+    bound = snap
+    for g in path.geometry:
+        rate = float(np.max(np.abs(g.end[3:] - g.start[3:]) / g.length))
+        bound = max(bound, rate * snap)
+        if g.kind == "arc":
+            R = g.radius
+            bound = max(bound, v**4 / R**3 + 6 * v**2 * a / R**2 + 3 * a**2 / R
+                        + 4 * v * j / R + snap)
+    return bound
 
 
 def seg_samples(ref: JointReference, i: int) -> np.ndarray:
@@ -87,7 +121,9 @@ def test_path_inputs_validated() -> None:
 
 def test_make_reference_inputs_validated(arm: Arm, demo: Path) -> None:
     for kw, field in [({"Ts": 0.0}, "Ts"), ({"Ts": math.nan}, "Ts"),
-                      ({"hold_start": -0.1}, "hold_start"), ({"hold_end": math.inf}, "hold_end")]:
+                      ({"hold_start": -0.1}, "hold_start"), ({"hold_end": math.inf}, "hold_end"),
+                      ({"smoothing": -0.01}, "smoothing"), ({"smoothing": math.nan}, "smoothing"),
+                      ({"smoothing": "x"}, "smoothing"), ({"smoothing": True}, "smoothing")]:
         with pytest.raises(ParameterError) as exc:
             make_reference(arm, demo, LIMITS, **kw)
         assert exc.value.field == field
@@ -175,6 +211,7 @@ def test_degenerate_segments_raise(segments: list, index: int) -> None:
 
 def test_plan_segment_within_limits_and_matches_ruckig() -> None:
     prof = plan_segment(0.1234, 0.08, 0.3, 3.0, TS)
+    assert prof.smoothing == 0.0 and prof.duration == prof.ruckig_duration
     assert prof.n_samples * TS == pytest.approx(prof.duration, abs=1e-9)
     tau = np.linspace(0.0, prof.duration, 2001)
     s0, s1, s2, s3 = prof.evaluate(tau)
@@ -191,6 +228,83 @@ def test_plan_segment_within_limits_and_matches_ruckig() -> None:
     fd = (prof.evaluate(mid + h)[2] - prof.evaluate(mid - h)[2]) / (2 * h)
     inside = np.abs(prof.evaluate(mid + h)[3] - prof.evaluate(mid - h)[3]) == 0.0
     np.testing.assert_allclose(fd[inside], s3[1:-1][inside], atol=1e-6)
+    for a, b in zip(prof.evaluate(tau), prof.evaluate_ruckig(tau), strict=True):
+        np.testing.assert_array_equal(a, b)  # no smoothing: the Ruckig profile itself
+    np.testing.assert_array_equal(prof.snap(tau), 0.0)
+
+
+@pytest.mark.parametrize(
+    ("length", "Ts", "smoothing"),
+    [(0.1234, 0.01, 0.1), (0.08, 0.01, 0.1), (0.002, 0.01, 0.1), (0.05, 0.004, 0.033),
+     (0.3, 0.01, 0.02), (0.01, 0.002, 0.25)],
+)
+def test_smoothed_profile_exact_and_within_limits(length: float, Ts: float, smoothing: float
+                                                  ) -> None:
+    v, a, j = 0.08, 0.3, 3.0
+    prof = plan_segment(length, v, a, j, Ts, smoothing=smoothing)
+    raw = plan_segment(length, v, a, j, Ts)
+    T_f = math.ceil(smoothing / Ts - 1e-9) * Ts  # rounded up to whole samples
+    assert prof.smoothing == pytest.approx(T_f, abs=1e-15)
+    assert prof.ruckig_duration == raw.duration
+    assert prof.duration == pytest.approx(raw.duration + T_f, abs=1e-12)
+    assert prof.n_samples == raw.n_samples + round(T_f / Ts)
+    assert prof.n_samples * Ts == pytest.approx(prof.duration, abs=1e-9)
+
+    tau = np.linspace(-0.05, prof.duration + 0.05, 4001)
+    s0, s1, s2, s3 = prof.evaluate(tau)
+    r = raw.evaluate(tau)
+    e = raw.evaluate(tau - T_f)
+    # derivatives are differences of the Ruckig profile ...
+    for n in range(3):
+        np.testing.assert_allclose((n, s1, s2, s3)[n + 1], (r[n] - e[n]) / T_f, atol=1e-15)
+    # ... and sigma is its exact moving average (adaptive quadrature between phase ends)
+    breaks = list(raw._tb)
+    for t in tau[::97]:
+        avg = quad(lambda x: float(raw.evaluate(x)[0]), t - T_f, t, points=breaks, limit=200,
+                   epsabs=1e-15, epsrel=1e-13)[0] / T_f
+        assert float(prof.evaluate(t)[0]) == pytest.approx(avg, abs=1e-14)
+    # each derivative is the time derivative of the previous one (central differences;
+    # away from the kinks of the jerk the error is O(h^2))
+    h = 1e-6
+    sp, sm = prof.evaluate(tau + h), prof.evaluate(tau - h)
+    for n in range(3):
+        fd = (sp[n] - sm[n]) / (2 * h)
+        np.testing.assert_allclose(fd, (s1, s2, s3)[n], atol=2 * j / T_f * h + 1e-8)
+    snap = prof.snap(tau)
+    fd = (sp[3] - sm[3]) / (2 * h)
+    smooth = (prof.snap(tau + h) == snap) & (prof.snap(tau - h) == snap)
+    np.testing.assert_allclose(fd[smooth], snap[smooth], atol=1e-6)
+    # the same limits as Ruckig's profile, and the snap within 2 j_max / T_f
+    assert np.max(np.abs(s1)) <= min(v, raw.peak_velocity) * (1 + 1e-12)
+    assert np.max(np.abs(s2)) <= a * (1 + 1e-12)
+    assert np.max(np.abs(s3)) <= j * (1 + 1e-12)
+    assert np.max(np.abs(snap)) <= 2 * j / T_f * (1 + 1e-12)
+    assert np.all(s1 >= 0.0) and np.all(np.diff(s0) >= -1e-15)
+    assert np.max(np.abs(np.diff(s3))) <= 2 * j / T_f * (tau[1] - tau[0]) * (1 + 1e-9)
+    # at rest, with zero acceleration and zero jerk, at both ends and outside
+    out = (tau <= 0.0) | (tau >= prof.duration)
+    np.testing.assert_array_equal(s0[tau <= 0.0], 0.0)
+    np.testing.assert_array_equal(s0[tau >= prof.duration], length)
+    for x in (s1, s2, s3, snap):
+        assert np.max(np.abs(x[out])) < 1e-15
+    ends = prof.evaluate([0.0, prof.duration])
+    assert list(ends[0]) == [0.0, length]
+    for x in ends[1:]:
+        assert np.max(np.abs(x)) < 1e-15
+
+
+def test_default_smoothing_rule() -> None:
+    assert default_smoothing(LIMITS, TS) == pytest.approx(T_F, abs=1e-15)  # a/j = 0.1 s
+    # capped at 0.1 s
+    assert default_smoothing(PathLimits(0.1, 1.0, 2.0), TS) == pytest.approx(0.1, abs=1e-15)
+    # a/j = 0.013 s rounded up to 2 samples
+    assert default_smoothing(PathLimits(0.1, 0.13, 10.0), TS) == pytest.approx(0.02, abs=1e-15)
+    # at least 2 samples
+    assert default_smoothing(PathLimits(0.1, 0.1, 100.0), TS) == pytest.approx(0.02, abs=1e-15)
+    # 0.1 s is 33.3 samples of 3 ms: 34 samples
+    assert default_smoothing(LIMITS, 0.003) == pytest.approx(0.102, abs=1e-15)
+    with pytest.raises(ParameterError):
+        default_smoothing(LIMITS, 0.0)
 
 
 # --- demo reference: timing --------------------------------------------------------------
@@ -275,8 +389,8 @@ def test_cartesian_velocity_and_acceleration_continuous(ref: JointReference, dem
     # bounds on |y_ddot| and |y_dddot| per component from the chain rule
     a_bound = max(a + v**2 / R, rate * a)
     j_bound = max(j + 3 * v * a / R + v**3 / R**2, rate * j)
-    assert np.max(np.abs(ref.ydd)) <= a_bound
-    assert np.max(np.abs(ref.yddd)) <= j_bound
+    assert np.max(np.abs(ref.ydd)) <= a_bound * (1 + 1e-9)
+    assert np.max(np.abs(ref.yddd)) <= j_bound * (1 + 1e-9)
     assert np.max(np.abs(np.diff(ref.yd, axis=0))) <= a_bound * TS * (1 + 1e-9)
     assert np.max(np.abs(np.diff(ref.ydd, axis=0))) <= j_bound * TS * (1 + 1e-9)
     # ... and the sampled acceleration is far from jumping by a_max anywhere
@@ -292,14 +406,97 @@ def test_derivatives_consistent_with_finite_differences(ref: JointReference) -> 
     err_v = np.max(np.abs(cdiff(ref.y) - ref.yd[1:-1]))
     assert err_v <= j_bound * TS**2 / 6 * 1.01 + 1e-12
     assert err_v <= 0.05 * LIMITS.a_max * TS
-    # y_ddot is only C^0 (jerk switches): the error is O(Ts), at most jerk * Ts
+    # y_ddot is C^1 (the smoothed jerk is continuous): O(Ts^2), at most snap * Ts^2 / 6
+    snap = jerk_rate_bound(ref.path, LIMITS, ref.smoothing)
     err_a = np.max(np.abs(cdiff(ref.yd) - ref.ydd[1:-1]))
-    assert err_a <= j_bound * TS
-    # the jerk matches differences of the acceleration away from jerk switches
-    jk, sk = ref.sigmaddd, ref.segment
-    smooth = (jk[2:] == jk[1:-1]) & (jk[:-2] == jk[1:-1]) & (sk[2:] == sk[:-2]) & (sk[2:] >= 0)
-    err_j = np.abs(cdiff(ref.ydd) - ref.yddd[1:-1])[smooth]
-    assert np.max(err_j) <= 1e-2 * j_bound
+    assert err_a <= snap * TS**2 / 6
+    assert err_a <= 0.05 * j_bound * TS  # without smoothing it is 0.4 j Ts
+    # y_dddot is continuous with a bounded derivative: the error is O(Ts), <= snap * Ts / 2
+    err_j = np.max(np.abs(cdiff(ref.ydd) - ref.yddd[1:-1]))
+    assert err_j <= snap * TS / 2
+    assert err_j <= 0.1 * j_bound
+
+
+def test_jerk_continuous_and_snap_bounded(ref: JointReference) -> None:
+    T_f, j = ref.smoothing, LIMITS.j_max
+    assert T_f == pytest.approx(T_F, abs=1e-15)
+    assert np.max(np.abs(ref.sigmaddd)) <= j * (1 + 1e-9)
+    # the jerk of sigma is Lipschitz with constant 2 j_max / T_f (the snap bound) ...
+    jump_sigma = np.abs(np.diff(ref.sigmaddd))
+    assert np.max(jump_sigma) <= 2 * j / T_f * TS * (1 + 1e-9)
+    # ... and so is the Cartesian jerk, with the chain-rule terms
+    jump_y = np.abs(np.diff(ref.yddd, axis=0))
+    bound = jerk_rate_bound(ref.path, LIMITS, T_f)
+    assert np.max(jump_y) <= bound * TS * (1 + 1e-9)
+    # the largest jump between samples is a small fraction of the jerk itself
+    assert np.max(jump_y) <= 0.15 * np.max(np.abs(ref.yddd))
+    # every segment starts and ends with zero velocity, acceleration and jerk, so the
+    # Cartesian jerk is continuous across the junctions: it is 0 there and ramps up
+    kj = junction_samples(ref)
+    for x in (ref.sigmad, ref.sigmadd, ref.sigmaddd):
+        assert np.max(np.abs(x[kj])) < 1e-12
+    assert np.max(np.abs(ref.yddd[kj])) < 1e-12
+    near = np.unique(np.clip(np.concatenate([kj - 1, kj + 1]), 0, len(ref) - 1))
+    assert np.max(np.abs(ref.yddd[near])) <= bound * TS * (1 + 1e-9)
+    assert np.max(np.abs(ref.sigmaddd[near])) <= 2 * j / T_f * TS * (1 + 1e-9)
+
+
+def test_jerk_jumps_vanish_as_the_sample_period_shrinks(arm: Arm, demo: Path) -> None:
+    # continuity in the limit: the largest jump of the sampled jerk falls like Ts with
+    # smoothing, while Ruckig's own profile keeps jumps of j_max at the junctions
+    jumps = {}
+    for smoothing in (None, 0.0):
+        for Ts in (0.01, 0.002):
+            r = make_reference(arm, demo, LIMITS, Ts=Ts, smoothing=smoothing)
+            kj = junction_samples(r)
+            near = np.concatenate([kj[:-1] + 1, kj[1:] - 1])  # next to the junctions
+            jumps[smoothing, Ts] = (np.max(np.abs(np.diff(r.yddd, axis=0))),
+                                    np.max(np.abs(r.sigmaddd[near])))
+    assert jumps[None, 0.002][0] <= jumps[None, 0.01][0] / 4
+    assert jumps[None, 0.002][1] <= jumps[None, 0.01][1] / 4
+    assert jumps[None, 0.002][1] <= 2 * LIMITS.j_max / T_F * 0.002 * (1 + 1e-9)
+    assert jumps[0.0, 0.002][0] >= jumps[0.0, 0.01][0] * 0.99  # no better at a finer Ts
+    assert jumps[0.0, 0.002][1] == pytest.approx(LIMITS.j_max)
+
+
+def test_no_smoothing_keeps_the_ruckig_profiles(ref: JointReference, ref_raw: JointReference
+                                                ) -> None:
+    assert ref_raw.smoothing == 0.0
+    # Ruckig's durations, and its bang-bang jerk
+    np.testing.assert_allclose(np.diff(ref_raw.segment_times, axis=1)[:, 0], [1.37, 1.94, 1.37],
+                               atol=1e-9)
+    j = LIMITS.j_max
+    jk = ref_raw.sigmaddd
+    assert np.all(np.isclose(jk, 0.0) | np.isclose(jk, j) | np.isclose(jk, -j))
+    assert np.max(np.abs(np.diff(jk))) == pytest.approx(j)  # jumps at the junctions
+    # the sampled profile is Ruckig's own
+    for i in range(len(ref_raw.path)):
+        k = seg_samples(ref_raw, i)
+        prof = plan_segment(ref_raw.path.geometry[i].length, ref_raw.segment_v_max[i],
+                            LIMITS.a_max, j, TS)
+        tau = (k - k[0]) * TS
+        for t, sig, sd, sdd in zip(tau[::25], local_sigma(ref_raw, i)[::25],
+                                   ref_raw.sigmad[k][::25], ref_raw.sigmadd[k][::25],
+                                   strict=True):
+            np.testing.assert_allclose([sig, sd, sdd], prof.at_time_ruckig(t), atol=1e-12)
+    # smoothing lengthens each segment by T_f and keeps the same path
+    np.testing.assert_allclose(np.diff(ref.segment_times, axis=1)[:, 0],
+                               np.diff(ref_raw.segment_times, axis=1)[:, 0] + T_F, atol=1e-9)
+    assert len(ref) == len(ref_raw) + 3 * round(T_F / TS)
+    np.testing.assert_array_equal(ref.y[-1], ref_raw.y[-1])
+    np.testing.assert_array_equal(ref.segment_v_max, ref_raw.segment_v_max)
+
+
+def test_smoothing_rounded_up_to_whole_samples(arm: Arm, demo: Path) -> None:
+    r = make_reference(arm, demo, LIMITS, Ts=TS, smoothing=0.043)
+    assert r.smoothing == pytest.approx(0.05, abs=1e-15)
+    n = np.diff(np.round(r.segment_times / TS), axis=1)[:, 0]
+    np.testing.assert_allclose(np.diff(r.segment_times, axis=1)[:, 0], n * TS, atol=1e-9)
+    np.testing.assert_allclose(np.diff(r.segment_times, axis=1)[:, 0],
+                               [1.37 + 0.05, 1.94 + 0.05, 1.37 + 0.05], atol=1e-9)
+    assert np.max(np.abs(np.diff(r.sigmaddd))) <= 2 * LIMITS.j_max / 0.05 * TS * (1 + 1e-9)
+    kj = junction_samples(r)
+    assert np.max(np.abs(r.yddd[kj])) < 1e-12
 
 
 # --- demo reference: joints --------------------------------------------------------------
@@ -330,10 +527,10 @@ def test_joint_derivatives_vs_finite_differences(arm: Arm, demo: Path) -> None:
         err_qd = np.max(np.abs(fd_qd - r.qd[1:-1]))
         err_qdd = np.max(np.abs(fd_qdd - r.qdd[1:-1]))
         assert err_qd <= qddd * Ts**2  # O(Ts^2)
-        assert err_qdd <= qddd * Ts  # O(Ts): qdd has kinks where the jerk switches
+        assert err_qdd <= qddd * Ts
         errs[Ts] = (err_qd, err_qdd)
     assert errs[0.002][0] < errs[0.01][0] / 10  # second order
-    assert errs[0.002][1] < errs[0.01][1] / 3  # first order
+    assert errs[0.002][1] < errs[0.01][1] / 10  # second order too: qdd is C^1 (smoothed)
 
 
 def test_window(ref: JointReference) -> None:
@@ -356,10 +553,16 @@ def test_window(ref: JointReference) -> None:
 def test_paper_demo_path_numbers(arm: Arm, demo: Path, ref: JointReference) -> None:
     assert paper_demo_limits() == LIMITS
     assert [g.kind for g in demo.geometry] == ["line", "arc", "line"]
+    # the numbers of paper_demo_path's docstring: Ruckig 1.37 s, 1.94 s, 1.37 s, each
+    # lengthened by the default 0.1 s smoothing
+    assert ref.smoothing == pytest.approx(T_F, abs=1e-15)
+    np.testing.assert_allclose(np.diff(ref.segment_times, axis=1)[:, 0], [1.47, 2.04, 1.47],
+                               atol=1e-9)
     motion = ref.segment_times[-1, 1] - ref.segment_times[0, 0]
-    assert 3.0 <= motion <= 5.0
+    assert motion == pytest.approx(4.98, abs=1e-9)
+    assert ref.duration == pytest.approx(0.2 + 4.98 + 0.5, abs=1e-9)
     np.testing.assert_allclose(arm.ik(demo.start, "T"), ref.q[0], atol=1e-12)
-    assert np.max(np.abs(ref.qd) / arm.params.qd_max) < 0.7
+    assert np.max(np.abs(ref.qd) / arm.params.qd_max) < 0.6  # 0.593 (joint 4)
     assert np.all(ref.segment_v_max == LIMITS.v_max)  # no cap was needed
 
 
@@ -409,6 +612,18 @@ def test_joint_speed_limits(arm: Arm, demo: Path) -> None:
     assert np.max(np.abs(r.qd) / arm.params.qd_max) > 0.8  # the cap is not overly cautious
     assert np.all(r.segment_v_max < fast.v_max)
     assert np.max(np.abs(r.sigmad)) <= fast.v_max
+    # the smoothed path speed is an average of Ruckig's, so it stays within each segment's
+    # capped velocity limit and qd = (dq/dsigma) sigma_dot within the a-priori joint cap
+    assert r.smoothing > 0.0
+    dense = check_path(arm, demo)
+    for i in range(len(demo)):
+        k = seg_samples(r, i)
+        assert np.max(r.sigmad[k]) <= r.segment_v_max[i] * (1 + 1e-9)
+        cap = np.max(np.abs(dense[i].dq_dsigma), axis=0) * r.segment_v_max[i]
+        assert np.all(np.max(np.abs(r.qd[k]), axis=0) <= cap * (1 + 1e-9))
+    raw = make_reference(arm, demo, fast, respect_joint_speed=True, smoothing=0)
+    np.testing.assert_array_equal(r.segment_v_max, raw.segment_v_max)  # same caps
+    assert np.max(np.abs(r.qd) / arm.params.qd_max) <= np.max(np.abs(raw.qd) / arm.params.qd_max)
 
 
 def test_arc_normal_acceleration_cap(arm: Arm, demo: Path) -> None:
@@ -459,6 +674,11 @@ def test_random_arcs_traced_within_limits(via: tuple, end: tuple, turn: tuple) -
     assert np.max(np.abs(r.sigmad)) <= LIMITS.v_max * (1 + 1e-6)
     assert np.max(np.abs(r.sigmadd)) <= LIMITS.a_max * (1 + 1e-9)
     assert np.max(r.sigmad**2) / geo.radius <= LIMITS.a_max * (1 + 1e-9)
+    assert np.max(np.abs(r.sigmaddd)) <= LIMITS.j_max * (1 + 1e-9)
+    assert np.max(np.abs(np.diff(r.sigmaddd))) <= 2 * LIMITS.j_max / r.smoothing * TS * (1 + 1e-9)
+    bound = jerk_rate_bound(path, LIMITS, r.smoothing)
+    assert np.max(np.abs(np.diff(r.yddd, axis=0))) <= bound * TS * (1 + 1e-9)
+    assert np.max(np.abs(r.yddd[[0, -1]])) < 1e-12
     assert np.all(np.abs(r.qd) <= arm.params.qd_max)
     np.testing.assert_allclose(arm.operation_coordinates(r.q, "T"), r.y, atol=1e-9)
     J = arm.jacobian(r.q, "T")

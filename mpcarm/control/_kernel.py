@@ -170,3 +170,51 @@ def forced_response(H: np.ndarray, U: np.ndarray) -> np.ndarray:
                     acc += blk[a, b] * U[j * nu + b]
                 out[i * ny + a] += acc
     return out
+
+
+@njit(cache=True)
+def toeplitz_gram(H: np.ndarray, w2: np.ndarray) -> np.ndarray:
+    """``G' (I_N kron diag(w2)) G`` for the block Toeplitz G of ``H``, shape (N nu, N nu).
+
+    Block (j, k), j <= k, is ``T(j, k) = sum_{i >= k} H_{i-j}' D H_{i-k}``, and
+    ``T(j, k) = T(j+1, k+1) + H_{N-1-j}' D H_{N-1-k}``: O(N^2) block products instead of the
+    O(N^3) of a dense product. ``w2`` (ny,) is the diagonal D, the same at every step.
+    """
+    N, ny, nu = H.shape
+    out = np.zeros((N * nu, N * nu))
+    blk = np.empty((nu, nu))
+    for d in range(N):  # block diagonal k - j = d
+        for j in range(N - 1 - d, -1, -1):
+            k = j + d
+            hj = H[N - 1 - j]
+            hk = H[N - 1 - k]
+            for c in range(nu):
+                for b in range(nu):
+                    acc = 0.0
+                    for a in range(ny):
+                        acc += hj[a, c] * w2[a] * hk[a, b]
+                    blk[c, b] = acc
+            for c in range(nu):
+                for b in range(nu):
+                    prev = out[(j + 1) * nu + c, (k + 1) * nu + b] if k + 1 < N else 0.0
+                    out[j * nu + c, k * nu + b] = prev + blk[c, b]
+    for j in range(N * nu):
+        for k in range(j):
+            out[j, k] = out[k, j]
+    return out
+
+
+@njit(cache=True)
+def toeplitz_tmatvec(H: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``G' v`` for the block Toeplitz G of ``H``, shape (N nu,)."""
+    N, ny, nu = H.shape
+    out = np.zeros(N * nu)
+    for j in range(N):
+        for i in range(j, N):
+            blk = H[i - j]
+            for b in range(nu):
+                acc = 0.0
+                for a in range(ny):
+                    acc += blk[a, b] * v[i * ny + a]
+                out[j * nu + b] += acc
+    return out

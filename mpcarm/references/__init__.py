@@ -3,7 +3,8 @@
 * :mod:`mpcarm.references.path` -- lines and arcs in operation space at an operating
   point (:class:`Line`, :class:`Arc`, :class:`Path`).
 * :mod:`mpcarm.references.timing` -- the time law: one rest-to-rest Ruckig profile of the
-  path parameter per segment (:class:`PathLimits`).
+  path parameter per segment, smoothed by a moving average so that the jerk is
+  continuous (:class:`PathLimits`, :func:`default_smoothing`).
 * :mod:`mpcarm.references.joint_reference` -- validation of the whole path and the
   mapping to joint references by the analytic inverse kinematics
   (:func:`make_reference`, :class:`JointReference`).
@@ -16,6 +17,8 @@ Examples
 ...                      Ts=0.01, hold_start=0.2, hold_end=0.5)
 >>> ref.window(0, 10).shape
 (10, 5)
+>>> ref.smoothing  # default moving-average width (s)
+0.1
 """
 
 from mpcarm.references.joint_reference import (
@@ -25,7 +28,13 @@ from mpcarm.references.joint_reference import (
     make_reference,
 )
 from mpcarm.references.path import Arc, Line, Path, SegmentGeometry, paper_demo_path
-from mpcarm.references.timing import PathLimits, SegmentProfile, paper_demo_limits, plan_segment
+from mpcarm.references.timing import (
+    PathLimits,
+    SegmentProfile,
+    default_smoothing,
+    paper_demo_limits,
+    plan_segment,
+)
 
 __all__ = [
     "Arc",
@@ -37,6 +46,7 @@ __all__ = [
     "SegmentProfile",
     "SegmentSamples",
     "check_path",
+    "default_smoothing",
     "make_reference",
     "paper_demo_limits",
     "paper_demo_path",

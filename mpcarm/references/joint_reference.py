@@ -14,14 +14,22 @@
    acceleration); and, with ``respect_joint_speed=True`` (the default), at most
    ``0.98 min_j qd_max_j / max_sigma |dq_j/dsigma|`` with ``dq/dsigma = J^-1 dg/dsigma``
    taken over the dense samples of step 1. Since ``qd = (dq/dsigma) sigma_dot``, this
-   keeps every joint within its speed limit.
-3. Each segment is timed by a rest-to-rest Ruckig profile
-   (:mod:`mpcarm.references.timing`); the path stops at every junction.
+   keeps every joint within its speed limit (the smoothed ``sigma_dot`` is an average
+   of Ruckig's, so it stays within the segment's velocity limit).
+3. Each segment is timed by a rest-to-rest Ruckig profile smoothed by a moving average
+   over ``T_f = smoothing`` seconds (:mod:`mpcarm.references.timing`); the path stops at
+   every junction with zero velocity, acceleration and jerk. The smoothing keeps the
+   limits and makes the jerk continuous; every segment lasts ``T_f`` longer than its
+   Ruckig profile. By default ``T_f = max(2 Ts, min(a_max / j_max, 0.1 s))`` rounded up
+   to a whole number of samples (:func:`mpcarm.references.default_smoothing`);
+   ``smoothing=0`` gives the unsmoothed Ruckig profiles (jerk piecewise constant).
 4. At the samples: ``y = g(sigma)``, ``y_dot = g' sigma_dot``,
    ``y_ddot = g'' sigma_dot^2 + g' sigma_ddot``,
    ``y_dddot = g''' sigma_dot^3 + 3 g'' sigma_dot sigma_ddot + g' sigma_dddot``;
    ``q = ik(y)``, ``qd = J^-1 y_dot`` and ``qdd = J^-1 (y_ddot - Jdot qd)`` (batched
-   ``numpy.linalg.solve``). ``Jdot qd`` is the directional derivative of the analytic
+   ``numpy.linalg.solve``). With ``T_f > 0`` ``y_dddot`` is continuous, across the
+   junctions too (``sigma_dot``, ``sigma_ddot`` and ``sigma_dddot`` vanish there).
+   ``Jdot qd`` is the directional derivative of the analytic
    Jacobian along ``qd`` by a central difference,
    ``Jdot = |qd| (J(q + eta u) - J(q - eta u)) / (2 eta)``, ``u = qd / |qd|``,
    ``eta = 1e-5 rad`` (truncation error ~1e-10 relative).
@@ -42,7 +50,13 @@ import numpy as np
 from mpcarm.arm.arm import Arm
 from mpcarm.exceptions import MpcarmError, ParameterError, PathError, UnreachableError
 from mpcarm.references.path import Path, SegmentGeometry
-from mpcarm.references.timing import PathLimits, SegmentProfile, plan_segment
+from mpcarm.references.timing import (
+    PathLimits,
+    SegmentProfile,
+    default_smoothing,
+    plan_segment,
+    whole_samples,
+)
 
 VALIDATION_STEP = 0.002
 """Default spacing (m) of the samples :func:`check_path` checks along each segment."""
@@ -188,10 +202,6 @@ def _finite(name: str, value: object, positive: bool) -> float:
     return v
 
 
-def _whole_samples(duration: float, Ts: float) -> int:
-    return max(0, math.ceil(duration / Ts - 1e-9))
-
-
 def _readonly(a: np.ndarray) -> np.ndarray:
     a = np.ascontiguousarray(a)
     a.setflags(write=False)
@@ -213,7 +223,9 @@ class JointReference:
         Sample times (s), ``t[k] = k Ts``.
     y, yd, ydd, yddd : numpy.ndarray, shape (K, 5)
         Operation coordinates ``[x, y, z, b_y, c_x]`` (m, rad) and their first three
-        time derivatives (per s, s^2, s^3). ``yddd`` is piecewise continuous.
+        time derivatives (per s, s^2, s^3). ``yddd`` is continuous when
+        ``smoothing > 0`` (piecewise continuous, jumping where Ruckig's jerk switches,
+        when ``smoothing == 0``).
     q, qd, qdd : numpy.ndarray, shape (K, 5)
         Joint references (rad, rad/s, rad/s^2).
     segment : numpy.ndarray of int, shape (K,)
@@ -238,6 +250,10 @@ class JointReference:
         The path.
     limits : PathLimits
         The limits it was timed with.
+    smoothing : float
+        Width ``T_f`` (s) of the moving average applied to each segment's Ruckig profile,
+        a whole number of periods ``Ts``; 0 means none. Each segment lasts ``T_f`` longer
+        than its Ruckig profile, and the snap of ``sigma`` is within ``2 j_max / T_f``.
     """
 
     Ts: float
@@ -261,6 +277,7 @@ class JointReference:
     elbow: str
     path: Path
     limits: PathLimits
+    smoothing: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("t", "y", "yd", "ydd", "yddd", "q", "qd", "qdd", "segment", "sigma",
@@ -369,6 +386,7 @@ def make_reference(
     respect_joint_speed: bool = True,
     elbow: str = "up",
     ds: float = VALIDATION_STEP,
+    smoothing: float | None = None,
 ) -> JointReference:
     """Time a path with Ruckig and map it to joint references sampled at ``Ts``.
 
@@ -392,6 +410,13 @@ def make_reference(
         IK branch.
     ds : float
         Spacing of the validation samples (m).
+    smoothing : float or None
+        Width ``T_f`` (s) of the moving average that smooths each segment's Ruckig
+        profile, >= 0, rounded up to a whole number of samples. ``None`` (default):
+        ``max(2 Ts, min(a_max / j_max, 0.1 s))`` rounded up to a whole number of samples
+        (:func:`~mpcarm.references.default_smoothing`; 0.1 s for the demo limits).
+        ``0``: no smoothing, the jerk is Ruckig's piecewise-constant one. The value used
+        is ``ref.smoothing``.
 
     Returns
     -------
@@ -412,6 +437,10 @@ def make_reference(
     Ts = _finite("Ts", Ts, positive=True)
     hold_start = _finite("hold_start", hold_start, positive=False)
     hold_end = _finite("hold_end", hold_end, positive=False)
+    if smoothing is None:
+        T_f = default_smoothing(limits, Ts)
+    else:
+        T_f = whole_samples(_finite("smoothing", smoothing, positive=False), Ts) * Ts
     samples = check_path(arm, path, elbow=elbow, ds=ds)
     qd_max = np.asarray(arm.params.qd_max, dtype=float)
 
@@ -421,14 +450,14 @@ def make_reference(
             v_seg[i] = min(v_seg[i], math.sqrt(limits.a_max * geo.radius))
         if respect_joint_speed:
             sens = np.max(np.abs(samples[i].dq_dsigma), axis=0)  # rad/m per joint
-            with np.errstate(divide="ignore"):
+            with np.errstate(divide="ignore", over="ignore"):
                 cap = SPEED_MARGIN * float(np.min(qd_max / sens))
             v_seg[i] = min(v_seg[i], cap)
 
-    n_start = _whole_samples(hold_start, Ts)
-    n_end = _whole_samples(hold_end, Ts)
+    n_start = whole_samples(hold_start, Ts)
+    n_end = whole_samples(hold_end, Ts)
     for _ in range(_REPLANS + 1):
-        profiles = [plan_segment(g.length, v, limits.a_max, limits.j_max, Ts)
+        profiles = [plan_segment(g.length, v, limits.a_max, limits.j_max, Ts, smoothing=T_f)
                     for g, v in zip(path.geometry, v_seg, strict=True)]
         data = _sample(path, profiles, Ts, n_start, n_end)
         y, seg = data["y"], data["segment"]
@@ -465,5 +494,5 @@ def make_reference(
     qdd = np.linalg.solve(J, rhs[..., None])[..., 0]
     return JointReference(
         Ts=Ts, q=q, qd=qd, qdd=qdd, segment_v_max=v_seg.copy(), point=path.point, s=path.s,
-        elbow=elbow, path=path, limits=limits, **data,
+        elbow=elbow, path=path, limits=limits, smoothing=T_f, **data,
     )

@@ -348,8 +348,11 @@ def paper_demo_path() -> Path:
       ``[0.45, 0.01, 0.45, -0.3, 0.2]`` while the tool rolls 0.2 rad;
     * segment 2, line 0.08 m along +y to ``[0.45, 0.09, 0.45, -0.3, 0.0]``, rolling back.
 
-    With those limits and ``Ts = 0.01 s`` the motion lasts 4.68 s (1.37 s, 1.94 s,
-    1.37 s per segment), plus the holds.
+    With those limits, ``Ts = 0.01 s`` and the default smoothing of
+    :func:`mpcarm.references.make_reference` (``T_f = 0.1 s``) the motion lasts 4.98 s
+    (1.47 s, 2.04 s, 1.47 s per segment: Ruckig's 1.37 s, 1.94 s, 1.37 s, each plus
+    ``T_f``), plus the holds; the largest joint speed is 59 % of ``qd_max`` (joint 4).
+    Without smoothing (``smoothing=0``) it lasts 4.68 s.
 
     Returns
     -------

@@ -16,7 +16,8 @@ from mpcarm.arm.arm import Arm
 from mpcarm.arm.parameters import NJ
 from mpcarm.control.mpc import MPC
 from mpcarm.exceptions import ParameterError
-from mpcarm.problem import LimitSettings, Problem
+from mpcarm.control.constraints import LimitSettings
+from mpcarm.problem import Problem
 from mpcarm.references import JointReference, make_reference
 from mpcarm.simulation.plant import Plant
 

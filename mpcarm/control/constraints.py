@@ -1,0 +1,115 @@
+"""Limits of the arm as constraints of the MPC over the whole horizon.
+
+Groups (each per joint, each switchable):
+
+* ``torque``: ``-tau_max <= M u_j + g <= tau_max`` for every move j of the horizon, with M and
+  g at x_k (eq. 15, frozen like A);
+* ``velocity``: ``|qd_{k+i}| <= qd_max`` on the predicted joint speeds, i = 1..N;
+* ``position``: ``q_min <= q_{k+i} <= q_max`` on the predicted joint angles;
+* ``du``: optional rate limit ``|u_j - u_{j-1}| <= du_max`` (u_{-1} is the previous move).
+
+**Soft constraints.** A soft group gets one slack per joint, ``s >= 0``, shared by all the
+rows of that joint over the horizon (so it bounds the worst violation), relaxing both sides:
+``l - s <= a z <= u + s``. Its cost is the exact L1 penalty ``rho1 s`` plus a small quadratic
+``rho2 s^2 / 2`` that keeps the QP strictly convex in s. An L1 penalty is exact: when the hard
+problem is feasible and ``rho1`` exceeds the sum of the group's multipliers for that joint,
+the soft problem has the same solution with ``s = 0``; when it is not (the state starts
+outside a limit, a disturbance pushed it out), the QP stays feasible and the violation is the
+smallest the penalty allows. Defaults: torque hard, the state groups and ``du`` soft,
+``rho1 = 1e3``, ``rho2 = 1`` (in units of the criterion J per rad, rad/s or rad/s^2 of
+violation; J of a well-tracking horizon is far below 1, so a violation is very expensive).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from mpcarm.arm.parameters import NJ, ArmParameters
+from mpcarm.exceptions import ParameterError
+
+GROUPS = ("torque", "velocity", "position", "du")
+"""Constraint groups, in the order their rows appear in the QP."""
+
+
+def _soft_default() -> dict[str, bool]:
+    return {"torque": False, "velocity": True, "position": True, "du": True}
+
+
+@dataclass(frozen=True)
+class LimitSettings:
+    """Limits of a run: which groups are enforced, their values, and which are soft.
+
+    Values left ``None`` are filled from the arm by :meth:`resolved`; a problem may set
+    tighter ones (a safety envelope, a weaker drive).
+
+    Attributes
+    ----------
+    torque, velocity, position : bool
+        Enforce the group (by the constrained solvers; "qr" ignores limits).
+    tau_max : numpy.ndarray, shape (5,)
+        Torque limits (N m).
+    qd_max : numpy.ndarray, shape (5,)
+        Speed limits (rad/s).
+    q_min, q_max : numpy.ndarray, shape (5,)
+        Joint ranges (rad).
+    du_max : numpy.ndarray or None, shape (5,)
+        Rate limit on u per step (rad/s^2); ``None`` disables the group.
+    soft : dict
+        Group name -> soft (True) or hard (False).
+    soft_l1, soft_l2 : float
+        Penalty weights ``rho1`` (linear) and ``rho2`` (quadratic) of the slacks.
+    """
+
+    torque: bool = True
+    velocity: bool = True
+    position: bool = True
+    tau_max: np.ndarray | None = None
+    qd_max: np.ndarray | None = None
+    q_min: np.ndarray | None = None
+    q_max: np.ndarray | None = None
+    du_max: np.ndarray | None = None
+    soft: dict[str, bool] = field(default_factory=_soft_default)
+    soft_l1: float = 1e3
+    soft_l2: float = 1.0
+
+    def __post_init__(self) -> None:
+        soft = {**_soft_default(), **dict(self.soft)}
+        unknown = sorted(set(soft) - set(GROUPS))
+        if unknown:
+            raise ParameterError("limits.soft", f"unknown constraint group {unknown[0]!r}; groups: {GROUPS}")
+        object.__setattr__(self, "soft", soft)
+        for name in ("tau_max", "qd_max", "q_min", "q_max", "du_max"):
+            v = getattr(self, name)
+            if v is None:
+                continue
+            arr = np.broadcast_to(np.asarray(v, dtype=float), (NJ,)).copy()
+            if not np.all(np.isfinite(arr)):
+                raise ParameterError(f"limits.{name}", "must be finite", v)
+            if name in ("tau_max", "qd_max", "du_max") and np.any(arr <= 0):
+                raise ParameterError(f"limits.{name}", f"every entry must be > 0, got {arr.tolist()}", v)
+            object.__setattr__(self, name, arr)
+        if self.q_min is not None and self.q_max is not None and np.any(self.q_min >= self.q_max):
+            raise ParameterError("limits.q_min", "every q_min must be below q_max", self.q_min)
+        for name in ("soft_l1", "soft_l2"):
+            v = float(getattr(self, name))
+            if not np.isfinite(v) or v <= 0:
+                raise ParameterError(f"limits.{name}", f"must be finite and > 0, got {v}", v)
+            object.__setattr__(self, name, v)
+
+    def resolved(self, arm: ArmParameters) -> LimitSettings:
+        """Fill the values left out from the arm's parameters."""
+        return replace(
+            self,
+            tau_max=arm.tau_max.copy() if self.tau_max is None else self.tau_max,
+            qd_max=arm.qd_max.copy() if self.qd_max is None else self.qd_max,
+            q_min=arm.q_min.copy() if self.q_min is None else self.q_min,
+            q_max=arm.q_max.copy() if self.q_max is None else self.q_max,
+        )
+
+    def enabled(self) -> tuple[str, ...]:
+        """The groups that are switched on, in QP order."""
+        on = {"torque": self.torque, "velocity": self.velocity, "position": self.position,
+              "du": self.du_max is not None}
+        return tuple(g for g in GROUPS if on[g])

@@ -1,0 +1,439 @@
+"""The constrained MPC as a QP, in two formulations that reach the same optimum.
+
+Every QP has the OSQP form
+
+    minimise  z' P z / 2 + q' z        subject to   l <= A z <= u,
+
+with P (upper triangle stored) and A in CSC with a **fixed sparsity pattern**, explicit zeros
+kept, so that a backend set up once can be updated in place at every step (OSQP's and
+Clarabel's update paths). ``J = scale (z' P z / 2 + q' z) + constant`` is the criterion (18)
+plus the slack penalties: the objective is divided by ``scale`` (the largest diagonal entry of
+the unscaled Hessian's input block) so that solvers see a Hessian of order one whatever the
+weights; this changes neither the minimiser nor the constraints.
+
+* **condensed** (dense, U only): ``z = [U, s]``; the predictions of eq. (24) are substituted,
+  ``P = 2 (G' Q_YW' Q_YW G + Q_U' Q_U)``, ``q = 2 G' Q_YW' Q_YW (F x - W)``; the state limits
+  become dense lower block-triangular rows ``G_v U``, ``G U``.
+* **sparse**: ``z = [x_1..x_N, U, s]``; the model (16) is kept as banded equality rows
+  ``x_{i+1} - A x_i - B u_i = 0`` (``x_1 - B u_0 = A x_k``); the state limits are simple rows.
+
+The builders are set up once per controller (the pattern) and :meth:`QPBuilder.update` fills
+the numbers of a step. :meth:`QP.save` writes the QP of a step to ``.npz``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+
+from mpcarm.arm.parameters import NJ
+from mpcarm.control import _kernel
+from mpcarm.control.constraints import LimitSettings
+from mpcarm.control.linear_like import NX
+from mpcarm.exceptions import ParameterError
+
+FORMULATIONS = ("condensed", "sparse")
+INF = np.inf
+
+
+@dataclass
+class QP:
+    """One QP ``min z'Pz/2 + q'z  s.t.  l <= A z <= u``.
+
+    Attributes
+    ----------
+    P : scipy.sparse.csc_matrix, shape (n, n)
+        Upper triangle of the Hessian (fixed pattern, explicit zeros kept).
+    q : numpy.ndarray, shape (n,)
+    A : scipy.sparse.csc_matrix, shape (m, n)
+    l, u : numpy.ndarray, shape (m,)
+        Bounds; ``-inf``/``inf`` for a free side; ``l == u`` for an equality.
+    formulation : str
+        ``"condensed"`` or ``"sparse"``.
+    constant : float
+        ``J = scale * (z'Pz/2 + q'z) + constant``.
+    scale : float
+        Objective scaling (see the module docstring).
+    u_slice : slice
+        Where U (N nu,) lies in z.
+    s_slice : slice
+        Where the slacks lie in z.
+    ls : tuple or None
+        For the condensed form, the square-root form ``(A_ls, b_ls)`` of its cost without
+        slacks, eq. (27), used by the "qr" backend.
+    """
+
+    P: sp.csc_matrix
+    q: np.ndarray
+    A: sp.csc_matrix
+    l: np.ndarray
+    u: np.ndarray
+    formulation: str
+    constant: float = 0.0
+    scale: float = 1.0
+    u_slice: slice = field(default_factory=lambda: slice(0, 0))
+    s_slice: slice = field(default_factory=lambda: slice(0, 0))
+    ls: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def n(self) -> int:
+        """Number of variables."""
+        return self.P.shape[0]
+
+    @property
+    def m(self) -> int:
+        """Number of constraint rows."""
+        return self.A.shape[0]
+
+    def P_full(self) -> sp.csc_matrix:
+        """The symmetric Hessian."""
+        return (self.P + sp.triu(self.P, 1).T).tocsc()
+
+    def objective(self, z: np.ndarray) -> float:
+        """The criterion J at z: ``scale (z'Pz/2 + q'z) + constant``."""
+        return float(self.scale * (0.5 * z @ (self.P_full() @ z) + self.q @ z) + self.constant)
+
+    def residuals(self, z: np.ndarray, y: np.ndarray) -> dict[str, float]:
+        """KKT residuals (inf-norms) in OSQP's sign convention for y.
+
+        ``primal``: violation of ``l <= A z <= u``; ``dual``: ``||P z + q + A' y||``;
+        ``complementarity``: ``max |y_i| * distance of A_i z to the bound y_i pushes on``;
+        also ``dual_sign``: multipliers of the wrong sign for a free side.
+        """
+        Az = self.A @ z
+        primal = float(np.max(np.maximum(self.l - Az, 0.0) + np.maximum(Az - self.u, 0.0), initial=0.0))
+        dual = float(np.max(np.abs(self.P_full() @ z + self.q + self.A.T @ y), initial=0.0))
+        yu, yl = np.maximum(y, 0.0), np.maximum(-y, 0.0)
+        gap_u = np.where(np.isfinite(self.u), self.u - Az, 0.0)
+        gap_l = np.where(np.isfinite(self.l), Az - self.l, 0.0)
+        comp = float(np.max(np.abs(yu * gap_u) + np.abs(yl * gap_l), initial=0.0))
+        sign = float(np.max(np.where(np.isfinite(self.u), 0.0, yu) + np.where(np.isfinite(self.l), 0.0, yl),
+                            initial=0.0))
+        return {"primal": primal, "dual": dual, "complementarity": comp, "dual_sign": sign}
+
+    def copy(self) -> QP:
+        """A deep copy (the builder reuses its arrays at the next step)."""
+        ls = None if self.ls is None else (self.ls[0].copy(), self.ls[1].copy())
+        return QP(P=self.P.copy(), q=self.q.copy(), A=self.A.copy(), l=self.l.copy(), u=self.u.copy(),
+                  formulation=self.formulation, constant=self.constant, scale=self.scale, u_slice=self.u_slice,
+                  s_slice=self.s_slice, ls=ls)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain arrays (CSC parts of P and A) for ``numpy.savez``; see ``docs/qp_export.md``."""
+        return {
+            "P_data": self.P.data, "P_indices": self.P.indices, "P_indptr": self.P.indptr,
+            "P_shape": np.array(self.P.shape),
+            "q": self.q,
+            "A_data": self.A.data, "A_indices": self.A.indices, "A_indptr": self.A.indptr,
+            "A_shape": np.array(self.A.shape),
+            "l": self.l, "u": self.u,
+            "formulation": np.array(self.formulation),
+            "constant": np.array(self.constant),
+            "scale": np.array(self.scale),
+            "u_slice": np.array([self.u_slice.start, self.u_slice.stop]),
+            "s_slice": np.array([self.s_slice.start, self.s_slice.stop]),
+        }
+
+    def save(self, path: str | Path) -> None:
+        """Write the QP to ``.npz`` (atomically)."""
+        path = Path(path)
+        tmp = path.with_name(f".{path.name}.tmp")
+        with tmp.open("wb") as fh:
+            np.savez_compressed(fh, **self.to_dict())
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path: str | Path) -> QP:
+        """Read a QP written by :meth:`save`."""
+        with np.load(path) as d:
+            P = sp.csc_matrix((d["P_data"], d["P_indices"], d["P_indptr"]), shape=tuple(d["P_shape"]))
+            A = sp.csc_matrix((d["A_data"], d["A_indices"], d["A_indptr"]), shape=tuple(d["A_shape"]))
+            us, ss = d["u_slice"], d["s_slice"]
+            return cls(P=P, q=d["q"].copy(), A=A, l=d["l"].copy(), u=d["u"].copy(),
+                       formulation=str(d["formulation"]), constant=float(d["constant"]), scale=float(d["scale"]),
+                       u_slice=slice(int(us[0]), int(us[1])), s_slice=slice(int(ss[0]), int(ss[1])))
+
+
+@dataclass
+class StepModel:
+    """What a step contributes to the QP: the state, references and the frozen model.
+
+    ``E, phi1, phi2`` are the blocks of eq. (16) (:func:`mpcarm.control._kernel.zoh_blocks`),
+    ``W, Hq, Ek, Hv`` the prediction blocks (:func:`mpcarm.control._kernel.markov`).
+    """
+
+    x: np.ndarray
+    w: np.ndarray
+    M: np.ndarray
+    g: np.ndarray
+    E: np.ndarray
+    phi1: np.ndarray
+    phi2: np.ndarray
+    W: np.ndarray
+    Hq: np.ndarray
+    Ek: np.ndarray
+    Hv: np.ndarray
+    u_prev: np.ndarray | None = None
+
+
+class _Pattern:
+    """COO entries collected group by group, then frozen into a CSC pattern."""
+
+    def __init__(self) -> None:
+        self.rows: list[np.ndarray] = []
+        self.cols: list[np.ndarray] = []
+        self.n_rows = 0
+
+    def add(self, rows: np.ndarray, cols: np.ndarray) -> slice:
+        start = sum(len(r) for r in self.rows)
+        self.rows.append(np.asarray(rows, dtype=np.int64))
+        self.cols.append(np.asarray(cols, dtype=np.int64))
+        return slice(start, start + len(rows))
+
+    def freeze(self, shape: tuple[int, int]) -> tuple[sp.csc_matrix, np.ndarray]:
+        rows = np.concatenate(self.rows) if self.rows else np.zeros(0, np.int64)
+        cols = np.concatenate(self.cols) if self.cols else np.zeros(0, np.int64)
+        order = np.lexsort((rows, cols))
+        key = cols[order] * shape[0] + rows[order]
+        if np.any(np.diff(key) == 0):
+            raise AssertionError("duplicate entry in a QP pattern")
+        indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=shape[1]))])
+        mat = sp.csc_matrix((np.zeros(len(rows)), rows[order].astype(np.int32), indptr.astype(np.int32)),
+                            shape=shape)
+        return mat, order
+
+
+class QPBuilder:
+    """Set up a formulation's pattern once; fill it at every step with :meth:`update`.
+
+    Parameters
+    ----------
+    formulation : {"condensed", "sparse"}
+    horizon : int
+        N.
+    qy, qu : numpy.ndarray, shape (5,)
+        Diagonals of Q_yW and Q_u.
+    limits : LimitSettings
+        Resolved limits (values filled).
+    """
+
+    def __init__(self, formulation: str, horizon: int, qy: np.ndarray, qu: np.ndarray, limits: LimitSettings) -> None:
+        if formulation not in FORMULATIONS:
+            raise ParameterError("formulation", f"must be one of {FORMULATIONS}, got {formulation!r}", formulation)
+        if limits.tau_max is None or limits.qd_max is None or limits.q_min is None or limits.q_max is None:
+            raise ParameterError("limits", "limit values must be resolved (LimitSettings.resolved(arm))")
+        self.formulation = formulation
+        self.N = N = int(horizon)
+        self.qy2 = np.asarray(qy, float) ** 2
+        self.qu2 = np.asarray(qu, float) ** 2
+        self.limits = limits
+        self.groups = limits.enabled()
+        self.soft_groups = tuple(g for g in self.groups if limits.soft[g])
+        nU = NJ * N
+        nX = NX * N if formulation == "sparse" else 0
+        self.x_off, self.u_off = 0, nX
+        self.s_off = nX + nU
+        self.ns = NJ * len(self.soft_groups)
+        self.n = self.s_off + self.ns
+        self._slack_col = {g: self.s_off + NJ * i + np.arange(NJ) for i, g in enumerate(self.soft_groups)}
+        self.want_ls = False  # set by backends that need the square-root form (the "qr" backend)
+        self._build_patterns()
+
+    # -- columns -------------------------------------------------------------------------
+    def _ucol(self, j: int | np.ndarray, b: int | np.ndarray) -> np.ndarray:
+        return self.u_off + NJ * np.asarray(j) + np.asarray(b)
+
+    def _xcol(self, i: int | np.ndarray, a: int | np.ndarray) -> np.ndarray:
+        """Column of entry a of x_{k+i}, i = 1..N."""
+        return self.x_off + NX * (np.asarray(i) - 1) + np.asarray(a)
+
+    # -- patterns ------------------------------------------------------------------------
+    def _group_rows(self, group: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(local row, column, joint of row) of a group's base rows, in value order."""
+        N = self.N
+        ar = np.arange(NJ)
+        if group == "torque":  # M u_j: row 5j + a, cols of u_j
+            j, a, b = np.meshgrid(np.arange(N), ar, ar, indexing="ij")
+            return (NJ * j + a).ravel(), self._ucol(j, b).ravel(), a.ravel()
+        if group == "du":  # u_j - u_{j-1}
+            j, a = np.meshgrid(np.arange(N), ar, indexing="ij")
+            r0, c0 = (NJ * j + a).ravel(), self._ucol(j, a).ravel()
+            j1, a1 = np.meshgrid(np.arange(1, N), ar, indexing="ij")
+            r1, c1 = (NJ * j1 + a1).ravel(), self._ucol(j1 - 1, a1).ravel()
+            rows = np.concatenate([r0, r1])
+            return rows, np.concatenate([c0, c1]), rows % NJ
+        # state groups: row 5(i-1) + a for x_{k+i}
+        offset = NJ if group == "velocity" else 0
+        if self.formulation == "sparse":
+            i, a = np.meshgrid(np.arange(1, N + 1), ar, indexing="ij")
+            return (NJ * (i - 1) + a).ravel(), self._xcol(i, offset + a).ravel(), a.ravel()
+        # condensed: dense lower block-triangular rows over U; value order (i, j <= i, a, b)
+        idx = [(i, j, a, b) for i in range(N) for j in range(i + 1) for a in range(NJ) for b in range(NJ)]
+        i, j, a, b = (np.array(t) for t in zip(*idx, strict=True))
+        self._tri_index = (i - j, a, b)  # to gather values from the Markov blocks
+        return NJ * i + a, self._ucol(j, b), a
+
+    def _build_patterns(self) -> None:
+        N, n = self.N, self.n
+        A = _Pattern()
+        self._row_blocks: list[tuple[str, int, int, bool]] = []  # group, first row, n rows, soft
+        row = 0
+        if self.formulation == "sparse":  # dynamics, eq. (16): x_i - A x_{i-1} - B u_{i-1}
+            i, a = np.meshgrid(np.arange(1, N + 1), np.arange(NX), indexing="ij")
+            A.add((NX * (i - 1) + a).ravel(), self._xcol(i, a).ravel())  # identity
+            i, a, b = np.meshgrid(np.arange(2, N + 1), np.arange(NX), np.arange(NX), indexing="ij")
+            A.add((NX * (i - 1) + a).ravel(), self._xcol(i - 1, b).ravel())  # -A
+            i, a, b = np.meshgrid(np.arange(1, N + 1), np.arange(NX), np.arange(NJ), indexing="ij")
+            A.add((NX * (i - 1) + a).ravel(), self._ucol(i - 1, b).ravel())  # -B
+            self._row_blocks.append(("dynamics", 0, NX * N, False))
+            row = NX * N
+        self._group_cache: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._tri: dict[str, tuple[np.ndarray, ...]] = {}
+        for g in self.groups:
+            lr, cols, joint = self._group_rows(g)
+            if self.formulation == "condensed" and g in ("velocity", "position"):
+                self._tri[g] = self._tri_index
+            self._group_cache[g] = (lr, cols, joint)
+            nr = NJ * N
+            soft = g in self.soft_groups
+            copies = 2 if soft else 1
+            for c in range(copies):
+                A.add(row + c * nr + lr, cols)
+            if soft:
+                base = np.arange(nr)
+                j_of_row = base % NJ
+                for c in range(2):
+                    A.add(row + c * nr + base, self._slack_col[g][j_of_row])
+            self._row_blocks.append((g, row, nr, soft))
+            row += copies * nr
+        if self.ns:  # s >= 0
+            A.add(row + np.arange(self.ns), self.s_off + np.arange(self.ns))
+            self._row_blocks.append(("slack", row, self.ns, False))
+            row += self.ns
+        self.m = row
+        self._A, self._A_order = A.freeze((row, n))
+        # P: upper triangle; condensed U block dense, sparse diagonal; slack diagonal
+        Pp = _Pattern()
+        nU = NJ * N
+        if self.formulation == "condensed":
+            r, c = np.triu_indices(nU)
+            Pp.add(self.u_off + r, self.u_off + c)
+        else:
+            Pp.add(np.arange(self.s_off), np.arange(self.s_off))
+        if self.ns:
+            Pp.add(self.s_off + np.arange(self.ns), self.s_off + np.arange(self.ns))
+        self._P, self._P_order = Pp.freeze((n, n))
+        self._P_vals = np.zeros(self._P.nnz)
+        self._A_vals = np.zeros(self._A.nnz)
+        self.l = np.empty(self.m)
+        self.u = np.empty(self.m)
+        self.q = np.zeros(n)
+        if self.formulation == "condensed":
+            self._triu = np.triu_indices(nU)
+
+    # -- values --------------------------------------------------------------------------
+    def update(self, sm: StepModel) -> QP:
+        """Fill the QP of one step (arrays are reused: copy the QP to keep it)."""
+        N = self.N
+        lim = self.limits
+        x, w = sm.x, sm.w.ravel()
+        qyw2 = np.tile(self.qy2, N)
+        vals: list[np.ndarray] = []
+        self._free = {}
+        if self.formulation == "condensed":
+            Fx = _kernel.free_response(x, sm.W)
+            Fv = (sm.Ek @ x[NJ:]).ravel()
+            self._free = {"position": Fx, "velocity": Fv}
+            H = 2.0 * _kernel.toeplitz_gram(sm.Hq, self.qy2)
+            H[np.arange(NJ * N), np.arange(NJ * N)] += 2.0 * np.tile(self.qu2, N)
+            P_vals = [H[self._triu]]
+            self.q[self.u_off:self.s_off] = 2.0 * _kernel.toeplitz_tmatvec(sm.Hq, qyw2 * (Fx - w))
+            constant = float(np.sum(qyw2 * (Fx - w) ** 2))
+        else:
+            diag = np.zeros(self.s_off)
+            xdiag = np.zeros((N, NX))
+            xdiag[:, :NJ] = 2.0 * self.qy2
+            diag[: NX * N] = xdiag.ravel()
+            diag[self.u_off:] = 2.0 * np.tile(self.qu2, N)
+            P_vals = [diag]
+            qx = np.zeros((N, NX))
+            qx[:, :NJ] = -2.0 * self.qy2 * sm.w
+            self.q[: NX * N] = qx.ravel()
+            self.q[self.u_off:self.s_off] = 0.0
+            constant = float(np.sum(qyw2 * w**2))
+            Ad = np.zeros((NX, NX))
+            Ad[:NJ, :NJ] = np.eye(NJ)
+            Ad[:NJ, NJ:] = sm.phi1
+            Ad[NJ:, NJ:] = sm.E
+            Bd = np.vstack([sm.phi2, sm.phi1])
+            vals += [np.ones(NX * N), np.tile(-Ad.ravel(), N - 1), np.tile(-Bd.ravel(), N)]
+            self.l[: NX * N] = 0.0
+            self.l[:NX] = Ad @ x
+            self.u[: NX * N] = self.l[: NX * N]
+        # objective scaling: the largest diagonal entry of the input block of the Hessian
+        if self.formulation == "condensed":
+            scale = float(np.max(np.diag(H)))
+        else:
+            scale = float(np.max(np.abs(P_vals[0])))
+        scale = scale if scale > 0 and np.isfinite(scale) else 1.0
+        P_vals[0] = P_vals[0] / scale
+        self.q[: self.s_off] /= scale
+        if self.ns:
+            P_vals.append(np.full(self.ns, lim.soft_l2 / scale))
+            self.q[self.s_off:] = lim.soft_l1 / scale
+        for g, row, nr, soft in self._row_blocks:
+            if g in ("dynamics", "slack"):
+                continue
+            v, lo, hi = self._group_values(g, sm)
+            if soft:
+                vals += [v, v, np.full(nr, -1.0), np.full(nr, 1.0)]
+                self.l[row:row + nr], self.u[row:row + nr] = -INF, hi
+                self.l[row + nr:row + 2 * nr], self.u[row + nr:row + 2 * nr] = lo, INF
+            else:
+                vals.append(v)
+                self.l[row:row + nr], self.u[row:row + nr] = lo, hi
+        if self.ns:
+            vals.append(np.ones(self.ns))
+            srow = self._row_blocks[-1][1]
+            self.l[srow:], self.u[srow:] = 0.0, INF
+        self._A.data[:] = np.concatenate(vals)[self._A_order]
+        self._P.data[:] = np.concatenate(P_vals)[self._P_order]
+        ls = None
+        if self.formulation == "condensed" and self.want_ls:
+            G = _kernel.toeplitz(sm.Hq)
+            qyw = np.sqrt(qyw2)
+            A_ls = np.vstack([qyw[:, None] * G, np.diag(np.sqrt(np.tile(self.qu2, N)))])
+            b_ls = np.concatenate([qyw * (w - self._free["position"]), np.zeros(NJ * N)])
+            ls = (A_ls, b_ls)
+        return QP(P=self._P, q=self.q, A=self._A, l=self.l, u=self.u, formulation=self.formulation,
+                  constant=constant, scale=scale, u_slice=slice(self.u_off, self.s_off),
+                  s_slice=slice(self.s_off, self.n), ls=ls)
+
+    def _group_values(self, g: str, sm: StepModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Values of a group's base rows and their bounds (lo, hi), each (5 N,)."""
+        N, lim = self.N, self.limits
+        if g == "torque":
+            v = np.tile(sm.M.ravel(), N)
+            return v, np.tile(-lim.tau_max - sm.g, N), np.tile(lim.tau_max - sm.g, N)
+        if g == "du":
+            du = np.tile(lim.du_max, N)
+            v = np.concatenate([np.ones(NJ * N), -np.ones(NJ * (N - 1))])
+            lo, hi = -du.copy(), du.copy()
+            if sm.u_prev is None:
+                lo[:NJ], hi[:NJ] = -INF, INF
+            else:
+                lo[:NJ] += sm.u_prev
+                hi[:NJ] += sm.u_prev
+            return v, lo, hi
+        lo_lim, hi_lim = (-lim.qd_max, lim.qd_max) if g == "velocity" else (lim.q_min, lim.q_max)
+        lo, hi = np.tile(lo_lim, N), np.tile(hi_lim, N)
+        if self.formulation == "sparse":
+            return np.ones(NJ * N), lo, hi
+        k, a, b = self._tri[g]
+        H = sm.Hv if g == "velocity" else sm.Hq
+        free = self._free[g]
+        return H[k, a, b], lo - free, hi - free

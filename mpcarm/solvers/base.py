@@ -1,0 +1,127 @@
+"""The interface every QP backend implements, and the Solution it returns."""
+
+from __future__ import annotations
+
+import enum
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+from mpcarm.control.qp import QP
+
+
+class Status(enum.StrEnum):
+    """One status vocabulary shared by all backends."""
+
+    SOLVED = "solved"
+    SOLVED_INACCURATE = "solved_inaccurate"
+    PRIMAL_INFEASIBLE = "primal_infeasible"
+    DUAL_INFEASIBLE = "dual_infeasible"
+    MAX_ITER = "max_iter"
+    TIME_LIMIT = "time_limit"
+    NUMERICAL_ERROR = "numerical_error"
+    ERROR = "error"
+
+    @property
+    def ok(self) -> bool:
+        """True for a usable solution (solved, or solved to reduced accuracy)."""
+        return self in (Status.SOLVED, Status.SOLVED_INACCURATE)
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """Generic settings, mapped by each backend to the solver's own names.
+
+    Attributes
+    ----------
+    eps_abs, eps_rel : float
+        Absolute and relative tolerances (residuals, gap).
+    max_iter : int
+        Iteration limit.
+    time_limit : float or None
+        Solver time limit (s), where the solver supports one.
+    verbose : bool
+    options : dict
+        Solver-specific options passed through unchanged.
+    """
+
+    eps_abs: float = 1e-6
+    eps_rel: float = 1e-6
+    max_iter: int = 10000
+    time_limit: float | None = None
+    verbose: bool = False
+    options: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def tight(cls) -> SolverSettings:
+        """Tolerances for cross-checks between backends."""
+        return cls(eps_abs=1e-10, eps_rel=1e-10, max_iter=200000)
+
+
+@dataclass
+class Solution:
+    """What a backend returns.
+
+    Attributes
+    ----------
+    status : Status
+    x : numpy.ndarray or None, shape (n,)
+        Primal solution.
+    y : numpy.ndarray or None, shape (m,)
+        Multipliers of ``l <= A x <= u`` in OSQP's convention (``y > 0`` at an active upper
+        bound, ``y < 0`` at an active lower bound), where the backend gives them.
+    obj : float or None
+        ``x'Px/2 + q'x`` (without the QP's constant).
+    iterations : int or None
+    setup_time, solve_time : float
+        Seconds, measured around the solver calls.
+    raw : Any
+        The solver's own result object.
+    """
+
+    status: Status
+    x: np.ndarray | None = None
+    y: np.ndarray | None = None
+    obj: float | None = None
+    iterations: int | None = None
+    setup_time: float = 0.0
+    solve_time: float = 0.0
+    raw: Any = None
+
+    def is_finite(self) -> bool:
+        """A primal solution exists and is finite."""
+        return self.x is not None and bool(np.all(np.isfinite(self.x)))
+
+
+class Backend(ABC):
+    """A QP solver behind one interface: ``setup``, ``update``, ``warm_start``, ``solve``.
+
+    ``setup`` is called once with the first QP of a controller; later QPs have the same
+    sparsity pattern and go through ``update``. Subclasses set the class attributes.
+    """
+
+    name: ClassVar[str] = ""
+    preferred_formulation: ClassVar[str] = "sparse"
+    supports_warm_start: ClassVar[bool] = False
+    needs_square_root_form: ClassVar[bool] = False
+
+    def __init__(self, settings: SolverSettings | None = None) -> None:
+        self.settings = settings if settings is not None else SolverSettings()
+        self.qp: QP | None = None
+
+    @abstractmethod
+    def setup(self, qp: QP) -> None:
+        """Prepare the solver for this QP (its pattern is then fixed)."""
+
+    def update(self, qp: QP) -> None:
+        """New numbers, same pattern. The default sets up again."""
+        self.setup(qp)
+
+    def warm_start(self, x: np.ndarray | None, y: np.ndarray | None = None) -> None:  # noqa: B027
+        """Start the next solve from (x, y); ignored by backends that cannot."""
+
+    @abstractmethod
+    def solve(self) -> Solution:
+        """Solve the current QP."""
