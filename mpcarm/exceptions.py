@@ -136,3 +136,25 @@ class SolverNotFound(MpcarmError, LookupError):
         super().__init__(
             f"solver {solver!r} is not available; installed backends: {', '.join(self.available)}.{extra}"
         )
+
+
+class SolverError(MpcarmError, RuntimeError):
+    """A QP solve failed and strict mode was asked for (otherwise the step falls back).
+
+    Attributes
+    ----------
+    solver : str
+        Backend name.
+    status : str
+        The backend's status, or ``"exception"``, ``"non_finite"``, ``"time_budget"``,
+        ``"kkt"``.
+    step : int or None
+        Controller step index.
+    """
+
+    def __init__(self, solver: str, status: str, detail: str = "", step: int | None = None) -> None:
+        self.solver = solver
+        self.status = status
+        self.step = step
+        at = f" at step {step}" if step is not None else ""
+        super().__init__(f"solver {solver!r} failed{at}: {status}" + (f" ({detail})" if detail else ""))

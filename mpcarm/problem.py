@@ -64,6 +64,8 @@ class Problem:
     horizon: int = 20
     weights: Weights = field(default_factory=Weights)
     solver: str = "qr"
+    formulation: str = "auto"
+    time_budget: float | None = None
     limits: LimitSettings = field(default_factory=LimitSettings)
     simulation: SimulationSettings = field(default_factory=SimulationSettings)
     hold_start: float = 0.2
@@ -111,8 +113,14 @@ class _Table:
     def table(self, name: str, required: bool = False) -> _Table:
         return _Table(self.get(name, _MISSING if required else {}), self._k(name), self.src)
 
-    def number(self, name: str, default: Any = _MISSING, lo: float | None = None, hi: float | None = None,
-               strict_lo: bool = False) -> float:
+    def number(
+        self,
+        name: str,
+        default: Any = _MISSING,
+        lo: float | None = None,
+        hi: float | None = None,
+        strict_lo: bool = False,
+    ) -> float:
         value = self.get(name, default)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise self.error(name, f"must be a number, got {value!r}")
@@ -147,17 +155,22 @@ class _Table:
             raise self.error(name, f"must be one of {choices}, got {value!r}")
         return value
 
-    def vector(self, name: str, size: int, default: Any = _MISSING, scalar_ok: bool = False,
-               positive: bool = False) -> np.ndarray | None:
+    def vector(
+        self, name: str, size: int, default: Any = _MISSING, scalar_ok: bool = False, positive: bool = False
+    ) -> np.ndarray | None:
         value = self.get(name, default)
         if value is None:
             return None
         if scalar_ok and isinstance(value, (int, float)) and not isinstance(value, bool):
             value = [value] * size
-        if (not isinstance(value, list) or len(value) != size
-                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
-            raise self.error(name, f"must be a list of {size} numbers{' or one number' if scalar_ok else ''}, "
-                                   f"got {value!r}")
+        if (
+            not isinstance(value, list)
+            or len(value) != size
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
+        ):
+            raise self.error(
+                name, f"must be a list of {size} numbers{' or one number' if scalar_ok else ''}, got {value!r}"
+            )
         arr = np.array(value, dtype=float)
         if not np.all(np.isfinite(arr)):
             raise self.error(name, "must be finite")
@@ -223,6 +236,10 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
     Ts = mpc.number("Ts", 0.01, lo=1e-5, hi=1.0)
     horizon = mpc.integer("horizon", 20, lo=1, hi=1000)
     solver = mpc.string("solver", "qr")
+    formulation = mpc.string("formulation", "auto", choices=("auto", "condensed", "sparse"))
+    time_budget = mpc.get("time_budget", None)
+    if time_budget is not None:
+        time_budget = mpc.number("time_budget", lo=0.0, strict_lo=True)
     wt = mpc.table("weights")
     try:
         weights = Weights(qy=wt.vector("qy", NJ, 1.0, scalar_ok=True), qu=wt.vector("qu", NJ, 0.01, scalar_ok=True))
@@ -271,9 +288,22 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
     st.finish()
     top.finish()
     return Problem(
-        name=name, arm=arm, path=path, path_limits=path_limits, Ts=Ts, horizon=horizon, weights=weights,
-        solver=solver, limits=limits, simulation=sim, hold_start=hold_start, hold_end=hold_end,
-        description=description, source=source,
+        name=name,
+        arm=arm,
+        path=path,
+        path_limits=path_limits,
+        Ts=Ts,
+        horizon=horizon,
+        weights=weights,
+        solver=solver,
+        formulation=formulation,
+        time_budget=time_budget,
+        limits=limits,
+        simulation=sim,
+        hold_start=hold_start,
+        hold_end=hold_end,
+        description=description,
+        source=source,
     )
 
 

@@ -24,12 +24,14 @@ from scipy.linalg import lapack
 from mpcarm.arm.arm import Arm
 from mpcarm.arm.parameters import NJ
 from mpcarm.control import _kernel
+from mpcarm.control.constraints import LimitSettings
 from mpcarm.control.linear_like import NX
+from mpcarm.control.qp import FORMULATIONS, QP, QPBuilder, StepModel
 from mpcarm.control.square_root import solve_reversed
-from mpcarm.exceptions import ParameterError, SolverNotFound
+from mpcarm.exceptions import ParameterError, SolverError
 
-SOLVERS = ("qr",)
-"""Solvers of this module; constrained QP backends live in ``mpcarm.solvers``."""
+FALLBACK_SHIFTED = "fallback_shifted"
+FALLBACK_CLIPPED = "fallback_clipped"
 
 
 def _positive_vector(value: object, name: str, allow_zero: bool = False) -> np.ndarray:
@@ -88,7 +90,15 @@ class StepResult:
         Seconds spent in ``model`` (dynamics, eq. 13-16), ``build`` (eq. 23-27),
         ``solve`` (eq. 28), ``total`` (including the torque of eq. 15).
     status : str
-        ``"solved"``.
+        ``"solved"`` (or another backend status) when the plan was used;
+        ``"fallback_shifted"`` or ``"fallback_clipped"`` when the solve failed and the step
+        fell back (see :class:`MPC`).
+    solver_status : str
+        The backend's own status of this step's solve (``"solved"`` for "qr").
+    iterations : int or None
+        Solver iterations.
+    fallback_reason : str
+        Why the step fell back (empty when it did not).
     """
 
     tau: np.ndarray
@@ -96,13 +106,21 @@ class StepResult:
     U: np.ndarray
     Y: np.ndarray
     cost: float
-    c_z: np.ndarray
+    c_z: np.ndarray | None
     timings: dict[str, float]
     status: str = "solved"
+    solver_status: str = "solved"
+    iterations: int | None = None
+    fallback_reason: str = ""
+
+    @property
+    def fallback(self) -> bool:
+        """True when the step used a fallback instead of this step's solution."""
+        return self.status.startswith("fallback")
 
 
 class MPC:
-    """Predictive controller of the arm (Section IV).
+    """Predictive controller of the arm (Section IV), unconstrained or constrained.
 
     Parameters
     ----------
@@ -115,7 +133,30 @@ class MPC:
     weights : Weights, optional
         Q_yW and Q_u. Defaults to ``Weights()``.
     solver : str
-        ``"qr"``: the paper's unconstrained square-root solution.
+        ``"qr"``: the paper's unconstrained square-root solution (limits ignored); any other
+        name of :func:`mpcarm.solvers.available` solves the constrained QP.
+    formulation : {"auto", "condensed", "sparse"}
+        QP formulation; "auto" takes the backend's preferred one.
+    limits : LimitSettings, optional
+        Limits to enforce (values default to the arm's). Ignored by "qr".
+    settings : mpcarm.solvers.SolverSettings, optional
+        Solver tolerances and options.
+    time_budget : float, optional
+        Seconds a solve may take; a slower solve makes the step fall back.
+    strict : bool
+        Raise :class:`mpcarm.SolverError` instead of falling back.
+    check_kkt : bool
+        Verify each solution's KKT residuals (when the backend returns multipliers) and
+        treat a "solved" answer that fails the check as a failure.
+
+    Notes
+    -----
+    **Failure policy.** A solve that raises, returns a non-success status, non-finite numbers,
+    takes longer than ``time_budget`` or fails the KKT check makes the step fall back, in
+    this order: (1) the previous plan shifted by one step (``"fallback_shifted"``), while
+    one is left; (2) the unconstrained square-root solution with its torque clipped to the
+    limits (``"fallback_clipped"``). The step's ``status`` records which; a simulation
+    counts them in ``fallbacks``.
     """
 
     def __init__(
@@ -125,6 +166,12 @@ class MPC:
         Ts: float = 0.01,
         weights: Weights | None = None,
         solver: str = "qr",
+        formulation: str = "auto",
+        limits: LimitSettings | None = None,
+        settings: object | None = None,
+        time_budget: float | None = None,
+        strict: bool = False,
+        check_kkt: bool = True,
     ) -> None:
         if not isinstance(arm, Arm):
             raise ParameterError("arm", f"must be an Arm, got {type(arm).__name__}", arm)
@@ -136,8 +183,11 @@ class MPC:
             raise ParameterError("Ts", f"must be a number of seconds, got {Ts!r}", Ts) from exc
         if not np.isfinite(Ts) or not 1e-5 <= Ts <= 1.0:
             raise ParameterError("Ts", f"must lie in [1e-5, 1] s, got {Ts}", Ts)
-        if solver not in SOLVERS:
-            raise SolverNotFound(solver, list(SOLVERS))
+        if time_budget is not None and not (np.isfinite(time_budget) and time_budget > 0):
+            raise ParameterError("time_budget", f"must be > 0 s, got {time_budget!r}", time_budget)
+        if formulation not in ("auto",) + FORMULATIONS:
+            raise ParameterError("formulation", f"must be 'auto', 'condensed' or 'sparse', got {formulation!r}",
+                                 formulation)
         self.arm = arm
         self.horizon = int(horizon)
         self.Ts = Ts
@@ -145,8 +195,34 @@ class MPC:
         if not isinstance(self.weights, Weights):
             raise ParameterError("weights", "must be a Weights instance", weights)
         self.solver = solver
+        self.limits = (limits if limits is not None else LimitSettings()).resolved(arm.params)
+        self.time_budget = time_budget
+        self.strict = bool(strict)
+        self.check_kkt = bool(check_kkt)
         self._qyw = np.tile(self.weights.qy, self.horizon)
         self._qu_rev = np.tile(self.weights.qu, self.horizon)[::-1].copy()
+        self.backend = None
+        self.builder: QPBuilder | None = None
+        self.formulation = "condensed"  # of the qr path
+        if solver != "qr":
+            from mpcarm.solvers import get_backend  # here: a missing backend only fails when asked for
+
+            self.backend = get_backend(solver, settings)
+            self.formulation = self.backend.preferred_formulation if formulation == "auto" else formulation
+            self.builder = QPBuilder(self.formulation, self.horizon, self.weights.qy, self.weights.qu, self.limits,
+                                     Ts=self.Ts)
+            self.builder.want_ls = self.backend.needs_square_root_form
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the previous plan and solver state (a new run)."""
+        self._set_up = False
+        self._plan: np.ndarray | None = None  # (N, 5) remaining planned moves
+        self._z: np.ndarray | None = None
+        self._y: np.ndarray | None = None
+        self._u_prev: np.ndarray | None = None
+        self.k = 0
+        self.last_qp: QP | None = None
 
     def check_inputs(self, x: object, w: object) -> tuple[np.ndarray, np.ndarray]:
         """Validate a state (10,) and a reference window (N, 5)."""
@@ -160,6 +236,7 @@ class MPC:
             )
         return x, w
 
+    # -- the step ------------------------------------------------------------------------
     def step(self, x: object, w: object) -> StepResult:
         """One control step.
 
@@ -179,11 +256,26 @@ class MPC:
             raise np.linalg.LinAlgError(f"mass matrix is not positive definite (dposv info={info})")
         E, phi1, phi2 = _kernel.zoh_blocks(-K, self.Ts)
         t1 = time.perf_counter()
-        # Build (eq. 23-24, 27): Markov parameters, F x, and Q_YW G reversed for the QR.
-        Wk, Hq, _, _ = _kernel.markov(E, phi1, phi2, self.horizon)
+        Wk, Hq, Ek, Hv = _kernel.markov(E, phi1, phi2, self.horizon)
         Fx = _kernel.free_response(x, Wk)
+        if self.backend is None:
+            res = self._step_qr(x, w, M, g, Fx, Hq, t0, t1)
+        else:
+            sm = StepModel(x=x, w=w, M=M, g=g, E=E, phi1=phi1, phi2=phi2, W=Wk, Hq=Hq, Ek=Ek, Hv=Hv,
+                           u_prev=self._u_prev)
+            res = self._step_qp(sm, Fx, t0, t1)
+        self._u_prev = res.u.copy()
+        self.k += 1
+        return res
+
+    def _square_root(self, w: np.ndarray, Fx: np.ndarray, Hq: np.ndarray):  # noqa: ANN202
         B = _kernel.reversed_scaled_toeplitz(Hq, self._qyw).T
         rhs = (self._qyw * (w.ravel() - Fx))[::-1]
+        return B, rhs
+
+    def _step_qr(self, x, w, M, g, Fx, Hq, t0, t1) -> StepResult:  # noqa: ANN001
+        # Build (eq. 23-24, 27): Q_YW G reversed for the QR, and the right-hand side.
+        B, rhs = self._square_root(w, Fx, Hq)
         t2 = time.perf_counter()
         sol = solve_reversed(B, self._qu_rev, rhs, NJ)  # eq. (28)
         t3 = time.perf_counter()
@@ -192,6 +284,102 @@ class MPC:
         Y = (Fx + _kernel.forced_response(Hq, sol.U)).reshape(self.horizon, NJ)
         t4 = time.perf_counter()
         timings = {"model": t1 - t0, "build": t2 - t1, "solve": t3 - t2, "total": t4 - t0}
+        self._plan = sol.U.reshape(self.horizon, NJ)
+        return StepResult(tau=tau, u=u, U=self._plan.copy(), Y=Y, cost=sol.cost, c_z=sol.c_z, timings=timings,
+                          iterations=1)
+
+    def _shifted(self, z: np.ndarray) -> np.ndarray:
+        """The previous QP solution shifted by one step (warm start)."""
+        b = self.builder
+        out = z.copy()
+        U = z[b.u_off:b.s_off].reshape(self.horizon, NJ)
+        out[b.u_off:b.s_off] = np.concatenate([U[1:], U[-1:]]).ravel()
+        if b.formulation == "sparse":
+            X = z[b.x_off:b.u_off].reshape(self.horizon, NX)
+            out[b.x_off:b.u_off] = np.concatenate([X[1:], X[-1:]]).ravel()
+        return out
+
+    def _step_qp(self, sm: StepModel, Fx: np.ndarray, t0: float, t1: float) -> StepResult:
+        qp = self.builder.update(sm)
+        self.last_qp = qp
+        t2 = time.perf_counter()
+        backend = self.backend
+        reason, sol = "", None
+        try:
+            if not self._set_up:
+                backend.setup(qp)
+                self._set_up = True
+            else:
+                backend.update(qp)
+                if self._z is not None and backend.supports_warm_start:
+                    backend.warm_start(self._shifted(self._z), self._y)
+            ts = time.perf_counter()
+            sol = backend.solve()
+            solve_wall = time.perf_counter() - ts
+            reason = self._reject(qp, sol, solve_wall)
+        except Exception as exc:  # noqa: BLE001 - any solver failure falls back, never stops the run
+            reason = f"exception: {type(exc).__name__}: {exc}"
+            self._set_up = False  # set up again at the next step
+        t3 = time.perf_counter()
+        if reason and self.strict:
+            status = sol.status.value if sol is not None else "exception"
+            raise SolverError(self.solver, status, reason, step=self.k)
+        if not reason:
+            z = sol.x
+            U = qp.inputs(z)
+            self._z, self._y = z, sol.y
+            self._plan = U.reshape(self.horizon, NJ)
+            status = sol.status.value
+            cost = qp.objective(z)
+        else:
+            status, U = self._fallback(sm, Fx)
+            self._z, self._y = None, None
+            cost = float("nan")
+        u = U[:NJ]
+        tau = sm.M @ u + sm.g
+        Y = (Fx + _kernel.forced_response(sm.Hq, U)).reshape(self.horizon, NJ)
+        if reason:
+            r = self._qyw * (Y.ravel() - sm.w.ravel())
+            cost = float(r @ r + np.sum((np.tile(self.weights.qu, self.horizon) * U) ** 2))
+        t4 = time.perf_counter()
+        timings = {"model": t1 - t0, "build": t2 - t1, "solve": t3 - t2, "total": t4 - t0}
         return StepResult(
-            tau=tau, u=u, U=sol.U.reshape(self.horizon, NJ), Y=Y, cost=sol.cost, c_z=sol.c_z, timings=timings
+            tau=tau, u=u.copy(), U=U.reshape(self.horizon, NJ).copy(), Y=Y, cost=cost, c_z=None, timings=timings,
+            status=status, solver_status=sol.status.value if sol is not None else "exception",
+            iterations=sol.iterations if sol is not None else None, fallback_reason=reason,
         )
+
+    def _reject(self, qp: QP, sol, solve_wall: float) -> str:  # noqa: ANN001
+        """Why a solution cannot be used ('' when it can)."""
+        if not sol.status.ok:
+            return f"status {sol.status.value}"
+        if not sol.is_finite() or sol.x.shape != (qp.n,):
+            return "non-finite or malformed solution"
+        if self.time_budget is not None and solve_wall > self.time_budget:
+            return f"time budget: {solve_wall * 1e3:.3f} ms > {self.time_budget * 1e3:.3f} ms"
+        if self.check_kkt:
+            scale = 1.0 + float(np.max(np.abs(np.where(np.isfinite(qp.u), qp.u, 0.0)), initial=0.0))
+            Az = qp.A @ sol.x
+            primal = float(np.max(np.maximum(qp.l - Az, 0.0) + np.maximum(Az - qp.u, 0.0), initial=0.0))
+            if primal > 1e-3 * scale:
+                return f"KKT check: primal residual {primal:.3g}"
+            if sol.y is not None and sol.y.shape == (qp.m,) and np.all(np.isfinite(sol.y)):
+                dual = float(np.max(np.abs(qp.P_full() @ sol.x + qp.q + qp.A.T @ sol.y), initial=0.0))
+                if dual > 1e-3 * (1.0 + float(np.max(np.abs(qp.q), initial=0.0))):
+                    return f"KKT check: dual residual {dual:.3g}"
+        return ""
+
+    def _fallback(self, sm: StepModel, Fx: np.ndarray) -> tuple[str, np.ndarray]:
+        """The documented fallback order: shifted previous plan, then clipped unconstrained."""
+        if self._plan is not None and len(self._plan) > 1:
+            plan = self._plan[1:]
+            U = np.concatenate([plan, plan[-1:]])
+            self._plan = plan
+            return FALLBACK_SHIFTED, U.ravel()
+        B, rhs = self._square_root(sm.w, Fx, sm.Hq)
+        U = solve_reversed(B, self._qu_rev, rhs, NJ).U.reshape(self.horizon, NJ)
+        lim = self.limits
+        tau = np.clip(U[0] @ sm.M.T + sm.g, -lim.tau_max, lim.tau_max)
+        U[0] = np.linalg.solve(sm.M, tau - sm.g)  # the first move with its torque clipped
+        self._plan = None
+        return FALLBACK_CLIPPED, U.ravel()

@@ -59,7 +59,10 @@ class QP:
     scale : float
         Objective scaling (see the module docstring).
     u_slice : slice
-        Where U (N nu,) lies in z.
+        Where the (scaled) inputs lie in z: ``U = u_scale * z[u_slice]``, shape (N nu,).
+    u_scale : float
+        Input scaling (1 for the condensed form; ``1/Ts`` for the sparse form, whose inputs
+        are ``u Ts`` so that their columns are of the size of the states').
     s_slice : slice
         Where the slacks lie in z.
     ls : tuple or None
@@ -75,9 +78,11 @@ class QP:
     formulation: str
     constant: float = 0.0
     scale: float = 1.0
+    u_scale: float = 1.0
     u_slice: slice = field(default_factory=lambda: slice(0, 0))
     s_slice: slice = field(default_factory=lambda: slice(0, 0))
     ls: tuple[np.ndarray, np.ndarray] | None = None
+    _P_full: sp.csc_matrix | None = field(default=None, repr=False)
 
     @property
     def n(self) -> int:
@@ -90,8 +95,10 @@ class QP:
         return self.A.shape[0]
 
     def P_full(self) -> sp.csc_matrix:
-        """The symmetric Hessian."""
-        return (self.P + sp.triu(self.P, 1).T).tocsc()
+        """The symmetric Hessian (computed once per QP)."""
+        if self._P_full is None:
+            self._P_full = (self.P + sp.triu(self.P, 1).T).tocsc()
+        return self._P_full
 
     def objective(self, z: np.ndarray) -> float:
         """The criterion J at z: ``scale (z'Pz/2 + q'z) + constant``."""
@@ -115,11 +122,16 @@ class QP:
                             initial=0.0))
         return {"primal": primal, "dual": dual, "complementarity": comp, "dual_sign": sign}
 
+    def inputs(self, z: np.ndarray) -> np.ndarray:
+        """The input sequence U (N nu,) (rad/s^2) of a solution z."""
+        return self.u_scale * z[self.u_slice]
+
     def copy(self) -> QP:
         """A deep copy (the builder reuses its arrays at the next step)."""
         ls = None if self.ls is None else (self.ls[0].copy(), self.ls[1].copy())
         return QP(P=self.P.copy(), q=self.q.copy(), A=self.A.copy(), l=self.l.copy(), u=self.u.copy(),
-                  formulation=self.formulation, constant=self.constant, scale=self.scale, u_slice=self.u_slice,
+                  formulation=self.formulation, constant=self.constant, scale=self.scale, u_scale=self.u_scale,
+                  u_slice=self.u_slice,
                   s_slice=self.s_slice, ls=ls)
 
     def to_dict(self) -> dict[str, Any]:
@@ -134,6 +146,7 @@ class QP:
             "formulation": np.array(self.formulation),
             "constant": np.array(self.constant),
             "scale": np.array(self.scale),
+            "u_scale": np.array(self.u_scale),
             "u_slice": np.array([self.u_slice.start, self.u_slice.stop]),
             "s_slice": np.array([self.s_slice.start, self.s_slice.stop]),
         }
@@ -155,6 +168,7 @@ class QP:
             us, ss = d["u_slice"], d["s_slice"]
             return cls(P=P, q=d["q"].copy(), A=A, l=d["l"].copy(), u=d["u"].copy(),
                        formulation=str(d["formulation"]), constant=float(d["constant"]), scale=float(d["scale"]),
+                       u_scale=float(d["u_scale"]),
                        u_slice=slice(int(us[0]), int(us[1])), s_slice=slice(int(ss[0]), int(ss[1])))
 
 
@@ -219,9 +233,12 @@ class QPBuilder:
         Diagonals of Q_yW and Q_u.
     limits : LimitSettings
         Resolved limits (values filled).
+    Ts : float
+        Sampling period (s); sets the input scaling of the sparse form.
     """
 
-    def __init__(self, formulation: str, horizon: int, qy: np.ndarray, qu: np.ndarray, limits: LimitSettings) -> None:
+    def __init__(self, formulation: str, horizon: int, qy: np.ndarray, qu: np.ndarray, limits: LimitSettings,
+                 Ts: float = 0.01) -> None:
         if formulation not in FORMULATIONS:
             raise ParameterError("formulation", f"must be one of {FORMULATIONS}, got {formulation!r}", formulation)
         if limits.tau_max is None or limits.qd_max is None or limits.q_min is None or limits.q_max is None:
@@ -231,6 +248,7 @@ class QPBuilder:
         self.qy2 = np.asarray(qy, float) ** 2
         self.qu2 = np.asarray(qu, float) ** 2
         self.limits = limits
+        self.u_scale = 1.0 / Ts if formulation == "sparse" else 1.0
         self.groups = limits.enabled()
         self.soft_groups = tuple(g for g in self.groups if limits.soft[g])
         nU = NJ * N
@@ -358,7 +376,7 @@ class QPBuilder:
             xdiag = np.zeros((N, NX))
             xdiag[:, :NJ] = 2.0 * self.qy2
             diag[: NX * N] = xdiag.ravel()
-            diag[self.u_off:] = 2.0 * np.tile(self.qu2, N)
+            diag[self.u_off:] = 2.0 * np.tile(self.qu2, N) * self.u_scale**2
             P_vals = [diag]
             qx = np.zeros((N, NX))
             qx[:, :NJ] = -2.0 * self.qy2 * sm.w
@@ -370,7 +388,7 @@ class QPBuilder:
             Ad[:NJ, NJ:] = sm.phi1
             Ad[NJ:, NJ:] = sm.E
             Bd = np.vstack([sm.phi2, sm.phi1])
-            vals += [np.ones(NX * N), np.tile(-Ad.ravel(), N - 1), np.tile(-Bd.ravel(), N)]
+            vals += [np.ones(NX * N), np.tile(-Ad.ravel(), N - 1), np.tile(-Bd.ravel() * self.u_scale, N)]
             self.l[: NX * N] = 0.0
             self.l[:NX] = Ad @ x
             self.u[: NX * N] = self.l[: NX * N]
@@ -410,18 +428,18 @@ class QPBuilder:
             b_ls = np.concatenate([qyw * (w - self._free["position"]), np.zeros(NJ * N)])
             ls = (A_ls, b_ls)
         return QP(P=self._P, q=self.q, A=self._A, l=self.l, u=self.u, formulation=self.formulation,
-                  constant=constant, scale=scale, u_slice=slice(self.u_off, self.s_off),
+                  constant=constant, scale=scale, u_scale=self.u_scale, u_slice=slice(self.u_off, self.s_off),
                   s_slice=slice(self.s_off, self.n), ls=ls)
 
     def _group_values(self, g: str, sm: StepModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Values of a group's base rows and their bounds (lo, hi), each (5 N,)."""
         N, lim = self.N, self.limits
         if g == "torque":
-            v = np.tile(sm.M.ravel(), N)
+            v = np.tile(sm.M.ravel() * self.u_scale, N)
             return v, np.tile(-lim.tau_max - sm.g, N), np.tile(lim.tau_max - sm.g, N)
         if g == "du":
             du = np.tile(lim.du_max, N)
-            v = np.concatenate([np.ones(NJ * N), -np.ones(NJ * (N - 1))])
+            v = np.concatenate([np.ones(NJ * N), -np.ones(NJ * (N - 1))]) * self.u_scale
             lo, hi = -du.copy(), du.copy()
             if sm.u_prev is None:
                 lo[:NJ], hi[:NJ] = -INF, INF

@@ -14,9 +14,9 @@ import numpy as np
 
 from mpcarm.arm.arm import Arm
 from mpcarm.arm.parameters import NJ
+from mpcarm.control.constraints import LimitSettings
 from mpcarm.control.mpc import MPC
 from mpcarm.exceptions import ParameterError
-from mpcarm.control.constraints import LimitSettings
 from mpcarm.problem import Problem
 from mpcarm.references import JointReference, make_reference
 from mpcarm.simulation.plant import Plant
@@ -83,6 +83,8 @@ class SimulationResult:
     limits: LimitSettings
     wall_time: float = 0.0
     fallbacks: int = 0
+    iterations: np.ndarray | None = None
+    formulation: str = "condensed"
     extra: dict[str, Any] = field(default_factory=dict)
 
     TIMING_PARTS = ("model", "build", "solve", "total")
@@ -110,6 +112,7 @@ class SimulationResult:
         return {
             "problem": self.problem.name,
             "solver": self.solver,
+            "formulation": self.formulation if self.solver != "qr" else "square-root",
             "horizon": self.horizon,
             "Ts": self.problem.Ts,
             "point": self.problem.path.point,
@@ -132,6 +135,9 @@ class SimulationResult:
             "step_ms_parts": parts,
             "deadline_misses": int(np.sum(self.step_times[:, 3] > self.problem.Ts)),
             "fallbacks": int(self.fallbacks),
+            "iterations": ({"median": float(np.median(self.iterations)), "max": int(np.max(self.iterations))}
+                           if self.iterations is not None and len(self.iterations) and np.all(self.iterations >= 0)
+                           else None),
             "statuses": {str(s): int(c) for s, c in zip(statuses, counts, strict=True)},
             "integration_error_max": float(np.max(self.integration_error)) if len(self.integration_error) else 0.0,
             "energy_tau2_Ts": float(np.sum(self.tau_applied**2) * self.problem.Ts),
@@ -149,7 +155,7 @@ class SimulationResult:
         arrays = {
             name: getattr(self, name)
             for name in ("t", "q", "qd", "q_ref", "qd_ref", "y", "y_ref", "tau_planned", "tau_applied",
-                         "step_times", "cost", "integration_error")
+                         "step_times", "cost", "integration_error", "iterations")
         }
         arrays["status"] = self.status.astype("U32")
         npz, summ = out / "result.npz", out / "summary.json"
@@ -168,6 +174,9 @@ def simulate(
     solver: str | None = None,
     horizon: int | None = None,
     reference: JointReference | None = None,
+    formulation: str | None = None,
+    strict: bool = False,
+    settings: object | None = None,
 ) -> SimulationResult:
     """Run the closed loop of a problem.
 
@@ -181,6 +190,12 @@ def simulate(
         Overrides the problem's horizon N.
     reference : JointReference, optional
         A precomputed reference for this problem (saves planning it again).
+    formulation : str, optional
+        Overrides the problem's QP formulation ("auto", "condensed", "sparse").
+    strict : bool
+        Stop on the first solver failure (:class:`mpcarm.SolverError`) instead of falling back.
+    settings : mpcarm.solvers.SolverSettings, optional
+        Solver tolerances.
 
     Returns
     -------
@@ -193,7 +208,9 @@ def simulate(
     sim = problem.simulation
     ctrl_arm = Arm(problem.controller_arm())
     plant = Plant(Arm(problem.plant_arm()), problem.Ts, sim.substeps)
-    ctrl = MPC(ctrl_arm, horizon=horizon, Ts=problem.Ts, weights=problem.weights, solver=solver)
+    ctrl = MPC(ctrl_arm, horizon=horizon, Ts=problem.Ts, weights=problem.weights, solver=solver,
+               formulation=problem.formulation if formulation is None else formulation, limits=problem.limits,
+               settings=settings, time_budget=problem.time_budget, strict=strict)
     if reference is None:
         reference = make_reference(ctrl_arm, problem.path, problem.path_limits, Ts=problem.Ts,
                                    hold_start=problem.hold_start, hold_end=problem.hold_end)
@@ -210,6 +227,7 @@ def simulate(
     cost = np.empty(K)
     err = np.empty(K)
     status = np.empty(K, dtype="U32")
+    iterations = np.full(K, -1, dtype=np.int64)
     t_wall = time.perf_counter()
     for k in range(K):
         x_meas = X[k] + noise * rng.standard_normal(2 * NJ) if sim.noise_q or sim.noise_qd else X[k]
@@ -220,6 +238,7 @@ def simulate(
         step_times[k] = [res.timings[p] for p in SimulationResult.TIMING_PARTS]
         cost[k] = res.cost
         status[k] = res.status
+        iterations[k] = -1 if res.iterations is None else res.iterations
     wall = time.perf_counter() - t_wall
 
     q = X[:, :NJ]
@@ -229,5 +248,6 @@ def simulate(
         qd=X[:, NJ:].copy(), q_ref=reference.q[: K + 1].copy(), qd_ref=reference.qd[: K + 1].copy(),
         y=y, y_ref=reference.y[: K + 1].copy(), tau_planned=tau_planned, tau_applied=tau_applied,
         step_times=step_times, status=status, cost=cost, integration_error=err, reference=reference,
-        limits=limits, wall_time=wall,
+        limits=limits, wall_time=wall, fallbacks=int(np.sum(np.char.startswith(status, "fallback"))),
+        iterations=iterations, formulation=ctrl.formulation,
     )

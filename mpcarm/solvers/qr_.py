@@ -41,7 +41,7 @@ class QRBackend(Backend):
         A_ls, b_ls = qp.ls
         sol = solve_square_root(np.asfortranarray(A_ls), b_ls)
         x = np.zeros(qp.n)
-        x[qp.u_slice] = sol.U
+        x[qp.u_slice] = sol.U / qp.u_scale
         solve_time = time.perf_counter() - t0
         obj = float(0.5 * x @ (qp.P_full() @ x) + qp.q @ x)  # scaled, like every backend's
         return Solution(status=Status.SOLVED, x=x, y=None, obj=obj, iterations=1, setup_time=0.0,
