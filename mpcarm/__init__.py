@@ -6,6 +6,8 @@ from mpcarm.exceptions import (
     ParameterError,
     PathError,
     ProblemFileError,
+    SolverError,
+    SolverNotFound,
     UnreachableError,
 )
 
@@ -18,6 +20,8 @@ __all__ = [
     "ParameterError",
     "PathError",
     "ProblemFileError",
+    "SolverError",
+    "SolverNotFound",
     "UnreachableError",
     "__version__",
 ]

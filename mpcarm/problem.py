@@ -263,8 +263,9 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
             q_max=lt.vector("q_max", NJ, None),
             du_max=lt.vector("du_max", NJ, None, scalar_ok=True, positive=True),
             soft=soft,
-            soft_l1=lt.number("soft_l1", 1e3, lo=0.0, strict_lo=True),
-            soft_l2=lt.number("soft_l2", 1.0, lo=0.0, strict_lo=True),
+            soft_l1=lt.number("soft_l1", 10.0, lo=0.0, strict_lo=True),
+            soft_l2=lt.number("soft_l2", 0.1, lo=0.0, strict_lo=True),
+            margin=lt.number("margin", 0.005, lo=0.0, hi=0.49),
         )
         lim = limits.resolved(arm)
     except ProblemFileError:

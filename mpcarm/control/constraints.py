@@ -15,9 +15,22 @@ rows of that joint over the horizon (so it bounds the worst violation), relaxing
 problem is feasible and ``rho1`` exceeds the sum of the group's multipliers for that joint,
 the soft problem has the same solution with ``s = 0``; when it is not (the state starts
 outside a limit, a disturbance pushed it out), the QP stays feasible and the violation is the
-smallest the penalty allows. Defaults: torque hard, the state groups and ``du`` soft,
-``rho1 = 1e3``, ``rho2 = 1`` (in units of the criterion J per rad, rad/s or rad/s^2 of
-violation; J of a well-tracking horizon is far below 1, so a violation is very expensive).
+smallest the penalty allows.
+
+**Back-off.** The predictions freeze A over the horizon, so the plant's state after a step
+differs slightly from the predicted one. The state groups are therefore enforced with a
+small margin inside the limits (``margin``: 0.5 % of ``qd_max`` and of the joint range by
+default), so that the *plant* stays within the true limits; torques need none, they are
+applied as planned. Summaries always report excesses against the true limits.
+
+Defaults: torque hard, the state groups and ``du`` soft,
+``rho1 = 10``, ``rho2 = 0.1``, in units of the criterion J per rad, rad/s or rad/s^2 of
+violation. For the penalty to be exact, ``rho1`` must exceed the constraints' multipliers,
+which scale with the output weights: with ``qy`` about 1 they stay below a few units (a
+tracking error of 0.1 rad over a 20-step horizon gives about 4); scale ``rho1`` with ``qy^2``.
+A much larger ``rho1`` is not safer: it makes the QP badly conditioned, and first-order
+solvers (OSQP) then converge slowly and inaccurately (measured: 1e3 cost OSQP 4x the
+iterations and 1e-1 errors in the first move on the fast-move QPs; 10 gives 2e-7).
 """
 
 from __future__ import annotations
@@ -60,6 +73,8 @@ class LimitSettings:
         Group name -> soft (True) or hard (False).
     soft_l1, soft_l2 : float
         Penalty weights ``rho1`` (linear) and ``rho2`` (quadratic) of the slacks.
+    margin : float
+        Back-off of the state limits in the QP, a fraction (0 <= margin < 0.5).
     """
 
     torque: bool = True
@@ -71,8 +86,9 @@ class LimitSettings:
     q_max: np.ndarray | None = None
     du_max: np.ndarray | None = None
     soft: dict[str, bool] = field(default_factory=_soft_default)
-    soft_l1: float = 1e3
-    soft_l2: float = 1.0
+    soft_l1: float = 10.0
+    soft_l2: float = 0.1
+    margin: float = 0.005
 
     def __post_init__(self) -> None:
         soft = {**_soft_default(), **dict(self.soft)}
@@ -92,6 +108,10 @@ class LimitSettings:
             object.__setattr__(self, name, arr)
         if self.q_min is not None and self.q_max is not None and np.any(self.q_min >= self.q_max):
             raise ParameterError("limits.q_min", "every q_min must be below q_max", self.q_min)
+        margin = float(self.margin)
+        if not 0.0 <= margin < 0.5:
+            raise ParameterError("limits.margin", f"must lie in [0, 0.5), got {margin}", margin)
+        object.__setattr__(self, "margin", margin)
         for name in ("soft_l1", "soft_l2"):
             v = float(getattr(self, name))
             if not np.isfinite(v) or v <= 0:
@@ -107,6 +127,12 @@ class LimitSettings:
             q_min=arm.q_min.copy() if self.q_min is None else self.q_min,
             q_max=arm.q_max.copy() if self.q_max is None else self.q_max,
         )
+
+    def qp_state_bounds(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Speed limit and joint range used inside the QP, backed off by ``margin``."""
+        span = self.q_max - self.q_min
+        return (self.qd_max * (1.0 - self.margin), self.q_min + self.margin * span,
+                self.q_max - self.margin * span)
 
     def enabled(self) -> tuple[str, ...]:
         """The groups that are switched on, in QP order."""

@@ -148,6 +148,8 @@ class MPC:
     check_kkt : bool
         Verify each solution's KKT residuals (when the backend returns multipliers) and
         treat a "solved" answer that fails the check as a failure.
+    warm_start : bool
+        Start each solve from the previous solution shifted by one step (backends that can).
 
     Notes
     -----
@@ -172,6 +174,7 @@ class MPC:
         time_budget: float | None = None,
         strict: bool = False,
         check_kkt: bool = True,
+        warm_start: bool = True,
     ) -> None:
         if not isinstance(arm, Arm):
             raise ParameterError("arm", f"must be an Arm, got {type(arm).__name__}", arm)
@@ -199,6 +202,7 @@ class MPC:
         self.time_budget = time_budget
         self.strict = bool(strict)
         self.check_kkt = bool(check_kkt)
+        self.use_warm_start = bool(warm_start)
         self._qyw = np.tile(self.weights.qy, self.horizon)
         self._qu_rev = np.tile(self.weights.qu, self.horizon)[::-1].copy()
         self.backend = None
@@ -311,8 +315,11 @@ class MPC:
                 self._set_up = True
             else:
                 backend.update(qp)
-                if self._z is not None and backend.supports_warm_start:
-                    backend.warm_start(self._shifted(self._z), self._y)
+                if backend.supports_warm_start:
+                    if self.use_warm_start and self._z is not None:
+                        backend.warm_start(self._shifted(self._z), self._y)
+                    elif not self.use_warm_start:  # a true cold start (solvers keep their last iterate)
+                        backend.warm_start(np.zeros(qp.n), np.zeros(qp.m))
             ts = time.perf_counter()
             sol = backend.solve()
             solve_wall = time.perf_counter() - ts
@@ -372,8 +379,8 @@ class MPC:
     def _fallback(self, sm: StepModel, Fx: np.ndarray) -> tuple[str, np.ndarray]:
         """The documented fallback order: shifted previous plan, then clipped unconstrained."""
         if self._plan is not None and len(self._plan) > 1:
-            plan = self._plan[1:]
-            U = np.concatenate([plan, plan[-1:]])
+            plan = self._plan[1:]  # what is left of the last good plan
+            U = np.concatenate([plan, np.repeat(plan[-1:], self.horizon - len(plan), axis=0)])
             self._plan = plan
             return FALLBACK_SHIFTED, U.ravel()
         B, rhs = self._square_root(sm.w, Fx, sm.Hq)

@@ -447,7 +447,8 @@ class QPBuilder:
                 lo[:NJ] += sm.u_prev
                 hi[:NJ] += sm.u_prev
             return v, lo, hi
-        lo_lim, hi_lim = (-lim.qd_max, lim.qd_max) if g == "velocity" else (lim.q_min, lim.q_max)
+        qd_max, q_min, q_max = lim.qp_state_bounds()
+        lo_lim, hi_lim = (-qd_max, qd_max) if g == "velocity" else (q_min, q_max)
         lo, hi = np.tile(lo_lim, N), np.tile(hi_lim, N)
         if self.formulation == "sparse":
             return np.ones(NJ * N), lo, hi

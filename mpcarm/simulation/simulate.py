@@ -85,6 +85,7 @@ class SimulationResult:
     fallbacks: int = 0
     iterations: np.ndarray | None = None
     formulation: str = "condensed"
+    qps: list = field(default_factory=list)
     extra: dict[str, Any] = field(default_factory=dict)
 
     TIMING_PARTS = ("model", "build", "solve", "total")
@@ -177,6 +178,8 @@ def simulate(
     formulation: str | None = None,
     strict: bool = False,
     settings: object | None = None,
+    capture_every: int | None = None,
+    warm_start: bool = True,
 ) -> SimulationResult:
     """Run the closed loop of a problem.
 
@@ -196,6 +199,11 @@ def simulate(
         Stop on the first solver failure (:class:`mpcarm.SolverError`) instead of falling back.
     settings : mpcarm.solvers.SolverSettings, optional
         Solver tolerances.
+    capture_every : int, optional
+        Keep a copy of the QP of every ``capture_every``-th step in ``result.qps`` (a list
+        of ``(step, QP)``); constrained solvers only.
+    warm_start : bool
+        Warm-start the solver from the shifted previous solution.
 
     Returns
     -------
@@ -210,7 +218,8 @@ def simulate(
     plant = Plant(Arm(problem.plant_arm()), problem.Ts, sim.substeps)
     ctrl = MPC(ctrl_arm, horizon=horizon, Ts=problem.Ts, weights=problem.weights, solver=solver,
                formulation=problem.formulation if formulation is None else formulation, limits=problem.limits,
-               settings=settings, time_budget=problem.time_budget, strict=strict)
+               settings=settings, time_budget=problem.time_budget, strict=strict, warm_start=warm_start)
+    qps: list = []
     if reference is None:
         reference = make_reference(ctrl_arm, problem.path, problem.path_limits, Ts=problem.Ts,
                                    hold_start=problem.hold_start, hold_end=problem.hold_end)
@@ -232,6 +241,8 @@ def simulate(
     for k in range(K):
         x_meas = X[k] + noise * rng.standard_normal(2 * NJ) if sim.noise_q or sim.noise_qd else X[k]
         res = ctrl.step(x_meas, reference.window(k, horizon))
+        if capture_every and ctrl.last_qp is not None and k % capture_every == 0:
+            qps.append((k, ctrl.last_qp.copy()))
         tau_planned[k] = res.tau
         tau_applied[k] = np.clip(res.tau, -limits.tau_max, limits.tau_max)  # actuator saturation
         X[k + 1], err[k] = plant.step(X[k], tau_applied[k])
@@ -249,5 +260,5 @@ def simulate(
         y=y, y_ref=reference.y[: K + 1].copy(), tau_planned=tau_planned, tau_applied=tau_applied,
         step_times=step_times, status=status, cost=cost, integration_error=err, reference=reference,
         limits=limits, wall_time=wall, fallbacks=int(np.sum(np.char.startswith(status, "fallback"))),
-        iterations=iterations, formulation=ctrl.formulation,
+        iterations=iterations, formulation=ctrl.formulation, qps=qps,
     )

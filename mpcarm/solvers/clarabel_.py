@@ -46,6 +46,9 @@ class ClarabelBackend(Backend):
         st = clarabel.DefaultSettings()
         st.verbose = s.verbose
         st.presolve_enable = False  # required for data updates
+        # Equilibration is computed at setup and kept by updates, so an updated solver would
+        # not solve exactly what a fresh one does; the QP builder scales the problem itself.
+        st.equilibrate_enable = False
         st.tol_gap_abs = s.eps_abs
         st.tol_gap_rel = s.eps_rel
         st.tol_feas = s.eps_abs

@@ -41,6 +41,10 @@ class OSQPBackend(Backend):
                 "polishing": True, "warm_starting": True}
         if s.time_limit is not None:
             opts["time_limit"] = s.time_limit
+        if max(s.eps_abs, s.eps_rel) < 1e-7:
+            # High-accuracy mode: smaller regularisations and more refinement, so that
+            # polishing recovers the exact solution once ADMM has found the active set.
+            opts.update(sigma=1e-9, delta=1e-10, polish_refine_iter=30)
         opts.update(s.options)
         return opts
 

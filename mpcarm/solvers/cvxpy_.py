@@ -1,0 +1,328 @@
+"""The QP as a DPP-parametrised CVXPY problem (``"cvxpy"``, ``"cvxpy:<SOLVER>"``).
+
+The problem is built **once**, in ``setup``, from the QP's dimensions and the set of its
+finite bounds; every later QP only assigns the parameters' values, so CVXPY compiles the
+problem once (DPP: the map from parameters to solver data is cached) and a step costs the
+re-evaluation of that map plus the solver call.
+
+DPP forbids a parameter inside ``quad_form``, so the objective takes the Hessian by a factor:
+at each update ``P = L L'`` is computed by a symmetric eigendecomposition (``L = V sqrt(max(w,
+0))``, robust to a positive semidefinite, singular P such as the sparse formulation's), and
+
+    minimise   0.5 ||L' z||^2 + q'z
+    subject to A_up z <= u_up,   A_lo z >= l_lo,   A_eq z == b,
+
+with dense parameters ``L`` (n, n), ``A_up``, ``A_lo``, ``A_eq`` (rows of A with a finite upper
+side, a finite lower side, ``l == u``). CVXPY has no parameter with a sparsity pattern, so the
+sparse formulation becomes large dense parameters (and a large parameter-to-data map): CVXPY
+is slow on it, which is why the backend's ``preferred_formulation`` is ``"condensed"``.
+
+``"cvxpy"`` lets CVXPY choose the solver (its default for a QP); ``"cvxpy:<SOLVER>"`` names one
+of :func:`installed`. Generic settings go to each solver's keywords through
+:data:`TOLERANCE_KEYWORDS`.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections.abc import Callable
+from typing import Any
+
+import cvxpy as cp
+import numpy as np
+import scipy.linalg
+
+from mpcarm.control.qp import QP
+from mpcarm.solvers.base import Backend, Solution, SolverSettings, Status
+
+_Value = Callable[[SolverSettings], Any]
+
+
+def _eps_abs(s: SolverSettings) -> float:
+    return s.eps_abs
+
+
+def _eps_rel(s: SolverSettings) -> float:
+    return s.eps_rel
+
+
+def _max_iter(s: SolverSettings) -> int:
+    return int(s.max_iter)
+
+
+def _time_limit(s: SolverSettings) -> float | None:
+    return s.time_limit
+
+
+def _highs_regularization(s: SolverSettings) -> float:
+    return min(1e-7, s.eps_abs)  # HiGHS' Hessian regularisation (default 1e-7) moves the solution
+
+
+TOLERANCE_KEYWORDS: dict[str, dict[str, _Value]] = {
+    # CVXPY solver name: {keyword of problem.solve: value from the generic settings}
+    "CLARABEL": {"tol_feas": _eps_abs, "tol_gap_abs": _eps_abs, "tol_gap_rel": _eps_rel,
+                 "max_iter": _max_iter, "time_limit": _time_limit},
+    "CVXOPT": {"abstol": _eps_abs, "feastol": _eps_abs, "reltol": _eps_rel, "max_iters": _max_iter},
+    "DAQP": {"primal_tol": _eps_abs, "dual_tol": _eps_abs, "iter_limit": _max_iter},
+    "ECOS": {"abstol": _eps_abs, "feastol": _eps_abs, "reltol": _eps_rel, "max_iters": _max_iter},
+    "HIGHS": {"primal_feasibility_tolerance": _eps_abs, "dual_feasibility_tolerance": _eps_abs,
+              "qp_regularization_value": _highs_regularization, "qp_iteration_limit": _max_iter,
+              "time_limit": _time_limit},
+    "OSQP": {"eps_abs": _eps_abs, "eps_rel": _eps_rel, "max_iter": _max_iter, "time_limit": _time_limit},
+    "PIQP": {"eps_abs": _eps_abs, "eps_rel": _eps_rel, "eps_duality_gap_abs": _eps_abs,
+             "eps_duality_gap_rel": _eps_rel, "max_iter": _max_iter},
+    "PROXQP": {"eps_abs": _eps_abs, "eps_rel": _eps_rel, "max_iter": _max_iter},
+    "SCS": {"eps_abs": _eps_abs, "eps_rel": _eps_rel, "max_iters": _max_iter, "time_limit_secs": _time_limit},
+}
+"""Generic settings -> keywords of ``problem.solve(solver=...)`` (CVXPY passes them on).
+
+======== =================================== =========== ================== ===============
+solver   eps_abs                             eps_rel     max_iter           time_limit
+======== =================================== =========== ================== ===============
+CLARABEL tol_feas, tol_gap_abs               tol_gap_rel max_iter           time_limit
+CVXOPT   abstol, feastol                     reltol      max_iters          --
+DAQP     primal_tol, dual_tol                --          iter_limit         --
+ECOS     abstol, feastol                     reltol      max_iters          --
+HIGHS    primal/dual_feasibility_tolerance,  --          qp_iteration_limit time_limit
+         qp_regularization_value (<= 1e-7)
+OSQP     eps_abs                             eps_rel     max_iter           time_limit
+PIQP     eps_abs, eps_duality_gap_abs        eps_rel,    max_iter           --
+                                             eps_duality_gap_rel
+PROXQP   eps_abs                             eps_rel     max_iter           --
+SCS      eps_abs                             eps_rel     max_iters          time_limit_secs
+======== =================================== =========== ================== ===============
+
+A solver missing from the table gets no keyword; ``SolverSettings.options`` are passed through
+unchanged and override the table. For ``"cvxpy"`` (CVXPY's choice) the keywords are those of
+the solver CVXPY picks for the problem.
+"""
+
+_STATUS = {
+    cp.OPTIMAL: Status.SOLVED,
+    cp.OPTIMAL_INACCURATE: Status.SOLVED_INACCURATE,
+    cp.INFEASIBLE: Status.PRIMAL_INFEASIBLE,
+    cp.INFEASIBLE_INACCURATE: Status.PRIMAL_INFEASIBLE,
+    cp.UNBOUNDED: Status.DUAL_INFEASIBLE,
+    cp.UNBOUNDED_INACCURATE: Status.DUAL_INFEASIBLE,
+    cp.USER_LIMIT: Status.MAX_ITER,  # an iteration or time limit: CVXPY does not say which
+}
+
+
+def _qp_capable(name: str) -> bool:
+    """Whether CVXPY can pass a QP to the solver ``name`` (QP interface, quadratic objective or SOC)."""
+    from cvxpy.constraints import SOC
+    from cvxpy.reductions.solvers import defines
+
+    if name in defines.SOLVER_MAP_QP:
+        return True
+    solver = defines.SOLVER_MAP_CONIC.get(name)
+    if solver is None:
+        return False
+    quad = getattr(solver, "supports_quad_obj", lambda: False)()
+    return bool(quad or SOC in solver.SUPPORTED_CONSTRAINTS)
+
+
+def installed() -> list[str]:
+    """CVXPY's installed solvers that accept a QP (e.g. SCIPY, an LP/MILP interface, does not)."""
+    return sorted(s for s in cp.installed_solvers() if _qp_capable(s))
+
+
+def make(sub: str | None, settings: SolverSettings | None = None) -> CvxpyBackend:
+    """The backend ``"cvxpy"`` (``sub=None``: CVXPY's choice) or ``"cvxpy:<sub>"``."""
+    return CvxpyBackend(sub, settings)
+
+
+def _default_solver(problem: cp.Problem) -> str | None:
+    """The solver CVXPY picks for ``problem`` when none is named (None if it cannot be told).
+
+    Uses CVXPY's own rule (``cvxpy.problems.problem_form.pick_default_solver``, CVXPY >= 1.8);
+    on other versions the name is learnt from ``solver_stats`` after the first solve.
+    """
+    try:
+        from cvxpy.problems.problem_form import ProblemForm, pick_default_solver
+
+        solver = pick_default_solver(ProblemForm(problem))
+        return None if solver is None else str(solver.name())
+    except Exception:  # noqa: BLE001 - private API: any failure means "unknown"
+        return None
+
+
+def solver_keywords(solver: str | None, settings: SolverSettings) -> dict[str, Any]:
+    """Keywords of ``problem.solve`` for the CVXPY solver ``solver`` (:data:`TOLERANCE_KEYWORDS`)."""
+    kwargs: dict[str, Any] = {}
+    for key, value in TOLERANCE_KEYWORDS.get((solver or "").upper(), {}).items():
+        v = value(settings)
+        if v is not None:
+            kwargs[key] = v
+    kwargs.update(settings.options)
+    return kwargs
+
+
+def hessian_factor(P_full: np.ndarray) -> np.ndarray:
+    """A factor L (n, n) with ``L L' = P`` for a symmetric positive semidefinite P.
+
+    By ``scipy.linalg.eigh``: ``L = V sqrt(max(w, 0))``; eigenvalues below round-off (negative
+    ones included) are set to zero, so a singular P is factored exactly.
+    """
+    w, V = scipy.linalg.eigh(P_full)
+    w = np.where(w > 1e-14 * max(1.0, float(np.max(np.abs(w), initial=0.0))), w, 0.0)
+    return V * np.sqrt(w)
+
+
+class CvxpyBackend(Backend):
+    """A DPP-parametrised CVXPY problem, built once per pattern (see the module docstring).
+
+    Parameters
+    ----------
+    sub : str or None
+        CVXPY solver name (``"CLARABEL"``, ``"OSQP"``, ...) or None for CVXPY's choice.
+    settings : SolverSettings, optional
+
+    Notes
+    -----
+    Timings of a :class:`Solution`: ``setup_time`` is the parameter assignment (plus the build,
+    after ``setup``) and CVXPY's compilation of that solve (``problem.compilation_time``: the
+    whole DPP compilation at the first solve, the parameter-to-data map afterwards);
+    ``solve_time`` is the solver's own time from ``problem.solver_stats`` (measured around
+    ``problem.solve`` when the interface reports none). ``raw`` is the ``cvxpy.Problem``.
+
+    Warm start: ``warm_start(x)`` sets ``z.value`` and the next solve passes
+    ``warm_start=True``; CVXPY then reuses the cached solver of the previous solve where its
+    interface can (OSQP, SCS, PROXQP, ...), and the others ignore it.
+    """
+
+    preferred_formulation = "condensed"
+    supports_warm_start = True
+
+    def __init__(self, sub: str | None = None, settings: SolverSettings | None = None) -> None:
+        super().__init__(settings)
+        self.sub = sub.upper() if sub else None
+        self.name = "cvxpy" if self.sub is None else f"cvxpy:{self.sub}"
+        self.problem: cp.Problem | None = None
+        self._key: np.ndarray | None = None
+        self._warm = False
+        self._setup_time = 0.0
+        self._solver_name: str | None = self.sub
+
+    @staticmethod
+    def _rows(qp: QP) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        eq = np.isfinite(qp.l) & np.isfinite(qp.u) & (qp.l == qp.u)
+        up = np.isfinite(qp.u) & ~eq
+        lo = np.isfinite(qp.l) & ~eq
+        return np.flatnonzero(eq), np.flatnonzero(up), np.flatnonzero(lo), np.concatenate([eq, up, lo])
+
+    def setup(self, qp: QP) -> None:
+        """Build the parametrised problem for the QP's dimensions and finite bounds, then set its values."""
+        t0 = time.perf_counter()
+        eq, up, lo, key = self._rows(qp)
+        n = qp.n
+        self._eq, self._up, self._lo, self._key = eq, up, lo, key
+        self.z = cp.Variable(n, name="z")
+        self._L = cp.Parameter((n, n), name="L")
+        self._q = cp.Parameter(n, name="q")
+        objective = cp.Minimize(0.5 * cp.sum_squares(self._L.T @ self.z) + self._q @ self.z)
+        self._con: dict[str, cp.Constraint] = {}
+        self._par: dict[str, tuple[cp.Parameter, cp.Parameter]] = {}
+        for kind, rows in (("up", up), ("lo", lo), ("eq", eq)):
+            if len(rows) == 0:
+                continue
+            A = cp.Parameter((len(rows), n), name=f"A_{kind}")
+            b = cp.Parameter(len(rows), name=f"b_{kind}")
+            expr = A @ self.z
+            self._con[kind] = expr <= b if kind == "up" else expr >= b if kind == "lo" else expr == b
+            self._par[kind] = (A, b)
+        self.problem = cp.Problem(objective, list(self._con.values()))
+        if not self.problem.is_dpp():  # pragma: no cover - a guard on the construction above
+            raise AssertionError("the CVXPY problem of the QP must be DPP")
+        if self.sub is None:
+            self._solver_name = _default_solver(self.problem)
+        self._warm = False
+        self._assign(qp)
+        self._setup_time = time.perf_counter() - t0
+
+    def _assign(self, qp: QP) -> None:
+        self.qp = qp
+        self._L.value = hessian_factor(qp.P_full().toarray())
+        self._q.value = np.asarray(qp.q, dtype=float)
+        A = qp.A.tocsr()
+        for kind, rows in (("up", self._up), ("lo", self._lo), ("eq", self._eq)):
+            if kind not in self._par:
+                continue
+            Ap, bp = self._par[kind]
+            Ap.value = A[rows].toarray()
+            bp.value = (qp.l if kind == "lo" else qp.u)[rows].astype(float)
+
+    def update(self, qp: QP) -> None:
+        """Assign the parameters (rebuild if the set of finite bounds changed)."""
+        if self.problem is None or self.qp is None or qp.n != self.qp.n:
+            self.setup(qp)
+            return
+        _, _, _, key = self._rows(qp)
+        if not np.array_equal(key, self._key):
+            self.setup(qp)
+            return
+        t0 = time.perf_counter()
+        self._assign(qp)
+        self._setup_time = time.perf_counter() - t0
+
+    def warm_start(self, x: np.ndarray | None, y: np.ndarray | None = None) -> None:
+        """Set ``z.value`` to x and solve with ``warm_start=True`` (used by the solvers that can)."""
+        if x is None or self.problem is None:
+            return
+        self.z.value = np.asarray(x, dtype=float)
+        self._warm = True
+
+    def solve(self) -> Solution:
+        """``problem.solve``; a solver error becomes ``Status.ERROR``."""
+        if self.problem is None or self.qp is None:
+            raise RuntimeError(f"{self.name}: solve() before setup()")
+        qp = self.qp
+        kwargs = solver_keywords(self._solver_name, self.settings)
+        warm, self._warm = self._warm, False
+        t0 = time.perf_counter()
+        try:
+            with warnings.catch_warnings():
+                if not self.settings.verbose:
+                    warnings.simplefilter("ignore")  # "Solution may be inaccurate": the status says it
+                self.problem.solve(solver=self.sub, warm_start=warm, verbose=self.settings.verbose, **kwargs)
+        except (cp.error.SolverError, ValueError, ArithmeticError) as exc:
+            return Solution(status=Status.ERROR, setup_time=self._setup_time,
+                            solve_time=time.perf_counter() - t0, raw=exc)
+        elapsed = time.perf_counter() - t0
+        stats = self.problem.solver_stats
+        if self._solver_name is None and stats is not None and stats.solver_name:
+            self._solver_name = str(stats.solver_name)
+        status = _STATUS.get(self.problem.status, Status.ERROR)
+        x = self.z.value
+        x = None if x is None else np.asarray(x, dtype=float).copy()
+        if x is not None and not np.all(np.isfinite(x)):
+            x = None
+        if x is None and status.ok:
+            status = Status.ERROR
+        y = self._multipliers() if x is not None else None
+        obj = None if x is None else float(0.5 * x @ (qp.P_full() @ x) + qp.q @ x)
+        iterations = None if stats is None or stats.num_iters is None else int(stats.num_iters)
+        solver_time = None if stats is None else stats.solve_time
+        solve_time = float(solver_time) if solver_time else elapsed  # some interfaces report 0
+        compile_time = getattr(self.problem, "compilation_time", None) or 0.0
+        return Solution(status=status, x=x, y=y, obj=obj, iterations=iterations,
+                        setup_time=self._setup_time + float(compile_time), solve_time=solve_time, raw=self.problem)
+
+    def _multipliers(self) -> np.ndarray | None:
+        """The constraints' duals in our row order, in OSQP's convention.
+
+        CVXPY's duals of ``A z <= u`` and ``A z >= l`` are both >= 0; that of ``A z == b``
+        follows ``P z + q + A_eq' y = 0`` for the equality written as ``A z == b``, which is
+        OSQP's sign (the KKT residual is checked by the tests).
+        """
+        y = np.zeros(self.qp.m)
+        for kind, rows in (("up", self._up), ("lo", self._lo), ("eq", self._eq)):
+            if kind not in self._con:
+                continue
+            d = self._con[kind].dual_value
+            if d is None:
+                return None
+            d = np.asarray(d, dtype=float).ravel()
+            y[rows] += -d if kind == "lo" else d
+        return y

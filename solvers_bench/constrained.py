@@ -1,0 +1,105 @@
+"""Closed-loop timing of every constrained backend, both formulations, every limit on.
+
+``python -m solvers_bench.constrained [--horizon 20] [--problem problems/limits_fast_move.toml]``
+runs the problem (torque, speed, position and rate limits all on) once per backend and
+formulation, one process, one BLAS thread, discards the first ``--warmup`` steps, and prints
+the median, p99 and max of the controller step split into model, build and solve, as the
+markdown table quoted in ``docs/constrained.md``.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+from threadpoolctl import threadpool_limits  # noqa: E402
+
+from solvers_bench.micro import machine_info  # noqa: E402
+
+PARTS = ("model", "build", "solve", "total")
+
+
+def run(problem_path: str, horizon: int, warmup: int, backends: list[str] | None) -> dict:
+    """Time every backend and formulation on one problem."""
+    from mpcarm.problem import load_problem
+    from mpcarm.simulation import simulate
+    from mpcarm.solvers import available
+
+    problem = load_problem(problem_path)
+    reference = simulate(problem, solver="qr", horizon=horizon).reference
+    rows = []
+    for name in backends or [b for b in available() if b != "qr"]:
+        for form in ("condensed", "sparse"):
+            t0 = time.perf_counter()
+            try:
+                r = simulate(problem, solver=name, formulation=form, horizon=horizon, reference=reference)
+            except Exception as exc:  # noqa: BLE001 - a backend that cannot run is reported, not fatal
+                rows.append({"backend": name, "formulation": form, "error": f"{type(exc).__name__}: {exc}"})
+                continue
+            st = r.step_times[warmup:] * 1e3
+            s = r.summary()
+            row = {"backend": name, "formulation": form, "steps": int(len(st)), "fallbacks": s["fallbacks"],
+                   "cartesian_rms_mm": s["cartesian_rms_mm"], "tau_limit_excess": s["tau_limit_excess"],
+                   "qd_limit_excess": s["qd_limit_excess"], "wall_s": time.perf_counter() - t0}
+            for i, part in enumerate(PARTS):
+                row[part] = {"median": float(np.median(st[:, i])), "p99": float(np.percentile(st[:, i], 99)),
+                             "max": float(np.max(st[:, i]))}
+            rows.append(row)
+            print(f"{name:22s} {form:9s} total median {row['total']['median']:.3f} ms  p99 {row['total']['p99']:.3f}"
+                  f"  fallbacks {row['fallbacks']}", flush=True)
+    return {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "problem": problem.name, "horizon": horizon,
+            "warmup": warmup, "machine": machine_info(), "rows": rows}
+
+
+def markdown(res: dict) -> str:
+    """The results as a markdown table, fastest total median first."""
+    m = res["machine"]
+    lines = [
+        f"Measured {res['date']} with `python -m solvers_bench.constrained` on {m['cpu']}, {m['cores']} cores, "
+        f"one BLAS thread: problem `{res['problem']}` (torque, speed, position and rate limits on), "
+        f"N = {res['horizon']}, the first {res['warmup']} steps discarded. Times in ms; "
+        "each cell is median / p99 / max.",
+        "",
+        "| backend | formulation | model | build | solve | total | fallbacks | tau excess (N m) | qd excess (rad/s) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    ok = [r for r in res["rows"] if "error" not in r]
+    for r in sorted(ok, key=lambda r: r["total"]["median"]):
+        cells = " | ".join(f"{r[p]['median']:.3f} / {r[p]['p99']:.3f} / {r[p]['max']:.2f}" for p in PARTS)
+        lines.append(f"| {r['backend']} | {r['formulation']} | {cells} | {r['fallbacks']} | "
+                     f"{r['tau_limit_excess']:.2g} | {r['qd_limit_excess']:.2g} |")
+    for r in res["rows"]:
+        if "error" in r:
+            lines.append(f"| {r['backend']} | {r['formulation']} | cannot run: {r['error'][:90]} | | | | | | |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command line entry point."""
+    parser = argparse.ArgumentParser(prog="python -m solvers_bench.constrained", description=__doc__.splitlines()[0])
+    root = Path(__file__).resolve().parents[1]
+    parser.add_argument("--problem", default=str(root / "problems" / "limits_fast_move.toml"))
+    parser.add_argument("--horizon", type=int, default=20)
+    parser.add_argument("--warmup", type=int, default=10)
+    parser.add_argument("--backends", nargs="*", help="default: every installed constrained backend")
+    parser.add_argument("--json", help="also write the results to this file")
+    args = parser.parse_args(argv)
+    with threadpool_limits(limits=1):
+        res = run(args.problem, args.horizon, args.warmup, args.backends)
+    print()
+    print(markdown(res))
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

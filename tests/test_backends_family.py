@@ -1,0 +1,375 @@
+"""The qpsolvers and CVXPY backend families against Clarabel on real QPs of the arm MPC.
+
+Every ``"qpsolvers:<name>"`` and ``"cvxpy[:<SOLVER>]"`` name that :func:`available` lists is
+checked on the condensed and the sparse formulation of two QPs (the recipe of
+``/tmp/qp_check.py``): one with active torque limits, one with no active limit. The reference
+is Clarabel (``SolverSettings.tight()``) on the *condensed* QP of the same step: U and J do not
+depend on the formulation, and the condensed QP is the better conditioned of the two (on the
+sparse one every accurate solver still agrees with it to ~1e-7).
+
+Known, formulation-specific limitations are listed in ``LIMITATIONS`` with the reason; each
+either has its own test (quadprog's clean failure on a singular Hessian) or is an explicit
+xfail. The main solvers (``MAIN``) are never skipped on their own formulation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mpcarm import Arm
+from mpcarm.control import _kernel
+from mpcarm.control.constraints import LimitSettings
+from mpcarm.control.qp import QP, QPBuilder, StepModel
+from mpcarm.solvers import SolverSettings, Status, available, get_backend
+
+FAMILY = [n for n in available() if n.startswith("qpsolvers:") or n.startswith("cvxpy")]
+MAIN = ("qpsolvers:daqp", "qpsolvers:proxqp", "qpsolvers:piqp", "qpsolvers:quadprog", "qpsolvers:highs", "cvxpy")
+FORMULATIONS = ("condensed", "sparse")
+CASES = ("active", "inactive")
+
+# (backend, formulation) -> (kind, reason). "clean_error": the solver cannot take this QP and
+# must say so by a non-ok status (tested by test_definite_only_solvers_fail_cleanly);
+# "xfail": a solver bug or limitation, run (unless too slow) and expected to fail.
+LIMITATIONS: dict[tuple[str, str], tuple[str, str]] = {
+    ("qpsolvers:quadprog", "sparse"): (
+        "clean_error", "quadprog needs a positive definite P; the sparse formulation's P is singular "
+        "(no weight on the predicted velocities)"),
+    ("qpsolvers:highs", "sparse"): (
+        "xfail", "HiGHS 1.16's QP solver stops with 'Solve error' on the sparse formulation (singular P); "
+        "it solves the condensed one, its preferred formulation"),
+    ("cvxpy:HIGHS", "sparse"): (
+        "xfail_norun", "HiGHS 1.16's QP solver fails or hits the iteration limit (~5 s) on the sparse "
+        "formulation (singular P); it solves the condensed one"),
+}
+
+
+# Settings of the cross-checks: SolverSettings.tight() (1e-10), except for the first-order
+# solvers that cannot reach it within the iteration limit on every QP.
+LOOSER = {
+    # ADMM on qpsolvers' split rows (G x <= h twice per two-sided row) stalls short of 1e-10
+    # on some steps (200000 iterations); at 1e-8 with polishing it is exact to ~1e-7.
+    "qpsolvers:osqp": SolverSettings(eps_abs=1e-8, eps_rel=1e-8, max_iter=200000),
+}
+
+
+def _settings(name: str) -> SolverSettings:
+    return LOOSER.get(name, SolverSettings.tight())
+
+
+# -- QPs of the arm MPC (the recipe of /tmp/qp_check.py) ------------------------------------
+NH = 10
+TS = 0.01
+
+
+def _limits(case: str) -> LimitSettings:
+    arm = Arm.default()
+    if case == "active":  # torque limit of joint 2 at 30 N m: active over the horizon
+        lim = LimitSettings(du_max=np.full(5, 50.0), qd_max=np.full(5, 0.2),
+                            tau_max=np.array([216, 30, 81.5, 20.7, 15.0]))
+    else:  # the arm's own limits and a small move: nothing active
+        lim = LimitSettings(du_max=np.full(5, 50.0))
+    return lim.resolved(arm.params)
+
+
+def _step(x: np.ndarray, shift: float) -> StepModel:
+    arm = Arm.default()
+    w = np.tile(x[:5] + shift, (NH, 1))
+    M, N, g = arm.dynamics(x[:5], x[5:])
+    K = -np.linalg.solve(M, N)
+    E, p1, p2 = _kernel.zoh_blocks(K, TS)
+    W, Hq, Ek, Hv = _kernel.markov(E, p1, p2, NH)
+    return StepModel(x, w, M, g, E, p1, p2, W, Hq, Ek, Hv, u_prev=np.zeros(5))
+
+
+X0 = np.concatenate([[0.1, -0.5, 1.2, 0.3, 0.0], [0.1] * 5])
+X1 = np.concatenate([[0.12, -0.48, 1.19, 0.31, 0.01], [0.12, 0.08, 0.1, 0.11, 0.09]])
+SHIFT = {"active": 0.05, "inactive": 0.01}
+
+
+def _builder(form: str, case: str) -> QPBuilder:
+    return QPBuilder(form, NH, np.ones(5), np.full(5, 0.01), _limits(case), Ts=TS)
+
+
+@pytest.fixture(scope="module")
+def qps() -> dict[tuple[str, str, int], QP]:
+    """(formulation, case, step) -> QP; steps 0 and 1 come from one builder (same pattern)."""
+    out = {}
+    for form in FORMULATIONS:
+        for case in CASES:
+            b = _builder(form, case)
+            out[(form, case, 0)] = b.update(_step(X0, SHIFT[case])).copy()
+            out[(form, case, 1)] = b.update(_step(X1, SHIFT[case] * 1.2)).copy()
+    return out
+
+
+@pytest.fixture(scope="module")
+def references(qps) -> dict[tuple[str, int], tuple[np.ndarray, float]]:
+    """(case, step) -> (U, J) of Clarabel (tight) on the condensed QP."""
+    out = {}
+    for case in CASES:
+        for step in (0, 1):
+            qp = qps[("condensed", case, step)]
+            be = get_backend("clarabel", SolverSettings.tight())
+            be.setup(qp)
+            sol = be.solve()
+            assert sol.status == Status.SOLVED
+            out[(case, step)] = (qp.inputs(sol.x), qp.objective(sol.x))
+    return out
+
+
+def _limit_rows_active(qp: QP, y: np.ndarray) -> int:
+    """Number of active rows among the limits (excluding the equalities and the slacks' s >= 0)."""
+    ns = qp.s_slice.stop - qp.s_slice.start
+    limit_rows = (qp.l != qp.u) & (np.arange(qp.m) < qp.m - ns)
+    return int(np.sum(limit_rows & (np.abs(y) > 1e-7)))
+
+
+def test_cases_are_what_they_claim(qps):
+    for form in FORMULATIONS:
+        for case in CASES:
+            qp = qps[(form, case, 0)]
+            be = get_backend("clarabel", SolverSettings.tight())
+            be.setup(qp)
+            sol = be.solve()
+            active = _limit_rows_active(qp, sol.y)
+            assert (active > 0) == (case == "active"), (form, case, active)
+
+
+def test_main_solvers_are_listed():
+    missing = [n for n in MAIN if n not in FAMILY]
+    assert not missing, f"main backends not installed: {missing}"
+
+
+# -- agreement with Clarabel and KKT --------------------------------------------------------
+def _check(qp: QP, sol, U_ref: np.ndarray, J_ref: float, what: tuple) -> None:
+    assert sol.status.ok, (*what, sol.status)
+    assert sol.x is not None and sol.x.shape == (qp.n,)
+    U = qp.inputs(sol.x)
+    err = np.max(np.abs(U - U_ref)) / max(np.max(np.abs(U_ref)), 1e-12)
+    assert err <= 1e-5, (*what, "U", err)
+    J = qp.objective(sol.x)
+    assert abs(J - J_ref) <= 1e-5 * abs(J_ref), (*what, "J", J, J_ref)
+    assert sol.obj == pytest.approx(0.5 * sol.x @ (qp.P_full() @ sol.x) + qp.q @ sol.x, rel=1e-9, abs=1e-12)
+    if sol.y is not None:
+        assert sol.y.shape == (qp.m,)
+        res = qp.residuals(sol.x, sol.y)
+        qmax = np.max(np.abs(qp.q))
+        assert res["primal"] <= 1e-6, (*what, res)
+        assert res["dual"] <= 1e-5 * qmax, (*what, res)
+        assert res["complementarity"] <= 1e-5 * (1 + qmax), (*what, res)
+        assert res["dual_sign"] <= 1e-6 * (1 + qmax), (*what, res)
+    else:
+        Az = qp.A @ sol.x
+        assert np.max(np.maximum(qp.l - Az, 0) + np.maximum(Az - qp.u, 0)) <= 1e-6
+
+
+def _params():
+    out = []
+    for name in FAMILY:
+        for form in FORMULATIONS:
+            marks = []
+            lim = LIMITATIONS.get((name, form))
+            if lim is not None and lim[0] == "xfail":
+                marks.append(pytest.mark.xfail(reason=lim[1], strict=False))
+            elif lim is not None and lim[0] == "xfail_norun":
+                marks.append(pytest.mark.xfail(reason=lim[1], run=False))
+            out.append(pytest.param(name, form, marks=marks, id=f"{name}-{form}"))
+    return out
+
+
+@pytest.mark.parametrize(("backend", "form"), _params())
+def test_agrees_with_clarabel_and_satisfies_kkt(qps, references, backend, form):
+    lim = LIMITATIONS.get((backend, form))
+    if lim is not None and lim[0] == "clean_error":
+        pytest.skip(f"{lim[1]} (checked by test_definite_only_solvers_fail_cleanly)")
+    for case in CASES:
+        qp = qps[(form, case, 0)]
+        be = get_backend(backend, _settings(backend))
+        be.setup(qp)
+        sol = be.solve()
+        _check(qp, sol, *references[(case, 0)], what=(backend, form, case))
+
+
+@pytest.mark.parametrize(("backend", "form"), _params())
+def test_update_then_solve_equals_fresh_setup(qps, references, backend, form):
+    lim = LIMITATIONS.get((backend, form))
+    if lim is not None and lim[0] == "clean_error":
+        pytest.skip(lim[1])
+    qp0, qp1 = qps[(form, "active", 0)], qps[(form, "active", 1)]
+    be = get_backend(backend, _settings(backend))
+    be.setup(qp0)
+    be.solve()
+    be.update(qp1)
+    updated = be.solve()
+    fresh_be = get_backend(backend, _settings(backend))
+    fresh_be.setup(qp1)
+    fresh = fresh_be.solve()
+    assert updated.status.ok and fresh.status.ok, (updated.status, fresh.status)
+    U, Uf = qp1.inputs(updated.x), qp1.inputs(fresh.x)
+    assert np.max(np.abs(U - Uf)) <= 1e-6 * np.max(np.abs(Uf)), backend
+    assert qp1.objective(updated.x) == pytest.approx(qp1.objective(fresh.x), rel=1e-6)
+    J_ref = references[("active", 1)][1]
+    assert qp1.objective(updated.x) == pytest.approx(J_ref, rel=1e-5)
+    if updated.y is not None:
+        res = qp1.residuals(updated.x, updated.y)
+        assert res["primal"] <= 1e-6 and res["dual"] <= 1e-5 * np.max(np.abs(qp1.q)), (backend, form, res)
+
+
+@pytest.mark.parametrize("backend", FAMILY)
+def test_warm_start_keeps_the_solution(qps, references, backend):
+    """Warm-starting from the solution (or being ignored) gives the same answer."""
+    qp = qps[("condensed", "active", 0)]
+    be = get_backend(backend, _settings(backend))
+    be.setup(qp)
+    first = be.solve()
+    be.warm_start(first.x, first.y)
+    again = be.solve()
+    _check(qp, again, *references[("active", 0)], what=(backend, "warm"))
+
+
+def test_definite_only_solvers_fail_cleanly(qps):
+    """quadprog on the sparse formulation (singular P): a non-ok status, no exception."""
+    for (name, form), (kind, _) in LIMITATIONS.items():
+        if kind != "clean_error" or name not in FAMILY:
+            continue
+        qp = qps[(form, "active", 0)]
+        be = get_backend(name)
+        be.setup(qp)
+        sol = be.solve()
+        assert not sol.status.ok and sol.x is None, (name, sol.status)
+
+
+# -- preferred formulations, names, statuses ------------------------------------------------
+def test_names_and_preferred_formulations():
+    expected = {"qpsolvers:daqp": "condensed", "qpsolvers:quadprog": "condensed", "qpsolvers:proxqp": "condensed",
+                "qpsolvers:highs": "condensed", "qpsolvers:piqp": "sparse", "qpsolvers:osqp": "sparse",
+                "qpsolvers:clarabel": "sparse", "qpsolvers:scs": "sparse", "cvxpy": "condensed"}
+    for name, form in expected.items():
+        if name not in FAMILY:
+            continue
+        be = get_backend(name)
+        assert be.name == name
+        assert be.preferred_formulation == form, name
+    for name in FAMILY:
+        if name.startswith("cvxpy:"):
+            assert get_backend(name).preferred_formulation == "condensed"
+
+
+def _infeasible_qp() -> QP:
+    import scipy.sparse as sp
+
+    P = sp.csc_matrix(np.eye(2))
+    A = sp.csc_matrix(np.array([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]]))
+    return QP(P=P, q=np.array([1.0, -1.0]), A=A, l=np.array([-np.inf, 1.0, 0.5]), u=np.array([-1.0, np.inf, 0.5]),
+              formulation="condensed", u_slice=slice(0, 2), s_slice=slice(2, 2))
+
+
+@pytest.mark.parametrize("backend", FAMILY)
+def test_infeasible_qp_is_not_reported_solved(backend):
+    be = get_backend(backend)
+    be.setup(_infeasible_qp())
+    sol = be.solve()
+    assert not sol.status.ok, (backend, sol.status)
+    assert sol.status in (Status.PRIMAL_INFEASIBLE, Status.ERROR, Status.NUMERICAL_ERROR, Status.MAX_ITER,
+                          Status.DUAL_INFEASIBLE), sol.status
+
+
+# qpsolvers keeps no status of daqp, highs and quadprog (only "found"): ERROR is all they can say.
+NO_STATUS = ("qpsolvers:daqp", "qpsolvers:highs", "qpsolvers:quadprog")
+
+
+@pytest.mark.parametrize("backend", [n for n in FAMILY if n not in NO_STATUS])
+def test_infeasibility_is_recognised_where_the_solver_says_so(backend):
+    be = get_backend(backend)
+    be.setup(_infeasible_qp())
+    assert be.solve().status == Status.PRIMAL_INFEASIBLE
+
+
+# -- the settings tables ----------------------------------------------------------------------
+def test_qpsolvers_keyword_table():
+    from mpcarm.solvers import qpsolvers_
+
+    tight = SolverSettings.tight()
+    kw = qpsolvers_.solver_keywords("daqp", tight)
+    assert kw == {"primal_tol": 1e-10, "dual_tol": 1e-10, "iter_limit": 200000}
+    kw = qpsolvers_.solver_keywords("scs", SolverSettings(time_limit=0.5))
+    assert kw["max_iters"] == 10000 and kw["time_limit_secs"] == 0.5 and kw["eps_abs"] == 1e-6
+    assert qpsolvers_.solver_keywords("quadprog", tight) == {}
+    assert qpsolvers_.solver_keywords("not-in-table", tight) == {}
+    assert qpsolvers_.solver_keywords("osqp", SolverSettings(options={"eps_abs": 1e-3, "polishing": True})) == {
+        "eps_abs": 1e-3, "eps_rel": 1e-6, "max_iter": 10000, "polishing": True}
+    assert qpsolvers_.solver_keywords("proxqp", tight)["check_duality_gap"] is True
+    assert qpsolvers_.installed() == sorted(qpsolvers_.installed())
+
+
+def test_cvxpy_keyword_table_and_dpp(qps):
+    from mpcarm.solvers import cvxpy_
+
+    tight = SolverSettings.tight()
+    assert cvxpy_.solver_keywords("OSQP", tight) == {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 200000}
+    assert cvxpy_.solver_keywords(None, tight) == {}
+    assert "SCIPY" not in cvxpy_.installed()  # an LP interface: no QP
+    qp0, qp1 = qps[("condensed", "active", 0)], qps[("condensed", "active", 1)]
+    be = get_backend("cvxpy", tight)
+    be.setup(qp0)
+    problem = be.problem
+    assert problem.is_dpp()
+    be.solve()
+    be.update(qp1)
+    assert be.problem is problem  # same pattern: parameters assigned, nothing rebuilt
+
+
+def test_hessian_factor_of_a_singular_matrix():
+    from mpcarm.solvers.cvxpy_ import hessian_factor
+
+    rng = np.random.default_rng(0)
+    B = rng.standard_normal((6, 3))
+    P = B @ B.T  # rank 3
+    L = hessian_factor(P)
+    np.testing.assert_allclose(L @ L.T, P, atol=1e-12)
+
+
+def test_cvxpy_rebuilds_when_the_finite_bounds_change(qps, references):
+    """The first rate-limit rows lose their bounds (no previous move): a new problem, same answer."""
+    qp0 = qps[("condensed", "active", 0)]
+    be = get_backend("cvxpy", SolverSettings.tight())
+    be.setup(qp0)
+    problem = be.problem
+    be.solve()
+    qp_free = qp0.copy()
+    free = np.flatnonzero(np.isfinite(qp_free.u) & (qp_free.l != qp_free.u))[:3]
+    qp_free.l[free], qp_free.u[free] = -np.inf, np.inf
+    be.update(qp_free)
+    assert be.problem is not problem
+    sol = be.solve()
+    ref = get_backend("clarabel", SolverSettings.tight())
+    ref.setup(qp_free)
+    ref_sol = ref.solve()
+    _check(qp_free, sol, qp_free.inputs(ref_sol.x), qp_free.objective(ref_sol.x), what=("cvxpy", "rebuilt"))
+
+
+def test_qpsolvers_status_strings():
+    import qpsolvers
+
+    from mpcarm.solvers.qpsolvers_ import QpsolversBackend
+
+    be = QpsolversBackend("scs")
+    be.setup(_infeasible_qp())
+    x = np.zeros(2)
+
+    def status(found: bool, extras: dict, x: np.ndarray | None = None) -> Status:
+        res = qpsolvers.Solution(be.problem)
+        res.found, res.extras = found, extras
+        return be._status(res, x, x is not None)
+
+    assert status(True, {}, x) == Status.SOLVED
+    assert status(False, {}) == Status.ERROR
+    assert status(False, {"status": "infeasible_inaccurate"}) == Status.PRIMAL_INFEASIBLE
+    assert status(False, {"status": "unbounded"}) == Status.DUAL_INFEASIBLE
+    assert status(False, {"status": "solved_inaccurate"}, x) == Status.SOLVED_INACCURATE
+    assert status(False, {"status": "solved_inaccurate"}) == Status.ERROR  # no usable x
+    assert status(False, {"status": "AlmostPrimalInfeasible"}) == Status.PRIMAL_INFEASIBLE
+    assert status(False, {"status": "MaxIterations"}, x) == Status.MAX_ITER
+    # ProxQP's "closest primal feasible" solution is ours only if it satisfies our constraints
+    assert status(False, {"status": "PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE"}, x) == Status.PRIMAL_INFEASIBLE

@@ -1,0 +1,312 @@
+"""Constrained MPC (issue 4): formulations, backends, KKT, warm start, closed loop with limits."""
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mpcarm import Arm
+from mpcarm.control import _kernel
+from mpcarm.control.constraints import LimitSettings
+from mpcarm.control.mpc import MPC
+from mpcarm.control.qp import QP, QPBuilder, StepModel
+from mpcarm.problem import load_problem
+from mpcarm.simulation import simulate
+from mpcarm.solvers import SolverSettings, available, get_backend
+
+PROBLEMS = Path(__file__).resolve().parents[1] / "problems"
+CONSTRAINED = [b for b in available() if b != "qr"]
+# Backends cross-checked here on QPs captured from closed-loop runs (the families' other members
+# are checked on constructed QPs in test_backends_family.py, cvxpy's compile being slow).
+CROSS = ["osqp", "clarabel", "qpsolvers:daqp", "qpsolvers:proxqp", "qpsolvers:piqp", "qpsolvers:quadprog",
+         "qpsolvers:highs", "cvxpy:DAQP", "cvxpy:PIQP"]
+# Agreement with DAQP reached at tight tolerances (measured; docs/constrained.md). The target is
+# 1e-5 relative; these pairs do not reach it, for the reason given.
+ACCURACY = {
+    ("clarabel", "sparse"): (2e-3, "interior point: ~1e-3 in U on the ill-conditioned sparse QPs of the fast move"),
+    ("qpsolvers:piqp", "sparse"): (2e-4, "interior point: ~5e-5 in U on the sparse QPs of the fast move"),
+}
+UNSUPPORTED = {
+    ("qpsolvers:quadprog", "sparse"): "quadprog needs a positive definite P; the sparse P is singular",
+    ("qpsolvers:highs", "sparse"): "HiGHS 1.16 stops with a solve error on the sparse formulation (singular P)",
+}
+# Backends that cannot reach the cross-check tolerance on these QPs, with the reason.
+IMPRECISE = {
+    "qpsolvers:scs": "SCS is a first-order conic solver: 1e-5 relative is beyond its practical accuracy here",
+}
+
+
+def _tight(backend: str) -> SolverSettings:
+    if "osqp" in backend.lower():  # first order: 1e-10 is out of reach in 200000 iterations
+        return SolverSettings(eps_abs=1e-8, eps_rel=1e-8, max_iter=200000)
+    return SolverSettings.tight()
+
+
+def _active(qp: QP, z: np.ndarray) -> bool:
+    Az = qp.A @ z
+    ineq = qp.l != qp.u
+    tol = 1e-7 * (1 + np.abs(Az))
+    at_bound = (np.abs(Az - qp.u) < tol) | (np.abs(Az - qp.l) < tol)
+    not_slack_row = np.arange(qp.m) < qp.m - (qp.s_slice.stop - qp.s_slice.start)
+    return bool(np.any(ineq & at_bound & not_slack_row))
+
+
+@pytest.fixture(scope="module")
+def fast_move():
+    return load_problem(PROBLEMS / "limits_fast_move.toml")
+
+
+@pytest.fixture(scope="module")
+def captured(fast_move):
+    """QPs of closed-loop runs: the fast move (limits active) and the paper demo (inactive)."""
+    demo = load_problem(PROBLEMS / "paper_demo.toml")
+    qps = []
+    for problem in (fast_move, demo):
+        for form in ("condensed", "sparse"):
+            r = simulate(problem, solver="qpsolvers:daqp", formulation=form, horizon=10, capture_every=60)
+            qps += [(problem.name, form, k, qp) for k, qp in r.qps]
+    return qps
+
+
+def reference_solution(qp: QP) -> np.ndarray:
+    # DAQP (dual active set): exact once its active set is found, the most accurate here
+    be = get_backend("qpsolvers:daqp", SolverSettings.tight())
+    be.setup(qp)
+    sol = be.solve()
+    assert sol.status.ok
+    return sol.x
+
+
+def test_captured_qps_cover_active_and_inactive_limits(captured):
+    flags = {(name, form): [] for name, form, _, _ in captured}
+    for name, form, _, qp in captured:
+        flags[(name, form)].append(_active(qp, reference_solution(qp)))
+    assert any(flags[("limits_fast_move", "condensed")]) and any(flags[("limits_fast_move", "sparse")])
+    assert not all(flags[("paper_demo", "condensed")])
+
+
+@pytest.mark.parametrize("form", ["condensed", "sparse"])
+@pytest.mark.parametrize("backend", CROSS)
+def test_backends_agree_and_satisfy_kkt(captured, backend, form):
+    if (backend, form) in UNSUPPORTED:
+        pytest.skip(UNSUPPORTED[(backend, form)])
+    tol = ACCURACY.get((backend, form), (1e-5, ""))[0]
+    failures = 0
+    for name, f, k, qp in captured:
+        if f != form:
+            continue
+        z_ref = reference_solution(qp)
+        be = get_backend(backend, _tight(backend))
+        be.setup(qp)
+        sol = be.solve()
+        if not sol.status.ok:
+            failures += 1  # recorded; the closed loop would fall back
+            continue
+        U, U_ref = qp.inputs(sol.x), qp.inputs(z_ref)
+        err = np.linalg.norm(U - U_ref) / max(np.linalg.norm(U_ref), 1.0)  # relative, floor 1 rad/s^2
+        assert err <= tol, (backend, name, form, k, err)
+        assert qp.objective(sol.x) == pytest.approx(qp.objective(z_ref), rel=10 * tol, abs=1e-8)
+        res = qp.residuals(sol.x, sol.y if sol.y is not None else np.zeros(qp.m))
+        assert res["primal"] <= 1e-6 * (1 + np.max(np.abs(qp.A @ sol.x)))
+        if sol.y is not None:
+            scale = 1 + np.max(np.abs(qp.q))
+            assert res["dual"] <= 1e-4 * scale, (backend, name, form, k, res)
+            assert res["complementarity"] <= 1e-4 * scale, (backend, name, form, k, res)
+            assert res["dual_sign"] <= 1e-6 * scale
+    assert failures <= 1, f"{backend} failed {failures} captured QPs"
+
+
+def test_reference_solution_satisfies_kkt(captured):
+    for _, _, _, qp in captured:
+        be = get_backend("qpsolvers:daqp", SolverSettings.tight())
+        be.setup(qp)
+        sol = be.solve()
+        res = qp.residuals(sol.x, sol.y)
+        scale = 1 + np.max(np.abs(qp.q))
+        assert res["primal"] < 1e-8 and res["dual"] < 1e-7 * scale and res["complementarity"] < 1e-7 * scale
+
+
+def test_qr_backend_agrees_when_no_limit_is_active():
+    # With nothing active the constrained optimum is the unconstrained square-root solution.
+    arm = Arm.default()
+    N = 10
+    lim = LimitSettings().resolved(arm.params)
+    x = np.concatenate([[0.2, -0.5, 1.2, 0.3, 0.1], [0.05, -0.05, 0.05, 0.0, 0.1]])
+    sm = _step_model(arm, x, x[:5] + np.linspace(0, 0.01, N)[:, None], N)
+    b = QPBuilder("condensed", N, np.ones(5), np.full(5, 1e-3), lim)
+    b.want_ls = True
+    qp = b.update(sm)
+    qr = get_backend("qr")
+    qr.setup(qp)
+    z_qr = qr.solve().x
+    z = reference_solution(qp)
+    assert not _active(qp, z)
+    np.testing.assert_allclose(qp.inputs(z_qr), qp.inputs(z), rtol=1e-7, atol=1e-9)
+    assert qp.objective(z_qr) == pytest.approx(qp.objective(z), rel=1e-9, abs=1e-14)
+
+
+def _step_model(arm, x, w, N, u_prev=None):
+    M, Nm, g = arm.dynamics(x[:5], x[5:])
+    E, p1, p2 = _kernel.zoh_blocks(-np.linalg.solve(M, Nm), 0.01)
+    W, Hq, Ek, Hv = _kernel.markov(E, p1, p2, N)
+    return StepModel(x=x, w=w, M=M, g=g, E=E, phi1=p1, phi2=p2, W=W, Hq=Hq, Ek=Ek, Hv=Hv, u_prev=u_prev)
+
+
+@pytest.mark.parametrize("tight_limits", [False, True])
+def test_condensed_and_sparse_give_the_same_first_move(tight_limits):
+    arm = Arm.default()
+    N = 15
+    lim = LimitSettings(du_max=np.full(5, 30.0))
+    if tight_limits:
+        lim = replace(lim, qd_max=np.full(5, 0.12), tau_max=np.array([0.5, 216, 81.5, 20.7, 15]))
+    lim = lim.resolved(arm.params)
+    x = np.concatenate([[0.2, -0.5, 1.2, 0.3, 0.1], [0.1, -0.1, 0.1, 0.0, 0.2]])
+    w = x[:5] + np.linspace(0.0, 0.08, N)[:, None] * np.array([1, -1, 1, 1, 1])
+    sm = _step_model(arm, x, w, N, u_prev=np.zeros(5))
+    first, J = {}, {}
+    for form in ("condensed", "sparse"):
+        qp = QPBuilder(form, N, np.ones(5), np.full(5, 1e-3), lim, Ts=0.01).update(sm)
+        z = reference_solution(qp)
+        first[form] = qp.inputs(z)[:5]
+        J[form] = qp.objective(z)
+    np.testing.assert_allclose(first["sparse"], first["condensed"], rtol=1e-6, atol=1e-7)
+    assert J["sparse"] == pytest.approx(J["condensed"], rel=1e-7, abs=1e-12)
+
+
+@pytest.mark.parametrize("backend", ["osqp", "clarabel"])
+@pytest.mark.parametrize("form", ["condensed", "sparse"])
+def test_update_then_solve_equals_fresh_setup(captured, backend, form):
+    # OSQP's update keeps the equilibration and step size of the first setup, so on the hard
+    # fast-move QPs its update path converges to a different accuracy than a fresh setup
+    # (docs/constrained.md); it is compared on the paper demo's QPs, where both converge.
+    problem = "paper_demo" if backend == "osqp" else "limits_fast_move"
+    seq = [qp for name, f, _, qp in captured if f == form and name == problem]
+    settings = _tight(backend)
+    be = get_backend(backend, settings)
+    be.setup(seq[0])
+    be.solve()
+    for qp in seq[1:]:
+        be.update(qp)
+        # OSQP starts from its last iterate unless told otherwise: start both from zero, so
+        # that the update path is compared with a fresh setup on the same footing.
+        be.warm_start(np.zeros(qp.n), np.zeros(qp.m))
+        updated = be.solve()
+        fresh_be = get_backend(backend, settings)
+        fresh_be.setup(qp)
+        fresh = fresh_be.solve()
+        U, Uf = qp.inputs(updated.x), qp.inputs(fresh.x)
+        assert np.linalg.norm(U - Uf) <= 1e-6 * np.linalg.norm(Uf) + 1e-9
+
+
+def test_osqp_warm_start_cuts_iterations():
+    demo = load_problem(PROBLEMS / "paper_demo.toml")
+    kw = dict(solver="osqp", formulation="sparse", horizon=10)
+    warm = simulate(demo, warm_start=True, **kw)
+    cold = simulate(demo, warm_start=False, reference=warm.reference, **kw)
+    assert warm.fallbacks == cold.fallbacks == 0
+    assert warm.iterations.sum() < 0.7 * cold.iterations.sum()
+
+
+def test_qp_export_round_trip(captured, tmp_path):
+    _, _, _, qp = captured[0]
+    qp.save(tmp_path / "qp.npz")
+    back = QP.load(tmp_path / "qp.npz")
+    assert (back.P != qp.P).nnz == 0 and (back.A != qp.A).nnz == 0
+    np.testing.assert_array_equal(back.q, qp.q)
+    np.testing.assert_array_equal(back.l, qp.l)
+    assert back.formulation == qp.formulation and back.scale == qp.scale and back.u_slice == qp.u_slice
+
+
+def test_pattern_is_fixed_and_keeps_explicit_zeros():
+    arm = Arm.default()
+    lim = LimitSettings().resolved(arm.params)
+    b = QPBuilder("sparse", 6, np.ones(5), np.full(5, 1e-3), lim, Ts=0.01)
+    x0 = np.concatenate([[0.0, -0.5, 1.2, 0.3, 0.0], np.zeros(5)])  # q1 = 0 and qd = 0: many zeros
+    qp1 = b.update(_step_model(arm, x0, np.tile(x0[:5], (6, 1)), 6)).copy()
+    x1 = np.concatenate([[0.4, -0.2, 1.0, 0.1, 0.5], np.full(5, 0.2)])
+    qp2 = b.update(_step_model(arm, x1, np.tile(x1[:5], (6, 1)), 6))
+    for a, c in ((qp1.A, qp2.A), (qp1.P, qp2.P)):
+        np.testing.assert_array_equal(a.indices, c.indices)
+        np.testing.assert_array_equal(a.indptr, c.indptr)
+    assert np.sum(qp1.A.data == 0.0) > 0  # explicit zeros kept in the pattern
+
+
+def test_auto_formulation_follows_the_backend():
+    arm = Arm.default()
+    assert MPC(arm, solver="osqp").formulation == "sparse"
+    assert MPC(arm, solver="clarabel").formulation == "sparse"
+    assert MPC(arm, solver="qpsolvers:daqp").formulation == "condensed"
+    assert MPC(arm, solver="osqp", formulation="condensed").formulation == "condensed"
+
+
+def test_soft_constraints_are_exact_when_the_hard_problem_is_feasible():
+    arm = Arm.default()
+    N = 10
+    x = np.concatenate([[0.2, -0.5, 1.2, 0.3, 0.1], [0.1, -0.1, 0.1, 0.0, 0.2]])
+    w = x[:5] + 0.05
+    sm = _step_model(arm, x, np.tile(w, (N, 1)), N)
+    base = LimitSettings(qd_max=np.full(5, 0.15)).resolved(arm.params)
+    hard = replace(base, soft={"velocity": False, "position": False, "du": False})
+    zs = {}
+    for name, lim in (("soft", base), ("hard", hard)):
+        qp = QPBuilder("condensed", N, np.ones(5), np.full(5, 1e-3), lim).update(sm)
+        z = reference_solution(qp)
+        zs[name] = (qp, z)
+    qp_s, z_s = zs["soft"]
+    qp_h, z_h = zs["hard"]
+    assert np.max(z_s[qp_s.s_slice]) < 1e-8  # the slacks stay at zero
+    np.testing.assert_allclose(qp_s.inputs(z_s), qp_h.inputs(z_h), rtol=1e-6, atol=1e-8)
+
+
+def test_soft_constraints_keep_the_qp_feasible_outside_a_limit():
+    # Joint 1 already turns faster than its limit and its weak drive cannot brake in time:
+    # with a hard speed limit the QP is infeasible, with the (default) soft one it is not.
+    arm = Arm.default()
+    N = 10
+    lim = LimitSettings(tau_max=np.array([0.2, 216, 81.5, 20.7, 15])).resolved(arm.params)
+    x = np.concatenate([[0.2, -0.5, 1.2, 0.3, 0.1], [0.8, 0, 0, 0, 0]])
+    sm = _step_model(arm, x, np.tile(x[:5], (N, 1)), N)
+    for soft in (True, False):
+        limits = replace(lim, soft={"velocity": soft})
+        qp = QPBuilder("sparse", N, np.ones(5), np.full(5, 1e-3), limits, Ts=0.01).update(sm)
+        be = get_backend("clarabel")
+        be.setup(qp)
+        sol = be.solve()
+        if soft:
+            assert sol.status.ok
+            assert sol.x[qp.s_slice][0] > 0.01  # joint 1's speed slack absorbs the violation
+        else:
+            assert sol.status.value == "primal_infeasible"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", [b for b in CROSS if b != "osqp"])
+def test_fast_move_keeps_every_limit(fast_move, backend):
+    # N = 10 keeps the suite short; the benchmark (docs/constrained.md) runs N = 20.
+    r = simulate(fast_move, solver=backend, horizon=10)
+    s = r.summary()
+    lim = r.limits
+    assert s["tau_limit_excess"] <= 1e-6  # planned torques (hard)
+    assert np.all(np.abs(r.tau_applied) <= lim.tau_max + 1e-6)
+    assert s["qd_limit_excess"] <= 1e-3 * np.min(lim.qd_max)  # soft: at most 1e-3 of the limit
+    assert s["q_limit_excess"] <= 0
+    assert s["fallbacks"] <= 0.02 * s["steps"], s["statuses"]
+
+
+@pytest.mark.slow
+def test_fast_move_with_osqp_keeps_every_limit(fast_move):
+    # OSQP is first order: on these QPs it needs many iterations (docs/constrained.md), so it
+    # runs at N = 10 here to keep the suite short; the limits must hold all the same.
+    r = simulate(fast_move, solver="osqp", horizon=10)
+    s = r.summary()
+    assert s["tau_limit_excess"] <= 1e-6
+    assert s["qd_limit_excess"] <= 1e-3 * np.min(r.limits.qd_max)
+    assert s["fallbacks"] <= 0.02 * s["steps"], s["statuses"]
+
+
+@pytest.mark.slow
+def test_qr_baseline_breaks_the_fast_move_limits(fast_move):
+    s = simulate(fast_move, solver="qr").summary()
+    assert s["tau_limit_excess"] > 1.0  # N m beyond the 1 N m base-drive limit
+    assert s["qd_limit_excess"] > 0.05  # rad/s beyond 0.3 rad/s
