@@ -1,6 +1,6 @@
 """Command line of mpcarm: ``mpcarm run PROBLEM``.
 
-``mpcarm run PROBLEM [--solver S] [--horizon N] [--out DIR] [--force] [--debug]`` loads a
+``mpcarm run PROBLEM [--solver S] [--formulation F] [--horizon N] [--out DIR] [--force] [--debug]`` loads a
 problem file (:func:`mpcarm.problem.load_problem`), runs the closed loop
 (:func:`mpcarm.simulation.simulate`), prints a summary table and writes ``result.npz``,
 ``summary.json`` and ``fig6.png`` into ``DIR`` (default ``runs/<problem name>``).
@@ -83,6 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("problem", metavar="PROBLEM", help="problem file (TOML)")
     run.add_argument("--solver", metavar="S", default=None,
                      help="solver backend (overrides the problem's mpc.solver)")
+    run.add_argument("--formulation", choices=("auto", "condensed", "sparse"), default=None,
+                     help="QP formulation of a constrained solver (overrides the problem's mpc.formulation)")
     run.add_argument("--horizon", metavar="N", type=_horizon, default=None,
                      help="prediction horizon (overrides the problem's mpc.horizon)")
     run.add_argument("--out", metavar="DIR", default=None,
@@ -168,6 +170,7 @@ def format_summary(summary: dict[str, Any], files: dict[str, Path] | None = None
             rows.append((label, fmt(*values) if fmt else " ".join(str(v) for v in values)))
 
     add("solver", "solver")
+    add("formulation", "formulation")
     add("horizon N", "horizon")
     add("Ts", "Ts", fmt=lambda v: f"{v:g} s")
     add("operating point", "point")
@@ -211,6 +214,7 @@ def run_command(
     *,
     solver: str | None = None,
     horizon: int | None = None,
+    formulation: str | None = None,
     out: str | Path | None = None,
     force: bool = False,
     stdout: TextIO | None = None,
@@ -225,6 +229,8 @@ def run_command(
         Overrides the problem's solver.
     horizon : int, optional
         Overrides the problem's horizon.
+    formulation : str, optional
+        Overrides the problem's QP formulation ("auto", "condensed", "sparse").
     out : str or pathlib.Path, optional
         Output folder; default ``runs/<problem name>`` under the working directory.
     force : bool
@@ -251,7 +257,7 @@ def run_command(
     problem = load_problem(problem_file)
     out_dir = Path(out) if out is not None else Path("runs") / _slug(problem.name)
     check_output_dir(out_dir, force)
-    result = simulate(problem, solver=solver, horizon=horizon)
+    result = simulate(problem, solver=solver, horizon=horizon, formulation=formulation)
     out_dir.mkdir(parents=True, exist_ok=True)
     npz, summ = result.save(out_dir)
     fig = save_figure6(result, out_dir / "fig6.png")
@@ -292,7 +298,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return exc.code if isinstance(exc.code, int) else 0
         if args.command is None:
             raise UsageError(f"missing command, e.g. '{PROG} run PROBLEM' (see '{PROG} --help')")
-        run_command(args.problem, solver=args.solver, horizon=args.horizon, out=args.out,
+        run_command(args.problem, solver=args.solver, horizon=args.horizon, formulation=args.formulation, out=args.out,
                     force=args.force)
         return 0
     except KeyboardInterrupt:

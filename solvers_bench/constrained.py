@@ -27,7 +27,7 @@ from solvers_bench.micro import machine_info  # noqa: E402
 PARTS = ("model", "build", "solve", "total")
 
 
-def run(problem_path: str, horizon: int, warmup: int, backends: list[str] | None) -> dict:
+def run(problem_path: str, horizon: int, warmup: int, backends: list[str] | None, include_slow: bool = False) -> dict:
     """Time every backend and formulation on one problem."""
     from mpcarm.problem import load_problem
     from mpcarm.simulation import simulate
@@ -38,6 +38,10 @@ def run(problem_path: str, horizon: int, warmup: int, backends: list[str] | None
     rows = []
     for name in backends or [b for b in available() if b != "qr"]:
         for form in ("condensed", "sparse"):
+            if name.startswith("cvxpy") and form == "sparse" and not include_slow:
+                rows.append({"backend": name, "formulation": form,
+                             "error": "skipped: cvxpy's dense parameters make the sparse form take seconds per step"})
+                continue
             t0 = time.perf_counter()
             try:
                 r = simulate(problem, solver=name, formulation=form, horizon=horizon, reference=reference)
@@ -91,9 +95,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--warmup", type=int, default=10)
     parser.add_argument("--backends", nargs="*", help="default: every installed constrained backend")
     parser.add_argument("--json", help="also write the results to this file")
+    parser.add_argument("--include-slow", action="store_true", help="also run cvxpy with the sparse formulation")
     args = parser.parse_args(argv)
     with threadpool_limits(limits=1):
-        res = run(args.problem, args.horizon, args.warmup, args.backends)
+        res = run(args.problem, args.horizon, args.warmup, args.backends, args.include_slow)
     print()
     print(markdown(res))
     if args.json:

@@ -230,3 +230,17 @@ def test_module_entry_point_subprocess(tmp_path: Path) -> None:
     (line,) = error_lines(proc.stderr)
     assert "nonexistent.toml" in line
     assert not (tmp_path / "runs").exists()
+
+
+def test_run_with_a_constrained_solver_and_formulation(tmp_path, capsys):
+    from mpcarm.cli import main as cli_main
+
+    problem = Path(__file__).resolve().parents[1] / "problems" / "limits_fast_move.toml"
+    code = cli_main(["run", str(problem), "--solver", "qpsolvers:daqp", "--formulation", "condensed",
+                     "--horizon", "8", "--out", str(tmp_path / "fm")])
+    out = capsys.readouterr().out
+    assert code == 0
+    summary = json.loads((tmp_path / "fm" / "summary.json").read_text())
+    assert summary["solver"] == "qpsolvers:daqp" and summary["formulation"] == "condensed"
+    assert summary["tau_limit_excess"] <= 1e-6
+    assert "formulation" in out

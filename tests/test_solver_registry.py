@@ -111,13 +111,20 @@ def test_unknown_family_member_names_the_pip_hint():
     err = info.value
     assert isinstance(err, SolverNotFound)
     assert "qpsolvers:notasolver" in str(err) and "qpsolvers:daqp" in str(err)
-    assert "pip install qpsolvers" in str(err)
+    assert "pip install 'mpcarm[solvers]'" in str(err)
     with pytest.raises(SolverNotFound, match="pip install cvxpy"):
         get_backend("cvxpy:NOTASOLVER")
 
 
-@pytest.mark.xfail(not hasattr(mpcarm, "SolverNotFound"), strict=True,
-                   reason="mpcarm/__init__.py does not re-export SolverNotFound yet")
+def test_a_missing_known_sub_solver_names_its_extra(monkeypatch):
+    # qpsolvers:piqp "not installed": pretend qpsolvers does not find it
+    import mpcarm.solvers.qpsolvers_ as qps
+
+    monkeypatch.setattr(qps, "installed", lambda: ["daqp"])
+    with pytest.raises(SolverNotFound, match=r"pip install 'mpcarm\[piqp\]'"):
+        get_backend("qpsolvers:piqp")
+
+
 def test_solver_not_found_is_exported_at_the_top_level():
     assert mpcarm.SolverNotFound is SolverNotFound
 

@@ -227,6 +227,10 @@ def simulate(
     rng = np.random.default_rng(sim.seed)
     noise = np.concatenate([np.full(NJ, sim.noise_q), np.full(NJ, sim.noise_qd)])
 
+    # One step before the run loads the compiled kernels and sets the solver up, so that the
+    # first timed step is not a one-off (numba's cache load takes ~0.1-0.3 s once per process).
+    ctrl.step(reference.x0, reference.window(0, horizon))
+    ctrl.reset()
     K = len(reference) - 1
     X = np.empty((K + 1, 2 * NJ))
     X[0] = reference.x0

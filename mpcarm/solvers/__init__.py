@@ -26,9 +26,11 @@ _BUILTIN = {
     "clarabel": ("mpcarm.solvers.clarabel_", "ClarabelBackend", "pip install clarabel"),
 }
 _FAMILIES = {
-    "qpsolvers": ("mpcarm.solvers.qpsolvers_", "pip install qpsolvers <solver package>, e.g. daqp, piqp, proxsuite"),
+    "qpsolvers": ("mpcarm.solvers.qpsolvers_", "pip install 'mpcarm[solvers]' (all of daqp, proxqp, piqp, quadprog, highs)"),
     "cvxpy": ("mpcarm.solvers.cvxpy_", "pip install cvxpy"),
 }
+# pip extras of mpcarm that add a qpsolvers sub-solver (pyproject.toml)
+_EXTRAS = {"daqp": "daqp", "proxqp": "proxqp", "piqp": "piqp", "quadprog": "quadprog", "highs": "highs"}
 _registry: dict[str, Callable[..., Backend]] = {}
 
 
@@ -92,7 +94,9 @@ def get_backend(name: str, settings: SolverSettings | None = None) -> Backend:
     family, _, sub = name.partition(":")
     if family in _FAMILIES:
         if name not in _family_names(family):
-            raise SolverNotFound(name, available(), f"Install it with: {_FAMILIES[family][1]}.")
+            extra = _EXTRAS.get(sub) if family == "qpsolvers" else None
+            hint = f"pip install 'mpcarm[{extra}]'" if extra else _FAMILIES[family][1]
+            raise SolverNotFound(name, available(), f"Install it with: {hint}.")
         module = importlib.import_module(_FAMILIES[family][0])
         return module.make(sub or None, settings)
     eps = _entry_points()
