@@ -26,7 +26,8 @@ _BUILTIN = {
     "clarabel": ("mpcarm.solvers.clarabel_", "ClarabelBackend", "pip install clarabel"),
 }
 _FAMILIES = {
-    "qpsolvers": ("mpcarm.solvers.qpsolvers_", "pip install 'mpcarm[solvers]' (all of daqp, proxqp, piqp, quadprog, highs)"),
+    "qpsolvers": ("mpcarm.solvers.qpsolvers_",
+                  "pip install 'mpcarm[solvers]' (all of daqp, proxqp, piqp, quadprog, highs)"),
     "cvxpy": ("mpcarm.solvers.cvxpy_", "pip install cvxpy"),
 }
 # pip extras of mpcarm that add a qpsolvers sub-solver (pyproject.toml)
