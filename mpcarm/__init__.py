@@ -2,6 +2,7 @@
 
 from mpcarm.arm import Arm, ArmParameters
 from mpcarm.exceptions import (
+    InfeasibleError,
     MpcarmError,
     ParameterError,
     PathError,
@@ -16,6 +17,7 @@ __version__ = "0.1.0"
 __all__ = [
     "Arm",
     "ArmParameters",
+    "InfeasibleError",
     "MpcarmError",
     "ParameterError",
     "PathError",

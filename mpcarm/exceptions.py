@@ -158,3 +158,22 @@ class SolverError(MpcarmError, RuntimeError):
         self.step = step
         at = f" at step {step}" if step is not None else ""
         super().__init__(f"solver {solver!r} failed{at}: {status}" + (f" ({detail})" if detail else ""))
+
+
+class InfeasibleError(SolverError, ValueError):
+    """The QP of a step (or a problem) is infeasible, and strict mode was asked for.
+
+    A backend reported ``primal_infeasible`` (no input sequence meets the hard limits) or
+    ``dual_infeasible`` (the criterion is unbounded). Without ``strict`` the step falls back
+    instead. Soften the limit groups (``limits.soft``), widen the limits, or slow the path.
+    It is a :class:`SolverError` (so a ``RuntimeError``) and also a ``ValueError``.
+
+    Attributes
+    ----------
+    solver : str
+        Backend name.
+    status : str
+        ``"primal_infeasible"`` or ``"dual_infeasible"``.
+    step : int or None
+        Controller step index.
+    """

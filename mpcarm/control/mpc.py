@@ -28,7 +28,7 @@ from mpcarm.control.constraints import LimitSettings
 from mpcarm.control.linear_like import NX
 from mpcarm.control.qp import FORMULATIONS, QP, QPBuilder, StepModel
 from mpcarm.control.square_root import solve_reversed
-from mpcarm.exceptions import ParameterError, SolverError
+from mpcarm.exceptions import InfeasibleError, ParameterError, SolverError
 
 FALLBACK_SHIFTED = "fallback_shifted"
 FALLBACK_CLIPPED = "fallback_clipped"
@@ -186,9 +186,23 @@ class MPC:
             raise ParameterError("Ts", f"must be a number of seconds, got {Ts!r}", Ts) from exc
         if not np.isfinite(Ts) or not 1e-5 <= Ts <= 1.0:
             raise ParameterError("Ts", f"must lie in [1e-5, 1] s, got {Ts}", Ts)
-        if time_budget is not None and not (np.isfinite(time_budget) and time_budget > 0):
-            raise ParameterError("time_budget", f"must be > 0 s, got {time_budget!r}", time_budget)
-        if formulation not in ("auto",) + FORMULATIONS:
+        if time_budget is not None:
+            if isinstance(time_budget, bool) or not isinstance(time_budget, (int, float, np.integer, np.floating)) \
+                    or not (np.isfinite(time_budget) and time_budget > 0):
+                raise ParameterError("time_budget", f"must be a finite number of seconds > 0, got {time_budget!r}",
+                                     time_budget)
+            time_budget = float(time_budget)
+        if not isinstance(solver, str):
+            raise ParameterError("solver", f"must be a backend name (str), got {solver!r}", solver)
+        if limits is not None and not isinstance(limits, LimitSettings):
+            raise ParameterError("limits", f"must be a LimitSettings, got {type(limits).__name__}", limits)
+        if settings is not None:
+            from mpcarm.solvers.base import SolverSettings
+
+            if not isinstance(settings, SolverSettings):
+                raise ParameterError("settings", f"must be a SolverSettings, got {type(settings).__name__}",
+                                     settings)
+        if not isinstance(formulation, str) or formulation not in ("auto",) + FORMULATIONS:
             raise ParameterError("formulation", f"must be 'auto', 'condensed' or 'sparse', got {formulation!r}",
                                  formulation)
         self.arm = arm
@@ -230,10 +244,16 @@ class MPC:
 
     def check_inputs(self, x: object, w: object) -> tuple[np.ndarray, np.ndarray]:
         """Validate a state (10,) and a reference window (N, 5)."""
-        x = np.asarray(x, dtype=float)
+        try:
+            x = np.asarray(x, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise ParameterError("x", f"state must be 10 finite numbers [q, qd], got {x!r}", x) from exc
         if x.shape != (NX,) or not np.all(np.isfinite(x)):
             raise ParameterError("x", f"state must be 10 finite numbers [q, qd], got shape {x.shape}", x)
-        w = np.asarray(w, dtype=float)
+        try:
+            w = np.asarray(w, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise ParameterError("w", f"reference window must be numbers of shape ({self.horizon}, 5)", w) from exc
         if w.shape != (self.horizon, NJ) or not np.all(np.isfinite(w)):
             raise ParameterError(
                 "w", f"reference window must be finite with shape ({self.horizon}, 5), got {w.shape}", w
@@ -255,6 +275,9 @@ class MPC:
         x, w = self.check_inputs(x, w)
         # Model (eq. 11, 13-16): dynamics at x_k, K = -M^-1 N, exact ZOH blocks of A_d, B_d.
         M, N, g = self.arm._rb.terms(x[:NJ], x[NJ:])  # x was validated above
+        if not (np.all(np.isfinite(M)) and np.all(np.isfinite(N)) and np.all(np.isfinite(g))):
+            raise ParameterError("x", "the dynamics at this state overflow (joint speeds far too large?); "
+                                 "check the measured state", x)
         _, K, info = lapack.dposv(M, N)
         if info != 0:
             raise np.linalg.LinAlgError(f"mass matrix is not positive definite (dposv info={info})")
@@ -330,6 +353,8 @@ class MPC:
         t3 = time.perf_counter()
         if reason and self.strict:
             status = sol.status.value if sol is not None else "exception"
+            if status in ("primal_infeasible", "dual_infeasible"):
+                raise InfeasibleError(self.solver, status, reason + "; soften or widen the limits", step=self.k)
             raise SolverError(self.solver, status, reason, step=self.k)
         if not reason:
             z = sol.x

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import time
 import warnings
-from collections.abc import Callable
 from typing import Any
 
 import cvxpy as cp
@@ -34,30 +33,13 @@ import numpy as np
 import scipy.linalg
 
 from mpcarm.control.qp import QP
+from mpcarm.solvers._settings import Value as _Value
+from mpcarm.solvers._settings import eps_abs as _eps_abs
+from mpcarm.solvers._settings import eps_rel as _eps_rel
+from mpcarm.solvers._settings import highs_regularization as _highs_regularization
+from mpcarm.solvers._settings import max_iter as _max_iter
+from mpcarm.solvers._settings import time_limit as _time_limit
 from mpcarm.solvers.base import Backend, Solution, SolverSettings, Status
-
-_Value = Callable[[SolverSettings], Any]
-
-
-def _eps_abs(s: SolverSettings) -> float:
-    return s.eps_abs
-
-
-def _eps_rel(s: SolverSettings) -> float:
-    return s.eps_rel
-
-
-def _max_iter(s: SolverSettings) -> int:
-    return int(s.max_iter)
-
-
-def _time_limit(s: SolverSettings) -> float | None:
-    return s.time_limit
-
-
-def _highs_regularization(s: SolverSettings) -> float:
-    return min(1e-7, s.eps_abs)  # HiGHS' Hessian regularisation (default 1e-7) moves the solution
-
 
 TOLERANCE_KEYWORDS: dict[str, dict[str, _Value]] = {
     # CVXPY solver name: {keyword of problem.solve: value from the generic settings}

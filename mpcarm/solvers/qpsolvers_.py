@@ -44,6 +44,12 @@ import qpsolvers
 import scipy.sparse as sp
 
 from mpcarm.control.qp import QP
+from mpcarm.solvers._settings import Value as _Value
+from mpcarm.solvers._settings import eps_abs as _eps_abs
+from mpcarm.solvers._settings import eps_rel as _eps_rel
+from mpcarm.solvers._settings import highs_regularization as _highs_regularization
+from mpcarm.solvers._settings import max_iter as _max_iter
+from mpcarm.solvers._settings import time_limit as _time_limit
 from mpcarm.solvers.base import Backend, Solution, SolverSettings, Status
 
 # Solvers of qpsolvers.available_solvers that we leave out, with the reason. Every solver
@@ -54,29 +60,6 @@ from mpcarm.solvers.base import Backend, Solution, SolverSettings, Status
 # velocities, and they report an error on it.)
 EXCLUDED: dict[str, str] = {}
 
-_Value = Callable[[SolverSettings], Any]
-
-
-def _eps_abs(s: SolverSettings) -> float:
-    return s.eps_abs
-
-
-def _eps_rel(s: SolverSettings) -> float:
-    return s.eps_rel
-
-
-def _max_iter(s: SolverSettings) -> int:
-    return int(s.max_iter)
-
-
-def _time_limit(s: SolverSettings) -> float | None:
-    return s.time_limit
-
-
-def _highs_regularization(s: SolverSettings) -> float:
-    # HiGHS regularises the Hessian by qp_regularization_value (default 1e-7), which moves the
-    # solution by about as much: keep it below the requested accuracy.
-    return min(1e-7, s.eps_abs)
 
 
 TOLERANCE_KEYWORDS: dict[str, dict[str, _Value]] = {

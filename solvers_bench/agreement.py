@@ -1,0 +1,75 @@
+"""Agreement of every backend with DAQP on QPs captured from closed-loop runs.
+
+``python -m solvers_bench.agreement`` captures the QPs of every 60th step of
+``limits_fast_move`` (limits active) and ``paper_demo`` (inactive) at N = 10, both
+formulations, solves each with DAQP at tight tolerances (the reference: a dual active-set
+method is exact once its active set is found) and with every other backend, and prints the
+largest relative difference in U (``||U - U_ref|| / max(||U_ref||, 1 rad/s^2)``) and the number
+of failed solves, as the table quoted in ``docs/constrained.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command line entry point."""
+    from mpcarm.problem import load_problem
+    from mpcarm.simulation import simulate
+    from mpcarm.solvers import SolverSettings, available, get_backend
+
+    parser = argparse.ArgumentParser(prog="python -m solvers_bench.agreement", description=__doc__.splitlines()[0])
+    parser.add_argument("--backends", nargs="*", help="default: every installed backend but qr")
+    args = parser.parse_args(argv)
+    root = Path(__file__).resolve().parents[1] / "problems"
+    qps = []
+    for name in ("limits_fast_move", "paper_demo"):
+        problem = load_problem(root / f"{name}.toml")
+        for form in ("condensed", "sparse"):
+            r = simulate(problem, solver="qpsolvers:daqp", formulation=form, horizon=10, capture_every=60)
+            qps += [(form, qp) for _, qp in r.qps]
+    refs = []
+    for _, qp in qps:
+        be = get_backend("qpsolvers:daqp", SolverSettings.tight())
+        be.setup(qp)
+        refs.append(be.solve().x)
+    rows = [f"Measured {time.strftime('%Y-%m-%d')} with `python -m solvers_bench.agreement`: {len(qps)} QPs.", "",
+            "| backend | formulation | max relative difference in U | failed solves |", "|---|---|---|---|"]
+    for backend in args.backends or [b for b in available() if b not in ("qr", "qpsolvers:daqp")]:
+        settings = (SolverSettings(eps_abs=1e-8, eps_rel=1e-8, max_iter=200000) if "osqp" in backend.lower()
+                    else SolverSettings.tight())
+        for form in ("condensed", "sparse"):
+            if backend.startswith("cvxpy") and form == "sparse" and backend != "cvxpy:DAQP":
+                rows.append(f"| {backend} | {form} | not run (cvxpy's dense parameters: seconds per QP) | |")
+                continue
+            errs, failed = [], 0
+            for (f, qp), z in zip(qps, refs, strict=True):
+                if f != form:
+                    continue
+                try:
+                    be = get_backend(backend, settings)
+                    be.setup(qp)
+                    sol = be.solve()
+                except Exception:  # noqa: BLE001 - counted as a failure
+                    failed += 1
+                    continue
+                if not sol.status.ok or not sol.is_finite():
+                    failed += 1
+                    continue
+                U, Ur = qp.inputs(sol.x), qp.inputs(z)
+                errs.append(np.linalg.norm(U - Ur) / max(np.linalg.norm(Ur), 1.0))
+            worst = f"{max(errs):.1e}" if errs else "–"
+            rows.append(f"| {backend} | {form} | {worst} | {failed} of {sum(1 for f, _ in qps if f == form)} |")
+            print(rows[-1], flush=True)
+    print()
+    print("\n".join(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
