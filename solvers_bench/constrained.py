@@ -25,6 +25,12 @@ from threadpoolctl import threadpool_limits  # noqa: E402
 from solvers_bench.micro import machine_info  # noqa: E402
 
 PARTS = ("model", "build", "solve", "total")
+# Pairs left out of the default run, with the reason (``--include-slow`` runs them).
+SLOW = {
+    ("osqp", "condensed"): "OSQP on the dense condensed QP: ~0.5 s per step and many fallbacks (max_iter)",
+    ("qpsolvers:osqp", "condensed"): "as osqp condensed, without the high-accuracy settings",
+    ("qpsolvers:highs", "sparse"): "HiGHS fails on the sparse formulation (singular P), ~0.1 s per step",
+}
 
 
 def run(problem_path: str, horizon: int, warmup: int, backends: list[str] | None, include_slow: bool = False) -> dict:
@@ -34,13 +40,21 @@ def run(problem_path: str, horizon: int, warmup: int, backends: list[str] | None
     from mpcarm.solvers import available
 
     problem = load_problem(problem_path)
-    reference = simulate(problem, solver="qr", horizon=horizon).reference
+    qr = simulate(problem, solver="qr", horizon=horizon)
+    reference = qr.reference
+    s = qr.summary()
     rows = []
+    baseline = {"backend": "qr (unconstrained baseline)", "cartesian_rms_mm": s["cartesian_rms_mm"],
+                "tau_limit_excess": s["tau_limit_excess"], "qd_limit_excess": s["qd_limit_excess"],
+                "max_abs_tau": s["max_abs_tau"]}
     for name in backends or [b for b in available() if b != "qr"]:
         for form in ("condensed", "sparse"):
             if name.startswith("cvxpy") and form == "sparse" and not include_slow:
                 rows.append({"backend": name, "formulation": form,
                              "error": "skipped: cvxpy's dense parameters make the sparse form take seconds per step"})
+                continue
+            if (name, form) in SLOW and not include_slow:
+                rows.append({"backend": name, "formulation": form, "error": "skipped: " + SLOW[(name, form)]})
                 continue
             t0 = time.perf_counter()
             try:
@@ -60,7 +74,7 @@ def run(problem_path: str, horizon: int, warmup: int, backends: list[str] | None
             print(f"{name:22s} {form:9s} total median {row['total']['median']:.3f} ms  p99 {row['total']['p99']:.3f}"
                   f"  fallbacks {row['fallbacks']}", flush=True)
     return {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "problem": problem.name, "horizon": horizon,
-            "warmup": warmup, "machine": machine_info(), "rows": rows}
+            "warmup": warmup, "machine": machine_info(), "rows": rows, "baseline": baseline}
 
 
 def markdown(res: dict) -> str:
@@ -75,6 +89,7 @@ def markdown(res: dict) -> str:
         "| backend | formulation | model | build | solve | total | fallbacks | tau excess (N m) | qd excess (rad/s) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
+    b = res.get("baseline")
     ok = [r for r in res["rows"] if "error" not in r]
     for r in sorted(ok, key=lambda r: r["total"]["median"]):
         cells = " | ".join(f"{r[p]['median']:.3f} / {r[p]['p99']:.3f} / {r[p]['max']:.2f}" for p in PARTS)
@@ -82,7 +97,17 @@ def markdown(res: dict) -> str:
                      f"{r['tau_limit_excess']:.2g} | {r['qd_limit_excess']:.2g} |")
     for r in res["rows"]:
         if "error" in r:
-            lines.append(f"| {r['backend']} | {r['formulation']} | cannot run: {r['error'][:90]} | | | | | | |")
+            what = r["error"] if r["error"].startswith("skipped") else "cannot run: " + r["error"][:90]
+            lines.append(f"| {r['backend']} | {r['formulation']} | {what} | | | | | | |")
+    if b:
+        lines += ["", "Tracking and limits (excess > 0: the limit was broken; torque: planned, before saturation):", "",
+                  "| backend | formulation | Cartesian RMS (mm) | tau excess (N m) | qd excess (rad/s) |",
+                  "|---|---|---|---|---|",
+                  f"| {b['backend']} | – | {b['cartesian_rms_mm']:.3g} | {b['tau_limit_excess']:.3g} | "
+                  f"{b['qd_limit_excess']:.3g} |"]
+        for r in sorted(ok, key=lambda r: r["cartesian_rms_mm"]):
+            lines.append(f"| {r['backend']} | {r['formulation']} | {r['cartesian_rms_mm']:.3g} | "
+                         f"{r['tau_limit_excess']:.2g} | {r['qd_limit_excess']:.2g} |")
     return "\n".join(lines)
 
 

@@ -31,10 +31,6 @@ UNSUPPORTED = {
     ("qpsolvers:quadprog", "sparse"): "quadprog needs a positive definite P; the sparse P is singular",
     ("qpsolvers:highs", "sparse"): "HiGHS 1.16 stops with a solve error on the sparse formulation (singular P)",
 }
-# Backends that cannot reach the cross-check tolerance on these QPs, with the reason.
-IMPRECISE = {
-    "qpsolvers:scs": "SCS is a first-order conic solver: 1e-5 relative is beyond its practical accuracy here",
-}
 
 
 def _tight(backend: str) -> SolverSettings:
