@@ -2,4 +2,7 @@
 
 ``python -m solvers_bench.micro`` times the per-step building blocks (dynamics, the qr
 controller step) with one BLAS thread and reports medians and p99.
+``python -m solvers_bench {run,report,study,export}`` is the benchmark harness: the
+closed-loop and open-loop timing grid, its report, the constrained-vs-unconstrained study
+and the QP test-set export (see ``docs/benchmarks.md``).
 """

@@ -1,0 +1,157 @@
+"""``python -m solvers_bench {run,report,study,export}``: the benchmark harness's command line.
+
+One BLAS thread is set before numpy is imported (timing runs are serial; study workers
+inherit the setting). User errors print one line ``error: ...`` and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import argparse  # noqa: E402
+import dataclasses  # noqa: E402
+import shlex  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+
+class UserError(Exception):
+    """A mistake in the command line (reported in one line, exit 2)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise UserError(message)
+
+
+def _csv(kind: type) -> object:
+    def parse(text: str) -> tuple:
+        try:
+            return tuple(kind(x) for x in text.split(",") if x)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(f"bad list {text!r}: {exc}") from None
+    return parse
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="python -m solvers_bench", description="Benchmarks of mpcarm's QP backends.")
+    sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
+    r = sub.add_parser("run", help="closed-loop and open-loop timing grid")
+    r.add_argument("--quick", action="store_true", help="the small grid (a couple of minutes)")
+    r.add_argument("--out", default="bench_results", help="results directory (resumed when it exists)")
+    r.add_argument("--problems", type=_csv(str), help="comma-separated problem names or .toml paths")
+    r.add_argument("--backends", type=_csv(str), help="comma-separated backends")
+    r.add_argument("--horizons", type=_csv(int), help="comma-separated horizons")
+    r.add_argument("--formulations", type=_csv(str), help="condensed,sparse")
+    r.add_argument("--repeats", type=int)
+    r.add_argument("--max-steps", type=int, help="truncate every closed-loop run to this many steps")
+    r.add_argument("--capture-every", type=int)
+    r.add_argument("--no-open-loop", action="store_true")
+    rp = sub.add_parser("report", help="report.md/html and plots of a results directory")
+    rp.add_argument("results")
+    s = sub.add_parser("study", help="parallel studies (no timing)")
+    s.add_argument("name", choices=["constrained-vs-unconstrained"])
+    s.add_argument("--quick", action="store_true")
+    s.add_argument("--scheduler", help="address of a Dask distributed scheduler (default: a local process pool)")
+    s.add_argument("--out", default="study_results")
+    s.add_argument("--problems", type=_csv(str))
+    s.add_argument("--backends", type=_csv(str), help="constrained backends compared with qr")
+    s.add_argument("--mc-samples", type=int)
+    s.add_argument("--max-steps", type=int)
+    e = sub.add_parser("export", help="captured QPs as an .npz test set")
+    e.add_argument("results")
+    e.add_argument("--out", required=True)
+    return p
+
+
+def _run(args: argparse.Namespace, command: str) -> int:
+    from threadpoolctl import threadpool_limits
+
+    from mpcarm.solvers import available
+    from solvers_bench.closed_loop import run_closed_loop
+    from solvers_bench.grid import DEFAULT, QUICK, problem_path
+    from solvers_bench.open_loop import run_open_loop
+    from solvers_bench.report import write_report
+    from solvers_bench.results import write_machine
+
+    grid = QUICK if args.quick else DEFAULT
+    over = {k: getattr(args, k) for k in ("problems", "backends", "horizons", "formulations", "repeats", "max_steps",
+                                          "capture_every") if getattr(args, k) is not None}
+    if args.no_open_loop:
+        over["open_loop"] = False
+    grid = dataclasses.replace(grid, **over)
+    avail = available()
+    for prob in grid.problems:
+        if not problem_path(prob).exists():
+            raise UserError(f"no problem file {problem_path(prob)}")
+    unknown = [b for b in grid.backends if b not in avail]
+    if unknown and args.backends:
+        raise UserError(f"backend(s) not available: {', '.join(unknown)} (available: {', '.join(avail)})")
+    bad = [f for f in grid.formulations if f not in ("condensed", "sparse")]
+    if bad or any(h < 1 for h in grid.horizons) or grid.repeats < 1:
+        raise UserError("formulations must be condensed/sparse, horizons and repeats >= 1")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_machine(out, {"command": command, "grid": dataclasses.asdict(grid)})
+    with threadpool_limits(limits=1):
+        ran, skipped = run_closed_loop(grid, out, avail)
+        print(f"closed loop: {ran} runs, {skipped} already done", file=sys.stderr)
+        if grid.open_loop:
+            ran, skipped = run_open_loop(grid, out, avail)
+            print(f"open loop: {ran} solves, {skipped} already done", file=sys.stderr)
+    print(write_report(out))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the exit status."""
+    argv = sys.argv[1:] if argv is None else argv
+    command = "python -m solvers_bench " + shlex.join(argv)
+    try:
+        args = _parser().parse_args(argv)
+        if args.cmd == "run":
+            return _run(args, command)
+        if args.cmd == "report":
+            from solvers_bench.report import write_report
+            from solvers_bench.study import STUDY_CSV, write_study_report
+
+            res = Path(args.results)
+            if not res.is_dir():
+                raise UserError(f"no results directory {res}")
+            if (res / STUDY_CSV).exists():
+                print(write_study_report(res))
+            else:
+                print(write_report(res))
+            return 0
+        if args.cmd == "study":
+            from solvers_bench.study import main_study
+
+            print(main_study(Path(args.out), args.quick, args.scheduler, list(args.problems or []) or None,
+                             list(args.backends or []) or None, args.mc_samples, args.max_steps, command))
+            return 0
+        if args.cmd == "export":
+            from solvers_bench.export import export
+
+            res = Path(args.results)
+            if not res.is_dir():
+                raise UserError(f"no results directory {res}")
+            try:
+                n = export(res, Path(args.out))
+            except FileNotFoundError as exc:
+                raise UserError(str(exc)) from None
+            print(f"{n} QPs written to {args.out}")
+            return 0
+    except UserError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: finished rows are kept; run the same command again to resume", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

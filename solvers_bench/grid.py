@@ -1,0 +1,169 @@
+"""The benchmark grids: which problems, backends, horizons, formulations and starts to run.
+
+A :class:`Grid` is expanded by :func:`closed_loop_cells` into one :class:`Cell` per closed-loop
+run. Exclusions (slow or pointless combinations) are decided here, in one place, so that the
+report can list them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PROBLEMS_DIR = ROOT / "problems"
+
+#: Samples of :class:`mpcarm.references.JointReference` that are one entry per sample.
+_PER_SAMPLE = ("t", "y", "yd", "ydd", "yddd", "q", "qd", "qdd", "segment", "sigma", "sigmad", "sigmadd", "sigmaddd")
+
+
+@dataclass(frozen=True)
+class Grid:
+    """What ``python -m solvers_bench run`` runs.
+
+    Attributes
+    ----------
+    problems : tuple of str
+        Problem names (files ``problems/NAME.toml``) or paths to problem files.
+    backends : tuple of str
+        Backend names (``mpcarm.solvers.available()``); missing ones are skipped.
+    horizons : tuple of int
+        MPC horizons N.
+    formulations : tuple of str
+        ``"condensed"``, ``"sparse"`` (the "qr" baseline has its own square-root form).
+    repeats : int
+        Closed-loop repeats of every cell (timing noise).
+    max_steps : int or None
+        Truncate every run to this many steps (None: the whole reference).
+    warmup : int
+        Steps discarded from the timing statistics.
+    capture_every : int
+        Keep every ``capture_every``-th QP of the capture runs for the open-loop pass.
+    capture_backend : str
+        The backend whose warm, repeat-0 runs supply the captured QPs.
+    open_loop : bool
+        Run the open-loop pass.
+    """
+
+    problems: tuple[str, ...]
+    backends: tuple[str, ...]
+    horizons: tuple[int, ...]
+    formulations: tuple[str, ...] = ("condensed", "sparse")
+    repeats: int = 3
+    max_steps: int | None = None
+    warmup: int = 10
+    capture_every: int = 10
+    capture_backend: str = "clarabel"
+    open_loop: bool = True
+
+
+DEFAULT = Grid(
+    problems=("paper_demo", "paper_demo_payload", "limits_fast_move"),
+    backends=("qr", "osqp", "clarabel", "qpsolvers:daqp", "qpsolvers:proxqp", "qpsolvers:piqp",
+              "qpsolvers:quadprog", "qpsolvers:highs"),
+    horizons=(5, 10, 20, 40),
+    repeats=3,
+)
+
+QUICK = Grid(
+    problems=("paper_demo", "limits_fast_move"),
+    backends=("qr", "osqp", "clarabel", "qpsolvers:daqp"),
+    horizons=(5, 20),
+    repeats=1,
+    max_steps=150,
+    capture_every=15,
+)
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One closed-loop run: the key of a row of ``closed_loop.csv``."""
+
+    problem: str
+    backend: str
+    formulation: str
+    horizon: int
+    start: str
+    repeat: int
+
+    def key(self) -> tuple[str, ...]:
+        """The resume key (all strings, as read back from the CSV)."""
+        return (self.problem, self.backend, self.formulation, str(self.horizon), self.start, str(self.repeat))
+
+
+def problem_path(name: str) -> Path:
+    """The file of a problem given by name (``problems/NAME.toml``) or path."""
+    p = Path(name)
+    if p.suffix == ".toml":
+        return p
+    return PROBLEMS_DIR / f"{name}.toml"
+
+
+def problem_name(name: str) -> str:
+    """The short name of a problem given by name or path."""
+    return Path(name).stem
+
+
+def excluded(backend: str, formulation: str) -> str | None:
+    """Why a (backend, formulation) pair is left out of the grids, or None."""
+    if backend.startswith("cvxpy") and formulation == "sparse":
+        return "cvxpy with the sparse formulation takes seconds per step"
+    if backend in ("osqp", "qpsolvers:osqp") and formulation == "condensed":
+        return "OSQP with the condensed formulation takes ~0.5 s per step on the fast move"
+    return None
+
+
+def supports_warm_start(backend: str) -> bool:
+    """Whether the MPC warm_start flag changes anything for this backend."""
+    from mpcarm.solvers import get_backend
+
+    if backend == "qr":
+        return False
+    return bool(get_backend(backend).supports_warm_start)
+
+
+def closed_loop_cells(grid: Grid, available: list[str]) -> tuple[list[Cell], list[tuple[str, str, str]]]:
+    """Expand a grid into cells.
+
+    Parameters
+    ----------
+    grid : Grid
+    available : list of str
+        Installed backends.
+
+    Returns
+    -------
+    cells : list of Cell
+    skipped : list of (backend, formulation, reason)
+    """
+    cells: list[Cell] = []
+    skipped: list[tuple[str, str, str]] = []
+    for backend in grid.backends:
+        if backend not in available:
+            skipped.append((backend, "*", "not installed"))
+            continue
+        forms = ("square-root",) if backend == "qr" else grid.formulations
+        for form in forms:
+            why = excluded(backend, form)
+            if why:
+                skipped.append((backend, form, why))
+                continue
+            starts = ("warm", "cold") if supports_warm_start(backend) else ("n/a",) if backend == "qr" else ("cold",)
+            for prob in grid.problems:
+                for h in grid.horizons:
+                    for start in starts:
+                        for rep in range(grid.repeats):
+                            cells.append(Cell(problem_name(prob), backend, form, h, start, rep))
+    # Problem-major order: all backends of one problem and horizon together.
+    order = {problem_name(p): i for i, p in enumerate(grid.problems)}
+    cells.sort(key=lambda c: (order[c.problem], c.horizon, c.repeat))
+    return cells, skipped
+
+
+def truncate(reference: object, max_steps: int | None) -> object:
+    """A copy of a :class:`~mpcarm.references.JointReference` with at most ``max_steps + 1`` samples."""
+    if max_steps is None or len(reference) <= max_steps + 1:  # type: ignore[arg-type]
+        return reference
+    n = max_steps + 1
+    return dataclasses.replace(reference, **{k: getattr(reference, k)[:n] for k in _PER_SAMPLE})

@@ -1,0 +1,257 @@
+"""``python -m solvers_bench report RESULTS_DIR``: report.md, report.html and PNG plots from a results directory."""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from solvers_bench.markdown_html import to_html
+from solvers_bench.results import CLOSED_CSV, MACHINE_JSON, OPEN_CSV, STEPS_DIR, atomic_write_text, read_rows
+from solvers_bench.shgeom import normalised_shgeom
+
+#: Shift (microseconds) of the shifted geometric mean, and the time a failed solve counts as.
+SHIFT_US = 10.0
+
+LIMITATIONS = """\
+- Times are wall-clock `perf_counter` around Python calls: the Python wrapper of each solver
+  (argument conversion, qpsolvers' checks, matrix copies) is included, which favours solvers with
+  thin bindings; a C loop would be faster for all of them.
+- One machine, one run of the grid (a few repeats at most): the CPU is shared with other work, so p99
+  and max carry noise; medians are the robust numbers.
+- The qpsolvers backends are stateless: every solve sets the solver up again, and their "warm start"
+  is an initial guess only; backends without warm-start support run cold (closed loop) and, in the
+  open-loop "warm" rows, only reuse the set-up solver (update).
+- cvxpy with the sparse formulation (seconds per step) and OSQP with the condensed formulation
+  (~0.5 s per step on the fast move) are excluded from the grids; cvxpy backends are not in the
+  default grid at all.
+- The open-loop QPs are captured from the closed-loop runs of one backend on one arm model: they are
+  a small, correlated test set, not a general QP benchmark; the success tolerances are absolute.
+- Closed-loop tracking errors depend on the problem and on truncated runs (`max_steps`), not only on the solver.
+"""
+
+
+def _f(r: dict[str, str], k: str) -> float:
+    try:
+        return float(r[k])
+    except (KeyError, ValueError):
+        return float("nan")
+
+
+def _num(v: float, spec: str) -> str:
+    return "-" if not np.isfinite(v) else format(v, spec)
+
+
+def _fig() -> tuple[Any, Any]:
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(8, 4.5), dpi=100, layout="constrained")
+    return fig, fig.add_subplot()
+
+
+def _label(r: dict[str, str]) -> str:
+    return f"{r['backend']} {r['formulation']}" + ("" if r["start"] in ("n/a", "cold") else f" {r['start']}")
+
+
+def closed_loop_table(rows: list[dict[str, str]]) -> tuple[str, dict[tuple[str, ...], dict[str, float]]]:
+    """Markdown table aggregated over repeats (median of the per-run statistics)."""
+    groups: dict[tuple[str, ...], list[dict[str, str]]] = defaultdict(list)
+    for r in rows:
+        if r["status"] == "ok":
+            groups[(r["problem"], r["horizon"], r["backend"], r["formulation"], r["start"])].append(r)
+    agg: dict[tuple[str, ...], dict[str, float]] = {}
+    cols = ("total_median_ms", "total_p99_ms", "total_max_ms", "solve_median_ms", "iterations_median",
+            "deadline_misses", "fallbacks", "cartesian_rms_mm", "joint_rms_rad", "tau_limit_excess",
+            "qd_limit_excess", "timed_steps")
+    for k, rs in groups.items():
+        agg[k] = {c: float(np.nanmedian([_f(r, c) for r in rs])) if any(np.isfinite(_f(r, c)) for r in rs)
+                  else float("nan") for c in cols} | {"repeats": len(rs)}
+    lines = ["| problem | N | backend | formulation | start | total median | p99 | max | solve median | iterations "
+             "| deadline misses | fallbacks | Cartesian RMS (mm) | joint RMS (rad) | tau excess (N m) "
+             "| qd excess (rad/s) | repeats |", "|" + "---|" * 17]
+    for k in sorted(agg, key=lambda k: (k[0], int(k[1]), agg[k]["total_median_ms"])):
+        a = agg[k]
+        lines.append(f"| {k[0]} | {k[1]} | {k[2]} | {k[3]} | {k[4]} | {a['total_median_ms']:.3f} | "
+                     f"{a['total_p99_ms']:.3f} | {a['total_max_ms']:.2f} | {a['solve_median_ms']:.3f} | "
+                     f"{_num(a['iterations_median'], '.0f')} | {a['deadline_misses']:.0f}/{a['timed_steps']:.0f} | "
+                     f"{a['fallbacks']:.0f} | {a['cartesian_rms_mm']:.3f} | {a['joint_rms_rad']:.2e} | "
+                     f"{a['tau_limit_excess']:.3g} | {a['qd_limit_excess']:.3g} | {a['repeats']} |")
+    return "\n".join(lines), agg
+
+
+def open_loop_table(rows: list[dict[str, str]], timeout_us: float) -> tuple[str, dict[str, dict[str, float]]]:
+    """qpbenchmark-style table per (backend, start) over the QPs every solver saw."""
+    by: dict[str, dict[tuple[str, ...], dict[str, str]]] = defaultdict(dict)
+    for r in rows:
+        by[f"{r['backend']} {r['formulation']} ({r['start']})"][(r["problem"], r["horizon"], r["step"])] = r
+    stats: dict[str, dict[str, float]] = {}
+    if not by:
+        return "(no open-loop rows)", stats
+    times, succ = {}, {}
+    norm: dict[str, float] = {}
+    # Each formulation is its own test set: compare solvers on the QPs they all attempted.
+    for form in sorted({r["formulation"] for r in rows}):
+        names = [n for n in by if f" {form} (" in n]
+        common = set.intersection(*(set(by[n]) for n in names))
+        for name in names:
+            d = by[name]
+            qs = sorted(common)
+            t = np.array([_f(d[q], "time_ms") * 1e3 for q in qs])
+            s = np.array([d[q]["success"] == "True" for q in qs])
+            times[name], succ[name] = t, s
+            stats[name] = {"qps": len(qs), "success_rate": float(np.mean(s)) if len(s) else float("nan"),
+                           "median_ms": float(np.nanmedian(t) / 1e3) if len(t) else float("nan"),
+                           "max_primal": max((_f(d[q], "primal") for q in qs), default=float("nan")),
+                           "max_dual": max((_f(d[q], "dual") for q in qs), default=float("nan"))}
+        norm |= normalised_shgeom({n: times[n] for n in names}, {n: succ[n] for n in names}, timeout_us, SHIFT_US)
+    lines = ["| backend formulation (start) | QPs | success rate (%) | shifted geom. mean (best = 1) "
+             "| median time (ms) "
+             "| max primal residual | max dual residual |", "|---|---|---|---|---|---|---|"]
+    for name in sorted(stats, key=lambda n: (n.split(" ")[1], norm[n])):
+        s = stats[name]
+        s["shgeom"] = norm[name]
+        lines.append(f"| {name} | {s['qps']:.0f} | {100 * s['success_rate']:.1f} | {norm[name]:.2f} | "
+                     f"{s['median_ms']:.3f} | {s['max_primal']:.1e} | {s['max_dual']:.1e} |")
+    return "\n".join(lines), stats
+
+
+def _plots(out: Path, rows: list[dict[str, str]], agg: dict, ostats: dict) -> list[tuple[str, str]]:
+    figs: list[tuple[str, str]] = []
+    ok = [r for r in rows if r["status"] == "ok"]
+    # 1. step-time distributions per backend (largest horizon of each problem, repeat 0)
+    from solvers_bench.closed_loop import cell_id
+    from solvers_bench.grid import Cell
+
+    for prob in sorted({r["problem"] for r in ok}):
+        hmax = max(int(r["horizon"]) for r in ok if r["problem"] == prob)
+        sel = [r for r in ok if r["problem"] == prob and int(r["horizon"]) == hmax and r["repeat"] == "0"]
+        data, labels = [], []
+        for r in sorted(sel, key=lambda r: _f(r, "total_median_ms")):
+            f = out / STEPS_DIR / (cell_id(Cell(r["problem"], r["backend"], r["formulation"], hmax, r["start"], 0))
+                                   + ".npz")
+            if f.exists():
+                with np.load(f) as d:
+                    data.append(d["step_times"][int(d["warmup"]):, 3] * 1e3)
+                labels.append(_label(r))
+        if not data:
+            continue
+        fig, ax = _fig()
+        ax.boxplot(data, orientation="horizontal", whis=(1, 99), showfliers=True, flierprops={"markersize": 2})
+        ax.set_yticks(range(1, len(labels) + 1), labels, fontsize=7)
+        ax.set_xscale("log")
+        ax.axvline(10.0, color="r", ls=":", label="Ts")
+        ax.set_xlabel("controller step time (ms), whiskers p1..p99")
+        ax.set_title(f"{prob}, N = {hmax}: step-time distribution")
+        name = f"steps_{prob}.png"
+        fig.savefig(out / name)
+        figs.append((f"Step-time distribution, {prob}", name))
+    # 2. time against horizon, log-log, condensed solid, sparse dashed
+    for prob in sorted({k[0] for k in agg}):
+        fig, ax = _fig()
+        series: dict[tuple[str, str, str], list[tuple[int, float]]] = defaultdict(list)
+        for k, a in agg.items():
+            if k[0] == prob:
+                series[(k[2], k[3], k[4])].append((int(k[1]), a["total_median_ms"]))
+        for i, ((b, form, start), pts) in enumerate(sorted(series.items())):
+            pts.sort()
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", color=f"C{i % 10}",
+                    ls="-" if form != "sparse" else "--", label=f"{b} {form} {start}")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("horizon N")
+        ax.set_ylabel("median step time (ms)")
+        ax.set_title(f"{prob}: time against horizon (solid condensed / square-root, dashed sparse)")
+        ax.legend(fontsize=6, ncols=2)
+        name = f"horizon_{prob}.png"
+        fig.savefig(out / name)
+        figs.append((f"Time against horizon, {prob}", name))
+    # 3. success rate and shifted geometric mean
+    if ostats:
+        names = sorted(ostats, key=lambda n: (n.split(" ")[1], ostats[n]["shgeom"]))
+        fig, ax = _fig()
+        y = np.arange(len(names))
+        ax.barh(y - 0.2, [ostats[n]["shgeom"] for n in names], 0.4, label="shifted geom. mean (best = 1)")
+        ax.barh(y + 0.2, [100 * ostats[n]["success_rate"] / 100 for n in names], 0.4, label="success rate (1 = 100 %)")
+        ax.set_yticks(y, names, fontsize=7)
+        ax.legend(fontsize=7)
+        ax.set_title("open loop: success rate and normalised shifted geometric mean of time")
+        fig.savefig(out / "open_loop.png")
+        figs.append(("Open loop: success and time", "open_loop.png"))
+    # 4. tracking error per backend, and 5. time against error
+    if agg:
+        fig, ax = _fig()
+        fig2, ax2 = _fig()
+        keys = sorted(agg, key=lambda k: (k[0], int(k[1]), k[2], k[3], k[4]))
+        labels = [f"{k[0]} N{k[1]} {k[2]} {k[3]} {k[4]}" for k in keys]
+        ax.barh(range(len(keys)), [agg[k]["cartesian_rms_mm"] for k in keys])
+        ax.set_yticks(range(len(keys)), labels, fontsize=5)
+        ax.set_xlabel("Cartesian RMS tracking error (mm)")
+        ax.set_title("tracking error per run")
+        fig.savefig(out / "tracking.png")
+        for i, prob in enumerate(sorted({k[0] for k in keys})):
+            ks = [k for k in keys if k[0] == prob]
+            ax2.scatter([agg[k]["total_median_ms"] for k in ks], [agg[k]["cartesian_rms_mm"] for k in ks],
+                        color=f"C{i}", label=prob, s=12)
+            for k in ks:
+                ax2.annotate(f"{k[2]} N{k[1]}", (agg[k]["total_median_ms"], agg[k]["cartesian_rms_mm"]), fontsize=5)
+        ax2.set_xscale("log")
+        ax2.set_xlabel("median step time (ms)")
+        ax2.set_ylabel("Cartesian RMS error (mm)")
+        ax2.set_title("time against error (lower left is better)")
+        ax2.legend(fontsize=7)
+        fig2.savefig(out / "pareto.png")
+        figs += [("Tracking error", "tracking.png"), ("Time against error", "pareto.png")]
+    return figs
+
+
+def write_report(out: str | Path) -> Path:
+    """Write ``report.md``, ``report.html`` and the PNGs into the results directory; return report.md."""
+    out = Path(out)
+    machine = json.loads((out / MACHINE_JSON).read_text()) if (out / MACHINE_JSON).exists() else {}
+    rows = read_rows(out / CLOSED_CSV)
+    orows = read_rows(out / OPEN_CSV)
+    ts_ms = float(next((r["Ts_ms"] for r in rows if r.get("Ts_ms")), 10.0))
+    ctab, agg = closed_loop_table(rows)
+    otab, ostats = open_loop_table(orows, ts_ms * 1e3)
+    figs = _plots(out, rows, agg, ostats)
+    excl = json.loads((out / "excluded.json").read_text()) if (out / "excluded.json").exists() else []
+    errors = [r for r in rows if r["status"] != "ok"]
+    blas = ", ".join(f"{b.get('internal_api')} {b.get('version')} ({b.get('num_threads')} thread(s))"
+                     for b in machine.get("blas", []))
+    vers = ", ".join(f"{k} {v}" for k, v in machine.get("versions", {}).items() if v)
+    md = [
+        "# Solver benchmark report", "",
+        f"Results directory `{out.name}`, command `{machine.get('command', 'python -m solvers_bench run')}`, "
+        f"date {machine.get('date', '?')}.", "",
+        f"Machine: {machine.get('cpu', '?')}, {machine.get('cores', '?')} cores, Python {machine.get('python', '?')}; "
+        f"BLAS: {blas or '?'}; thread variables {machine.get('thread_env', {})}. Timing runs serial, one BLAS thread.",
+        "", f"Versions: {vers}.", "",
+        "## Closed loop", "",
+        f"{len(rows)} runs. Times in ms per controller step (model + build + solve), first "
+        f"{machine.get('grid', {}).get('warmup', '?')} steps discarded; deadline misses count steps longer than "
+        f"Ts = {ts_ms:g} ms. Each cell is the median over repeats of the per-run statistic.", "",
+        ctab, "",
+    ]
+    if errors:
+        md += ["Runs that failed:", ""] + [f"- {r['backend']} {r['formulation']} N={r['horizon']}: {r['error']}"
+                                          for r in errors] + [""]
+    if excl:
+        md += ["Excluded from the grid:", ""] + [f"- {b} ({f}): {why}" for b, f, why in excl] + [""]
+    md += ["## Open loop", "",
+           f"{len(orows)} solves of the captured QPs. Success: status ok and primal, dual and complementarity "
+           "residuals (inf-norm, absolute) within 1e-4. Shifted geometric mean as in qpbenchmark: "
+           f"exp(mean(log(t + sh))) - sh with t in microseconds, sh = {SHIFT_US:g} us, a failure counted at "
+           f"Ts = {ts_ms * 1e3:g} us, normalised so that the best of each formulation is 1.0; computed over the QPs "
+           "every "
+           "(backend, start) attempted. Time: perf_counter around setup + solve (cold) or update + warm_start + "
+           "solve (warm).", "", otab, "", "## Plots", ""]
+    for title, name in figs:
+        md += [f"### {title}", "", f"![{title}]({name})", ""]
+    md += ["## Limitations", "", "What the numbers do not show:", "", LIMITATIONS]
+    text = "\n".join(md)
+    atomic_write_text(out / "report.md", text)
+    atomic_write_text(out / "report.html", to_html(text, "solver benchmark report"))
+    return out / "report.md"

@@ -1,0 +1,238 @@
+"""``python -m solvers_bench study constrained-vs-unconstrained``: what the limits cost and what they save.
+
+The same problems are run with the unconstrained "qr" baseline and with constrained backends,
+with and without the 0.25 kg payload (the nominal part), and over random payloads, noise seeds
+and model errors (``mass_scale``; the Monte-Carlo part). Studies do not measure time, so the runs
+go in parallel: a process pool (two workers) by default, or a Dask cluster with ``--scheduler``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from solvers_bench.grid import problem_name, problem_path, truncate
+from solvers_bench.markdown_html import to_html
+from solvers_bench.results import Table, atomic_save_npz, atomic_write_text, read_rows, write_machine
+
+STUDY_CSV = "study.csv"
+NEAR = 0.98
+KEY = ("case",)
+FIELDS = ("case", "part", "problem", "controller", "payload", "mass_scale", "seed", "noise_q", "status", "error",
+          "steps", "cartesian_rms_mm", "cartesian_max_mm", "joint_rms_rad", "tau_limit_excess", "qd_limit_excess",
+          "q_limit_excess", "max_abs_tau", "energy_tau2_Ts", "near_tau", "near_qd", "fallbacks")
+
+
+def make_cases(problems: list[str], constrained: list[str], mc_samples: int, max_steps: int | None) -> list[dict]:
+    """The study's runs: nominal (payload 0 and 0.25) and Monte-Carlo samples, each with every controller."""
+    cases = []
+    rng = np.random.default_rng(2024)
+    for prob in problems:
+        for ctrl in ["qr", *constrained]:
+            for payload in (0.0, 0.25):
+                cases.append({"case": f"nominal__{problem_name(prob)}__{ctrl}__p{payload:g}", "part": "nominal",
+                              "problem": prob, "controller": ctrl, "payload": payload, "mass_scale": 1.0, "seed": 0,
+                              "noise_q": 0.0, "max_steps": max_steps})
+        for i in range(mc_samples):
+            payload, mass, seed = float(rng.uniform(0.0, 0.25)), float(rng.uniform(0.9, 1.1)), i + 1
+            for ctrl in ["qr", *constrained]:
+                cases.append({"case": f"mc__{problem_name(prob)}__{ctrl}__s{i}", "part": "monte-carlo",
+                              "problem": prob, "controller": ctrl, "payload": round(payload, 4),
+                              "mass_scale": round(mass, 4), "seed": seed, "noise_q": 1e-4, "max_steps": max_steps})
+    return cases
+
+
+def run_case(case: dict) -> dict[str, Any]:
+    """Run one study case (in a worker); returns the CSV row and, for nominal cases, trajectories."""
+    import dataclasses
+
+    from mpcarm import Arm
+    from mpcarm.problem import load_problem
+    from mpcarm.references import make_reference
+    from mpcarm.simulation import simulate
+
+    row = {k: case[k] for k in FIELDS if k in case}
+    try:
+        p = load_problem(problem_path(case["problem"]))
+        p = dataclasses.replace(p, simulation=dataclasses.replace(
+            p.simulation, payload=case["payload"], mass_scale=case["mass_scale"], seed=case["seed"],
+            noise_q=case["noise_q"], noise_qd=10 * case["noise_q"]))
+        ref = make_reference(Arm(p.controller_arm()), p.path, p.path_limits, Ts=p.Ts, hold_start=p.hold_start,
+                             hold_end=p.hold_end)
+        r = simulate(p, solver=case["controller"], reference=truncate(ref, case.get("max_steps")))
+    except Exception as exc:  # noqa: BLE001 - reported as a row
+        return {"row": row | {"problem": problem_name(case["problem"]), "status": "error",
+                              "error": f"{type(exc).__name__}: {exc}"[:300]}}
+    s = r.summary()
+    lim = r.limits
+    row |= {"problem": p.name, "status": "ok", "error": "", "steps": s["steps"],
+            **{k: s[k] for k in ("cartesian_rms_mm", "cartesian_max_mm", "joint_rms_rad", "tau_limit_excess",
+                                 "qd_limit_excess", "q_limit_excess", "max_abs_tau", "energy_tau2_Ts", "fallbacks")},
+            "near_tau": np.mean(np.abs(r.tau_planned) >= NEAR * lim.tau_max, axis=0).tolist(),
+            "near_qd": np.mean(np.abs(r.qd) >= NEAR * lim.qd_max, axis=0).tolist()}
+    out: dict[str, Any] = {"row": row}
+    if case["part"] == "nominal":
+        out["traj"] = {"t": r.t, "qd": r.qd, "tau": r.tau_planned, "tau_applied": r.tau_applied,
+                       "tau_max": lim.tau_max, "qd_max": lim.qd_max, "err_mm": r.cartesian_error() * 1e3}
+    return out
+
+
+def run_study(out: Path, cases: list[dict], scheduler: str | None = None, workers: int = 2,
+              progress: bool = True) -> tuple[int, int]:
+    """Run the cases not yet in ``study.csv``, in parallel; rows are appended as they finish."""
+    from tqdm import tqdm
+
+    table = Table(out / STUDY_CSV, FIELDS, KEY)
+    todo = [c for c in cases if not table.done([c["case"]])]
+    bar = tqdm(total=len(todo), desc="study", unit="run", disable=not progress)
+
+    def done(res: dict) -> None:
+        if "traj" in res:
+            atomic_save_npz(out / "traj" / f"{res['row']['case']}.npz", **res["traj"])
+        table.append(res["row"])
+        bar.update()
+
+    if scheduler:
+        from distributed import Client, as_completed
+
+        with Client(scheduler) as client:
+            futures = client.map(run_case, todo, pure=False)
+            for fut in as_completed(futures):
+                done(fut.result())
+    else:
+        from concurrent.futures import ProcessPoolExecutor
+        from concurrent.futures import as_completed as cf_completed
+
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futs = [pool.submit(run_case, c) for c in todo]
+            for fut in cf_completed(futs):
+                done(fut.result())
+    bar.close()
+    return len(todo), len(cases) - len(todo)
+
+
+def _j(r: dict[str, str], k: str) -> list[float]:
+    return json.loads(r[k]) if r.get(k) else []
+
+
+def _overlay(out: Path, prob: str, payload: str, ctrls: list[str]) -> str | None:
+    from matplotlib.figure import Figure
+
+    trajs = {c: out / "traj" / f"nominal__{prob}__{c}__p{payload}.npz" for c in ctrls}
+    trajs = {c: f for c, f in trajs.items() if f.exists()}
+    if len(trajs) < 2:
+        return None
+    fig = Figure(figsize=(14, 5.5), dpi=90, layout="constrained")
+    axs = fig.subplots(2, 5, sharex=True)
+    for i, (c, f) in enumerate(trajs.items()):
+        with np.load(f) as d:
+            t = d["t"]
+            for j in range(5):
+                axs[0, j].plot(t, d["qd"][:, j], color=f"C{i}", lw=1, label=c)
+                axs[1, j].plot(t[:-1], d["tau"][:, j], color=f"C{i}", lw=1, label=c)
+                if i == 0:
+                    for a, lim in ((axs[0, j], d["qd_max"][j]), (axs[1, j], d["tau_max"][j])):
+                        a.axhline(lim, color="k", ls=":", lw=0.8)
+                        a.axhline(-lim, color="k", ls=":", lw=0.8)
+    for j in range(5):
+        axs[0, j].set_title(f"joint {j + 1}")
+        axs[1, j].set_xlabel("t (s)")
+    axs[0, 0].set_ylabel("qd (rad/s)")
+    axs[1, 0].set_ylabel("planned tau (N m)")
+    axs[0, 0].legend(fontsize=7)
+    fig.suptitle(f"{prob}, payload {payload} kg: joint speeds and torques against their limits (dotted)")
+    name = f"overlay_{prob}_p{payload}.png"
+    fig.savefig(out / name)
+    return name
+
+
+def write_study_report(out: Path) -> Path:
+    """Write study.md, study.html and the overlay PNGs."""
+    rows = [r for r in read_rows(out / STUDY_CSV) if r["status"] == "ok"]
+    nom = [r for r in rows if r["part"] == "nominal"]
+    mc = [r for r in rows if r["part"] == "monte-carlo"]
+    machine = json.loads((out / "machine.json").read_text()) if (out / "machine.json").exists() else {}
+    fmt = lambda v: ", ".join(f"{x:.3g}" for x in v)  # noqa: E731
+    md = ["# Constrained against unconstrained MPC", "",
+          f"Command `{machine.get('command', 'python -m solvers_bench study constrained-vs-unconstrained')}`, "
+          f"date {machine.get('date', '?')}. The unconstrained baseline is `qr` (square-root least squares, "
+          "no limits; the actuators saturate the torque it asks for); the constrained controllers solve the QP "
+          "with the torque, speed and position limits of each problem. Limit excess is the largest "
+          "`|x| - limit` over the run (negative: the limit was never reached); `near` is the fraction of steps "
+          f"with `|tau| >= {NEAR} tau_max` (planned torque) or `|qd| >= {NEAR} qd_max`, per joint; energy is "
+          "`sum tau_applied^2 Ts`.", "",
+          "## Nominal runs", "",
+          "| problem | payload (kg) | controller | Cartesian RMS / max (mm) | joint RMS (rad) | tau excess (N m) "
+          "| qd excess (rad/s) | q excess (rad) | peak tau per joint (N m) | energy | near tau | near qd "
+          "| fallbacks |", "|" + "---|" * 13]
+    for r in sorted(nom, key=lambda r: (r["problem"], float(r["payload"]), r["controller"] != "qr")):
+        md.append(f"| {r['problem']} | {float(r['payload']):g} | {r['controller']} | "
+                  f"{float(r['cartesian_rms_mm']):.3f} / {float(r['cartesian_max_mm']):.3f} | "
+                  f"{float(r['joint_rms_rad']):.2e} | {float(r['tau_limit_excess']):.3g} | "
+                  f"{float(r['qd_limit_excess']):.3g} | {float(r['q_limit_excess']):.3g} | "
+                  f"{fmt(_j(r, 'max_abs_tau'))} | "
+                  f"{float(r['energy_tau2_Ts']):.4g} | {fmt(_j(r, 'near_tau'))} | {fmt(_j(r, 'near_qd'))} | "
+                  f"{r['fallbacks']} |")
+    md += ["", "## What the limits cost and what they save", ""]
+    by = {(r["problem"], float(r["payload"]), r["controller"]): r for r in nom}
+    for (prob, payload, ctrl), r in sorted(by.items()):
+        base = by.get((prob, payload, "qr"))
+        if ctrl == "qr" or base is None:
+            continue
+        d_rms = float(r["cartesian_rms_mm"]) - float(base["cartesian_rms_mm"])
+        md.append(f"- **{prob}, payload {payload:g} kg, {ctrl}**: Cartesian RMS error "
+                  f"{float(base['cartesian_rms_mm']):.3f} mm (qr) -> {float(r['cartesian_rms_mm']):.3f} mm "
+                  f"({d_rms:+.3f} mm); torque excess {float(base['tau_limit_excess']):.3g} -> "
+                  f"{float(r['tau_limit_excess']):.3g} N m; speed excess {float(base['qd_limit_excess']):.3g} -> "
+                  f"{float(r['qd_limit_excess']):.3g} rad/s; energy {float(base['energy_tau2_Ts']):.4g} -> "
+                  f"{float(r['energy_tau2_Ts']):.4g}.")
+    md += ["", "## Monte Carlo", "",
+           "Payload uniform in [0, 0.25] kg (unknown to the controller), plant masses and inertias scaled by a "
+           "factor uniform in [0.9, 1.1], measurement noise 1e-4 rad and 1e-3 rad/s with one seed per sample. "
+           "Mean ± standard deviation (max) over the samples.", "",
+           "| problem | controller | samples | Cartesian RMS (mm) | tau excess (N m) | qd excess (rad/s) "
+           "| runs exceeding tau_max | runs exceeding qd_max | energy |", "|---|---|---|---|---|---|---|---|---|"]
+    groups: dict[tuple[str, str], list[dict[str, str]]] = defaultdict(list)
+    for r in mc:
+        groups[(r["problem"], r["controller"])].append(r)
+    for (prob, ctrl), rs in sorted(groups.items()):
+        def ms(k: str, rs: list[dict[str, str]] = rs) -> str:
+            v = np.array([float(r[k]) for r in rs])
+            return f"{v.mean():.3g} ± {v.std():.2g} ({v.max():.3g})"
+        vt = sum(float(r["tau_limit_excess"]) > 1e-6 for r in rs)
+        vq = sum(float(r["qd_limit_excess"]) > 1e-6 for r in rs)
+        md.append(f"| {prob} | {ctrl} | {len(rs)} | {ms('cartesian_rms_mm')} | {ms('tau_limit_excess')} | "
+                  f"{ms('qd_limit_excess')} | {vt}/{len(rs)} | {vq}/{len(rs)} | {ms('energy_tau2_Ts')} |")
+    md += ["", "## Trajectories", ""]
+    ctrls = sorted({r["controller"] for r in nom}, key=lambda c: c != "qr")
+    for prob in sorted({r["problem"] for r in nom}):
+        for payload in ("0", "0.25"):
+            name = _overlay(out, prob, payload, ctrls)
+            if name:
+                md += [f"![{prob} payload {payload}]({name})", ""]
+    md += ["## Limitations", "",
+           "- One arm model and two or three paths; the Monte-Carlo part has few samples (see the count).",
+           "- Excess is measured on the planned torque and on the simulated speeds; the applied torque is saturated.",
+           "- Soft speed and position limits may be exceeded by design (exact L1 penalty), hard torque limits not.",
+           ""]
+    text = "\n".join(md)
+    atomic_write_text(out / "study.md", text)
+    atomic_write_text(out / "study.html", to_html(text, "constrained vs unconstrained"))
+    return out / "study.md"
+
+
+def main_study(out: Path, quick: bool, scheduler: str | None, problems: list[str] | None, backends: list[str] | None,
+               mc_samples: int | None, max_steps: int | None, command: str, progress: bool = True) -> Path:
+    """Run the study and write its report."""
+    problems = problems or ["paper_demo", "limits_fast_move"]
+    constrained = backends or (["clarabel"] if quick else ["clarabel", "qpsolvers:daqp"])
+    n_mc = mc_samples if mc_samples is not None else (2 if quick else 12)
+    out.mkdir(parents=True, exist_ok=True)
+    write_machine(out, {"command": command, "study": {"problems": problems, "controllers": ["qr", *constrained],
+                                                      "mc_samples": n_mc, "max_steps": max_steps}})
+    run_study(out, make_cases(problems, constrained, n_mc, max_steps), scheduler, progress=progress)
+    return write_study_report(out)

@@ -1,0 +1,131 @@
+"""Smoke tests of the benchmark harness ``solvers_bench``: run, report, export, study (process pool and Dask)."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from solvers_bench.__main__ import main
+from solvers_bench.results import Table, read_rows
+from solvers_bench.shgeom import normalised_shgeom, shgeom
+
+TINY = ["--quick", "--problems", "paper_demo", "--horizons", "5", "--backends", "qr,clarabel,qpsolvers:daqp",
+        "--max-steps", "40"]
+
+
+def test_shgeom_matches_qpbenchmark_definition() -> None:
+    v = np.array([1.0, 10.0, 100.0])
+    assert shgeom(v, 10.0) == pytest.approx(np.exp(np.mean(np.log(v + 10.0))) - 10.0)
+    assert shgeom(np.array([5.0, 5.0]), 1.0) == pytest.approx(5.0)
+    with pytest.raises(ValueError):
+        shgeom(np.array([-1.0]), 10.0)
+    norm = normalised_shgeom({"a": np.array([1.0, 2.0]), "b": np.array([1.0, 2.0])},
+                             {"a": np.array([True, True]), "b": np.array([True, False])}, timeout=1000.0)
+    assert norm["a"] == 1.0 and norm["b"] > 10.0
+
+
+def test_table_resume(tmp_path: Path) -> None:
+    t = Table(tmp_path / "x.csv", ["a", "b", "v"], ["a", "b"])
+    t.append({"a": "p", "b": 1, "v": 0.5})
+    with (tmp_path / "x.csv").open("a") as fh:  # a row cut short by Ctrl-C
+        fh.write("q,2")
+    t2 = Table(tmp_path / "x.csv", ["a", "b", "v"], ["a", "b"])
+    assert t2.done(("p", 1)) and not t2.done(("q", 3))
+    with pytest.raises(ValueError):
+        Table(tmp_path / "x.csv", ["other"], ["other"])
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("bench")
+    assert main(["run", *TINY, "--out", str(out)]) == 0
+    return out
+
+
+def test_run_writes_rows_machine_and_report(results: Path) -> None:
+    closed = read_rows(results / "closed_loop.csv")
+    # qr (1) + clarabel (cold, 2 formulations) + daqp (warm and cold, 2 formulations)
+    assert len(closed) == 7
+    assert all(r["status"] == "ok" for r in closed)
+    assert {r["start"] for r in closed} == {"n/a", "cold", "warm"}
+    for r in closed:
+        assert float(r["total_median_ms"]) > 0 and int(r["timed_steps"]) == 30
+        assert float(r["cartesian_rms_mm"]) >= 0
+    opened = read_rows(results / "open_loop.csv")
+    assert opened and {r["start"] for r in opened} == {"cold", "warm"}
+    assert all(r["success"] == "True" for r in opened)
+    machine = json.loads((results / "machine.json").read_text())
+    assert machine["cores"] >= 1 and machine["versions"]["numpy"] and "thread_env" in machine
+    md = (results / "report.md").read_text()
+    for section in ("## Closed loop", "## Open loop", "## Limitations", "shifted geom. mean"):
+        assert section in md
+    assert (results / "report.html").read_text().count("<img") >= 4
+    for png in ("steps_paper_demo.png", "horizon_paper_demo.png", "open_loop.png", "pareto.png", "tracking.png"):
+        assert (results / png).stat().st_size > 1000
+
+
+def test_rerun_skips_done_rows_and_report_command(results: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    before = (results / "closed_loop.csv").read_text(), (results / "open_loop.csv").read_text()
+    assert main(["run", *TINY, "--out", str(results)]) == 0
+    assert ((results / "closed_loop.csv").read_text(), (results / "open_loop.csv").read_text()) == before
+    assert "0 runs, 7 already done" in capsys.readouterr().err
+    assert main(["report", str(results)]) == 0
+
+
+def test_export_readable_with_numpy_scipy(results: Path, tmp_path: Path) -> None:
+    from solvers_bench.export import load_qp
+
+    assert main(["export", str(results), "--out", str(tmp_path)]) == 0
+    with (tmp_path / "index.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert rows and {r["formulation"] for r in rows} == {"condensed", "sparse"}
+    for r in rows:
+        qp = load_qp(tmp_path / r["file"])
+        assert qp["P"].shape == (int(r["n"]), int(r["n"])) and qp["A"].shape == (int(r["m"]), int(r["n"]))
+        with np.load(tmp_path / r["solution"]) as s:
+            x, y = s["x"], s["y"]
+        Ax = qp["A"] @ x
+        assert np.all(Ax >= qp["l"] - 1e-6) and np.all(Ax <= qp["u"] + 1e-6)
+        assert np.max(np.abs(qp["P"] @ x + qp["q"] + qp["A"].T @ y)) < 1e-5
+        assert 0.5 * x @ (qp["P"] @ x) + qp["q"] @ x == pytest.approx(float(r["ref_objective"]), abs=1e-8)
+
+
+@pytest.mark.parametrize("argv", [
+    ["run", "--backends", "nope"],
+    ["run", "--problems", "no_such_problem"],
+    ["run", "--horizons", "x"],
+    ["report", "/nonexistent/dir"],
+    ["export", "/nonexistent/dir", "--out", "/tmp/x"],
+    ["study", "other-study"],
+])
+def test_user_errors_one_line_exit_2(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "\n" not in err
+
+
+STUDY = ["study", "constrained-vs-unconstrained", "--quick", "--problems", "limits_fast_move", "--backends", "clarabel",
+         "--max-steps", "40"]
+
+
+def test_study_process_pool(tmp_path: Path) -> None:
+    assert main([*STUDY, "--mc-samples", "1", "--out", str(tmp_path)]) == 0
+    rows = read_rows(tmp_path / "study.csv")
+    assert len(rows) == 6 and all(r["status"] == "ok" for r in rows)
+    md = (tmp_path / "study.md").read_text()
+    assert "What the limits cost" in md and "Monte Carlo" in md
+    assert (tmp_path / "overlay_limits_fast_move_p0.25.png").exists()
+    assert len(json.loads(rows[0]["near_tau"])) == 5
+
+
+def test_study_dask_local_cluster(tmp_path: Path) -> None:
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cl:
+        assert main([*STUDY, "--mc-samples", "0", "--scheduler", cl.scheduler_address, "--out", str(tmp_path)]) == 0
+    rows = read_rows(tmp_path / "study.csv")
+    assert len(rows) == 4 and {r["controller"] for r in rows} == {"qr", "clarabel"}
+    assert (tmp_path / "study.html").exists()
