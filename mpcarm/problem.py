@@ -17,7 +17,7 @@ import numpy as np
 from mpcarm.arm.parameters import NJ, ArmParameters
 from mpcarm.control.constraints import GROUPS, LimitSettings
 from mpcarm.control.mpc import Weights
-from mpcarm.exceptions import MpcarmError, ProblemFileError
+from mpcarm.exceptions import MpcarmError, ParameterError, PathError, ProblemFileError
 from mpcarm.references import Arc, Line, Path, PathLimits
 
 _MISSING = object()
@@ -208,7 +208,13 @@ def _read_path(t: _Table) -> tuple[Path, PathLimits, float, float]:
     hold_start = t.number("hold_start", 0.2, lo=0.0, hi=60.0)
     hold_end = t.number("hold_end", 0.5, lo=0.0, hi=60.0)
     t.finish()
-    return Path(start=start, segments=segments, point=point, s=s), limits, hold_start, hold_end
+    try:
+        path = Path(start=start, segments=segments, point=point, s=s)
+    except PathError as exc:  # a degenerate segment (an arc through collinear points, ...)
+        raise t.error(f"segments[{exc.segment}]", str(exc)) from exc
+    except ParameterError as exc:
+        raise t.error(exc.field, str(exc)) from exc
+    return path, limits, hold_start, hold_end
 
 
 def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir: FsPath | None = None) -> Problem:

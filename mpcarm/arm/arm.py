@@ -24,6 +24,15 @@ def _vector(x: object, name: str) -> np.ndarray:
     return arr
 
 
+def _finite_result(out: np.ndarray, inputs: dict[str, np.ndarray]) -> np.ndarray:
+    """Return ``out`` when finite, else raise ParameterError naming the largest input."""
+    if np.all(np.isfinite(out)):
+        return out
+    name = max(inputs, key=lambda k: float(np.max(np.abs(inputs[k]))))
+    raise ParameterError(name, "the dynamics overflow for these values (far outside the arm's range); "
+                         "check the units (rad, rad/s, N m)", inputs[name])
+
+
 class Arm:
     """The 5-DOF articulated arm of the paper.
 
@@ -172,16 +181,25 @@ class Arm:
 
     def forward_dynamics(self, q: object, qd: object, tau: object) -> np.ndarray:
         """Joint accelerations (rad/s^2), eq. (12): ``qdd = M^-1 (tau - N qd - g)``."""
+        q = _vector(q, "q")
         qd = _vector(qd, "qd")
         tau = _vector(tau, "tau")
-        M, N, g = self._rb.terms(_vector(q, "q"), qd)
-        return np.linalg.solve(M, tau - N @ qd - g)
+        inputs = {"q": q, "qd": qd, "tau": tau}
+        M, N, g = self._rb.terms(q, qd)
+        with np.errstate(all="ignore"):
+            rhs = tau - N @ qd - g
+        _finite_result(np.concatenate([M.ravel(), rhs]), inputs)
+        return _finite_result(np.linalg.solve(M, rhs), inputs)
 
     def inverse_dynamics(self, q: object, qd: object, qdd: object) -> np.ndarray:
         """Joint torques (N m), eq. (11): ``tau = M qdd + N qd + g``."""
+        q = _vector(q, "q")
         qd = _vector(qd, "qd")
-        M, N, g = self._rb.terms(_vector(q, "q"), qd)
-        return M @ _vector(qdd, "qdd") + N @ qd + g
+        qdd = _vector(qdd, "qdd")
+        M, N, g = self._rb.terms(q, qd)
+        with np.errstate(all="ignore"):
+            tau = M @ qdd + N @ qd + g
+        return _finite_result(tau, {"q": q, "qd": qd, "qdd": qdd})
 
     def energy(self, q: object, qd: object) -> float:
         """Kinetic plus potential energy (J), potential zero at z = 0."""

@@ -46,6 +46,12 @@ GROUPS = ("torque", "velocity", "position", "du")
 """Constraint groups, in the order their rows appear in the QP."""
 
 
+def _number(field: str, value: object) -> float:
+    if isinstance(value, (bool, str)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ParameterError(field, f"must be a number, got {value!r}", value)
+    return float(value)
+
+
 def _soft_default() -> dict[str, bool]:
     return {"torque": False, "velocity": True, "position": True, "du": True}
 
@@ -91,6 +97,15 @@ class LimitSettings:
     margin: float = 0.005
 
     def __post_init__(self) -> None:
+        for name in ("torque", "velocity", "position"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ParameterError(f"limits.{name}", f"must be true or false, got {getattr(self, name)!r}",
+                                     getattr(self, name))
+        if not isinstance(self.soft, dict):
+            raise ParameterError("limits.soft", f"must map group names to true/false, got {self.soft!r}", self.soft)
+        bad = [k for k, v in self.soft.items() if not isinstance(v, (bool, np.bool_))]
+        if bad:
+            raise ParameterError(f"limits.soft.{bad[0]}", "must be true or false", self.soft[bad[0]])
         soft = {**_soft_default(), **dict(self.soft)}
         unknown = sorted(set(soft) - set(GROUPS))
         if unknown:
@@ -100,7 +115,10 @@ class LimitSettings:
             v = getattr(self, name)
             if v is None:
                 continue
-            arr = np.broadcast_to(np.asarray(v, dtype=float), (NJ,)).copy()
+            try:
+                arr = np.broadcast_to(np.asarray(v, dtype=float), (NJ,)).copy()
+            except (TypeError, ValueError) as exc:
+                raise ParameterError(f"limits.{name}", f"must be a number or 5 numbers, got {v!r}", v) from exc
             if not np.all(np.isfinite(arr)):
                 raise ParameterError(f"limits.{name}", "must be finite", v)
             if name in ("tau_max", "qd_max", "du_max") and np.any(arr <= 0):
@@ -108,12 +126,12 @@ class LimitSettings:
             object.__setattr__(self, name, arr)
         if self.q_min is not None and self.q_max is not None and np.any(self.q_min >= self.q_max):
             raise ParameterError("limits.q_min", "every q_min must be below q_max", self.q_min)
-        margin = float(self.margin)
+        margin = _number("limits.margin", self.margin)
         if not 0.0 <= margin < 0.5:
             raise ParameterError("limits.margin", f"must lie in [0, 0.5), got {margin}", margin)
         object.__setattr__(self, "margin", margin)
         for name in ("soft_l1", "soft_l2"):
-            v = float(getattr(self, name))
+            v = _number(f"limits.{name}", getattr(self, name))
             if not np.isfinite(v) or v <= 0:
                 raise ParameterError(f"limits.{name}", f"must be finite and > 0, got {v}", v)
             object.__setattr__(self, name, v)

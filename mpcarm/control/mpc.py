@@ -181,6 +181,8 @@ class MPC:
         if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or not 1 <= horizon <= 1000:
             raise ParameterError("horizon", f"must be an integer in [1, 1000], got {horizon!r}", horizon)
         try:
+            if isinstance(Ts, (bool, str, bytes)):
+                raise TypeError(type(Ts).__name__)
             Ts = float(Ts)
         except (TypeError, ValueError) as exc:
             raise ParameterError("Ts", f"must be a number of seconds, got {Ts!r}", Ts) from exc
@@ -291,6 +293,9 @@ class MPC:
             sm = StepModel(x=x, w=w, M=M, g=g, E=E, phi1=phi1, phi2=phi2, W=Wk, Hq=Hq, Ek=Ek, Hv=Hv,
                            u_prev=self._u_prev)
             res = self._step_qp(sm, Fx, t0, t1)
+        if not (np.all(np.isfinite(res.tau)) and np.all(np.isfinite(res.U)) and np.all(np.isfinite(res.Y))):
+            raise ParameterError("x", "the step gives non-finite torques or predictions at this state (joint "
+                                 "speeds far too large?); check the measured state and its units (rad, rad/s)", x)
         self._u_prev = res.u.copy()
         self.k += 1
         return res
@@ -349,10 +354,15 @@ class MPC:
             reason = self._reject(qp, sol, solve_wall)
         except Exception as exc:  # noqa: BLE001 - any solver failure falls back, never stops the run
             reason = f"exception: {type(exc).__name__}: {exc}"
+            sol = None  # whatever the backend returned is not used
             self._set_up = False  # set up again at the next step
         t3 = time.perf_counter()
         if reason and self.strict:
-            status = sol.status.value if sol is not None else "exception"
+            status = ("exception" if sol is None or reason.startswith("exception")
+                      else sol.status.value if reason.startswith("status")
+                      else "non_finite" if reason.startswith("non-finite")
+                      else "time_budget" if reason.startswith("time budget")
+                      else "kkt")
             if status in ("primal_infeasible", "dual_infeasible"):
                 raise InfeasibleError(self.solver, status, reason + "; soften or widen the limits", step=self.k)
             raise SolverError(self.solver, status, reason, step=self.k)

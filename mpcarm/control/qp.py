@@ -241,6 +241,20 @@ class QPBuilder:
                  Ts: float = 0.01) -> None:
         if formulation not in FORMULATIONS:
             raise ParameterError("formulation", f"must be one of {FORMULATIONS}, got {formulation!r}", formulation)
+        if not isinstance(limits, LimitSettings):
+            raise ParameterError("limits", f"must be LimitSettings, got {type(limits).__name__}", limits)
+        if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or not 1 <= horizon <= 1000:
+            raise ParameterError("horizon", f"must be an integer in [1, 1000], got {horizon!r}", horizon)
+        if isinstance(Ts, (bool, str)) or not isinstance(Ts, (int, float, np.integer, np.floating)) \
+                or not np.isfinite(Ts) or not 1e-5 <= Ts <= 1.0:
+            raise ParameterError("Ts", f"must lie in [1e-5, 1] s, got {Ts!r}", Ts)
+        for name, w, strict in (("weights.qy", qy, False), ("weights.qu", qu, True)):
+            try:
+                arr = np.asarray(w, dtype=float)
+            except (TypeError, ValueError) as exc:
+                raise ParameterError(name, "must be 5 numbers", w) from exc
+            if arr.shape != (NJ,) or not np.all(np.isfinite(arr)) or np.any(arr < 0) or (strict and np.any(arr <= 0)):
+                raise ParameterError(name, f"must be 5 finite numbers {'> 0' if strict else '>= 0'}, got {w!r}", w)
         if limits.tau_max is None or limits.qd_max is None or limits.q_min is None or limits.q_max is None:
             raise ParameterError("limits", "limit values must be resolved (LimitSettings.resolved(arm))")
         self.formulation = formulation

@@ -120,6 +120,19 @@ def _check_segment(
     arm: Arm, path: Path, geo: SegmentGeometry, elbow: str, ds: float
 ) -> SegmentSamples:
     turn = float(np.max(np.abs(geo.end[3:] - geo.start[3:])))
+    p = arm.params
+    reach = p.h0 + p.l1 + p.l2 + p.l3 + p.l4 + p.l5 + p.l6 + path.s  # no point of the arm is farther out
+    # A segment inside the reach is at most a circle of that radius long, and the tool angles
+    # (sums of joint angles) cannot turn by more than the joint ranges allow: anything beyond
+    # leaves the workspace, and would need an absurd number of validation samples.
+    if not (math.isfinite(geo.length) and math.isfinite(turn)) or geo.length > 2.0 * math.pi * reach \
+            or turn > float(np.sum(p.q_max - p.q_min)):
+        raise PathError(
+            geo.index,
+            f"from {_fmt(geo.start)} to {_fmt(geo.end)} is {geo.length:.3g} m long and turns the tool by "
+            f"{turn:.3g} rad: it cannot stay inside the workspace (reach {reach:.3g} m); check the units (m, rad)",
+            target=geo.end.copy(), reason="outside reach",
+        )
     n = max(2, math.ceil(geo.length / ds) + 1, math.ceil(turn / ORIENTATION_STEP) + 1)
     sigma = np.linspace(0.0, geo.length, n)
     y, g1, _, _ = geo.evaluate(sigma)
@@ -190,7 +203,7 @@ def check_path(
 
 
 def _finite(name: str, value: object, positive: bool) -> float:
-    if isinstance(value, bool):
+    if isinstance(value, (bool, str, bytes)):  # float("3") would accept a string
         raise ParameterError(name, f"must be a number, got {value!r}", value)
     try:
         v = float(value)  # type: ignore[arg-type]
@@ -435,6 +448,8 @@ def make_reference(
     if not isinstance(limits, PathLimits):
         raise ParameterError("limits", f"must be PathLimits, got {type(limits).__name__}", limits)
     Ts = _finite("Ts", Ts, positive=True)
+    if Ts > 1.0:  # the controller's bound too (MPC); Ruckig cannot discretise much coarser
+        raise ParameterError("Ts", f"must lie in (0, 1] s, got {Ts}", Ts)
     hold_start = _finite("hold_start", hold_start, positive=False)
     hold_end = _finite("hold_end", hold_end, positive=False)
     if smoothing is None:
@@ -457,8 +472,15 @@ def make_reference(
     n_start = whole_samples(hold_start, Ts)
     n_end = whole_samples(hold_end, Ts)
     for _ in range(_REPLANS + 1):
-        profiles = [plan_segment(g.length, v, limits.a_max, limits.j_max, Ts, smoothing=T_f)
-                    for g, v in zip(path.geometry, v_seg, strict=True)]
+        profiles = []
+        for i, (g, v) in enumerate(zip(path.geometry, v_seg, strict=True)):
+            try:
+                profiles.append(plan_segment(g.length, v, limits.a_max, limits.j_max, Ts, smoothing=T_f))
+            except MpcarmError as exc:  # Ruckig failed (extreme limits or Ts): name the segment
+                if isinstance(exc, (PathError, ParameterError)):
+                    raise
+                raise PathError(i, f"cannot be timed: {exc}; check the path limits (v_max, a_max, j_max) and Ts",
+                                reason="timing") from exc
         data = _sample(path, profiles, Ts, n_start, n_end)
         y, seg = data["y"], data["segment"]
         try:
@@ -488,7 +510,8 @@ def make_reference(
         over = worst > 1.0 + 1e-9
         v_seg[over] *= SPEED_MARGIN / worst[over]
     else:  # pragma: no cover - the a-priori cap already suffices
-        raise MpcarmError("could not bring the joint speeds within qd_max by lowering v_max")
+        raise PathError(int(np.argmax(worst)), "could not bring the joint speeds within qd_max by lowering v_max",
+                        reason="joint speed")
 
     rhs = data["ydd"] - _jdot_qd(arm, q, qd, path.point, path.s)
     qdd = np.linalg.solve(J, rhs[..., None])[..., 0]

@@ -64,7 +64,7 @@ from mpcarm.exceptions import MpcarmError, ParameterError
 
 
 def _positive(name: str, value: object) -> float:
-    if isinstance(value, bool):
+    if isinstance(value, (bool, str, bytes)):  # float("3") would accept a string
         raise ParameterError(name, f"must be a number, got {value!r}", value)
     try:
         v = float(value)  # type: ignore[arg-type]
@@ -114,7 +114,7 @@ MAX_DEFAULT_SMOOTHING = 0.1
 
 
 def _nonnegative(name: str, value: object) -> float:
-    if isinstance(value, bool):
+    if isinstance(value, (bool, str, bytes)):  # float("3") would accept a string
         raise ParameterError(name, f"must be a number, got {value!r}", value)
     try:
         v = float(value)  # type: ignore[arg-type]
@@ -379,7 +379,7 @@ def plan_segment(
     traj = ruckig.Trajectory(1)
     try:
         result = otg.calculate(inp, traj)
-    except (ruckig.RuckigError, RuntimeError) as exc:
+    except (ruckig.RuckigError, RuntimeError, ValueError) as exc:  # ValueError: an unknown result code
         raise MpcarmError(f"Ruckig failed for a segment of {length} m: {exc}") from exc
     if result not in (ruckig.Result.Working, ruckig.Result.Finished):
         raise MpcarmError(f"Ruckig failed for a segment of {length} m: {result}")
