@@ -30,6 +30,7 @@ SLOW = {
     ("osqp", "condensed"): "OSQP on the dense condensed QP: ~0.5 s per step and many fallbacks (max_iter)",
     ("qpsolvers:osqp", "condensed"): "as osqp condensed, without the high-accuracy settings",
     ("qpsolvers:highs", "sparse"): "HiGHS fails on the sparse formulation (singular P), ~0.1 s per step",
+    ("qpsolvers:quadprog", "sparse"): "quadprog needs a positive definite P: every step falls back",
 }
 
 
@@ -91,9 +92,14 @@ def markdown(res: dict) -> str:
     ]
     b = res.get("baseline")
     ok = [r for r in res["rows"] if "error" not in r]
-    for r in sorted(ok, key=lambda r: r["total"]["median"]):
+
+    def failing(r: dict) -> bool:  # a backend that mostly falls back is not solving the problem
+        return r["fallbacks"] > 0.05 * r["steps"]
+
+    for r in sorted(ok, key=lambda r: (failing(r), r["total"]["median"])):
         cells = " | ".join(f"{r[p]['median']:.3f} / {r[p]['p99']:.3f} / {r[p]['max']:.2f}" for p in PARTS)
-        lines.append(f"| {r['backend']} | {r['formulation']} | {cells} | {r['fallbacks']} | "
+        flag = " (falls back: not solving)" if failing(r) else ""
+        lines.append(f"| {r['backend']} | {r['formulation']}{flag} | {cells} | {r['fallbacks']} | "
                      f"{r['tau_limit_excess']:.2g} | {r['qd_limit_excess']:.2g} |")
     for r in res["rows"]:
         if "error" in r:
@@ -105,8 +111,9 @@ def markdown(res: dict) -> str:
                   "|---|---|---|---|---|",
                   f"| {b['backend']} | – | {b['cartesian_rms_mm']:.3g} | {b['tau_limit_excess']:.3g} | "
                   f"{b['qd_limit_excess']:.3g} |"]
-        for r in sorted(ok, key=lambda r: r["cartesian_rms_mm"]):
-            lines.append(f"| {r['backend']} | {r['formulation']} | {r['cartesian_rms_mm']:.3g} | "
+        for r in sorted(ok, key=lambda r: (failing(r), r["cartesian_rms_mm"])):
+            flag = " (falls back)" if failing(r) else ""
+            lines.append(f"| {r['backend']} | {r['formulation']}{flag} | {r['cartesian_rms_mm']:.3g} | "
                          f"{r['tau_limit_excess']:.2g} | {r['qd_limit_excess']:.2g} |")
     return "\n".join(lines)
 
