@@ -41,6 +41,7 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
     r = sub.add_parser("run", help="closed-loop and open-loop timing grid")
     r.add_argument("--quick", action="store_true", help="the small grid (a couple of minutes)")
+    r.add_argument("--full", action="store_true", help="the whole grid: 3 problems, 8 backends, N 5-40 (hours)")
     r.add_argument("--out", default="bench_results", help="results directory (resumed when it exists)")
     r.add_argument("--problems", type=_csv(str), help="comma-separated problem names or .toml paths")
     r.add_argument("--backends", type=_csv(str), help="comma-separated backends")
@@ -72,12 +73,12 @@ def _run(args: argparse.Namespace, command: str) -> int:
 
     from mpcarm.solvers import available
     from solvers_bench.closed_loop import run_closed_loop
-    from solvers_bench.grid import DEFAULT, QUICK, problem_path
+    from solvers_bench.grid import DEFAULT, FULL, QUICK, problem_path
     from solvers_bench.open_loop import run_open_loop
     from solvers_bench.report import write_report
     from solvers_bench.results import write_machine
 
-    grid = QUICK if args.quick else DEFAULT
+    grid = QUICK if args.quick else FULL if getattr(args, "full", False) else DEFAULT
     over = {k: getattr(args, k) for k in ("problems", "backends", "horizons", "formulations", "repeats", "max_steps",
                                           "capture_every") if getattr(args, k) is not None}
     if args.no_open_loop:

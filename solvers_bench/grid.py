@@ -59,6 +59,15 @@ class Grid:
 
 
 DEFAULT = Grid(
+    # Sized to run in about 15-25 minutes on the 2-core machine; FULL is the whole grid (hours).
+    problems=("paper_demo", "limits_fast_move"),
+    backends=("qr", "osqp", "clarabel", "qpsolvers:daqp", "qpsolvers:proxqp", "qpsolvers:piqp"),
+    horizons=(10, 20),
+    repeats=1,
+    max_steps=200,
+    capture_every=20,
+)
+FULL = Grid(
     problems=("paper_demo", "paper_demo_payload", "limits_fast_move"),
     backends=("qr", "osqp", "clarabel", "qpsolvers:daqp", "qpsolvers:proxqp", "qpsolvers:piqp",
               "qpsolvers:quadprog", "qpsolvers:highs"),
