@@ -122,6 +122,18 @@ class QP:
                             initial=0.0))
         return {"primal": primal, "dual": dual, "complementarity": comp, "dual_sign": sign}
 
+    def row_split(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Rows by kind, for solvers of the forms ``A x = b`` / ``G x <= h`` / cones.
+
+        Returns the indices of the equality rows (``l == u``), of the rows with a finite upper
+        side and of those with a finite lower side (equalities excluded from both), and a key
+        (boolean masks concatenated) that changes exactly when this split does.
+        """
+        eq = np.isfinite(self.l) & np.isfinite(self.u) & (self.l == self.u)
+        up = np.isfinite(self.u) & ~eq
+        lo = np.isfinite(self.l) & ~eq
+        return np.flatnonzero(eq), np.flatnonzero(up), np.flatnonzero(lo), np.concatenate([eq, up, lo])
+
     def inputs(self, z: np.ndarray) -> np.ndarray:
         """The input sequence U (N nu,) (rad/s^2) of a solution z."""
         return self.u_scale * z[self.u_slice]

@@ -60,16 +60,10 @@ class ClarabelBackend(Backend):
             setattr(st, k, v)
         return st
 
-    def _rows(self, qp: QP) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        eq = np.isfinite(qp.l) & np.isfinite(qp.u) & (qp.l == qp.u)
-        up = np.isfinite(qp.u) & ~eq
-        lo = np.isfinite(qp.l) & ~eq
-        return np.flatnonzero(eq), np.flatnonzero(up), np.flatnonzero(lo), np.concatenate([eq, up, lo])
-
     def setup(self, qp: QP) -> None:
         t0 = time.perf_counter()
         self.qp = qp
-        eq, up, lo, key = self._rows(qp)
+        eq, up, lo, key = qp.row_split()
         self._key = key
         self._eq, self._up, self._lo = eq, up, lo
         sel_rows = np.concatenate([eq, up, lo])
@@ -96,7 +90,7 @@ class ClarabelBackend(Backend):
         if self.qp is None:
             self.setup(qp)
             return
-        _, _, _, key = self._rows(qp)
+        _, _, _, key = qp.row_split()
         if not np.array_equal(key, self._key) or not self.solver.is_data_update_allowed():
             self.setup(qp)
             return

@@ -187,17 +187,10 @@ class CvxpyBackend(Backend):
         self._setup_time = 0.0
         self._solver_name: str | None = self.sub
 
-    @staticmethod
-    def _rows(qp: QP) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        eq = np.isfinite(qp.l) & np.isfinite(qp.u) & (qp.l == qp.u)
-        up = np.isfinite(qp.u) & ~eq
-        lo = np.isfinite(qp.l) & ~eq
-        return np.flatnonzero(eq), np.flatnonzero(up), np.flatnonzero(lo), np.concatenate([eq, up, lo])
-
     def setup(self, qp: QP) -> None:
         """Build the parametrised problem for the QP's dimensions and finite bounds, then set its values."""
         t0 = time.perf_counter()
-        eq, up, lo, key = self._rows(qp)
+        eq, up, lo, key = qp.row_split()
         n = qp.n
         self._eq, self._up, self._lo, self._key = eq, up, lo, key
         self.z = cp.Variable(n, name="z")
@@ -240,7 +233,7 @@ class CvxpyBackend(Backend):
         if self.problem is None or self.qp is None or qp.n != self.qp.n:
             self.setup(qp)
             return
-        _, _, _, key = self._rows(qp)
+        _, _, _, key = qp.row_split()
         if not np.array_equal(key, self._key):
             self.setup(qp)
             return

@@ -273,10 +273,7 @@ class QpsolversBackend(Backend):
         """Store the QP and convert it to qpsolvers' form."""
         t0 = time.perf_counter()
         self.qp = qp
-        eq = np.isfinite(qp.l) & np.isfinite(qp.u) & (qp.l == qp.u)
-        self._eq = np.flatnonzero(eq)
-        self._up = np.flatnonzero(np.isfinite(qp.u) & ~eq)
-        self._lo = np.flatnonzero(np.isfinite(qp.l) & ~eq)
+        self._eq, self._up, self._lo, _ = qp.row_split()
         A = sp.csr_matrix(qp.A)
         G = sp.vstack([A[self._up], -A[self._lo]], format="csc")
         h = np.concatenate([qp.u[self._up], -qp.l[self._lo]])
