@@ -39,6 +39,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from mpcarm._validate import number
 from mpcarm.arm.parameters import NJ, ArmParameters
 from mpcarm.exceptions import ParameterError
 
@@ -46,10 +47,6 @@ GROUPS = ("torque", "velocity", "position", "du")
 """Constraint groups, in the order their rows appear in the QP."""
 
 
-def _number(field: str, value: object) -> float:
-    if isinstance(value, (bool, str)) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ParameterError(field, f"must be a number, got {value!r}", value)
-    return float(value)
 
 
 def _soft_default() -> dict[str, bool]:
@@ -126,12 +123,12 @@ class LimitSettings:
             object.__setattr__(self, name, arr)
         if self.q_min is not None and self.q_max is not None and np.any(self.q_min >= self.q_max):
             raise ParameterError("limits.q_min", "every q_min must be below q_max", self.q_min)
-        margin = _number("limits.margin", self.margin)
+        margin = number("limits.margin", self.margin)
         if not 0.0 <= margin < 0.5:
             raise ParameterError("limits.margin", f"must lie in [0, 0.5), got {margin}", margin)
         object.__setattr__(self, "margin", margin)
         for name in ("soft_l1", "soft_l2"):
-            v = _number(f"limits.{name}", getattr(self, name))
+            v = number(f"limits.{name}", getattr(self, name))
             if not np.isfinite(v) or v <= 0:
                 raise ParameterError(f"limits.{name}", f"must be finite and > 0, got {v}", v)
             object.__setattr__(self, name, v)

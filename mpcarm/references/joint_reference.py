@@ -47,6 +47,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mpcarm._validate import number
 from mpcarm.arm.arm import Arm
 from mpcarm.exceptions import MpcarmError, ParameterError, PathError, UnreachableError
 from mpcarm.references.path import Path, SegmentGeometry
@@ -198,21 +199,10 @@ def check_path(
         raise ParameterError("arm", f"must be an Arm, got {type(arm).__name__}", arm)
     if not isinstance(path, Path):
         raise ParameterError("path", f"must be a Path, got {type(path).__name__}", path)
-    ds = _finite("ds", ds, positive=True)
+    ds = number("ds", ds, lower=0.0, strict=True)
     return [_check_segment(arm, path, geo, elbow, ds) for geo in path.geometry]
 
 
-def _finite(name: str, value: object, positive: bool) -> float:
-    if isinstance(value, (bool, str, bytes)):  # float("3") would accept a string
-        raise ParameterError(name, f"must be a number, got {value!r}", value)
-    try:
-        v = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError) as exc:
-        raise ParameterError(name, f"must be a number, got {value!r}", value) from exc
-    if not math.isfinite(v) or (v <= 0.0 if positive else v < 0.0):
-        bound = "> 0" if positive else ">= 0"
-        raise ParameterError(name, f"must be finite and {bound}, got {value!r}", value)
-    return v
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -447,15 +437,15 @@ def make_reference(
     """
     if not isinstance(limits, PathLimits):
         raise ParameterError("limits", f"must be PathLimits, got {type(limits).__name__}", limits)
-    Ts = _finite("Ts", Ts, positive=True)
+    Ts = number("Ts", Ts, lower=0.0, strict=True)
     if Ts > 1.0:  # the controller's bound too (MPC); Ruckig cannot discretise much coarser
         raise ParameterError("Ts", f"must lie in (0, 1] s, got {Ts}", Ts)
-    hold_start = _finite("hold_start", hold_start, positive=False)
-    hold_end = _finite("hold_end", hold_end, positive=False)
+    hold_start = number("hold_start", hold_start, lower=0.0)
+    hold_end = number("hold_end", hold_end, lower=0.0)
     if smoothing is None:
         T_f = default_smoothing(limits, Ts)
     else:
-        T_f = whole_samples(_finite("smoothing", smoothing, positive=False), Ts) * Ts
+        T_f = whole_samples(number("smoothing", smoothing, lower=0.0), Ts) * Ts
     samples = check_path(arm, path, elbow=elbow, ds=ds)
     qd_max = np.asarray(arm.params.qd_max, dtype=float)
 

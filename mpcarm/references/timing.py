@@ -60,19 +60,8 @@ from dataclasses import dataclass
 import numpy as np
 import ruckig
 
-from mpcarm.exceptions import MpcarmError, ParameterError
-
-
-def _positive(name: str, value: object) -> float:
-    if isinstance(value, (bool, str, bytes)):  # float("3") would accept a string
-        raise ParameterError(name, f"must be a number, got {value!r}", value)
-    try:
-        v = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError) as exc:
-        raise ParameterError(name, f"must be a number, got {value!r}", value) from exc
-    if not math.isfinite(v) or v <= 0.0:
-        raise ParameterError(name, f"must be finite and > 0, got {value!r}", value)
-    return v
+from mpcarm._validate import number
+from mpcarm.exceptions import MpcarmError
 
 
 @dataclass(frozen=True)
@@ -100,7 +89,7 @@ class PathLimits:
 
     def __post_init__(self) -> None:
         for name in ("v_max", "a_max", "j_max"):
-            object.__setattr__(self, name, _positive(name, getattr(self, name)))
+            object.__setattr__(self, name, number(name, getattr(self, name), lower=0.0, strict=True))
 
 
 def paper_demo_limits() -> PathLimits:
@@ -113,16 +102,6 @@ MAX_DEFAULT_SMOOTHING = 0.1
 """Upper end (s) of the default smoothing window, see :func:`default_smoothing`."""
 
 
-def _nonnegative(name: str, value: object) -> float:
-    if isinstance(value, (bool, str, bytes)):  # float("3") would accept a string
-        raise ParameterError(name, f"must be a number, got {value!r}", value)
-    try:
-        v = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError) as exc:
-        raise ParameterError(name, f"must be a number, got {value!r}", value) from exc
-    if not math.isfinite(v) or v < 0.0:
-        raise ParameterError(name, f"must be finite and >= 0, got {value!r}", value)
-    return v
 
 
 def whole_samples(duration: float, Ts: float) -> int:
@@ -152,7 +131,7 @@ def default_smoothing(limits: PathLimits, Ts: float) -> float:
     float
         ``n_f * Ts`` with ``n_f >= 2`` an integer (s).
     """
-    Ts = _positive("Ts", Ts)
+    Ts = number("Ts", Ts, lower=0.0, strict=True)
     T = max(2.0 * Ts, min(limits.a_max / limits.j_max, MAX_DEFAULT_SMOOTHING))
     return whole_samples(T, Ts) * Ts
 
@@ -362,8 +341,8 @@ def plan_segment(
     """
     for name, value in (("length", length), ("v_max", v_max), ("a_max", a_max),
                         ("j_max", j_max), ("Ts", Ts)):
-        _positive(name, value)
-    Tf = whole_samples(_nonnegative("smoothing", smoothing), float(Ts)) * float(Ts)
+        number(name, value, lower=0.0, strict=True)
+    Tf = whole_samples(number("smoothing", smoothing, lower=0.0), float(Ts)) * float(Ts)
     otg = ruckig.Ruckig(1, Ts)
     inp = ruckig.InputParameter(1)
     inp.current_position = [0.0]
