@@ -285,6 +285,12 @@ class QPBuilder:
         self.n = self.s_off + self.ns
         self._slack_col = {g: self.s_off + NJ * i + np.arange(NJ) for i, g in enumerate(self.soft_groups)}
         self.want_ls = False  # set by backends that need the square-root form (the "qr" backend)
+        # Per-step constants, computed once: tiled weights and the state bounds of the QP.
+        self._qyw2 = np.tile(self.qy2, N)
+        self._qu2N = np.tile(self.qu2, N)
+        qd_max, q_min, q_max = limits.qp_state_bounds()
+        self._state_bounds = {"velocity": (np.tile(-qd_max, N), np.tile(qd_max, N)),
+                              "position": (np.tile(q_min, N), np.tile(q_max, N))}
         self._build_patterns()
 
     # -- columns -------------------------------------------------------------------------
@@ -385,7 +391,7 @@ class QPBuilder:
         N = self.N
         lim = self.limits
         x, w = sm.x, sm.w.ravel()
-        qyw2 = np.tile(self.qy2, N)
+        qyw2 = self._qyw2
         vals: list[np.ndarray] = []
         self._free = {}
         if self.formulation == "condensed":
@@ -393,7 +399,7 @@ class QPBuilder:
             Fv = (sm.Ek @ x[NJ:]).ravel()
             self._free = {"position": Fx, "velocity": Fv}
             H = 2.0 * _kernel.toeplitz_gram(sm.Hq, self.qy2)
-            H[np.arange(NJ * N), np.arange(NJ * N)] += 2.0 * np.tile(self.qu2, N)
+            H[np.arange(NJ * N), np.arange(NJ * N)] += 2.0 * self._qu2N
             P_vals = [H[self._triu]]
             self.q[self.u_off:self.s_off] = 2.0 * _kernel.toeplitz_tmatvec(sm.Hq, qyw2 * (Fx - w))
             constant = float(np.sum(qyw2 * (Fx - w) ** 2))
@@ -402,7 +408,7 @@ class QPBuilder:
             xdiag = np.zeros((N, NX))
             xdiag[:, :NJ] = 2.0 * self.qy2
             diag[: NX * N] = xdiag.ravel()
-            diag[self.u_off:] = 2.0 * np.tile(self.qu2, N) * self.u_scale**2
+            diag[self.u_off:] = 2.0 * self._qu2N * self.u_scale**2
             P_vals = [diag]
             qx = np.zeros((N, NX))
             qx[:, :NJ] = -2.0 * self.qy2 * sm.w
@@ -450,7 +456,7 @@ class QPBuilder:
         if self.formulation == "condensed" and self.want_ls:
             G = _kernel.toeplitz(sm.Hq)
             qyw = np.sqrt(qyw2)
-            A_ls = np.vstack([qyw[:, None] * G, np.diag(np.sqrt(np.tile(self.qu2, N)))])
+            A_ls = np.vstack([qyw[:, None] * G, np.diag(np.sqrt(self._qu2N))])
             b_ls = np.concatenate([qyw * (w - self._free["position"]), np.zeros(NJ * N)])
             ls = (A_ls, b_ls)
         return QP(P=self._P, q=self.q, A=self._A, l=self.l, u=self.u, formulation=self.formulation,
@@ -473,9 +479,7 @@ class QPBuilder:
                 lo[:NJ] += sm.u_prev
                 hi[:NJ] += sm.u_prev
             return v, lo, hi
-        qd_max, q_min, q_max = lim.qp_state_bounds()
-        lo_lim, hi_lim = (-qd_max, qd_max) if g == "velocity" else (q_min, q_max)
-        lo, hi = np.tile(lo_lim, N), np.tile(hi_lim, N)
+        lo, hi = self._state_bounds[g]
         if self.formulation == "sparse":
             return np.ones(NJ * N), lo, hi
         k, a, b = self._tri[g]
