@@ -19,7 +19,7 @@ PROBLEMS = Path(__file__).resolve().parents[1] / "problems"
 CONSTRAINED = [b for b in available() if b != "qr"]
 # Backends cross-checked here on QPs captured from closed-loop runs (the families' other members
 # are checked on constructed QPs in test_backends_family.py, cvxpy's compile being slow).
-CROSS = ["osqp", "clarabel", "qpsolvers:daqp", "qpsolvers:proxqp", "qpsolvers:piqp", "qpsolvers:quadprog",
+CROSS = ["osqp", "clarabel", "daqp", "qpsolvers:daqp", "qpsolvers:proxqp", "qpsolvers:piqp", "qpsolvers:quadprog",
          "qpsolvers:highs", "cvxpy:DAQP", "cvxpy:PIQP"]
 # Agreement with DAQP reached at tight tolerances (measured; docs/constrained.md). The target is
 # 1e-5 relative; these pairs do not reach it, for the reason given.
@@ -170,7 +170,7 @@ def test_condensed_and_sparse_give_the_same_first_move(tight_limits):
     assert J["sparse"] == pytest.approx(J["condensed"], rel=1e-7, abs=1e-12)
 
 
-@pytest.mark.parametrize("backend", ["osqp", "clarabel"])
+@pytest.mark.parametrize("backend", ["osqp", "clarabel", "daqp"])
 @pytest.mark.parametrize("form", ["condensed", "sparse"])
 def test_update_then_solve_equals_fresh_setup(captured, backend, form):
     # OSQP's update keeps the equilibration and step size of the first setup, so on the hard
@@ -233,6 +233,7 @@ def test_auto_formulation_follows_the_backend():
     assert MPC(arm, solver="osqp").formulation == "sparse"
     assert MPC(arm, solver="clarabel").formulation == "sparse"
     assert MPC(arm, solver="qpsolvers:daqp").formulation == "condensed"
+    assert MPC(arm, solver="daqp").formulation == "condensed"
     assert MPC(arm, solver="osqp", formulation="condensed").formulation == "condensed"
 
 
@@ -306,3 +307,75 @@ def test_qr_baseline_breaks_the_fast_move_limits(fast_move):
     s = simulate(fast_move, solver="qr").summary()
     assert s["tau_limit_excess"] > 1.0  # N m beyond the 1 N m base-drive limit
     assert s["qd_limit_excess"] > 0.05  # rad/s beyond 0.3 rad/s
+
+
+# -- the native DAQP backend: working set of rows on the LDP form (mpcarm/solvers/daqp_.py) ----
+
+
+@pytest.fixture(scope="module")
+def fast_move_sequence(fast_move):
+    """Consecutive condensed QPs of the fast move (limits active), N = 20."""
+    r = simulate(fast_move, solver="qpsolvers:daqp", formulation="condensed", capture_every=1)
+    return [qp for k, qp in r.qps if 60 <= k < 120]
+
+
+def test_daqp_working_set_solution_is_the_full_qps_optimum(fast_move_sequence):
+    # Against DAQP on the whole QP at once, and against the KKT conditions of the whole QP:
+    # the rows left out of the working set must be satisfied and carry zero multipliers.
+    be = get_backend("daqp", SolverSettings.tight())
+    be.setup(fast_move_sequence[0])
+    passes = []
+    for i, qp in enumerate(fast_move_sequence):
+        be.update(qp)
+        sol = be.solve()
+        assert sol.status.value == "solved"
+        z_ref = reference_solution(qp)
+        np.testing.assert_allclose(sol.x, z_ref, rtol=0, atol=1e-9 * (1 + np.max(np.abs(z_ref))))
+        res = qp.residuals(sol.x, sol.y)
+        scale = 1 + np.max(np.abs(qp.q))
+        assert res["primal"] <= 1e-9 and res["dual"] <= 1e-8 * scale and res["complementarity"] <= 1e-8 * scale
+        assert res["dual_sign"] == 0.0
+        W = sol.raw["working_set"]
+        if i > 0:  # warm: far fewer rows than the QP has (a cold start adds every violated row)
+            assert len(W) < qp.m / 4
+        assert np.all(sol.y[np.setdiff1d(np.arange(qp.m), W)] == 0.0)
+        assert sol.obj == pytest.approx(0.5 * sol.x @ qp.hess_dot(sol.x) + qp.q @ sol.x, rel=1e-9, abs=1e-12)
+        passes.append(sol.raw["passes"])
+    assert np.median(passes) == 1  # warm-started from the last active set: usually right first time
+
+
+def test_daqp_cold_start_grows_the_working_set_to_the_same_optimum(fast_move_sequence):
+    qp = fast_move_sequence[10]
+    be = get_backend("daqp", SolverSettings.tight())
+    be.setup(qp)  # empty working set: the first pass is the unconstrained optimum
+    sol = be.solve()
+    assert sol.status.ok and sol.raw["passes"] > 1
+    np.testing.assert_allclose(qp.inputs(sol.x), qp.inputs(reference_solution(qp)), rtol=1e-8, atol=1e-10)
+
+
+def test_daqp_warm_start_cuts_iterations(fast_move_sequence):
+    def run(warm: bool) -> int:
+        be = get_backend("daqp")
+        be.setup(fast_move_sequence[0])
+        total = 0
+        for qp in fast_move_sequence:
+            be.update(qp)
+            if not warm:
+                be.warm_start(np.zeros(qp.n), np.zeros(qp.m))
+            total += be.solve().iterations
+        return total
+    assert run(warm=True) < 0.3 * run(warm=False)
+
+
+def test_daqp_reports_an_infeasible_qp():
+    # The hard-speed-limit QP of test_soft_constraints_keep_the_qp_feasible_outside_a_limit,
+    # condensed: the relaxation on the working set is infeasible, hence the QP.
+    arm = Arm.default()
+    N = 10
+    lim = LimitSettings(tau_max=np.array([0.2, 216, 81.5, 20.7, 15])).resolved(arm.params)
+    x = np.concatenate([[0.2, -0.5, 1.2, 0.3, 0.1], [0.8, 0, 0, 0, 0]])
+    sm = _step_model(arm, x, np.tile(x[:5], (N, 1)), N)
+    qp = QPBuilder("condensed", N, np.ones(5), np.full(5, 1e-3), replace(lim, soft={"velocity": False})).update(sm)
+    be = get_backend("daqp")
+    be.setup(qp)
+    assert be.solve().status.value == "primal_infeasible"

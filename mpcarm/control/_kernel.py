@@ -218,3 +218,55 @@ def toeplitz_tmatvec(H: np.ndarray, v: np.ndarray) -> np.ndarray:
                     acc += blk[a, b] * v[i * ny + a]
                 out[j * nu + b] += acc
     return out
+
+
+# -- CSC products of the QP's matrices (the per-step KKT check) ----------------------------
+# The controller checks every solution (primal and dual residual) at every step. scipy's
+# ``A.T @ y`` builds a transposed matrix first and P is stored as its upper triangle only;
+# these two products avoid both (``A z`` is scipy's own, which is as fast).
+
+
+@njit(cache=True)
+def csc_rmatvec(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``A' y`` for A in CSC."""
+    n = len(indptr) - 1
+    out = np.zeros(n)
+    for j in range(n):
+        s = 0.0
+        for p in range(indptr[j], indptr[j + 1]):
+            s += data[p] * y[indices[p]]
+        out[j] = s
+    return out
+
+
+@njit(cache=True)
+def csc_sym_upper_matvec(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """``P z`` for symmetric P of which the upper triangle is stored in CSC."""
+    n = len(indptr) - 1
+    out = np.zeros(n)
+    for j in range(n):
+        zj = z[j]
+        s = 0.0
+        for p in range(indptr[j], indptr[j + 1]):
+            i = indices[p]
+            v = data[p]
+            out[i] += v * zj
+            if i != j:
+                s += v * z[i]
+        out[j] += s
+    return out
+
+
+@njit(cache=True)
+def gather_scaled(buffer: np.ndarray, src: np.ndarray, coef: np.ndarray, out: np.ndarray) -> None:
+    """``out[p] = coef[p] * buffer[src[p]]``: the QP builder's one-pass fill of a fixed pattern."""
+    for p in range(len(out)):
+        out[p] = coef[p] * buffer[src[p]]
+
+
+@njit(cache=True)
+def csc_scatter(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, out: np.ndarray) -> None:
+    """Write the entries of a CSC matrix into the dense ``out`` (C order; other entries kept)."""
+    for j in range(len(indptr) - 1):
+        for p in range(indptr[j], indptr[j + 1]):
+            out[indices[p], j] = data[p]

@@ -401,12 +401,12 @@ class MPC:
             return f"time budget: {solve_wall * 1e3:.3f} ms > {self.time_budget * 1e3:.3f} ms"
         if self.check_kkt:
             scale = 1.0 + float(np.max(np.abs(np.where(np.isfinite(qp.u), qp.u, 0.0)), initial=0.0))
-            Az = qp.A @ sol.x
+            Az = qp.A_dot(sol.x)
             primal = float(np.max(np.maximum(qp.l - Az, 0.0) + np.maximum(Az - qp.u, 0.0), initial=0.0))
             if primal > 1e-3 * scale:
                 return f"KKT check: primal residual {primal:.3g}"
             if sol.y is not None and sol.y.shape == (qp.m,) and np.all(np.isfinite(sol.y)):
-                dual = float(np.max(np.abs(qp.P_full() @ sol.x + qp.q + qp.A.T @ sol.y), initial=0.0))
+                dual = float(np.max(np.abs(qp.hess_dot(sol.x) + qp.q + qp.AT_dot(sol.y)), initial=0.0))
                 if dual > 1e-3 * (1.0 + float(np.max(np.abs(qp.q), initial=0.0))):
                     return f"KKT check: dual residual {dual:.3g}"
         return ""

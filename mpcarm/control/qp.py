@@ -100,9 +100,23 @@ class QP:
             self._P_full = (self.P + sp.triu(self.P, 1).T).tocsc()
         return self._P_full
 
+    def hess_dot(self, z: np.ndarray) -> np.ndarray:
+        """``P_full z`` from the stored upper triangle, without forming the symmetric matrix."""
+        P = self.P
+        return _kernel.csc_sym_upper_matvec(P.indptr, P.indices, P.data, np.asarray(z, dtype=float))
+
+    def A_dot(self, z: np.ndarray) -> np.ndarray:
+        """``A z``, shape (m,)."""
+        return self.A @ np.asarray(z, dtype=float)
+
+    def AT_dot(self, y: np.ndarray) -> np.ndarray:
+        """``A' y``, shape (n,)."""
+        A = self.A
+        return _kernel.csc_rmatvec(A.indptr, A.indices, A.data, np.asarray(y, dtype=float))
+
     def objective(self, z: np.ndarray) -> float:
         """The criterion J at z: ``scale (z'Pz/2 + q'z) + constant``."""
-        return float(self.scale * (0.5 * z @ (self.P_full() @ z) + self.q @ z) + self.constant)
+        return float(self.scale * (0.5 * z @ self.hess_dot(z) + self.q @ z) + self.constant)
 
     def residuals(self, z: np.ndarray, y: np.ndarray) -> dict[str, float]:
         """KKT residuals (inf-norms) in OSQP's sign convention for y.
@@ -111,9 +125,9 @@ class QP:
         ``complementarity``: ``max |y_i| * distance of A_i z to the bound y_i pushes on``;
         also ``dual_sign``: multipliers of the wrong sign for a free side.
         """
-        Az = self.A @ z
+        Az = self.A_dot(z)
         primal = float(np.max(np.maximum(self.l - Az, 0.0) + np.maximum(Az - self.u, 0.0), initial=0.0))
-        dual = float(np.max(np.abs(self.P_full() @ z + self.q + self.A.T @ y), initial=0.0))
+        dual = float(np.max(np.abs(self.hess_dot(z) + self.q + self.AT_dot(y)), initial=0.0))
         yu, yl = np.maximum(y, 0.0), np.maximum(-y, 0.0)
         gap_u = np.where(np.isfinite(self.u), self.u - Az, 0.0)
         gap_l = np.where(np.isfinite(self.l), Az - self.l, 0.0)
@@ -207,22 +221,36 @@ class StepModel:
 
 
 class _Pattern:
-    """COO entries collected group by group, then frozen into a CSC pattern."""
+    """COO entries collected group by group, then frozen into a CSC pattern.
+
+    Each entry also names where its value comes from: ``value = coef * buffer[src]``, the
+    buffer being the step's small arrays laid end to end (:meth:`QPBuilder._buffer`), so that
+    an update fills all values with one gather.
+    """
 
     def __init__(self) -> None:
         self.rows: list[np.ndarray] = []
         self.cols: list[np.ndarray] = []
+        self.src: list[np.ndarray] = []
+        self.coef: list[np.ndarray] = []
         self.n_rows = 0
 
-    def add(self, rows: np.ndarray, cols: np.ndarray) -> slice:
+    def add(self, rows: np.ndarray, cols: np.ndarray, src: np.ndarray | int = 0,
+            coef: np.ndarray | float = 1.0) -> slice:
         start = sum(len(r) for r in self.rows)
-        self.rows.append(np.asarray(rows, dtype=np.int64))
-        self.cols.append(np.asarray(cols, dtype=np.int64))
+        rows = np.asarray(rows, dtype=np.int64).ravel()
+        self.rows.append(rows)
+        self.cols.append(np.asarray(cols, dtype=np.int64).ravel())
+        self.src.append(np.broadcast_to(np.asarray(src, dtype=np.int64).ravel(), rows.shape).copy())
+        self.coef.append(np.broadcast_to(np.asarray(coef, dtype=float).ravel(), rows.shape).copy())
         return slice(start, start + len(rows))
 
-    def freeze(self, shape: tuple[int, int]) -> tuple[sp.csc_matrix, np.ndarray]:
+    def freeze(self, shape: tuple[int, int]) -> tuple[sp.csc_matrix, np.ndarray, np.ndarray, np.ndarray]:
+        """The CSC matrix (zeros), the permutation to CSC order, and src/coef in CSC order."""
         rows = np.concatenate(self.rows) if self.rows else np.zeros(0, np.int64)
         cols = np.concatenate(self.cols) if self.cols else np.zeros(0, np.int64)
+        src = np.concatenate(self.src) if self.src else np.zeros(0, np.int64)
+        coef = np.concatenate(self.coef) if self.coef else np.zeros(0)
         order = np.lexsort((rows, cols))
         key = cols[order] * shape[0] + rows[order]
         if np.any(np.diff(key) == 0):
@@ -230,7 +258,7 @@ class _Pattern:
         indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=shape[1]))])
         mat = sp.csc_matrix((np.zeros(len(rows)), rows[order].astype(np.int32), indptr.astype(np.int32)),
                             shape=shape)
-        return mat, order
+        return mat, order, src[order], coef[order]
 
 
 class QPBuilder:
@@ -291,6 +319,7 @@ class QPBuilder:
         qd_max, q_min, q_max = limits.qp_state_bounds()
         self._state_bounds = {"velocity": (np.tile(-qd_max, N), np.tile(qd_max, N)),
                               "position": (np.tile(q_min, N), np.tile(q_max, N))}
+        self._du_bounds = (np.tile(-limits.du_max, N), np.tile(limits.du_max, N)) if "du" in self.groups else None
         self._build_patterns()
 
     # -- columns -------------------------------------------------------------------------
@@ -302,62 +331,79 @@ class QPBuilder:
         return self.x_off + NX * (np.asarray(i) - 1) + np.asarray(a)
 
     # -- patterns ------------------------------------------------------------------------
-    def _group_rows(self, group: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(local row, column, joint of row) of a group's base rows, in value order."""
-        N = self.N
+    # Layout of the value buffer: [1, M, phi1, phi2, E, Hq, Hv] (see _Pattern).
+    def _buffer_offsets(self) -> dict[str, int]:
+        N, b = self.N, NJ * NJ
+        return {"one": 0, "M": 1, "phi1": 1 + b, "phi2": 1 + 2 * b, "E": 1 + 3 * b, "Hq": 1 + 4 * b,
+                "Hv": 1 + 4 * b + N * b}
+
+    def _buffer(self, sm: StepModel) -> np.ndarray:
+        """The step's arrays end to end, in the layout of :meth:`_buffer_offsets`."""
+        return np.concatenate((self._one, sm.M.ravel(), sm.phi1.ravel(), sm.phi2.ravel(), sm.E.ravel(),
+                               sm.Hq.ravel(), sm.Hv.ravel()))
+
+    def _group_rows(self, group: str) -> tuple[np.ndarray, ...]:
+        """(local row, column, joint of row, value source, value coefficient) of a group's base rows."""
+        N, off = self.N, self._off
         ar = np.arange(NJ)
         if group == "torque":  # M u_j: row 5j + a, cols of u_j
             j, a, b = np.meshgrid(np.arange(N), ar, ar, indexing="ij")
-            return (NJ * j + a).ravel(), self._ucol(j, b).ravel(), a.ravel()
+            return ((NJ * j + a).ravel(), self._ucol(j, b).ravel(), a.ravel(), (off["M"] + NJ * a + b).ravel(),
+                    self.u_scale)
         if group == "du":  # u_j - u_{j-1}
             j, a = np.meshgrid(np.arange(N), ar, indexing="ij")
             r0, c0 = (NJ * j + a).ravel(), self._ucol(j, a).ravel()
             j1, a1 = np.meshgrid(np.arange(1, N), ar, indexing="ij")
             r1, c1 = (NJ * j1 + a1).ravel(), self._ucol(j1 - 1, a1).ravel()
             rows = np.concatenate([r0, r1])
-            return rows, np.concatenate([c0, c1]), rows % NJ
+            coef = np.concatenate([np.ones(len(r0)), -np.ones(len(r1))]) * self.u_scale
+            return rows, np.concatenate([c0, c1]), rows % NJ, 0, coef
         # state groups: row 5(i-1) + a for x_{k+i}
         offset = NJ if group == "velocity" else 0
         if self.formulation == "sparse":
             i, a = np.meshgrid(np.arange(1, N + 1), ar, indexing="ij")
-            return (NJ * (i - 1) + a).ravel(), self._xcol(i, offset + a).ravel(), a.ravel()
-        # condensed: dense lower block-triangular rows over U; value order (i, j <= i, a, b)
+            return (NJ * (i - 1) + a).ravel(), self._xcol(i, offset + a).ravel(), a.ravel(), 0, 1.0
+        # condensed: dense lower block-triangular rows over U, the Markov blocks H_{i-j}[a, b]
         idx = [(i, j, a, b) for i in range(N) for j in range(i + 1) for a in range(NJ) for b in range(NJ)]
         i, j, a, b = (np.array(t) for t in zip(*idx, strict=True))
-        self._tri_index = (i - j, a, b)  # to gather values from the Markov blocks
-        return NJ * i + a, self._ucol(j, b), a
+        src = off["Hv" if group == "velocity" else "Hq"] + NJ * NJ * (i - j) + NJ * a + b
+        return NJ * i + a, self._ucol(j, b), a, src, 1.0
 
     def _build_patterns(self) -> None:
         N, n = self.N, self.n
+        self._off = off = self._buffer_offsets()
+        self._one = np.ones(1)
         A = _Pattern()
         self._row_blocks: list[tuple[str, int, int, bool]] = []  # group, first row, n rows, soft
         row = 0
         if self.formulation == "sparse":  # dynamics, eq. (16): x_i - A x_{i-1} - B u_{i-1}
             i, a = np.meshgrid(np.arange(1, N + 1), np.arange(NX), indexing="ij")
             A.add((NX * (i - 1) + a).ravel(), self._xcol(i, a).ravel())  # identity
+            # -A_d = -[[I, Phi1], [0, E]] (the zero block kept as explicit zeros)
             i, a, b = np.meshgrid(np.arange(2, N + 1), np.arange(NX), np.arange(NX), indexing="ij")
-            A.add((NX * (i - 1) + a).ravel(), self._xcol(i - 1, b).ravel())  # -A
+            top, left = a < NJ, b < NJ
+            src = np.where(top & ~left, off["phi1"] + NJ * a + (b - NJ),
+                           np.where(~top & ~left, off["E"] + NJ * (a - NJ) + (b - NJ), 0))
+            coef = np.where(top & left, -(a == b).astype(float), np.where(~top & left, 0.0, -1.0))
+            A.add((NX * (i - 1) + a).ravel(), self._xcol(i - 1, b).ravel(), src, coef)
+            # -B_d = -[Phi2; Phi1] (in the columns of u Ts)
             i, a, b = np.meshgrid(np.arange(1, N + 1), np.arange(NX), np.arange(NJ), indexing="ij")
-            A.add((NX * (i - 1) + a).ravel(), self._ucol(i - 1, b).ravel())  # -B
+            src = np.where(a < NJ, off["phi2"] + NJ * a + b, off["phi1"] + NJ * (a - NJ) + b)
+            A.add((NX * (i - 1) + a).ravel(), self._ucol(i - 1, b).ravel(), src, -self.u_scale)
             self._row_blocks.append(("dynamics", 0, NX * N, False))
             row = NX * N
-        self._group_cache: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-        self._tri: dict[str, tuple[np.ndarray, ...]] = {}
         for g in self.groups:
-            lr, cols, joint = self._group_rows(g)
-            if self.formulation == "condensed" and g in ("velocity", "position"):
-                self._tri[g] = self._tri_index
-            self._group_cache[g] = (lr, cols, joint)
+            lr, cols, _, src, coef = self._group_rows(g)
             nr = NJ * N
             soft = g in self.soft_groups
             copies = 2 if soft else 1
             for c in range(copies):
-                A.add(row + c * nr + lr, cols)
-            if soft:
+                A.add(row + c * nr + lr, cols, src, coef)
+            if soft:  # copy 0: a z - s <= u; copy 1: a z + s >= l
                 base = np.arange(nr)
-                j_of_row = base % NJ
-                for c in range(2):
-                    A.add(row + c * nr + base, self._slack_col[g][j_of_row])
+                slack = self._slack_col[g][base % NJ]
+                A.add(row + base, slack, 0, -1.0)
+                A.add(row + nr + base, slack, 0, 1.0)
             self._row_blocks.append((g, row, nr, soft))
             row += copies * nr
         if self.ns:  # s >= 0
@@ -365,25 +411,25 @@ class QPBuilder:
             self._row_blocks.append(("slack", row, self.ns, False))
             row += self.ns
         self.m = row
-        self._A, self._A_order = A.freeze((row, n))
+        self._A, _, self._A_src, self._A_coef = A.freeze((row, n))
         # P: upper triangle; condensed U block dense, sparse diagonal; slack diagonal
+        # Its value buffer: [H.ravel() (condensed) or the diagonal (sparse), soft_l2], all / scale.
         Pp = _Pattern()
         nU = NJ * N
         if self.formulation == "condensed":
             r, c = np.triu_indices(nU)
-            Pp.add(self.u_off + r, self.u_off + c)
+            Pp.add(self.u_off + r, self.u_off + c, nU * r + c)
+            n_head = nU * nU
         else:
-            Pp.add(np.arange(self.s_off), np.arange(self.s_off))
+            Pp.add(np.arange(self.s_off), np.arange(self.s_off), np.arange(self.s_off))
+            n_head = self.s_off
         if self.ns:
-            Pp.add(self.s_off + np.arange(self.ns), self.s_off + np.arange(self.ns))
-        self._P, self._P_order = Pp.freeze((n, n))
-        self._P_vals = np.zeros(self._P.nnz)
-        self._A_vals = np.zeros(self._A.nnz)
+            Pp.add(self.s_off + np.arange(self.ns), self.s_off + np.arange(self.ns), n_head)
+        self._P, _, self._P_src, self._P_coef = Pp.freeze((n, n))
+        self._P_buffer = np.empty(n_head + 1)
         self.l = np.empty(self.m)
         self.u = np.empty(self.m)
         self.q = np.zeros(n)
-        if self.formulation == "condensed":
-            self._triu = np.triu_indices(nU)
 
     # -- values --------------------------------------------------------------------------
     def update(self, sm: StepModel) -> QP:
@@ -392,15 +438,14 @@ class QPBuilder:
         lim = self.limits
         x, w = sm.x, sm.w.ravel()
         qyw2 = self._qyw2
-        vals: list[np.ndarray] = []
         self._free = {}
         if self.formulation == "condensed":
             Fx = _kernel.free_response(x, sm.W)
             Fv = (sm.Ek @ x[NJ:]).ravel()
             self._free = {"position": Fx, "velocity": Fv}
             H = 2.0 * _kernel.toeplitz_gram(sm.Hq, self.qy2)
-            H[np.arange(NJ * N), np.arange(NJ * N)] += 2.0 * self._qu2N
-            P_vals = [H[self._triu]]
+            H.flat[:: NJ * N + 1] += 2.0 * self._qu2N
+            head = H.ravel()
             self.q[self.u_off:self.s_off] = 2.0 * _kernel.toeplitz_tmatvec(sm.Hq, qyw2 * (Fx - w))
             constant = float(np.sum(qyw2 * (Fx - w) ** 2))
         else:
@@ -409,7 +454,7 @@ class QPBuilder:
             xdiag[:, :NJ] = 2.0 * self.qy2
             diag[: NX * N] = xdiag.ravel()
             diag[self.u_off:] = 2.0 * self._qu2N * self.u_scale**2
-            P_vals = [diag]
+            head = diag
             qx = np.zeros((N, NX))
             qx[:, :NJ] = -2.0 * self.qy2 * sm.w
             self.q[: NX * N] = qx.ravel()
@@ -419,39 +464,34 @@ class QPBuilder:
             Ad[:NJ, :NJ] = np.eye(NJ)
             Ad[:NJ, NJ:] = sm.phi1
             Ad[NJ:, NJ:] = sm.E
-            Bd = np.vstack([sm.phi2, sm.phi1])
-            vals += [np.ones(NX * N), np.tile(-Ad.ravel(), N - 1), np.tile(-Bd.ravel() * self.u_scale, N)]
             self.l[: NX * N] = 0.0
             self.l[:NX] = Ad @ x
             self.u[: NX * N] = self.l[: NX * N]
         # objective scaling: the largest diagonal entry of the input block of the Hessian
         if self.formulation == "condensed":
-            scale = float(np.max(np.diag(H)))
+            scale = float(np.max(H.diagonal()))
         else:
-            scale = float(np.max(np.abs(P_vals[0])))
+            scale = float(np.max(np.abs(head)))
         scale = scale if scale > 0 and np.isfinite(scale) else 1.0
-        P_vals[0] = P_vals[0] / scale
         self.q[: self.s_off] /= scale
         if self.ns:
-            P_vals.append(np.full(self.ns, lim.soft_l2 / scale))
             self.q[self.s_off:] = lim.soft_l1 / scale
+        np.multiply(head, 1.0 / scale, out=self._P_buffer[:-1])
+        self._P_buffer[-1] = lim.soft_l2 / scale
         for g, row, nr, soft in self._row_blocks:
             if g in ("dynamics", "slack"):
                 continue
-            v, lo, hi = self._group_values(g, sm)
-            if soft:
-                vals += [v, v, np.full(nr, -1.0), np.full(nr, 1.0)]
-                self.l[row:row + nr], self.u[row:row + nr] = -INF, hi
-                self.l[row + nr:row + 2 * nr], self.u[row + nr:row + 2 * nr] = lo, INF
+            if soft:  # copy 0: a z - s <= hi; copy 1: a z + s >= lo
+                self.l[row:row + nr] = -INF
+                self.u[row + nr:row + 2 * nr] = INF
+                self._group_bounds(g, sm, self.l[row + nr:row + 2 * nr], self.u[row:row + nr])
             else:
-                vals.append(v)
-                self.l[row:row + nr], self.u[row:row + nr] = lo, hi
+                self._group_bounds(g, sm, self.l[row:row + nr], self.u[row:row + nr])
         if self.ns:
-            vals.append(np.ones(self.ns))
             srow = self._row_blocks[-1][1]
             self.l[srow:], self.u[srow:] = 0.0, INF
-        self._A.data[:] = np.concatenate(vals)[self._A_order]
-        self._P.data[:] = np.concatenate(P_vals)[self._P_order]
+        _kernel.gather_scaled(self._buffer(sm), self._A_src, self._A_coef, self._A.data)
+        _kernel.gather_scaled(self._P_buffer, self._P_src, self._P_coef, self._P.data)
         ls = None
         if self.formulation == "condensed" and self.want_ls:
             G = _kernel.toeplitz(sm.Hq)
@@ -463,26 +503,23 @@ class QPBuilder:
                   constant=constant, scale=scale, u_scale=self.u_scale, u_slice=slice(self.u_off, self.s_off),
                   s_slice=slice(self.s_off, self.n), ls=ls)
 
-    def _group_values(self, g: str, sm: StepModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Values of a group's base rows and their bounds (lo, hi), each (5 N,)."""
-        N, lim = self.N, self.limits
+    def _group_bounds(self, g: str, sm: StepModel, lo: np.ndarray, hi: np.ndarray) -> None:
+        """Write the bounds of a group's base rows into ``lo`` and ``hi`` (views, each (5 N,))."""
+        lim = self.limits
         if g == "torque":
-            v = np.tile(sm.M.ravel() * self.u_scale, N)
-            return v, np.tile(-lim.tau_max - sm.g, N), np.tile(lim.tau_max - sm.g, N)
-        if g == "du":
-            du = np.tile(lim.du_max, N)
-            v = np.concatenate([np.ones(NJ * N), -np.ones(NJ * (N - 1))]) * self.u_scale
-            lo, hi = -du.copy(), du.copy()
+            lo.reshape(self.N, NJ)[:] = -lim.tau_max - sm.g
+            hi.reshape(self.N, NJ)[:] = lim.tau_max - sm.g
+        elif g == "du":
+            lo[:], hi[:] = self._du_bounds
             if sm.u_prev is None:
                 lo[:NJ], hi[:NJ] = -INF, INF
             else:
                 lo[:NJ] += sm.u_prev
                 hi[:NJ] += sm.u_prev
-            return v, lo, hi
-        lo, hi = self._state_bounds[g]
-        if self.formulation == "sparse":
-            return np.ones(NJ * N), lo, hi
-        k, a, b = self._tri[g]
-        H = sm.Hv if g == "velocity" else sm.Hq
-        free = self._free[g]
-        return H[k, a, b], lo - free, hi - free
+        else:
+            s_lo, s_hi = self._state_bounds[g]
+            if self.formulation == "sparse":
+                lo[:], hi[:] = s_lo, s_hi
+            else:
+                np.subtract(s_lo, self._free[g], out=lo)
+                np.subtract(s_hi, self._free[g], out=hi)

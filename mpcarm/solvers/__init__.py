@@ -1,7 +1,7 @@
 """QP backends of the constrained MPC, behind one interface (:class:`Backend`).
 
-Built in: ``"qr"`` (the paper's unconstrained square-root solution), ``"osqp"`` and
-``"clarabel"`` through their own stateful APIs, ``"qpsolvers:<name>"`` for every solver
+Built in: ``"qr"`` (the paper's unconstrained square-root solution), ``"osqp"``,
+``"clarabel"`` and ``"daqp"`` through their own APIs, ``"qpsolvers:<name>"`` for every solver
 qpsolvers finds installed, and ``"cvxpy"`` / ``"cvxpy:<SOLVER>"`` (a DPP-parametrised problem).
 Third-party backends register through the entry-point group ``mpcarm.solvers`` (see
 ``docs/adding_a_backend.md``). A backend whose package is missing never breaks the import: it
@@ -24,6 +24,7 @@ _BUILTIN = {
     "qr": ("mpcarm.solvers.qr_", "QRBackend", ""),
     "osqp": ("mpcarm.solvers.osqp_", "OSQPBackend", "pip install osqp"),
     "clarabel": ("mpcarm.solvers.clarabel_", "ClarabelBackend", "pip install clarabel"),
+    "daqp": ("mpcarm.solvers.daqp_", "DAQPBackend", "pip install 'mpcarm[daqp]'"),
 }
 _FAMILIES = {
     "qpsolvers": ("mpcarm.solvers.qpsolvers_",

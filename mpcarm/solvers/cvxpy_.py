@@ -276,7 +276,7 @@ class CvxpyBackend(Backend):
         if x is None and status.ok:
             status = Status.ERROR
         y = self._multipliers() if x is not None else None
-        obj = None if x is None else float(0.5 * x @ (qp.P_full() @ x) + qp.q @ x)
+        obj = None if x is None else float(0.5 * x @ qp.hess_dot(x) + qp.q @ x)
         iterations = None if stats is None or stats.num_iters is None else int(stats.num_iters)
         solver_time = None if stats is None else stats.solve_time
         solve_time = float(solver_time) if solver_time else elapsed  # some interfaces report 0

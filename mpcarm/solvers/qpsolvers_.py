@@ -322,7 +322,7 @@ class QpsolversBackend(Backend):
         if not finite:
             x = None
         y = self._multipliers(res) if finite else None
-        obj = None if x is None else float(0.5 * x @ (qp.P_full() @ x) + qp.q @ x)
+        obj = None if x is None else float(0.5 * x @ qp.hess_dot(x) + qp.q @ x)
         return Solution(status=status, x=x, y=y, obj=obj, iterations=_iterations(res.extras),
                         setup_time=self._setup_time, solve_time=solve_time, raw=res)
 

@@ -43,6 +43,6 @@ class QRBackend(Backend):
         x = np.zeros(qp.n)
         x[qp.u_slice] = sol.U / qp.u_scale
         solve_time = time.perf_counter() - t0
-        obj = float(0.5 * x @ (qp.P_full() @ x) + qp.q @ x)  # scaled, like every backend's
+        obj = float(0.5 * x @ qp.hess_dot(x) + qp.q @ x)  # scaled, like every backend's
         return Solution(status=Status.SOLVED, x=x, y=None, obj=obj, iterations=1, setup_time=0.0,
                         solve_time=solve_time, raw=sol)
