@@ -46,7 +46,7 @@ def export(results: Path, out: Path, backend: str = "qpsolvers:daqp") -> int:
         if ok:
             atomic_save_npz(out / sol_name, x=sol.x, y=sol.y)
             res = qp.residuals(sol.x, sol.y)
-            raw = float(0.5 * sol.x @ (qp.P_full() @ sol.x) + qp.q @ sol.x)
+            raw = float(0.5 * sol.x @ qp.hess_dot(sol.x) + qp.q @ sol.x)
         rows.append({"file": r["file"], "solution": sol_name if ok else "", "problem": r["problem"],
                      "formulation": r["formulation"], "horizon": r["horizon"], "step": r["step"], "n": r["n"],
                      "m": r["m"], "ref_status": str(sol.status), "ref_objective": repr(raw) if ok else "",
