@@ -41,8 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = [f"Measured {time.strftime('%Y-%m-%d')} with `python -m solvers_bench.agreement`: {len(qps)} QPs.", "",
             "| backend | formulation | max relative difference in U | failed solves |", "|---|---|---|---|"]
     for backend in args.backends or [b for b in available() if b not in ("qr", "qpsolvers:daqp")]:
-        settings = (SolverSettings(eps_abs=1e-8, eps_rel=1e-8, max_iter=200000) if "osqp" in backend.lower()
-                    else SolverSettings.tight())
+        settings = SolverSettings.tight(backend)
         for form in ("condensed", "sparse"):
             if backend.startswith("cvxpy") and form == "sparse" and backend != "cvxpy:DAQP":
                 rows.append(f"| {backend} | {form} | not run (cvxpy's dense parameters: seconds per QP) | |")

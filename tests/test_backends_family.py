@@ -44,17 +44,10 @@ LIMITATIONS: dict[tuple[str, str], tuple[str, str]] = {
 }
 
 
-# Settings of the cross-checks: SolverSettings.tight() (1e-10), except for the first-order
-# solvers that cannot reach it within the iteration limit on every QP.
-LOOSER = {
-    # ADMM on qpsolvers' split rows (G x <= h twice per two-sided row) stalls short of 1e-10
-    # on some steps (200000 iterations); at 1e-8 with polishing it is exact to ~1e-7.
-    "qpsolvers:osqp": SolverSettings(eps_abs=1e-8, eps_rel=1e-8, max_iter=200000),
-}
-
-
+# Settings of the cross-checks: SolverSettings.tight(name) (1e-10; 1e-12 for the interior-point
+# and proximal solvers; 1e-8 with polishing for OSQP, first order).
 def _settings(name: str) -> SolverSettings:
-    return LOOSER.get(name, SolverSettings.tight())
+    return SolverSettings.tight(name)
 
 
 # -- QPs of the arm MPC (the recipe of /tmp/qp_check.py) ------------------------------------
@@ -300,6 +293,8 @@ def test_qpsolvers_keyword_table():
     assert qpsolvers_.solver_keywords("osqp", SolverSettings(options={"eps_abs": 1e-3, "polishing": True})) == {
         "eps_abs": 1e-3, "eps_rel": 1e-6, "max_iter": 10000, "polishing": True}
     assert qpsolvers_.solver_keywords("proxqp", tight)["check_duality_gap"] is True
+    kw = qpsolvers_.solver_keywords("osqp", SolverSettings.tight("qpsolvers:osqp"))
+    assert kw["eps_abs"] == 1e-8 and kw["sigma"] == 1e-9 and kw["delta"] == 1e-10 and kw["polishing"] is True
     assert qpsolvers_.installed() == sorted(qpsolvers_.installed())
 
 
@@ -307,7 +302,10 @@ def test_cvxpy_keyword_table_and_dpp(qps):
     from mpcarm.solvers import cvxpy_
 
     tight = SolverSettings.tight()
-    assert cvxpy_.solver_keywords("OSQP", tight) == {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 200000}
+    # below 1e-7, OSQP's high-accuracy settings come with the tolerances (mpcarm.solvers._settings)
+    assert cvxpy_.solver_keywords("OSQP", tight) == {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 200000,
+                                                     "sigma": 1e-9, "delta": 1e-10, "polish_refine_iter": 30}
+    assert cvxpy_.solver_keywords("OSQP", SolverSettings()) == {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 10000}
     assert cvxpy_.solver_keywords(None, tight) == {}
     assert "SCIPY" not in cvxpy_.installed()  # an LP interface: no QP
     qp0, qp1 = qps[("condensed", "active", 0)], qps[("condensed", "active", 1)]

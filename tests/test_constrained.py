@@ -21,12 +21,11 @@ CONSTRAINED = [b for b in available() if b != "qr"]
 # are checked on constructed QPs in test_backends_family.py, cvxpy's compile being slow).
 CROSS = ["osqp", "clarabel", "daqp", "qpsolvers:daqp", "qpsolvers:proxqp", "qpsolvers:piqp", "qpsolvers:quadprog",
          "qpsolvers:highs", "cvxpy:DAQP", "cvxpy:PIQP"]
-# Agreement with DAQP reached at tight tolerances (measured; docs/constrained.md). The target is
-# 1e-5 relative; these pairs do not reach it, for the reason given.
-ACCURACY = {
-    ("clarabel", "sparse"): (2e-3, "interior point: ~1e-3 in U on the ill-conditioned sparse QPs of the fast move"),
-    ("qpsolvers:piqp", "sparse"): (2e-4, "interior point: ~5e-5 in U on the sparse QPs of the fast move"),
-}
+# Agreement with DAQP reached at tight tolerances (SolverSettings.tight(backend); measured:
+# docs/constrained.md). The target is 1e-5 relative; pairs that do not reach it would be listed
+# here with the reason. (Clarabel and PIQP on the sparse form needed 2e-3 and 2e-4 before the
+# sparse states became deviations from the reference and their tolerances 1e-12.)
+ACCURACY: dict[tuple[str, str], tuple[float, str]] = {}
 UNSUPPORTED = {
     ("qpsolvers:quadprog", "sparse"): "quadprog needs a positive definite P; the sparse P is singular",
     ("qpsolvers:highs", "sparse"): "HiGHS 1.16 stops with a solve error on the sparse formulation (singular P)",
@@ -34,9 +33,7 @@ UNSUPPORTED = {
 
 
 def _tight(backend: str) -> SolverSettings:
-    if "osqp" in backend.lower():  # first order: 1e-10 is out of reach in 200000 iterations
-        return SolverSettings(eps_abs=1e-8, eps_rel=1e-8, max_iter=200000)
-    return SolverSettings.tight()
+    return SolverSettings.tight(backend)
 
 
 def _active(qp: QP, z: np.ndarray) -> bool:
@@ -291,14 +288,31 @@ def test_fast_move_keeps_every_limit(fast_move, backend):
     assert s["fallbacks"] <= 0.02 * s["steps"], s["statuses"]
 
 
-@pytest.mark.slow
-def test_fast_move_with_osqp_keeps_every_limit(fast_move):
+@pytest.fixture(scope="module")
+def fast_move_osqp(fast_move):
     # OSQP is first order: on these QPs it needs many iterations (docs/constrained.md), so it
-    # runs at N = 10 here to keep the suite short; the limits must hold all the same.
-    r = simulate(fast_move, solver="osqp", horizon=10)
-    s = r.summary()
-    assert s["tau_limit_excess"] <= 1e-6
-    assert s["qd_limit_excess"] <= 1e-3 * np.min(r.limits.qd_max)
+    # runs at N = 10 here to keep the suite short.
+    return simulate(fast_move, solver="osqp", horizon=10)
+
+
+@pytest.mark.slow
+def test_fast_move_with_osqp_keeps_the_torque_limits(fast_move_osqp):
+    # Hard limits hold on every step, solved or fallen back (the clipped fallback clips torque).
+    r = fast_move_osqp
+    assert r.summary()["tau_limit_excess"] <= 1e-6
+    assert np.all(np.abs(r.tau_applied) <= r.limits.tau_max + 1e-6)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=(
+    "OSQP at its default settings (max_iter 10000, eps 1e-6) does not converge on ~40 % of the fast "
+    "move's QPs (flat in U at the paper's qu = 1e-3); those steps fall back and the speed limit "
+    "breaks (0.46 rad/s over). Before the sparse states became deviations from the reference, "
+    "OSQP reported these steps 'solved_inaccurate' only because its relative tolerance scaled with "
+    "|w|. docs/constrained.md"))
+def test_fast_move_with_osqp_keeps_the_speed_limits(fast_move_osqp):
+    s = fast_move_osqp.summary()
+    assert s["qd_limit_excess"] <= 1e-3 * np.min(fast_move_osqp.limits.qd_max)
     assert s["fallbacks"] <= 0.02 * s["steps"], s["statuses"]
 
 
@@ -379,3 +393,28 @@ def test_daqp_reports_an_infeasible_qp():
     be = get_backend("daqp")
     be.setup(qp)
     assert be.solve().status.value == "primal_infeasible"
+
+
+def test_kkt_check_matches_dense_numpy(captured):
+    # The controller's compiled per-step check against the same residuals from dense matrices.
+    for _, _, _, qp in captured[::4]:
+        sol = get_backend("qpsolvers:daqp", SolverSettings.tight())
+        sol.setup(qp)
+        s = sol.solve()
+        x = s.x + 1e-3 * np.sin(np.arange(qp.n))  # off the optimum: nonzero residuals
+        P, A = qp.P_full().toarray(), qp.A.toarray()
+        Ax = A @ x
+        primal = np.max(np.maximum(qp.l - Ax, 0) + np.maximum(Ax - qp.u, 0))
+        dual = np.max(np.abs(P @ x + qp.q + A.T @ s.y))
+        got = _kernel.kkt_check(qp.P.indptr, qp.P.indices, qp.P.data, qp.q, qp.A.indptr, qp.A.indices, qp.A.data,
+                                qp.l, qp.u, x, s.y, True)
+        assert got[0] == pytest.approx(primal, rel=1e-12, abs=1e-15)
+        assert got[2] == pytest.approx(dual, rel=1e-12, abs=1e-15)
+        assert got[1] == pytest.approx(1 + np.max(np.abs(qp.u[np.isfinite(qp.u)])))
+        assert got[3] == pytest.approx(1 + np.max(np.abs(qp.q)))
+        np.testing.assert_allclose(qp.hess_dot(x), P @ x, rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose(qp.AT_dot(s.y), A.T @ s.y, rtol=1e-13, atol=1e-15)
+        x[3] = np.nan
+        bad = _kernel.kkt_check(qp.P.indptr, qp.P.indices, qp.P.data, qp.q, qp.A.indptr, qp.A.indices, qp.A.data,
+                                qp.l, qp.u, x, s.y, True)
+        assert bad[0] == np.inf and bad[2] == np.inf

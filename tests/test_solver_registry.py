@@ -193,3 +193,12 @@ def test_family_modules_list_their_installed_solvers():
     assert cvxpy_.make(None, None).name == "cvxpy"
     with pytest.raises(ValueError):
         qpsolvers_.make(None, None)
+
+
+def test_tight_settings_per_backend():
+    assert SolverSettings.tight().eps_abs == 1e-10
+    assert SolverSettings.tight("qpsolvers:daqp").eps_abs == 1e-10
+    for name in ("clarabel", "qpsolvers:piqp", "cvxpy:CLARABEL"):  # interior point: 1e-12
+        assert SolverSettings.tight(name).eps_abs == SolverSettings.tight(name).eps_rel == 1e-12
+    for name in ("osqp", "qpsolvers:osqp", "cvxpy:OSQP", "cvxpy"):  # first order: 1e-8
+        assert SolverSettings.tight(name).eps_abs == 1e-8

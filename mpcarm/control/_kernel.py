@@ -270,3 +270,77 @@ def csc_scatter(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, out: 
     for j in range(len(indptr) - 1):
         for p in range(indptr[j], indptr[j + 1]):
             out[indices[p], j] = data[p]
+
+
+@njit(cache=True)
+def kkt_check(P_indptr: np.ndarray, P_indices: np.ndarray, P_data: np.ndarray, q: np.ndarray,
+              A_indptr: np.ndarray, A_indices: np.ndarray, A_data: np.ndarray, lo: np.ndarray, up: np.ndarray,
+              x: np.ndarray, y: np.ndarray, with_dual: bool) -> tuple[float, float, float, float]:
+    """The controller's per-step check of a solution, in one pass over P and A.
+
+    Returns ``(primal, u_scale, dual, q_scale)``: the largest violation of ``lo <= A x <= up``,
+    ``1 + max |finite up|``, ``||P x + q + A'y||_inf`` (P symmetric, upper triangle stored; 0
+    unless ``with_dual``) and ``1 + ||q||_inf``. Non-finite entries of x or y give ``inf``.
+    """
+    n = len(P_indptr) - 1
+    m = len(lo)
+    Ax = np.zeros(m)
+    r = q.copy() if with_dual else np.zeros(n)
+    for j in range(n):
+        xj = x[j]
+        s = 0.0
+        for p in range(A_indptr[j], A_indptr[j + 1]):
+            i = A_indices[p]
+            Ax[i] += A_data[p] * xj
+            if with_dual:
+                s += A_data[p] * y[i]
+        if with_dual:
+            for p in range(P_indptr[j], P_indptr[j + 1]):
+                i = P_indices[p]
+                v = P_data[p]
+                r[i] += v * xj
+                if i != j:
+                    s += v * x[i]
+            r[j] += s
+    primal = 0.0
+    u_scale = 1.0
+    for i in range(m):
+        viol = max(lo[i] - Ax[i], 0.0) + max(Ax[i] - up[i], 0.0)
+        if not viol <= primal:  # also catches nan
+            primal = viol if viol == viol else np.inf
+        if np.isfinite(up[i]) and abs(up[i]) + 1.0 > u_scale:
+            u_scale = abs(up[i]) + 1.0
+    dual = 0.0
+    q_scale = 1.0
+    for j in range(n):
+        a = abs(r[j])
+        if not a <= dual:
+            dual = a if a == a else np.inf
+        if abs(q[j]) + 1.0 > q_scale:
+            q_scale = abs(q[j]) + 1.0
+    return primal, u_scale, dual, q_scale
+
+
+@njit(cache=True)
+def csr_matvec(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``A x`` for A in CSR."""
+    m = len(indptr) - 1
+    out = np.empty(m)
+    for i in range(m):
+        s = 0.0
+        for p in range(indptr[i], indptr[i + 1]):
+            s += data[p] * x[indices[p]]
+        out[i] = s
+    return out
+
+
+@njit(cache=True)
+def csr_rows_dense(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, rows: np.ndarray,
+                   n: int) -> np.ndarray:
+    """The rows ``rows`` of a CSR matrix with n columns, as a dense (len(rows), n) array."""
+    out = np.zeros((len(rows), n))
+    for r in range(len(rows)):
+        i = rows[r]
+        for p in range(indptr[i], indptr[i + 1]):
+            out[r, indices[p]] = data[p]
+    return out

@@ -400,15 +400,18 @@ class MPC:
         if self.time_budget is not None and solve_wall > self.time_budget:
             return f"time budget: {solve_wall * 1e3:.3f} ms > {self.time_budget * 1e3:.3f} ms"
         if self.check_kkt:
-            scale = 1.0 + float(np.max(np.abs(np.where(np.isfinite(qp.u), qp.u, 0.0)), initial=0.0))
-            Az = qp.A_dot(sol.x)
-            primal = float(np.max(np.maximum(qp.l - Az, 0.0) + np.maximum(Az - qp.u, 0.0), initial=0.0))
-            if primal > 1e-3 * scale:
+            # primal residual within 1e-3 (1 + max |u|), dual (when the backend gives y) within
+            # 1e-3 (1 + max |q|); one compiled pass over P and A (_kernel.kkt_check)
+            with_dual = sol.y is not None and sol.y.shape == (qp.m,) and bool(np.all(np.isfinite(sol.y)))
+            y = sol.y if with_dual else qp.l
+            P, A = qp.P, qp.A
+            primal, u_scale, dual, q_scale = _kernel.kkt_check(
+                P.indptr, P.indices, P.data, qp.q, A.indptr, A.indices, A.data, qp.l, qp.u,
+                np.asarray(sol.x, dtype=float), np.asarray(y, dtype=float), with_dual)
+            if not primal <= 1e-3 * u_scale:
                 return f"KKT check: primal residual {primal:.3g}"
-            if sol.y is not None and sol.y.shape == (qp.m,) and np.all(np.isfinite(sol.y)):
-                dual = float(np.max(np.abs(qp.hess_dot(sol.x) + qp.q + qp.AT_dot(sol.y)), initial=0.0))
-                if dual > 1e-3 * (1.0 + float(np.max(np.abs(qp.q), initial=0.0))):
-                    return f"KKT check: dual residual {dual:.3g}"
+            if with_dual and not dual <= 1e-3 * q_scale:
+                return f"KKT check: dual residual {dual:.3g}"
         return ""
 
     def _fallback(self, sm: StepModel, Fx: np.ndarray) -> tuple[str, np.ndarray]:

@@ -14,8 +14,12 @@ weights; this changes neither the minimiser nor the constraints.
 * **condensed** (dense, U only): ``z = [U, s]``; the predictions of eq. (24) are substituted,
   ``P = 2 (G' Q_YW' Q_YW G + Q_U' Q_U)``, ``q = 2 G' Q_YW' Q_YW (F x - W)``; the state limits
   become dense lower block-triangular rows ``G_v U``, ``G U``.
-* **sparse**: ``z = [x_1..x_N, U, s]``; the model (16) is kept as banded equality rows
-  ``x_{i+1} - A x_i - B u_i = 0`` (``x_1 - B u_0 = A x_k``); the state limits are simple rows.
+* **sparse**: ``z = [e_1..e_N, U Ts, s]`` with the states as deviations from the reference,
+  ``e_i = x_{k+i} - [w_i; 0]``; the model (16) is kept as banded equality rows
+  ``e_{i+1} - A e_i - B u_i = [w_i - w_{i+1}; 0]`` (``e_1 - B u_0 = A x_k - [w_1; 0]``); the state
+  limits are simple rows. In these coordinates the cost ``qy^2 |e_q|^2 + qu^2 |u|^2`` has no linear
+  term and no constant: the objective is of the size of J, not of ``|w|^2``, which an interior
+  point method's relative gap needs (in absolute states, Clarabel's U erred by 7e-4).
 
 The builders are set up once per controller (the pattern) and :meth:`QPBuilder.update` fills
 the numbers of a step. :meth:`QP.save` writes the QP of a step to ``.npz``.
@@ -455,17 +459,21 @@ class QPBuilder:
             diag[: NX * N] = xdiag.ravel()
             diag[self.u_off:] = 2.0 * self._qu2N * self.u_scale**2
             head = diag
-            qx = np.zeros((N, NX))
-            qx[:, :NJ] = -2.0 * self.qy2 * sm.w
-            self.q[: NX * N] = qx.ravel()
-            self.q[self.u_off:self.s_off] = 0.0
-            constant = float(np.sum(qyw2 * w**2))
+            # States as deviations from the reference, e_i = x_{k+i} - [w_i; 0]: the cost is then
+            # qy^2 |e_q|^2 with no linear term and no constant, which keeps the objective (and an
+            # interior point method's relative gap) of the size of J, not of |w|^2.
+            self.q[: self.s_off] = 0.0
+            constant = 0.0
             Ad = np.zeros((NX, NX))
             Ad[:NJ, :NJ] = np.eye(NJ)
             Ad[:NJ, NJ:] = sm.phi1
             Ad[NJ:, NJ:] = sm.E
-            self.l[: NX * N] = 0.0
-            self.l[:NX] = Ad @ x
+            # e_1 - B u_0 = A x_k - [w_1; 0];  e_i - A e_{i-1} - B u_{i-1} = [w_{i-1} - w_i; 0]
+            rhs = np.zeros((N, NX))
+            rhs[0] = Ad @ x
+            rhs[0, :NJ] -= sm.w[0]
+            rhs[1:, :NJ] = sm.w[:-1] - sm.w[1:]
+            self.l[: NX * N] = rhs.ravel()
             self.u[: NX * N] = self.l[: NX * N]
         # objective scaling: the largest diagonal entry of the input block of the Hessian
         if self.formulation == "condensed":
@@ -518,8 +526,12 @@ class QPBuilder:
                 hi[:NJ] += sm.u_prev
         else:
             s_lo, s_hi = self._state_bounds[g]
-            if self.formulation == "sparse":
+            if self.formulation == "sparse" and g == "velocity":  # e_v = qd: the reference speed is 0
                 lo[:], hi[:] = s_lo, s_hi
+            elif self.formulation == "sparse":  # e_q = q - w
+                w = sm.w.ravel()
+                np.subtract(s_lo, w, out=lo)
+                np.subtract(s_hi, w, out=hi)
             else:
                 np.subtract(s_lo, self._free[g], out=lo)
                 np.subtract(s_hi, self._free[g], out=hi)

@@ -42,3 +42,27 @@ def highs_regularization(s: SolverSettings) -> float:
     by about as much.
     """
     return min(1e-7, s.eps_abs)
+
+
+def _osqp_high_accuracy(s: SolverSettings) -> bool:
+    return max(s.eps_abs, s.eps_rel) < 1e-7
+
+
+def osqp_sigma(s: SolverSettings) -> float | None:
+    """OSQP's ``sigma`` in its high-accuracy mode (tolerances below 1e-7), else its default.
+
+    With the defaults (``sigma = 1e-6``, ``delta = 1e-6``) polishing solves a regularised KKT
+    system and recovers the solution to about 1e-6 only; smaller regularisations and more
+    refinement steps let polishing return the exact solution once ADMM has found the active set.
+    """
+    return 1e-9 if _osqp_high_accuracy(s) else None
+
+
+def osqp_delta(s: SolverSettings) -> float | None:
+    """OSQP's polishing regularisation ``delta`` in its high-accuracy mode (see :func:`osqp_sigma`)."""
+    return 1e-10 if _osqp_high_accuracy(s) else None
+
+
+def osqp_polish_refine_iter(s: SolverSettings) -> int | None:
+    """OSQP's ``polish_refine_iter`` in its high-accuracy mode (see :func:`osqp_sigma`)."""
+    return 30 if _osqp_high_accuracy(s) else None

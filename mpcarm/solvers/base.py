@@ -55,8 +55,21 @@ class SolverSettings:
     options: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
-    def tight(cls) -> SolverSettings:
-        """Tolerances for cross-checks between backends."""
+    def tight(cls, backend: str | None = None) -> SolverSettings:
+        """Tolerances for cross-checks between backends, for the backend ``backend``.
+
+        1e-10 by default. 1e-12 for the interior-point solvers (Clarabel, PIQP, by any route):
+        the fast move's QPs are flat in U (``qu = 1e-3``), and their relative gap at 1e-10 still
+        leaves U off by up to 5e-5. (ProxQP reaches 1e-5 at 1e-10 and takes minutes at 1e-12.) 1e-8 for OSQP (any route): first
+        order, it cannot reach 1e-10 within the iteration limit; below 1e-7 the backends switch
+        it to its high-accuracy settings and polish (:func:`mpcarm.solvers._settings.osqp_sigma`).
+        ``"cvxpy"`` (CVXPY's choice of solver) counts as OSQP, the solver CVXPY picks for them.
+        """
+        name = (backend or "").lower()
+        if "osqp" in name or name == "cvxpy":  # CVXPY's own choice for these QPs is OSQP
+            return cls(eps_abs=1e-8, eps_rel=1e-8, max_iter=200000)
+        if any(s in name for s in ("clarabel", "piqp")):
+            return cls(eps_abs=1e-12, eps_rel=1e-12, max_iter=200000)
         return cls(eps_abs=1e-10, eps_rel=1e-10, max_iter=200000)
 
 

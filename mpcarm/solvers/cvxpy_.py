@@ -38,6 +38,9 @@ from mpcarm.solvers._settings import eps_abs as _eps_abs
 from mpcarm.solvers._settings import eps_rel as _eps_rel
 from mpcarm.solvers._settings import highs_regularization as _highs_regularization
 from mpcarm.solvers._settings import max_iter as _max_iter
+from mpcarm.solvers._settings import osqp_delta as _osqp_delta
+from mpcarm.solvers._settings import osqp_polish_refine_iter as _osqp_polish_refine_iter
+from mpcarm.solvers._settings import osqp_sigma as _osqp_sigma
 from mpcarm.solvers._settings import time_limit as _time_limit
 from mpcarm.solvers.base import Backend, Solution, SolverSettings, Status
 
@@ -51,7 +54,8 @@ TOLERANCE_KEYWORDS: dict[str, dict[str, _Value]] = {
     "HIGHS": {"primal_feasibility_tolerance": _eps_abs, "dual_feasibility_tolerance": _eps_abs,
               "qp_regularization_value": _highs_regularization, "qp_iteration_limit": _max_iter,
               "time_limit": _time_limit},
-    "OSQP": {"eps_abs": _eps_abs, "eps_rel": _eps_rel, "max_iter": _max_iter, "time_limit": _time_limit},
+    "OSQP": {"eps_abs": _eps_abs, "eps_rel": _eps_rel, "max_iter": _max_iter, "time_limit": _time_limit,
+             "sigma": _osqp_sigma, "delta": _osqp_delta, "polish_refine_iter": _osqp_polish_refine_iter},
     "PIQP": {"eps_abs": _eps_abs, "eps_rel": _eps_rel, "eps_duality_gap_abs": _eps_abs,
              "eps_duality_gap_rel": _eps_rel, "max_iter": _max_iter},
     "PROXQP": {"eps_abs": _eps_abs, "eps_rel": _eps_rel, "max_iter": _max_iter},
@@ -69,6 +73,7 @@ ECOS     abstol, feastol                     reltol      max_iters          --
 HIGHS    primal/dual_feasibility_tolerance,  --          qp_iteration_limit time_limit
          qp_regularization_value (<= 1e-7)
 OSQP     eps_abs                             eps_rel     max_iter           time_limit
+         (below 1e-7 also sigma, delta, polish_refine_iter: OSQP's high-accuracy mode)
 PIQP     eps_abs, eps_duality_gap_abs        eps_rel,    max_iter           --
                                              eps_duality_gap_rel
 PROXQP   eps_abs                             eps_rel     max_iter           --

@@ -80,15 +80,32 @@ class DAQPBackend(Backend):
     def setup(self, qp: QP) -> None:
         self._working: np.ndarray = np.zeros(0, dtype=np.int64)
         self._working_sign: np.ndarray = np.zeros(0)
-        # dense copies of P (upper triangle) and A, refilled in place: the pattern is fixed
-        self._P_dense = np.zeros((qp.n, qp.n))
-        self._A = np.zeros((qp.m, qp.n))
-        self._eye = np.eye(qp.n)
+        n = qp.n
+        # P's trailing columns that hold only their diagonal (the slacks' block) are factored
+        # by square roots; LAPACK factors the dense leading block, refilled in place.
+        P = qp.P
+        counts = np.diff(P.indptr)
+        diag_only = (counts == 1) & (P.indices[np.minimum(P.indptr[:-1], max(P.nnz - 1, 0))] == np.arange(n))
+        k = n
+        while k > 0 and diag_only[k - 1]:
+            k -= 1
+        self._k = k
+        self._P_dense = np.zeros((n, n))
+        self._R = np.zeros((n, n))
+        # A in CSR (rows are what the working set takes), filled from the CSC values by a
+        # permutation fixed with the pattern
+        order = qp.A.copy()
+        order.data = np.arange(qp.A.nnz, dtype=float)
+        csr = order.tocsr()
+        csr.sort_indices()
+        self._csr_perm = csr.data.astype(np.int64)
+        self._csr = csr
+        self._eye = np.eye(n)
         self._in_W = np.zeros(qp.m, dtype=bool)
         self._prepare(qp)
 
     def update(self, qp: QP) -> None:
-        if self.qp is None or self._A.shape != (qp.m, qp.n):
+        if self.qp is None or self._in_W.shape != (qp.m,) or self._R.shape != (qp.n, qp.n):
             self.setup(qp)
             return
         self._prepare(qp)
@@ -96,17 +113,34 @@ class DAQPBackend(Backend):
     def _prepare(self, qp: QP) -> None:
         t0 = time.perf_counter()
         self.qp = qp
-        _kernel.csc_scatter(qp.P.indptr, qp.P.indices, qp.P.data, self._P_dense)
-        _kernel.csc_scatter(qp.A.indptr, qp.A.indices, qp.A.data, self._A)
-        # dpotrf reads the upper triangle only, which is what P stores.
-        R, info = dpotrf(self._P_dense, lower=0, clean=1)
-        self._R = R if info == 0 else None
+        P, k = qp.P, self._k
+        _kernel.csc_scatter(P.indptr, P.indices, P.data, self._P_dense)
+        d = P.data[P.indptr[k + 1:] - 1] if k < qp.n else np.zeros(0)  # the diagonal-only columns
+        ok = bool(np.all(d > 0))
+        if ok and k:
+            # dpotrf reads the upper triangle only, which is what P stores.
+            Rk, info = dpotrf(self._P_dense[:k, :k], lower=0, clean=1)
+            ok = info == 0
+            self._R[:k, :k] = Rk
+        if ok:
+            self._R[k:, k:][np.diag_indices(qp.n - k)] = np.sqrt(d)
+        self._ok = ok
+        _kernel.gather_scaled(qp.A.data, self._csr_perm, self._ones(), self._csr.data)
         self._l = np.clip(qp.l, -_BIG, _BIG)
         self._u = np.clip(qp.u, -_BIG, _BIG)
         self._constraining = (self._l > -_BIG) | (self._u < _BIG)  # rows that constrain anything
-        if self._R is not None:
-            self._v = dtrtrs(R, qp.q, lower=0, trans=1)[0]
+        if ok:
+            self._v = dtrtrs(self._R, qp.q, lower=0, trans=1)[0]
         self._setup_time = time.perf_counter() - t0
+
+    def _ones(self) -> np.ndarray:
+        if getattr(self, "_ones_cache", None) is None or len(self._ones_cache) != len(self._csr_perm):
+            self._ones_cache = np.ones(len(self._csr_perm))
+        return self._ones_cache
+
+    def _A_dot(self, x: np.ndarray) -> np.ndarray:
+        c = self._csr
+        return _kernel.csr_matvec(c.indptr, c.indices, c.data, x)
 
     def warm_start(self, x: np.ndarray | None, y: np.ndarray | None = None) -> None:
         """Start the working set from the rows with nonzero multipliers in ``y``.
@@ -118,7 +152,7 @@ class DAQPBackend(Backend):
             self._working = np.flatnonzero(y != 0.0)
             self._working_sign = np.sign(y[self._working])
         elif x is not None and x.shape == (self.qp.n,):
-            Ax = self._A @ x
+            Ax = self._A_dot(np.asarray(x, dtype=float))
             tol = self.settings.eps_abs
             up, lo = np.abs(Ax - self._u) <= tol, np.abs(Ax - self._l) <= tol
             self._working = np.flatnonzero(up | lo)
@@ -128,7 +162,7 @@ class DAQPBackend(Backend):
 
     def solve(self) -> Solution:
         t0 = time.perf_counter()
-        sol = self._solve_full() if self._R is None else self._solve_working_set()
+        sol = self._solve_working_set() if self._ok else self._solve_full()
         sol.setup_time = self._setup_time
         sol.solve_time = time.perf_counter() - t0
         if sol.status.ok:
@@ -140,7 +174,7 @@ class DAQPBackend(Backend):
         qp = self.qp
         P = self._P_dense
         H = P + np.triu(P, 1).T
-        x, _, flag, info = daqp.solve(H, qp.q, self._A, self._u, self._l, **self._daqp_kwargs())
+        x, _, flag, info = daqp.solve(H, qp.q, qp.A.toarray(), self._u, self._l, **self._daqp_kwargs())
         status = _STATUS.get(int(flag), Status.NUMERICAL_ERROR)
         if not status.ok:
             return Solution(status=status, iterations=int(info["iterations"]), raw=info)
@@ -149,7 +183,8 @@ class DAQPBackend(Backend):
                         obj=float(0.5 * x @ H @ x + qp.q @ x), iterations=int(info["iterations"]), raw=info)
 
     def _solve_working_set(self) -> Solution:
-        qp, R, A, lo, up = self.qp, self._R, self._A, self._l, self._u
+        qp, R, lo, up = self.qp, self._R, self._l, self._u
+        c = self._csr
         kw = self._daqp_kwargs()
         tol = self.settings.eps_abs
         keep = self._constraining[self._working]
@@ -159,7 +194,8 @@ class DAQPBackend(Backend):
         iterations = passes = 0
         while True:
             passes += 1
-            MW = dtrsm(1.0, R, A[W], side=1, lower=0) if len(W) else np.zeros((0, qp.n))
+            AW = _kernel.csr_rows_dense(c.indptr, c.indices, c.data, W, qp.n)
+            MW = dtrsm(1.0, R, AW, side=1, lower=0) if len(W) else AW
             sense = np.where(sign > 0, _ACTIVE, np.where(sign < 0, _ACTIVE | _LOWER, 0)).astype(np.int32)
             y, _, flag, info = daqp.solve(self._eye, self._v, MW, up[W], lo[W], sense, **kw)
             iterations += int(info["iterations"])
@@ -171,7 +207,7 @@ class DAQPBackend(Backend):
                 return Solution(status=status, iterations=iterations, raw={"passes": passes, **info})
             y = np.asarray(y, dtype=float)
             x = dtrtrs(R, y, lower=0)[0]
-            Ax = A @ x
+            Ax = _kernel.csr_matvec(c.indptr, c.indices, c.data, x)
             violated = np.flatnonzero((lo - Ax > tol) | (Ax - up > tol))
             # rows of W count as kept: DAQP enforced them to its own (row-normalised) tolerance
             in_W = self._in_W

@@ -8,6 +8,7 @@ import numpy as np
 import osqp
 
 from mpcarm.control.qp import QP
+from mpcarm.solvers._settings import osqp_delta, osqp_polish_refine_iter, osqp_sigma
 from mpcarm.solvers.base import Backend, Solution, Status
 
 _S = osqp.SolverStatus
@@ -41,10 +42,9 @@ class OSQPBackend(Backend):
                 "polishing": True, "warm_starting": True}
         if s.time_limit is not None:
             opts["time_limit"] = s.time_limit
-        if max(s.eps_abs, s.eps_rel) < 1e-7:
-            # High-accuracy mode: smaller regularisations and more refinement, so that
-            # polishing recovers the exact solution once ADMM has found the active set.
-            opts.update(sigma=1e-9, delta=1e-10, polish_refine_iter=30)
+        # High-accuracy mode below 1e-7 (shared with the qpsolvers and cvxpy routes to OSQP).
+        high = {"sigma": osqp_sigma(s), "delta": osqp_delta(s), "polish_refine_iter": osqp_polish_refine_iter(s)}
+        opts.update({k: v for k, v in high.items() if v is not None})
         opts.update(s.options)
         return opts
 

@@ -49,6 +49,9 @@ from mpcarm.solvers._settings import eps_abs as _eps_abs
 from mpcarm.solvers._settings import eps_rel as _eps_rel
 from mpcarm.solvers._settings import highs_regularization as _highs_regularization
 from mpcarm.solvers._settings import max_iter as _max_iter
+from mpcarm.solvers._settings import osqp_delta as _osqp_delta
+from mpcarm.solvers._settings import osqp_polish_refine_iter as _osqp_polish_refine_iter
+from mpcarm.solvers._settings import osqp_sigma as _osqp_sigma
 from mpcarm.solvers._settings import time_limit as _time_limit
 from mpcarm.solvers.base import Backend, Solution, SolverSettings, Status
 
@@ -77,7 +80,8 @@ TOLERANCE_KEYWORDS: dict[str, dict[str, _Value]] = {
               "time_limit": _time_limit},
     "hpipm": {"tol_stat": _eps_abs, "tol_eq": _eps_abs, "tol_ineq": _eps_abs, "tol_dual_gap": _eps_abs,
               "iter_max": _max_iter},
-    "osqp": {"eps_abs": _eps_abs, "eps_rel": _eps_rel, "max_iter": _max_iter, "time_limit": _time_limit},
+    "osqp": {"eps_abs": _eps_abs, "eps_rel": _eps_rel, "max_iter": _max_iter, "time_limit": _time_limit,
+             "sigma": _osqp_sigma, "delta": _osqp_delta, "polish_refine_iter": _osqp_polish_refine_iter},
     "piqp": {"eps_abs": _eps_abs, "eps_rel": _eps_rel, "eps_duality_gap_abs": _eps_abs,
              "eps_duality_gap_rel": _eps_rel, "max_iter": _max_iter},
     "proxqp": {"eps_abs": _eps_abs, "eps_rel": _eps_rel, "eps_duality_gap_abs": _eps_abs,
@@ -106,6 +110,7 @@ highs    primal_feasibility_tolerance, --              qp_iteration_limit time_l
 hpipm    tol_stat, tol_eq, tol_ineq,  --               iter_max           --
          tol_dual_gap
 osqp     eps_abs                      eps_rel          max_iter           time_limit
+         (below 1e-7 also sigma, delta, polish_refine_iter: OSQP's high-accuracy mode)
 piqp     eps_abs, eps_duality_gap_abs eps_rel,         max_iter           --
                                       eps_duality_gap_rel
 proxqp   eps_abs, eps_duality_gap_abs eps_rel,         max_iter           --
