@@ -24,7 +24,7 @@ _BUILTIN = {
     "qr": ("mpcarm.solvers.qr_", "QRBackend", ""),
     "osqp": ("mpcarm.solvers.osqp_", "OSQPBackend", "pip install osqp"),
     "clarabel": ("mpcarm.solvers.clarabel_", "ClarabelBackend", "pip install clarabel"),
-    "daqp": ("mpcarm.solvers.daqp_", "DAQPBackend", "pip install 'mpcarm[daqp]'"),
+    "daqp": ("mpcarm.solvers.daqp_", "DAQPBackend", "pip install daqp"),
 }
 _FAMILIES = {
     "qpsolvers": ("mpcarm.solvers.qpsolvers_",

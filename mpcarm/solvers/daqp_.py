@@ -90,7 +90,7 @@ class DAQPBackend(Backend):
         while k > 0 and diag_only[k - 1]:
             k -= 1
         self._k = k
-        self._P_dense = np.zeros((n, n))
+        self._P_lead = np.zeros((k, k))  # the leading block (columns < k hold rows < k only)
         self._R = np.zeros((n, n))
         # A in CSR (rows are what the working set takes), filled from the CSC values by a
         # permutation fixed with the pattern
@@ -114,12 +114,13 @@ class DAQPBackend(Backend):
         t0 = time.perf_counter()
         self.qp = qp
         P, k = qp.P, self._k
-        _kernel.csc_scatter(P.indptr, P.indices, P.data, self._P_dense)
+        nz = P.indptr[k]
+        _kernel.csc_scatter(P.indptr[: k + 1], P.indices[:nz], P.data[:nz], self._P_lead)
         d = P.data[P.indptr[k + 1:] - 1] if k < qp.n else np.zeros(0)  # the diagonal-only columns
         ok = bool(np.all(d > 0))
         if ok and k:
             # dpotrf reads the upper triangle only, which is what P stores.
-            Rk, info = dpotrf(self._P_dense[:k, :k], lower=0, clean=1)
+            Rk, info = dpotrf(self._P_lead, lower=0, clean=1)
             ok = info == 0
             self._R[:k, :k] = Rk
         if ok:
@@ -148,6 +149,8 @@ class DAQPBackend(Backend):
         Only the active set matters to an active-set method; ``x`` is used when ``y`` is missing
         (rows within ``eps_abs`` of a bound). ``warm_start(zeros, zeros)`` is a cold start.
         """
+        if y is not None and y is getattr(self, "_last_y", None):
+            return  # the working set of the last solution, already in place
         if y is not None and y.shape == (self.qp.m,):
             self._working = np.flatnonzero(y != 0.0)
             self._working_sign = np.sign(y[self._working])
@@ -165,14 +168,16 @@ class DAQPBackend(Backend):
         sol = self._solve_working_set() if self._ok else self._solve_full()
         sol.setup_time = self._setup_time
         sol.solve_time = time.perf_counter() - t0
+        self._last_y = None
         if sol.status.ok:
             self.warm_start(None, sol.y)  # the next update starts from this active set
+            self._last_y = sol.y
         return sol
 
     def _solve_full(self) -> Solution:
         """The whole QP to DAQP at once (its own factorisation; proximal if H is singular)."""
         qp = self.qp
-        P = self._P_dense
+        P = self.qp.P.toarray()
         H = P + np.triu(P, 1).T
         x, _, flag, info = daqp.solve(H, qp.q, qp.A.toarray(), self._u, self._l, **self._daqp_kwargs())
         status = _STATUS.get(int(flag), Status.NUMERICAL_ERROR)
