@@ -34,8 +34,14 @@ SLOW = {
 }
 
 
-def run(problem_path: str, horizon: int, warmup: int, backends: list[str] | None, include_slow: bool = False) -> dict:
-    """Time every backend and formulation on one problem."""
+def run(problem_path: str, horizon: int, warmup: int, backends: list[str] | None, include_slow: bool = False,
+        rounds: int = 1, rounds_below_ms: float = 20.0) -> dict:
+    """Time every backend and formulation on one problem.
+
+    A pair whose first round's median step is below ``rounds_below_ms`` is run ``rounds`` times
+    (the machine is shared: medians of sub-millisecond steps varied by up to 2x between runs);
+    its row is the round with the lowest median total, and ``rounds_ms`` lists every round's.
+    """
     from mpcarm.problem import load_problem
     from mpcarm.simulation import simulate
     from mpcarm.solvers import available
@@ -59,15 +65,20 @@ def run(problem_path: str, horizon: int, warmup: int, backends: list[str] | None
                 continue
             t0 = time.perf_counter()
             try:
-                r = simulate(problem, solver=name, formulation=form, horizon=horizon, reference=reference)
+                runs = [simulate(problem, solver=name, formulation=form, horizon=horizon, reference=reference)]
+                while len(runs) < rounds and np.median(runs[0].step_times[warmup:, 3]) * 1e3 < rounds_below_ms:
+                    runs.append(simulate(problem, solver=name, formulation=form, horizon=horizon, reference=reference))
             except Exception as exc:  # noqa: BLE001 - a backend that cannot run is reported, not fatal
                 rows.append({"backend": name, "formulation": form, "error": f"{type(exc).__name__}: {exc}"})
                 continue
+            medians = [float(np.median(x.step_times[warmup:, 3]) * 1e3) for x in runs]
+            r = runs[int(np.argmin(medians))]
             st = r.step_times[warmup:] * 1e3
             s = r.summary()
             row = {"backend": name, "formulation": form, "steps": int(len(st)), "fallbacks": s["fallbacks"],
                    "cartesian_rms_mm": s["cartesian_rms_mm"], "tau_limit_excess": s["tau_limit_excess"],
-                   "qd_limit_excess": s["qd_limit_excess"], "wall_s": time.perf_counter() - t0}
+                   "qd_limit_excess": s["qd_limit_excess"], "wall_s": time.perf_counter() - t0,
+                   "rounds_ms": medians}
             for i, part in enumerate(PARTS):
                 row[part] = {"median": float(np.median(st[:, i])), "p99": float(np.percentile(st[:, i], 99)),
                              "max": float(np.max(st[:, i]))}
@@ -85,10 +96,13 @@ def markdown(res: dict) -> str:
         f"Measured {res['date']} with `python -m solvers_bench.constrained` on {m['cpu']}, {m['cores']} cores, "
         f"one BLAS thread: problem `{res['problem']}` (torque, speed, position and rate limits on), "
         f"N = {res['horizon']}, the first {res['warmup']} steps discarded. Times in ms; "
-        "each cell is median / p99 / max.",
+        "each cell is median / p99 / max. Pairs faster than "
+        f"{res.get('rounds_below_ms', 20):g} ms ran {res.get('rounds', 1)} times: the row is the round with the "
+        "lowest median total, `rounds` lists each round's median total.",
         "",
-        "| backend | formulation | model | build | solve | total | fallbacks | tau excess (N m) | qd excess (rad/s) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| backend | formulation | model | build | solve | total | rounds | fallbacks | tau excess (N m) "
+        "| qd excess (rad/s) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     b = res.get("baseline")
     ok = [r for r in res["rows"] if "error" not in r]
@@ -99,12 +113,13 @@ def markdown(res: dict) -> str:
     for r in sorted(ok, key=lambda r: (failing(r), r["total"]["median"])):
         cells = " | ".join(f"{r[p]['median']:.3f} / {r[p]['p99']:.3f} / {r[p]['max']:.2f}" for p in PARTS)
         flag = " (falls back: not solving)" if failing(r) else ""
-        lines.append(f"| {r['backend']} | {r['formulation']}{flag} | {cells} | {r['fallbacks']} | "
+        rounds = ", ".join(f"{x:.3f}" for x in r.get("rounds_ms", []))
+        lines.append(f"| {r['backend']} | {r['formulation']}{flag} | {cells} | {rounds} | {r['fallbacks']} | "
                      f"{r['tau_limit_excess']:.2g} | {r['qd_limit_excess']:.2g} |")
     for r in res["rows"]:
         if "error" in r:
             what = r["error"] if r["error"].startswith("skipped") else "cannot run: " + r["error"][:90]
-            lines.append(f"| {r['backend']} | {r['formulation']} | {what} | | | | | | |")
+            lines.append(f"| {r['backend']} | {r['formulation']} | {what} | | | | | | | |")
     if b:
         lines += ["", "Tracking and limits (excess > 0: the limit was broken; torque: planned, before saturation):", "",
                   "| backend | formulation | Cartesian RMS (mm) | tau excess (N m) | qd excess (rad/s) |",
@@ -128,9 +143,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--backends", nargs="*", help="default: every installed constrained backend")
     parser.add_argument("--json", help="also write the results to this file")
     parser.add_argument("--include-slow", action="store_true", help="also run cvxpy with the sparse formulation")
+    parser.add_argument("--rounds", type=int, default=3, help="rounds of the fast pairs (default 3)")
+    parser.add_argument("--rounds-below", type=float, default=20.0, help="ms: pairs faster than this get --rounds")
     args = parser.parse_args(argv)
     with threadpool_limits(limits=1):
-        res = run(args.problem, args.horizon, args.warmup, args.backends, args.include_slow)
+        res = run(args.problem, args.horizon, args.warmup, args.backends, args.include_slow, args.rounds,
+                  args.rounds_below)
+    res["rounds"], res["rounds_below_ms"] = args.rounds, args.rounds_below
     print()
     print(markdown(res))
     if args.json:

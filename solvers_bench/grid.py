@@ -61,7 +61,7 @@ class Grid:
 DEFAULT = Grid(
     # Sized to run in about 15-25 minutes on the 2-core machine; FULL is the whole grid (hours).
     problems=("paper_demo", "limits_fast_move"),
-    backends=("qr", "osqp", "clarabel", "qpsolvers:daqp", "qpsolvers:proxqp", "qpsolvers:piqp"),
+    backends=("qr", "osqp", "clarabel", "daqp", "qpsolvers:daqp", "qpsolvers:proxqp", "qpsolvers:piqp"),
     horizons=(10, 20),
     repeats=1,
     max_steps=200,
@@ -69,7 +69,7 @@ DEFAULT = Grid(
 )
 FULL = Grid(
     problems=("paper_demo", "paper_demo_payload", "limits_fast_move"),
-    backends=("qr", "osqp", "clarabel", "qpsolvers:daqp", "qpsolvers:proxqp", "qpsolvers:piqp",
+    backends=("qr", "osqp", "clarabel", "daqp", "qpsolvers:daqp", "qpsolvers:proxqp", "qpsolvers:piqp",
               "qpsolvers:quadprog", "qpsolvers:highs"),
     horizons=(5, 10, 20, 40),
     repeats=3,
@@ -77,7 +77,7 @@ FULL = Grid(
 
 QUICK = Grid(
     problems=("paper_demo", "limits_fast_move"),
-    backends=("qr", "osqp", "clarabel", "qpsolvers:daqp"),
+    backends=("qr", "osqp", "clarabel", "daqp", "qpsolvers:daqp"),
     horizons=(5, 20),
     repeats=1,
     max_steps=150,
