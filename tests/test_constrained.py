@@ -253,14 +253,18 @@ def test_soft_constraints_are_exact_when_the_hard_problem_is_feasible():
     np.testing.assert_allclose(qp_s.inputs(z_s), qp_h.inputs(z_h), rtol=1e-6, atol=1e-8)
 
 
-def test_soft_constraints_keep_the_qp_feasible_outside_a_limit():
-    # Joint 1 already turns faster than its limit and its weak drive cannot brake in time:
-    # with a hard speed limit the QP is infeasible, with the (default) soft one it is not.
+def _beyond_speed_limit(N: int = 10) -> tuple[LimitSettings, StepModel]:
+    """Joint 1 already turns faster than its limit and its weak drive cannot brake in time."""
     arm = Arm.default()
-    N = 10
     lim = LimitSettings(tau_max=np.array([0.2, 216, 81.5, 20.7, 15])).resolved(arm.params)
     x = np.concatenate([[0.2, -0.5, 1.2, 0.3, 0.1], [0.8, 0, 0, 0, 0]])
-    sm = _step_model(arm, x, np.tile(x[:5], (N, 1)), N)
+    return lim, _step_model(arm, x, np.tile(x[:5], (N, 1)), N)
+
+
+def test_soft_constraints_keep_the_qp_feasible_outside_a_limit():
+    # With a hard speed limit the QP is infeasible, with the (default) soft one it is not.
+    N = 10
+    lim, sm = _beyond_speed_limit(N)
     for soft in (True, False):
         limits = replace(lim, soft={"velocity": soft})
         qp = QPBuilder("sparse", N, np.ones(5), np.full(5, 1e-3), limits, Ts=0.01).update(sm)
@@ -384,11 +388,8 @@ def test_daqp_warm_start_cuts_iterations(fast_move_sequence):
 def test_daqp_reports_an_infeasible_qp():
     # The hard-speed-limit QP of test_soft_constraints_keep_the_qp_feasible_outside_a_limit,
     # condensed: the relaxation on the working set is infeasible, hence the QP.
-    arm = Arm.default()
     N = 10
-    lim = LimitSettings(tau_max=np.array([0.2, 216, 81.5, 20.7, 15])).resolved(arm.params)
-    x = np.concatenate([[0.2, -0.5, 1.2, 0.3, 0.1], [0.8, 0, 0, 0, 0]])
-    sm = _step_model(arm, x, np.tile(x[:5], (N, 1)), N)
+    lim, sm = _beyond_speed_limit(N)
     qp = QPBuilder("condensed", N, np.ones(5), np.full(5, 1e-3), replace(lim, soft={"velocity": False})).update(sm)
     be = get_backend("daqp")
     be.setup(qp)

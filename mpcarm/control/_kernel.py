@@ -223,20 +223,8 @@ def toeplitz_tmatvec(H: np.ndarray, v: np.ndarray) -> np.ndarray:
 # -- CSC products of the QP's matrices (the per-step KKT check) ----------------------------
 # The controller checks every solution (primal and dual residual) at every step. scipy's
 # ``A.T @ y`` builds a transposed matrix first and P is stored as its upper triangle only;
-# these two products avoid both (``A z`` is scipy's own, which is as fast).
-
-
-@njit(cache=True)
-def csc_rmatvec(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """``A' y`` for A in CSC."""
-    n = len(indptr) - 1
-    out = np.zeros(n)
-    for j in range(n):
-        s = 0.0
-        for p in range(indptr[j], indptr[j + 1]):
-            s += data[p] * y[indices[p]]
-        out[j] = s
-    return out
+# ``csc_sym_upper_matvec`` and ``csr_matvec`` (``A' y`` from the CSC arrays) avoid both; ``A z``
+# is scipy's own, which is as fast.
 
 
 @njit(cache=True)
@@ -285,22 +273,15 @@ def kkt_check(P_indptr: np.ndarray, P_indices: np.ndarray, P_data: np.ndarray, q
     n = len(P_indptr) - 1
     m = len(lo)
     Ax = np.zeros(m)
-    r = q.copy() if with_dual else np.zeros(n)
-    for j in range(n):
+    r = csc_sym_upper_matvec(P_indptr, P_indices, P_data, x) + q if with_dual else np.zeros(n)
+    for j in range(n):  # A x and A'y in one pass over A
         xj = x[j]
         s = 0.0
         for p in range(A_indptr[j], A_indptr[j + 1]):
             i = A_indices[p]
             Ax[i] += A_data[p] * xj
-            if with_dual:
-                s += A_data[p] * y[i]
+            s += A_data[p] * y[i]
         if with_dual:
-            for p in range(P_indptr[j], P_indptr[j + 1]):
-                i = P_indices[p]
-                v = P_data[p]
-                r[i] += v * xj
-                if i != j:
-                    s += v * x[i]
             r[j] += s
     primal = 0.0
     u_scale = 1.0
@@ -323,7 +304,7 @@ def kkt_check(P_indptr: np.ndarray, P_indices: np.ndarray, P_data: np.ndarray, q
 
 @njit(cache=True)
 def csr_matvec(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """``A x`` for A in CSR."""
+    """``A x`` for A in CSR; equally ``A' x`` for A in CSC (the same arrays read the other way)."""
     m = len(indptr) - 1
     out = np.empty(m)
     for i in range(m):

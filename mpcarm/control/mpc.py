@@ -403,7 +403,7 @@ class MPC:
             # primal residual within 1e-3 (1 + max |u|), dual (when the backend gives y) within
             # 1e-3 (1 + max |q|); one compiled pass over P and A (_kernel.kkt_check)
             with_dual = sol.y is not None and sol.y.shape == (qp.m,) and bool(np.all(np.isfinite(sol.y)))
-            y = sol.y if with_dual else qp.l
+            y = sol.y if with_dual else np.zeros(qp.m)
             P, A = qp.P, qp.A
             primal, u_scale, dual, q_scale = _kernel.kkt_check(
                 P.indptr, P.indices, P.data, qp.q, A.indptr, A.indices, A.data, qp.l, qp.u,

@@ -116,7 +116,7 @@ class QP:
     def AT_dot(self, y: np.ndarray) -> np.ndarray:
         """``A' y``, shape (n,)."""
         A = self.A
-        return _kernel.csc_rmatvec(A.indptr, A.indices, A.data, np.asarray(y, dtype=float))
+        return _kernel.csr_matvec(A.indptr, A.indices, A.data, np.asarray(y, dtype=float))  # A's CSC = A' in CSR
 
     def objective(self, z: np.ndarray) -> float:
         """The criterion J at z: ``scale (z'Pz/2 + q'z) + constant``."""

@@ -85,7 +85,8 @@ class DAQPBackend(Backend):
         # by square roots; LAPACK factors the dense leading block, refilled in place.
         P = qp.P
         counts = np.diff(P.indptr)
-        diag_only = (counts == 1) & (P.indices[np.minimum(P.indptr[:-1], max(P.nnz - 1, 0))] == np.arange(n))
+        first_row = P.indices[np.minimum(P.indptr[:-1], P.nnz - 1)] if P.nnz else np.full(n, -1)
+        diag_only = (counts == 1) & (first_row == np.arange(n))
         k = n
         while k > 0 and diag_only[k - 1]:
             k -= 1
@@ -126,18 +127,13 @@ class DAQPBackend(Backend):
         if ok:
             self._R[k:, k:][np.diag_indices(qp.n - k)] = np.sqrt(d)
         self._ok = ok
-        _kernel.gather_scaled(qp.A.data, self._csr_perm, self._ones(), self._csr.data)
+        np.take(qp.A.data, self._csr_perm, out=self._csr.data)
         self._l = np.clip(qp.l, -_BIG, _BIG)
         self._u = np.clip(qp.u, -_BIG, _BIG)
         self._constraining = (self._l > -_BIG) | (self._u < _BIG)  # rows that constrain anything
         if ok:
             self._v = dtrtrs(self._R, qp.q, lower=0, trans=1)[0]
         self._setup_time = time.perf_counter() - t0
-
-    def _ones(self) -> np.ndarray:
-        if getattr(self, "_ones_cache", None) is None or len(self._ones_cache) != len(self._csr_perm):
-            self._ones_cache = np.ones(len(self._csr_perm))
-        return self._ones_cache
 
     def _A_dot(self, x: np.ndarray) -> np.ndarray:
         c = self._csr
