@@ -8,8 +8,8 @@ through one function, :func:`qpsolvers.solve_problem`, that builds a **new solve
 every call**. A qpsolvers backend is therefore stateless: ``setup`` and ``update`` only store
 the QP in qpsolvers' form, and every ``solve`` pays the solver's full set-up (factorisations,
 data copies). That is the price of reaching a dozen solvers through one API, and the reason the
-real-time loop talks to OSQP and Clarabel through their own stateful APIs (``"osqp"``,
-``"clarabel"``), which keep the factorisation and update the numbers in place.
+real-time loop talks to OSQP, Clarabel and DAQP through their own APIs (``"osqp"``,
+``"clarabel"``, ``"daqp"``), which keep the factorisation or the active set between steps.
 
 Conversion of ``l <= A z <= u`` (done once per ``setup``/``update``):
 
