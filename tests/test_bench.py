@@ -129,3 +129,15 @@ def test_study_dask_local_cluster(tmp_path: Path) -> None:
     rows = read_rows(tmp_path / "study.csv")
     assert len(rows) == 4 and {r["controller"] for r in rows} == {"qr", "clarabel"}
     assert (tmp_path / "study.html").exists()
+
+
+def test_breakdown_times_each_call_of_a_step():
+    from solvers_bench import breakdown
+
+    rows = {label: (med, p99) for label, med, p99 in breakdown.run(
+        str(Path(__file__).resolve().parents[1] / "problems" / "limits_fast_move.toml"), "daqp", "condensed", 5, 10)}
+    for label in ("QP builder: update", "daqp: update", "daqp: solve", "controller: KKT check", "step: total"):
+        assert rows[label][0] > 0 and rows[label][1] >= rows[label][0]
+    assert rows["step: total"][0] > rows["daqp: solve"][0]
+    from mpcarm.solvers.daqp_ import DAQPBackend
+    assert not hasattr(DAQPBackend.solve, "__wrapped__") and DAQPBackend.solve.__name__ == "solve"  # restored

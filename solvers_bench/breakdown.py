@@ -1,0 +1,87 @@
+"""Where a constrained controller step spends its time, call by call.
+
+``python -m solvers_bench.breakdown [--backend daqp] [--formulation condensed] [--horizon 20]``
+runs ``problems/limits_fast_move.toml`` once in closed loop, one BLAS thread, with a
+``perf_counter`` around the calls a step makes (the QP builder's update, the backend's update,
+warm start and solve, the controller's KKT check) and prints the median and p99 of each, the
+first ``--warmup`` steps left out. The wrappers add about a microsecond per call.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import argparse  # noqa: E402
+import time  # noqa: E402
+from collections import defaultdict  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+from threadpoolctl import threadpool_limits  # noqa: E402
+
+
+def _timed(fn: Callable, sink: list[float]) -> Callable:
+    def wrapper(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        t0 = time.perf_counter()
+        out = fn(*args, **kwargs)
+        sink.append(time.perf_counter() - t0)
+        return out
+    return wrapper
+
+
+def run(problem_path: str, backend: str, formulation: str, horizon: int, warmup: int) -> list[tuple[str, float, float]]:
+    """(call, median ms, p99 ms) for each timed call, then the step parts of the simulation."""
+    from mpcarm.control import mpc, qp
+    from mpcarm.problem import load_problem
+    from mpcarm.simulation import simulate
+    from mpcarm.solvers import get_backend
+
+    times: dict[str, list[float]] = defaultdict(list)
+    cls = type(get_backend(backend))
+    patched = [(qp.QPBuilder, "update", "QP builder: update"), (cls, "update", f"{backend}: update"),
+               (cls, "warm_start", f"{backend}: warm_start"), (cls, "solve", f"{backend}: solve"),
+               (mpc.MPC, "_reject", "controller: KKT check")]
+    originals = [(owner, name, getattr(owner, name)) for owner, name, _ in patched]
+    try:
+        for owner, name, label in patched:
+            setattr(owner, name, _timed(getattr(owner, name), times[label]))
+        result = simulate(load_problem(problem_path), solver=backend, formulation=formulation, horizon=horizon)
+    finally:
+        for owner, name, fn in originals:
+            setattr(owner, name, fn)
+    rows = []
+    for _, _, label in patched:
+        t = np.asarray(times[label][warmup:]) * 1e3
+        if len(t):
+            rows.append((label, float(np.median(t)), float(np.percentile(t, 99))))
+    st = result.step_times[warmup:] * 1e3
+    for i, part in enumerate(("model", "build", "solve", "total")):
+        rows.append((f"step: {part}", float(np.median(st[:, i])), float(np.percentile(st[:, i], 99))))
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command line entry point."""
+    parser = argparse.ArgumentParser(prog="python -m solvers_bench.breakdown", description=__doc__.splitlines()[0])
+    root = Path(__file__).resolve().parents[1]
+    parser.add_argument("--problem", default=str(root / "problems" / "limits_fast_move.toml"))
+    parser.add_argument("--backend", default="daqp")
+    parser.add_argument("--formulation", default="condensed")
+    parser.add_argument("--horizon", type=int, default=20)
+    parser.add_argument("--warmup", type=int, default=10)
+    args = parser.parse_args(argv)
+    with threadpool_limits(limits=1):
+        rows = run(args.problem, args.backend, args.formulation, args.horizon, args.warmup)
+    print(f"{args.backend}, {args.formulation}, N = {args.horizon}, {time.strftime('%Y-%m-%d %H:%M:%S %Z')}\n")
+    print("| call | median (ms) | p99 (ms) |\n|---|---|---|")
+    for label, med, p99 in rows:
+        print(f"| {label} | {med:.3f} | {p99:.3f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
