@@ -237,20 +237,17 @@ class _Pattern:
         self.cols: list[np.ndarray] = []
         self.src: list[np.ndarray] = []
         self.coef: list[np.ndarray] = []
-        self.n_rows = 0
 
     def add(self, rows: np.ndarray, cols: np.ndarray, src: np.ndarray | int = 0,
-            coef: np.ndarray | float = 1.0) -> slice:
-        start = sum(len(r) for r in self.rows)
+            coef: np.ndarray | float = 1.0) -> None:
         rows = np.asarray(rows, dtype=np.int64).ravel()
         self.rows.append(rows)
         self.cols.append(np.asarray(cols, dtype=np.int64).ravel())
         self.src.append(np.broadcast_to(np.asarray(src, dtype=np.int64).ravel(), rows.shape).copy())
         self.coef.append(np.broadcast_to(np.asarray(coef, dtype=float).ravel(), rows.shape).copy())
-        return slice(start, start + len(rows))
 
-    def freeze(self, shape: tuple[int, int]) -> tuple[sp.csc_matrix, np.ndarray, np.ndarray, np.ndarray]:
-        """The CSC matrix (zeros), the permutation to CSC order, and src/coef in CSC order."""
+    def freeze(self, shape: tuple[int, int]) -> tuple[sp.csc_matrix, np.ndarray, np.ndarray]:
+        """The CSC matrix (zeros) and the entries' src and coef in CSC order."""
         rows = np.concatenate(self.rows) if self.rows else np.zeros(0, np.int64)
         cols = np.concatenate(self.cols) if self.cols else np.zeros(0, np.int64)
         src = np.concatenate(self.src) if self.src else np.zeros(0, np.int64)
@@ -262,7 +259,7 @@ class _Pattern:
         indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=shape[1]))])
         mat = sp.csc_matrix((np.zeros(len(rows)), rows[order].astype(np.int32), indptr.astype(np.int32)),
                             shape=shape)
-        return mat, order, src[order], coef[order]
+        return mat, src[order], coef[order]
 
 
 class QPBuilder:
@@ -347,13 +344,12 @@ class QPBuilder:
                                sm.Hq.ravel(), sm.Hv.ravel()))
 
     def _group_rows(self, group: str) -> tuple[np.ndarray, ...]:
-        """(local row, column, joint of row, value source, value coefficient) of a group's base rows."""
+        """(local row, column, value source, value coefficient) of a group's base rows."""
         N, off = self.N, self._off
         ar = np.arange(NJ)
         if group == "torque":  # M u_j: row 5j + a, cols of u_j
             j, a, b = np.meshgrid(np.arange(N), ar, ar, indexing="ij")
-            return ((NJ * j + a).ravel(), self._ucol(j, b).ravel(), a.ravel(), (off["M"] + NJ * a + b).ravel(),
-                    self.u_scale)
+            return (NJ * j + a).ravel(), self._ucol(j, b).ravel(), (off["M"] + NJ * a + b).ravel(), self.u_scale
         if group == "du":  # u_j - u_{j-1}
             j, a = np.meshgrid(np.arange(N), ar, indexing="ij")
             r0, c0 = (NJ * j + a).ravel(), self._ucol(j, a).ravel()
@@ -361,17 +357,17 @@ class QPBuilder:
             r1, c1 = (NJ * j1 + a1).ravel(), self._ucol(j1 - 1, a1).ravel()
             rows = np.concatenate([r0, r1])
             coef = np.concatenate([np.ones(len(r0)), -np.ones(len(r1))]) * self.u_scale
-            return rows, np.concatenate([c0, c1]), rows % NJ, 0, coef
+            return rows, np.concatenate([c0, c1]), 0, coef
         # state groups: row 5(i-1) + a for x_{k+i}
         offset = NJ if group == "velocity" else 0
         if self.formulation == "sparse":
             i, a = np.meshgrid(np.arange(1, N + 1), ar, indexing="ij")
-            return (NJ * (i - 1) + a).ravel(), self._xcol(i, offset + a).ravel(), a.ravel(), 0, 1.0
+            return (NJ * (i - 1) + a).ravel(), self._xcol(i, offset + a).ravel(), 0, 1.0
         # condensed: dense lower block-triangular rows over U, the Markov blocks H_{i-j}[a, b]
         idx = [(i, j, a, b) for i in range(N) for j in range(i + 1) for a in range(NJ) for b in range(NJ)]
         i, j, a, b = (np.array(t) for t in zip(*idx, strict=True))
         src = off["Hv" if group == "velocity" else "Hq"] + NJ * NJ * (i - j) + NJ * a + b
-        return NJ * i + a, self._ucol(j, b), a, src, 1.0
+        return NJ * i + a, self._ucol(j, b), src, 1.0
 
     def _build_patterns(self) -> None:
         N, n = self.N, self.n
@@ -397,7 +393,7 @@ class QPBuilder:
             self._row_blocks.append(("dynamics", 0, NX * N, False))
             row = NX * N
         for g in self.groups:
-            lr, cols, _, src, coef = self._group_rows(g)
+            lr, cols, src, coef = self._group_rows(g)
             nr = NJ * N
             soft = g in self.soft_groups
             copies = 2 if soft else 1
@@ -415,7 +411,7 @@ class QPBuilder:
             self._row_blocks.append(("slack", row, self.ns, False))
             row += self.ns
         self.m = row
-        self._A, _, self._A_src, self._A_coef = A.freeze((row, n))
+        self._A, self._A_src, self._A_coef = A.freeze((row, n))
         # P: upper triangle; condensed U block dense, sparse diagonal; slack diagonal
         # Its value buffer: [H.ravel() (condensed) or the diagonal (sparse), soft_l2], all / scale.
         Pp = _Pattern()
@@ -429,7 +425,7 @@ class QPBuilder:
             n_head = self.s_off
         if self.ns:
             Pp.add(self.s_off + np.arange(self.ns), self.s_off + np.arange(self.ns), n_head)
-        self._P, _, self._P_src, self._P_coef = Pp.freeze((n, n))
+        self._P, self._P_src, self._P_coef = Pp.freeze((n, n))
         self._P_buffer = np.empty(n_head + 1)
         self.l = np.empty(self.m)
         self.u = np.empty(self.m)
