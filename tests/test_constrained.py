@@ -310,8 +310,8 @@ def test_fast_move_with_osqp_keeps_the_torque_limits(fast_move_osqp):
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
     "OSQP at its default settings (max_iter 10000, eps 1e-6) does not converge on ~40 % of the fast "
-    "move's QPs (flat in U at the paper's qu = 1e-3); those steps fall back and the speed limit "
-    "breaks (0.46 rad/s over). Before the sparse states became deviations from the reference, "
+    "move's QPs at N = 10 (flat in U at the paper's qu = 1e-3); those steps fall back and the speed "
+    "limit breaks (0.46 rad/s over). Before the sparse states became deviations from the reference, "
     "OSQP reported these steps 'solved_inaccurate' only because its relative tolerance scaled with "
     "|w|. docs/constrained.md"))
 def test_fast_move_with_osqp_keeps_the_speed_limits(fast_move_osqp):
