@@ -342,7 +342,7 @@ def test_daqp_working_set_solution_is_the_full_qps_optimum(fast_move_sequence):
     # the rows left out of the working set must be satisfied and carry zero multipliers.
     be = get_backend("daqp", SolverSettings.tight())
     be.setup(fast_move_sequence[0])
-    passes = []
+    passes, paths = [], []
     for i, qp in enumerate(fast_move_sequence):
         be.update(qp)
         sol = be.solve()
@@ -359,15 +359,91 @@ def test_daqp_working_set_solution_is_the_full_qps_optimum(fast_move_sequence):
         assert np.all(sol.y[np.setdiff1d(np.arange(qp.m), W)] == 0.0)
         assert sol.obj == pytest.approx(0.5 * sol.x @ qp.hess_dot(sol.x) + qp.q @ sol.x, rel=1e-9, abs=1e-12)
         passes.append(sol.raw["passes"])
-    assert np.median(passes) == 1  # warm-started from the last active set: usually right first time
+        paths.append(sol.raw["path"])
+        assert (sol.iterations == 0) == (sol.raw["path"] == "active set check")
+    # warm-started from the last active set: the check of that set usually settles the step,
+    # else DAQP needs one or two passes
+    assert paths.count("active set check") > len(paths) / 2 and "daqp" in paths
+    assert max(passes) <= 3
+
+
+def test_daqp_wrong_active_set_guesses_still_reach_the_optimum(fast_move_sequence):
+    # A guess missing an active row violates it (DAQP takes over); a guess with an inactive row
+    # forced to its bound gets a multiplier of the wrong sign (dropped, or DAQP takes over).
+    qp = fast_move_sequence[30]
+    z_ref = reference_solution(qp)
+    be = get_backend("daqp", SolverSettings.tight())
+    be.setup(qp)
+    y_ref = be.solve().y
+    active = np.flatnonzero(y_ref)
+    Az = qp.A @ z_ref
+    inactive = np.flatnonzero((y_ref == 0) & np.isfinite(qp.u) & (qp.u - Az > 1e-3))
+    assert len(active) > 2 and len(inactive) > 2
+    missing = y_ref.copy()
+    missing[active[:2]] = 0.0
+    forced = y_ref.copy()
+    forced[inactive[:2]] = 1.0  # "active at the upper bound"
+    for y_guess, expected in ((missing, {"daqp"}), (forced, {"daqp", "active set check"})):
+        be.warm_start(None, y_guess)
+        sol = be.solve()
+        assert sol.status.ok and sol.raw["path"] in expected
+        np.testing.assert_allclose(sol.x, z_ref, rtol=0, atol=1e-9 * (1 + np.max(np.abs(z_ref))))
+        np.testing.assert_array_equal(np.flatnonzero(sol.y), active)
+
+
+def test_active_set_check_kernel_certifies_only_a_kkt_point():
+    from mpcarm.solvers import _kernel as ldp
+    # LDP: min |y|^2/2 + v'y s.t. y_0 + y_1 <= -1 (row 0), y_0 <= 5 (row 1); R = I, A = M.
+    v = np.array([0.0, 0.0])
+    A = np.array([[1.0, 1.0], [1.0, 0.0]])
+    R = np.asfortranarray(np.eye(2))
+    lo, up = np.full(2, -1e30), np.array([-1.0, 5.0])
+    eq = np.zeros(2, dtype=bool)
+
+    def check(W, sign):
+        W = np.asarray(W, dtype=np.int64)
+        return ldp.active_set_check(A[W], W, np.asarray(sign, float), v, A, R, lo, up, eq, 1e-12)
+
+    out, x, lam, keep, viol, obj = check([0], [1.0])  # the optimum: y = (-1/2, -1/2), lam = 1/2
+    assert out == ldp.OPTIMAL
+    np.testing.assert_allclose(x, [-0.5, -0.5], atol=1e-15)
+    np.testing.assert_allclose(lam, [0.5, 0.0], atol=1e-15)
+    assert obj == pytest.approx(0.25)
+    out, *_, viol, _ = check([], [])  # y = 0 violates row 0
+    assert out == ldp.VIOLATED and list(viol) == [0]
+    out, x, lam, keep, *_ = check([0, 1], [1.0, 1.0])  # row 1 forced to y_0 = 5: lam_1 < 0, dropped
+    assert out == ldp.OPTIMAL and list(keep) == [True, False]
+    np.testing.assert_allclose(x, [-0.5, -0.5], atol=1e-14)
+    A2 = np.array([[1.0, 1.0], [1.0, 1.0]])  # the same row twice: dependent
+    out = ldp.active_set_check(A2, np.array([0, 1]), np.ones(2), v, A2, R, lo, np.array([-1.0, -1.0]), eq, 1e-12)[0]
+    assert out == ldp.DEPENDENT
+
+
+def test_dense_mirrors_are_the_sparse_matrices():
+    # QP.P_dense and QP.A_dense (filled for the daqp backend) hold exactly what P and A hold.
+    N = 8
+    lim, sm = _beyond_speed_limit(N)
+    lim = replace(lim, du_max=np.full(5, 20.0))  # every limit group on, soft and hard rows
+    sm = replace(sm, u_prev=np.zeros(5))
+    b = QPBuilder("condensed", N, np.ones(5), np.full(5, 1e-3), lim)
+    assert set(b.groups) == {"torque", "velocity", "position", "du"}
+    b.want_dense = True
+    for _ in range(2):  # the second update refills the same arrays
+        qp = b.update(sm)
+        np.testing.assert_array_equal(qp.P_dense, qp.P_full().toarray())
+        np.testing.assert_array_equal(qp.A_dense, qp.A.toarray())
+        assert qp.copy().A_dense is not qp.A_dense
+    b.want_dense = False
+    assert b.update(sm).A_dense is None
 
 
 def test_daqp_cold_start_grows_the_working_set_to_the_same_optimum(fast_move_sequence):
     qp = fast_move_sequence[10]
     be = get_backend("daqp", SolverSettings.tight())
-    be.setup(qp)  # empty working set: the first pass is the unconstrained optimum
+    be.setup(qp)  # empty working set: the check is of the unconstrained optimum, which breaks limits
     sol = be.solve()
-    assert sol.status.ok and sol.raw["passes"] > 1
+    assert sol.status.ok and sol.raw["path"] == "daqp" and sol.raw["passes"] >= 1
+    assert len(sol.raw["working_set"]) > np.count_nonzero(sol.y)  # rows it violated that were not active
     np.testing.assert_allclose(qp.inputs(sol.x), qp.inputs(reference_solution(qp)), rtol=1e-8, atol=1e-10)
 
 

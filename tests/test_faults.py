@@ -269,6 +269,30 @@ def test_kkt_check_off_lets_a_wrong_answer_through(faulty, short_reference) -> N
     assert off.step(ref.x0, ref.window(1, N)).status == "solved"
 
 
+def test_kkt_check_on_the_dense_mirrors_catches_a_wrong_answer(short_reference) -> None:
+    """With a backend that reads QP.A_dense (as daqp does), the check runs on the dense mirrors."""
+    from mpcarm.solvers.daqp_ import DAQPBackend
+
+    class WrongDense(DAQPBackend):
+        wrong_at = 1
+
+        def solve(self) -> Solution:
+            sol = super().solve()
+            self.calls = getattr(self, "calls", 0) + 1
+            if self.calls - 1 == self.wrong_at:
+                sol.x = sol.x + 50.0  # as the "wrong" fault: finite, "solved", far off
+            return sol
+
+    ref = short_reference
+    ctrl = MPC(Arm.default(), horizon=N, Ts=0.01, solver="daqp")
+    ctrl.backend = WrongDense(ctrl.backend.settings)
+    ctrl.step(ref.x0, ref.window(0, N))
+    assert ctrl.last_qp.A_dense is not None  # the builder fills the mirrors for this backend
+    r = ctrl.step(ref.x0, ref.window(1, N))
+    assert r.status == FALLBACK_SHIFTED and "KKT check" in r.fallback_reason
+    assert ctrl.step(ref.x0, ref.window(2, N)).status == "solved"
+
+
 def test_real_infeasible_qp_strict(short_reference) -> None:
     """A truly infeasible QP (hard torque limits far below gravity): InfeasibleError."""
     from mpcarm.control.constraints import LimitSettings

@@ -51,6 +51,22 @@ def test_plant_matches_a_tight_adaptive_integrator():
     assert 0.1 * sum(est) <= err <= 10 * sum(est)
 
 
+def test_compiled_rk4_is_rk4_of_the_plant_derivative():
+    # Plant._rk4 runs compiled; it must be the classical RK4 of eq. (12) as Plant.derivative states it.
+    plant = Plant(Arm.default().with_payload(0.3), Ts=0.01, substeps=3)
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        x, tau = rng.normal(size=10), rng.normal(size=5) * 10
+        z, h = x.copy(), plant.Ts / 3
+        for _ in range(3):
+            k1 = plant.derivative(z, tau)
+            k2 = plant.derivative(z + 0.5 * h * k1, tau)
+            k3 = plant.derivative(z + 0.5 * h * k2, tau)
+            k4 = plant.derivative(z + h * k3, tau)
+            z = z + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        np.testing.assert_allclose(plant._rk4(x, tau, 3), z, rtol=1e-13, atol=1e-13)
+
+
 def test_plant_conserves_energy_in_free_motion():
     # tau = 0, no friction: energy is conserved up to the integrator's error, which falls
     # with the fourth power of the substep (RK4).

@@ -198,9 +198,10 @@ def toeplitz_gram(H: np.ndarray, w2: np.ndarray) -> np.ndarray:
                 for b in range(nu):
                     prev = out[(j + 1) * nu + c, (k + 1) * nu + b] if k + 1 < N else 0.0
                     out[j * nu + c, k * nu + b] = prev + blk[c, b]
-    for j in range(N * nu):
-        for k in range(j):
-            out[j, k] = out[k, j]
+            if d:  # the mirrored block, T(k, j) = T(j, k)'
+                for b in range(nu):
+                    for c in range(nu):
+                        out[k * nu + b, j * nu + c] = out[j * nu + c, k * nu + b]
     return out
 
 
@@ -253,6 +254,29 @@ def gather_scaled(buffer: np.ndarray, src: np.ndarray, coef: np.ndarray, out: np
 
 
 @njit(cache=True)
+def affine_gather(const: np.ndarray, src: np.ndarray, coef: np.ndarray, vec: np.ndarray, out: np.ndarray) -> None:
+    """``out[i] = const[i] + coef[i] * vec[src[i]]`` (``coef = 0`` keeps an infinite ``const``)."""
+    for i in range(len(out)):
+        c = coef[i]
+        out[i] = const[i] + c * vec[src[i]] if c != 0.0 else const[i]
+
+
+@njit(cache=True)
+def gather_scaled_dense(buffer: np.ndarray, src: np.ndarray, coef: np.ndarray, out: np.ndarray, order: np.ndarray,
+                        flat: np.ndarray, dense: np.ndarray) -> None:
+    """:func:`gather_scaled`, then each value also written to ``dense[flat[p]]`` (a dense mirror, raveled).
+
+    The mirror is written in the order ``order`` (the entries sorted by ``flat``): row by row,
+    so that the writes run through memory instead of jumping a row at every entry.
+    """
+    for p in range(len(out)):
+        out[p] = coef[p] * buffer[src[p]]
+    for t in range(len(order)):
+        p = order[t]
+        dense[flat[p]] = out[p]
+
+
+@njit(cache=True)
 def csc_scatter(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, out: np.ndarray) -> None:
     """Write the entries of a CSC matrix into the dense ``out`` (C order; other entries kept)."""
     for j in range(len(indptr) - 1):
@@ -283,23 +307,7 @@ def kkt_check(P_indptr: np.ndarray, P_indices: np.ndarray, P_data: np.ndarray, q
             s += A_data[p] * y[i]
         if with_dual:
             r[j] += s
-    primal = 0.0
-    u_scale = 1.0
-    for i in range(m):
-        viol = max(lo[i] - Ax[i], 0.0) + max(Ax[i] - up[i], 0.0)
-        if not viol <= primal:  # also catches nan
-            primal = viol if viol == viol else np.inf
-        if np.isfinite(up[i]) and abs(up[i]) + 1.0 > u_scale:
-            u_scale = abs(up[i]) + 1.0
-    dual = 0.0
-    q_scale = 1.0
-    for j in range(n):
-        a = abs(r[j])
-        if not a <= dual:
-            dual = a if a == a else np.inf
-        if abs(q[j]) + 1.0 > q_scale:
-            q_scale = abs(q[j]) + 1.0
-    return primal, u_scale, dual, q_scale
+    return kkt_reduce(Ax, lo, up, r, q)
 
 
 @njit(cache=True)
@@ -325,3 +333,27 @@ def csr_rows_dense(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, ro
         for p in range(indptr[i], indptr[i + 1]):
             out[r, indices[p]] = data[p]
     return out
+
+
+@njit(cache=True)
+def kkt_reduce(Ax: np.ndarray, lo: np.ndarray, up: np.ndarray, r: np.ndarray,
+               q: np.ndarray) -> tuple[float, float, float, float]:
+    """The norms of :func:`kkt_check` from ``A x`` and the stationarity residual ``r``."""
+    m, n = len(lo), len(r)
+    primal = 0.0
+    u_scale = 1.0
+    for i in range(m):
+        viol = max(lo[i] - Ax[i], 0.0) + max(Ax[i] - up[i], 0.0)
+        if not viol <= primal:  # also catches nan
+            primal = viol if viol == viol else np.inf
+        if np.isfinite(up[i]) and abs(up[i]) + 1.0 > u_scale:
+            u_scale = abs(up[i]) + 1.0
+    dual = 0.0
+    q_scale = 1.0
+    for j in range(n):
+        a = abs(r[j])
+        if not a <= dual:
+            dual = a if a == a else np.inf
+        if abs(q[j]) + 1.0 > q_scale:
+            q_scale = abs(q[j]) + 1.0
+    return primal, u_scale, dual, q_scale

@@ -232,6 +232,7 @@ class MPC:
             self.builder = QPBuilder(self.formulation, self.horizon, self.weights.qy, self.weights.qu, self.limits,
                                      Ts=self.Ts)
             self.builder.want_ls = self.backend.needs_square_root_form
+            self.builder.want_dense = self.backend.uses_dense_form
         self.reset()
 
     def reset(self) -> None:
@@ -401,13 +402,23 @@ class MPC:
             return f"time budget: {solve_wall * 1e3:.3f} ms > {self.time_budget * 1e3:.3f} ms"
         if self.check_kkt:
             # primal residual within 1e-3 (1 + max |u|), dual (when the backend gives y) within
-            # 1e-3 (1 + max |q|); one compiled pass over P and A (_kernel.kkt_check)
+            # 1e-3 (1 + max |q|); one compiled pass over P and A (_kernel.kkt_check), or BLAS
+            # products on the dense mirrors when the QP has them
             with_dual = sol.y is not None and sol.y.shape == (qp.m,) and bool(np.all(np.isfinite(sol.y)))
             y = sol.y if with_dual else np.zeros(qp.m)
-            P, A = qp.P, qp.A
-            primal, u_scale, dual, q_scale = _kernel.kkt_check(
-                P.indptr, P.indices, P.data, qp.q, A.indptr, A.indices, A.data, qp.l, qp.u,
-                np.asarray(sol.x, dtype=float), np.asarray(y, dtype=float), with_dual)
+            x = np.asarray(sol.x, dtype=float)
+            if qp.A_dense is not None and qp.P_dense is not None:  # BLAS products on the dense mirrors
+                if with_dual:  # A'y over the rows with nonzero multipliers only (a few dozen of hundreds)
+                    active = np.flatnonzero(y)
+                    r = qp.P_dense @ x + qp.q + qp.A_dense[active].T @ y[active]
+                else:
+                    r = np.zeros(qp.n)
+                primal, u_scale, dual, q_scale = _kernel.kkt_reduce(qp.A_dense @ x, qp.l, qp.u, r, qp.q)
+            else:
+                P, A = qp.P, qp.A
+                primal, u_scale, dual, q_scale = _kernel.kkt_check(
+                    P.indptr, P.indices, P.data, qp.q, A.indptr, A.indices, A.data, qp.l, qp.u,
+                    x, np.asarray(y, dtype=float), with_dual)
             if not primal <= 1e-3 * u_scale:
                 return f"KKT check: primal residual {primal:.3g}"
             if with_dual and not dual <= 1e-3 * q_scale:

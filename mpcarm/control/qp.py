@@ -72,6 +72,10 @@ class QP:
     ls : tuple or None
         For the condensed form, the square-root form ``(A_ls, b_ls)`` of its cost without
         slacks, eq. (27), used by the "qr" backend.
+    P_dense, A_dense : numpy.ndarray or None, shapes (n, n) and (m, n)
+        For the condensed form, when a backend asks for them (``QPBuilder.want_dense``): the
+        symmetric Hessian and A as dense arrays (C order), filled in the same pass as P and A.
+        Dense BLAS products on them are 3-4x faster than sparse loops: A is 27 % full.
     """
 
     P: sp.csc_matrix
@@ -86,6 +90,8 @@ class QP:
     u_slice: slice = field(default_factory=lambda: slice(0, 0))
     s_slice: slice = field(default_factory=lambda: slice(0, 0))
     ls: tuple[np.ndarray, np.ndarray] | None = None
+    P_dense: np.ndarray | None = field(default=None, repr=False)
+    A_dense: np.ndarray | None = field(default=None, repr=False)
     _P_full: sp.csc_matrix | None = field(default=None, repr=False)
 
     @property
@@ -161,8 +167,9 @@ class QP:
         ls = None if self.ls is None else (self.ls[0].copy(), self.ls[1].copy())
         return QP(P=self.P.copy(), q=self.q.copy(), A=self.A.copy(), l=self.l.copy(), u=self.u.copy(),
                   formulation=self.formulation, constant=self.constant, scale=self.scale, u_scale=self.u_scale,
-                  u_slice=self.u_slice,
-                  s_slice=self.s_slice, ls=ls)
+                  u_slice=self.u_slice, s_slice=self.s_slice, ls=ls,
+                  P_dense=None if self.P_dense is None else self.P_dense.copy(),
+                  A_dense=None if self.A_dense is None else self.A_dense.copy())
 
     def to_dict(self) -> dict[str, Any]:
         """Plain arrays (CSC parts of P and A) for ``numpy.savez``; see ``docs/qp_export.md``."""
@@ -314,13 +321,11 @@ class QPBuilder:
         self.n = self.s_off + self.ns
         self._slack_col = {g: self.s_off + NJ * i + np.arange(NJ) for i, g in enumerate(self.soft_groups)}
         self.want_ls = False  # set by backends that need the square-root form (the "qr" backend)
+        self.want_dense = False  # set by backends that use QP.P_dense and QP.A_dense (condensed form only)
+        self._dense: tuple[np.ndarray, ...] | None = None  # P_dense, A_dense, row-major order, A's flat index
         # Per-step constants, computed once: tiled weights and the state bounds of the QP.
         self._qyw2 = np.tile(self.qy2, N)
         self._qu2N = np.tile(self.qu2, N)
-        qd_max, q_min, q_max = limits.qp_state_bounds()
-        self._state_bounds = {"velocity": (np.tile(-qd_max, N), np.tile(qd_max, N)),
-                              "position": (np.tile(q_min, N), np.tile(q_max, N))}
-        self._du_bounds = (np.tile(-limits.du_max, N), np.tile(limits.du_max, N)) if "du" in self.groups else None
         self._build_patterns()
 
     # -- columns -------------------------------------------------------------------------
@@ -430,6 +435,55 @@ class QPBuilder:
         self.l = np.empty(self.m)
         self.u = np.empty(self.m)
         self.q = np.zeros(n)
+        self._build_bound_recipes()
+
+    # Layout of the bound vector: [Fx (5N), Fv (5N), g (5), u_prev (5), w (5N)] (see _bound_vector).
+    def _build_bound_recipes(self) -> None:
+        """Each bound as ``const + coef * vec[src]`` with the step's vector of :meth:`_bound_vector`.
+
+        An infinite side is ``const = +-inf, coef = 0``; the dynamics rows of the sparse form are
+        written by :meth:`update` itself.
+        """
+        N, nr = self.N, NJ * self.N
+        off = {"position": 0, "velocity": nr, "g": 2 * nr, "u_prev": 2 * nr + NJ, "w": 2 * nr + 2 * NJ}
+        recipe = {side: (np.zeros(self.m), np.zeros(self.m, dtype=np.int64), np.zeros(self.m))
+                  for side in ("l", "u")}
+        lim = self.limits
+        a = np.tile(np.arange(NJ), N)
+        qd_max, q_min, q_max = lim.qp_state_bounds()
+        for g, row, nr_g, soft in self._row_blocks:
+            if g == "dynamics":
+                continue
+            if g == "slack":
+                recipe["l"][0][row:row + nr_g], recipe["u"][0][row:row + nr_g] = 0.0, INF
+                continue
+            if g == "torque":  # -tau_max - g <= M u <= tau_max - g
+                lo, hi, src, coef = -lim.tau_max[a], lim.tau_max[a], off["g"] + a, -1.0
+            elif g == "du":  # -du_max <= u_0 - u_prev, u_j - u_{j-1} <= du_max
+                lo, hi = -lim.du_max[a], lim.du_max[a]
+                src = np.where(np.arange(nr) < NJ, off["u_prev"] + a, 0)
+                coef = np.where(np.arange(nr) < NJ, 1.0, 0.0)
+            else:
+                b_lo, b_hi = (-qd_max, qd_max) if g == "velocity" else (q_min, q_max)
+                lo, hi = b_lo[a], b_hi[a]
+                if self.formulation == "sparse" and g == "velocity":  # e_v = qd: the reference speed is 0
+                    src, coef = 0, 0.0
+                elif self.formulation == "sparse":  # e_q = q - w
+                    src, coef = off["w"] + np.arange(nr), -1.0
+                else:  # the free response leaves the rest to G U
+                    src, coef = off[g] + np.arange(nr), -1.0
+            sides = [("l", row + nr if soft else row, lo), ("u", row, hi)]
+            for side, r0, const in sides:
+                c, sr, cf = recipe[side]
+                c[r0:r0 + nr], sr[r0:r0 + nr], cf[r0:r0 + nr] = const, src, coef
+            if soft:  # copy 0: a z - s <= hi (no lower side); copy 1: a z + s >= lo (no upper side)
+                recipe["l"][0][row:row + nr], recipe["l"][2][row:row + nr] = -INF, 0.0
+                recipe["u"][0][row + nr:row + 2 * nr], recipe["u"][2][row + nr:row + 2 * nr] = INF, 0.0
+        self._bound_recipe = recipe
+        du_rows = [row + c * self.N * NJ + np.arange(NJ) for g, row, _, soft in self._row_blocks if g == "du"
+                   for c in range(2 if soft else 1)]
+        self._du_first_rows = np.concatenate(du_rows) if du_rows else np.zeros(0, dtype=np.int64)
+        self._bound_vec = np.zeros(3 * nr + 2 * NJ)
 
     # -- values --------------------------------------------------------------------------
     def update(self, sm: StepModel) -> QP:
@@ -469,8 +523,7 @@ class QPBuilder:
             rhs[0] = Ad @ x
             rhs[0, :NJ] -= sm.w[0]
             rhs[1:, :NJ] = sm.w[:-1] - sm.w[1:]
-            self.l[: NX * N] = rhs.ravel()
-            self.u[: NX * N] = self.l[: NX * N]
+            self._dynamics_rhs = rhs.ravel()
         # objective scaling: the largest diagonal entry of the input block of the Hessian
         if self.formulation == "condensed":
             scale = float(np.max(H.diagonal()))
@@ -482,20 +535,22 @@ class QPBuilder:
             self.q[self.s_off:] = lim.soft_l1 / scale
         np.multiply(head, 1.0 / scale, out=self._P_buffer[:-1])
         self._P_buffer[-1] = lim.soft_l2 / scale
-        for g, row, nr, soft in self._row_blocks:
-            if g in ("dynamics", "slack"):
-                continue
-            if soft:  # copy 0: a z - s <= hi; copy 1: a z + s >= lo
-                self.l[row:row + nr] = -INF
-                self.u[row + nr:row + 2 * nr] = INF
-                self._group_bounds(g, sm, self.l[row + nr:row + 2 * nr], self.u[row:row + nr])
-            else:
-                self._group_bounds(g, sm, self.l[row:row + nr], self.u[row:row + nr])
-        if self.ns:
-            srow = self._row_blocks[-1][1]
-            self.l[srow:], self.u[srow:] = 0.0, INF
-        _kernel.gather_scaled(self._buffer(sm), self._A_src, self._A_coef, self._A.data)
+        self._fill_bounds(sm)
         _kernel.gather_scaled(self._P_buffer, self._P_src, self._P_coef, self._P.data)
+        P_dense = A_dense = None
+        if self.formulation == "condensed" and self.want_dense:
+            if self._dense is None:
+                A = self._A
+                flat = A.indices.astype(np.int64) * self.n + np.repeat(np.arange(self.n), np.diff(A.indptr))
+                self._dense = (np.zeros((self.n, self.n)), np.zeros((self.m, self.n)), np.argsort(flat), flat)
+            P_dense, A_dense, order, flat = self._dense
+            _kernel.gather_scaled_dense(self._buffer(sm), self._A_src, self._A_coef, self._A.data, order, flat,
+                                        A_dense.reshape(-1))
+            np.multiply(H, 1.0 / scale, out=P_dense[self.u_off:self.s_off, self.u_off:self.s_off])
+            if self.ns:
+                P_dense[self.s_off:, self.s_off:][np.diag_indices(self.ns)] = self._P_buffer[-1]
+        else:
+            _kernel.gather_scaled(self._buffer(sm), self._A_src, self._A_coef, self._A.data)
         ls = None
         if self.formulation == "condensed" and self.want_ls:
             G = _kernel.toeplitz(sm.Hq)
@@ -505,29 +560,22 @@ class QPBuilder:
             ls = (A_ls, b_ls)
         return QP(P=self._P, q=self.q, A=self._A, l=self.l, u=self.u, formulation=self.formulation,
                   constant=constant, scale=scale, u_scale=self.u_scale, u_slice=slice(self.u_off, self.s_off),
-                  s_slice=slice(self.s_off, self.n), ls=ls)
+                  s_slice=slice(self.s_off, self.n), ls=ls, P_dense=P_dense, A_dense=A_dense)
 
-    def _group_bounds(self, g: str, sm: StepModel, lo: np.ndarray, hi: np.ndarray) -> None:
-        """Write the bounds of a group's base rows into ``lo`` and ``hi`` (views, each (5 N,))."""
-        lim = self.limits
-        if g == "torque":
-            lo.reshape(self.N, NJ)[:] = -lim.tau_max - sm.g
-            hi.reshape(self.N, NJ)[:] = lim.tau_max - sm.g
-        elif g == "du":
-            lo[:], hi[:] = self._du_bounds
-            if sm.u_prev is None:
-                lo[:NJ], hi[:NJ] = -INF, INF
-            else:
-                lo[:NJ] += sm.u_prev
-                hi[:NJ] += sm.u_prev
-        else:
-            s_lo, s_hi = self._state_bounds[g]
-            if self.formulation == "sparse" and g == "velocity":  # e_v = qd: the reference speed is 0
-                lo[:], hi[:] = s_lo, s_hi
-            elif self.formulation == "sparse":  # e_q = q - w
-                w = sm.w.ravel()
-                np.subtract(s_lo, w, out=lo)
-                np.subtract(s_hi, w, out=hi)
-            else:
-                np.subtract(s_lo, self._free[g], out=lo)
-                np.subtract(s_hi, self._free[g], out=hi)
+    def _fill_bounds(self, sm: StepModel) -> None:
+        """L and u of the step: one gather of the recipes (:meth:`_build_bound_recipes`)."""
+        vec, nr = self._bound_vec, NJ * self.N
+        if self.formulation == "condensed":
+            vec[:nr] = self._free["position"]
+            vec[nr:2 * nr] = self._free["velocity"]
+        vec[2 * nr:2 * nr + NJ] = sm.g
+        vec[2 * nr + NJ:2 * nr + 2 * NJ] = 0.0 if sm.u_prev is None else sm.u_prev
+        vec[2 * nr + 2 * NJ:] = sm.w.ravel()
+        for side, out in (("l", self.l), ("u", self.u)):
+            const, src, coef = self._bound_recipe[side]
+            _kernel.affine_gather(const, src, coef, vec, out)
+        if sm.u_prev is None and len(self._du_first_rows):  # the first move has no rate limit
+            self.l[self._du_first_rows], self.u[self._du_first_rows] = -INF, INF
+        if self.formulation == "sparse":
+            self.l[: NX * self.N] = self._dynamics_rhs
+            self.u[: NX * self.N] = self._dynamics_rhs

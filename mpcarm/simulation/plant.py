@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from mpcarm.arm import _kernel
 from mpcarm.arm.arm import Arm
 from mpcarm.arm.parameters import NJ
 from mpcarm.exceptions import ParameterError
@@ -43,15 +44,9 @@ class Plant:
         return np.concatenate([qd, np.linalg.solve(M, tau - N @ qd - g)])
 
     def _rk4(self, x: np.ndarray, tau: np.ndarray, n: int) -> np.ndarray:
-        h = self.Ts / n
-        f = self.derivative
-        for _ in range(n):
-            k1 = f(x, tau)
-            k2 = f(x + 0.5 * h * k1, tau)
-            k3 = f(x + 0.5 * h * k2, tau)
-            k4 = f(x + h * k3, tau)
-            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        return x
+        """N RK4 substeps of :meth:`derivative` over one period, compiled (:func:`mpcarm.arm._kernel.rk4`)."""
+        return _kernel.rk4(*self._rb._chain, self._rb.gravity, np.asarray(x, dtype=float),
+                           np.asarray(tau, dtype=float), self.Ts, n)
 
     def step(self, x: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, float]:
         """Advance one period. Returns the new state and the error estimate (inf-norm)."""

@@ -120,6 +120,8 @@ class Backend(ABC):
     preferred_formulation: ClassVar[str] = "sparse"
     supports_warm_start: ClassVar[bool] = False
     needs_square_root_form: ClassVar[bool] = False
+    uses_dense_form: ClassVar[bool] = False
+    """The backend reads ``QP.P_dense`` and ``QP.A_dense`` (the builder then fills them, condensed form)."""
 
     def __init__(self, settings: SolverSettings | None = None) -> None:
         self.settings = settings if settings is not None else SolverSettings()
