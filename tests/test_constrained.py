@@ -419,6 +419,28 @@ def test_active_set_check_kernel_certifies_only_a_kkt_point():
     assert out == ldp.DEPENDENT
 
 
+def test_condensed_cost_is_eq24_substituted_into_eq18():
+    # P and q of the condensed QP against G and F of the general prediction matrices (eq. 24):
+    # J = |Q_YW (F x + G U - W)|^2 + |Q_U U|^2 = scale (U'PU/2 + q'U) + constant.
+    from mpcarm.control.linear_like import discretize, linear_like_model
+    from mpcarm.control.prediction import prediction_matrices
+
+    arm, N = Arm.default(), 7
+    x = np.concatenate([[0.2, -0.5, 1.2, 0.3, 0.1], [0.1, -0.1, 0.1, 0.0, 0.2]])
+    w = x[:5] + np.linspace(0.0, 0.05, N)[:, None]
+    qy, qu = np.array([1.0, 2.0, 1.0, 0.5, 1.0]), np.full(5, 1e-2)
+    qp = QPBuilder("condensed", N, qy, qu, LimitSettings().resolved(arm.params)).update(_step_model(arm, x, w, N))
+    model = linear_like_model(*arm.dynamics(x[:5], x[5:]))
+    F, G = prediction_matrices(*discretize(model, 0.01), model.C, N)
+    Qy2, Qu2 = np.diag(np.tile(qy**2, N)), np.diag(np.tile(qu**2, N))
+    H = 2 * (G.T @ Qy2 @ G + Qu2)
+    g = 2 * G.T @ Qy2 @ (F @ x - w.ravel())
+    U = qp.u_slice
+    np.testing.assert_allclose(qp.scale * qp.P_full().toarray()[U, U], H, rtol=1e-9, atol=1e-12 * np.abs(H).max())
+    np.testing.assert_allclose(qp.scale * qp.q[U], g, rtol=1e-9, atol=1e-12 * np.abs(g).max())
+    assert qp.scale == pytest.approx(np.max(np.diag(H)), rel=1e-12)
+
+
 def test_dense_mirrors_are_the_sparse_matrices():
     # QP.P_dense and QP.A_dense (filled for the daqp backend) hold exactly what P and A hold.
     N = 8

@@ -262,19 +262,41 @@ def affine_gather(const: np.ndarray, src: np.ndarray, coef: np.ndarray, vec: np.
 
 
 @njit(cache=True)
-def gather_scaled_dense(buffer: np.ndarray, src: np.ndarray, coef: np.ndarray, out: np.ndarray, order: np.ndarray,
-                        flat: np.ndarray, dense: np.ndarray) -> None:
-    """:func:`gather_scaled`, then each value also written to ``dense[flat[p]]`` (a dense mirror, raveled).
+def gather_scaled_to(buffer: np.ndarray, src: np.ndarray, coef: np.ndarray, flat: np.ndarray, out: np.ndarray) -> None:
+    """``out[flat[t]] = coef[t] * buffer[src[t]]``: :func:`gather_scaled` into scattered places.
 
-    The mirror is written in the order ``order`` (the entries sorted by ``flat``): row by row,
-    so that the writes run through memory instead of jumping a row at every entry.
+    The QP builder fills the dense mirror of A with it, the entries in row-major order so that
+    the writes run through memory row by row.
     """
-    for p in range(len(out)):
-        out[p] = coef[p] * buffer[src[p]]
-    for t in range(len(order)):
-        p = order[t]
-        dense[flat[p]] = out[p]
+    for t in range(len(flat)):
+        out[flat[t]] = coef[t] * buffer[src[t]]
 
+
+@njit(cache=True)
+def condensed_hessian(H: np.ndarray, w2: np.ndarray, r2: np.ndarray) -> tuple[np.ndarray, float]:
+    """The condensed Hessian ``2 (G' D G + diag(r2))`` and its largest diagonal entry.
+
+    G' D G is :func:`toeplitz_gram` (D = diag(w2) at every step); r2 has shape (N nu,).
+    """
+    out = toeplitz_gram(H, w2)
+    big = 0.0
+    for i in range(out.shape[0]):
+        for j in range(out.shape[1]):
+            out[i, j] *= 2.0
+        out[i, i] += 2.0 * r2[i]
+        big = max(big, out[i, i])
+    return out, big
+
+
+@njit(cache=True)
+def scaled_copies(H: np.ndarray, factor: float, out: np.ndarray, out2: np.ndarray, with_second: bool) -> None:
+    """``out = factor H`` and, if ``with_second``, ``out2 = factor H`` (both the shape of H)."""
+    for i in range(H.shape[0]):
+        for j in range(H.shape[1]):
+            v = factor * H[i, j]
+            out[i, j] = v
+            if with_second:
+                out2[i, j] = v
 
 @njit(cache=True)
 def csc_scatter(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, out: np.ndarray) -> None:

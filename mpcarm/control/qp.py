@@ -266,7 +266,7 @@ class _Pattern:
         indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=shape[1]))])
         mat = sp.csc_matrix((np.zeros(len(rows)), rows[order].astype(np.int32), indptr.astype(np.int32)),
                             shape=shape)
-        return mat, src[order], coef[order]
+        return mat, src[order].astype(np.int32), coef[order]
 
 
 class QPBuilder:
@@ -322,7 +322,7 @@ class QPBuilder:
         self._slack_col = {g: self.s_off + NJ * i + np.arange(NJ) for i, g in enumerate(self.soft_groups)}
         self.want_ls = False  # set by backends that need the square-root form (the "qr" backend)
         self.want_dense = False  # set by backends that use QP.P_dense and QP.A_dense (condensed form only)
-        self._dense: tuple[np.ndarray, ...] | None = None  # P_dense, A_dense, row-major order, A's flat index
+        self._dense: tuple[np.ndarray, ...] | None = None  # P_dense, A_dense; A's src, coef, flat in row-major order
         # Per-step constants, computed once: tiled weights and the state bounds of the QP.
         self._qyw2 = np.tile(self.qy2, N)
         self._qu2N = np.tile(self.qu2, N)
@@ -497,9 +497,7 @@ class QPBuilder:
             Fx = _kernel.free_response(x, sm.W)
             Fv = (sm.Ek @ x[NJ:]).ravel()
             self._free = {"position": Fx, "velocity": Fv}
-            H = 2.0 * _kernel.toeplitz_gram(sm.Hq, self.qy2)
-            H.flat[:: NJ * N + 1] += 2.0 * self._qu2N
-            head = H.ravel()
+            H, h_max = _kernel.condensed_hessian(sm.Hq, self.qy2, self._qu2N)
             self.q[self.u_off:self.s_off] = 2.0 * _kernel.toeplitz_tmatvec(sm.Hq, qyw2 * (Fx - w))
             constant = float(np.sum(qyw2 * (Fx - w) ** 2))
         else:
@@ -525,32 +523,36 @@ class QPBuilder:
             rhs[1:, :NJ] = sm.w[:-1] - sm.w[1:]
             self._dynamics_rhs = rhs.ravel()
         # objective scaling: the largest diagonal entry of the input block of the Hessian
-        if self.formulation == "condensed":
-            scale = float(np.max(H.diagonal()))
-        else:
-            scale = float(np.max(np.abs(head)))
+        scale = h_max if self.formulation == "condensed" else float(np.max(np.abs(head)))
         scale = scale if scale > 0 and np.isfinite(scale) else 1.0
         self.q[: self.s_off] /= scale
         if self.ns:
             self.q[self.s_off:] = lim.soft_l1 / scale
-        np.multiply(head, 1.0 / scale, out=self._P_buffer[:-1])
+        dense = self.formulation == "condensed" and self.want_dense
+        if dense and self._dense is None:  # the mirrors and the A entries in row-major order
+            A = self._A
+            flat = A.indices.astype(np.int64) * self.n + np.repeat(np.arange(self.n), np.diff(A.indptr))
+            order = np.argsort(flat)
+            self._dense = (np.zeros((self.n, self.n)), np.zeros((self.m, self.n)), self._A_src[order],
+                           self._A_coef[order], flat[order].astype(np.int32))
+        P_dense, A_dense = (self._dense[0], self._dense[1]) if dense else (None, None)
+        if self.formulation == "condensed":
+            nU = self.s_off - self.u_off
+            head_2d = self._P_buffer[:-1].reshape(nU, nU)
+            block = P_dense[self.u_off:self.s_off, self.u_off:self.s_off] if dense else head_2d
+            _kernel.scaled_copies(H, 1.0 / scale, head_2d, block, dense)
+        else:
+            np.multiply(head, 1.0 / scale, out=self._P_buffer[:-1])
         self._P_buffer[-1] = lim.soft_l2 / scale
         self._fill_bounds(sm)
         _kernel.gather_scaled(self._P_buffer, self._P_src, self._P_coef, self._P.data)
-        P_dense = A_dense = None
-        if self.formulation == "condensed" and self.want_dense:
-            if self._dense is None:
-                A = self._A
-                flat = A.indices.astype(np.int64) * self.n + np.repeat(np.arange(self.n), np.diff(A.indptr))
-                self._dense = (np.zeros((self.n, self.n)), np.zeros((self.m, self.n)), np.argsort(flat), flat)
-            P_dense, A_dense, order, flat = self._dense
-            _kernel.gather_scaled_dense(self._buffer(sm), self._A_src, self._A_coef, self._A.data, order, flat,
-                                        A_dense.reshape(-1))
-            np.multiply(H, 1.0 / scale, out=P_dense[self.u_off:self.s_off, self.u_off:self.s_off])
+        buffer = self._buffer(sm)
+        _kernel.gather_scaled(buffer, self._A_src, self._A_coef, self._A.data)
+        if dense:
+            _, _, d_src, d_coef, d_flat = self._dense
+            _kernel.gather_scaled_to(buffer, d_src, d_coef, d_flat, A_dense.reshape(-1))
             if self.ns:
                 P_dense[self.s_off:, self.s_off:][np.diag_indices(self.ns)] = self._P_buffer[-1]
-        else:
-            _kernel.gather_scaled(self._buffer(sm), self._A_src, self._A_coef, self._A.data)
         ls = None
         if self.formulation == "condensed" and self.want_ls:
             G = _kernel.toeplitz(sm.Hq)
