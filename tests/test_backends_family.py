@@ -8,8 +8,9 @@ depend on the formulation, and the condensed QP is the better conditioned of the
 sparse one every accurate solver still agrees with it to ~1e-7).
 
 Known, formulation-specific limitations are listed in ``LIMITATIONS`` with the reason; each
-either has its own test (quadprog's clean failure on a singular Hessian) or is an explicit
-xfail. The main solvers (``MAIN``) are never skipped on their own formulation.
+is an explicit xfail. (quadprog, which needs a definite Hessian, gets the sparse formulation's
+singular one augmented by its equality rows: ``test_definite_only_solvers_get_the_augmented_hessian``.)
+The main solvers (``MAIN``) are never skipped on their own formulation.
 """
 
 from __future__ import annotations
@@ -28,13 +29,9 @@ MAIN = ("qpsolvers:daqp", "qpsolvers:proxqp", "qpsolvers:piqp", "qpsolvers:quadp
 FORMULATIONS = ("condensed", "sparse")
 CASES = ("active", "inactive")
 
-# (backend, formulation) -> (kind, reason). "clean_error": the solver cannot take this QP and
-# must say so by a non-ok status (tested by test_definite_only_solvers_fail_cleanly);
-# "xfail": a solver bug or limitation, run (unless too slow) and expected to fail.
+# (backend, formulation) -> (kind, reason). "xfail": a solver bug or limitation, run and expected
+# to fail; "xfail_norun": the same, too slow to run.
 LIMITATIONS: dict[tuple[str, str], tuple[str, str]] = {
-    ("qpsolvers:quadprog", "sparse"): (
-        "clean_error", "quadprog needs a positive definite P; the sparse formulation's P is singular "
-        "(no weight on the predicted velocities)"),
     ("qpsolvers:highs", "sparse"): (
         "xfail", "HiGHS 1.16's QP solver stops with 'Solve error' on the sparse formulation (singular P); "
         "it solves the condensed one, its preferred formulation"),
@@ -173,9 +170,6 @@ def _params():
 
 @pytest.mark.parametrize(("backend", "form"), _params())
 def test_agrees_with_clarabel_and_satisfies_kkt(qps, references, backend, form):
-    lim = LIMITATIONS.get((backend, form))
-    if lim is not None and lim[0] == "clean_error":
-        pytest.skip(f"{lim[1]} (checked by test_definite_only_solvers_fail_cleanly)")
     for case in CASES:
         qp = qps[(form, case, 0)]
         be = get_backend(backend, _settings(backend))
@@ -186,9 +180,6 @@ def test_agrees_with_clarabel_and_satisfies_kkt(qps, references, backend, form):
 
 @pytest.mark.parametrize(("backend", "form"), _params())
 def test_update_then_solve_equals_fresh_setup(qps, references, backend, form):
-    lim = LIMITATIONS.get((backend, form))
-    if lim is not None and lim[0] == "clean_error":
-        pytest.skip(lim[1])
     qp0, qp1 = qps[(form, "active", 0)], qps[(form, "active", 1)]
     be = get_backend(backend, _settings(backend))
     be.setup(qp0)
@@ -221,16 +212,27 @@ def test_warm_start_keeps_the_solution(qps, references, backend):
     _check(qp, again, *references[("active", 0)], what=(backend, "warm"))
 
 
-def test_definite_only_solvers_fail_cleanly(qps):
-    """quadprog on the sparse formulation (singular P): a non-ok status, no exception."""
-    for (name, form), (kind, _) in LIMITATIONS.items():
-        if kind != "clean_error" or name not in FAMILY:
-            continue
-        qp = qps[(form, "active", 0)]
-        be = get_backend(name)
+def test_definite_only_solvers_get_the_augmented_hessian(qps):
+    """quadprog on the sparse formulation (singular P): solved with P + rho A_eq'A_eq.
+
+    The added term vanishes on the feasible set: the solution satisfies the KKT conditions of
+    the QP as given (its own P and q), multipliers included.
+    """
+    from mpcarm.solvers import qpsolvers_
+
+    assert "quadprog" in qpsolvers_.DEFINITE_ONLY
+    for case in CASES:
+        qp = qps[("sparse", case, 0)]
+        P = qp.P_full().toarray()
+        assert np.min(np.linalg.eigvalsh(P)) < 1e-12  # singular: quadprog could not factor it
+        be = get_backend("qpsolvers:quadprog", _settings("qpsolvers:quadprog"))
         be.setup(qp)
         sol = be.solve()
-        assert not sol.status.ok and sol.x is None, (name, sol.status)
+        assert sol.status.ok
+        res = qp.residuals(sol.x, sol.y)
+        scale = 1 + np.max(np.abs(qp.q))
+        assert res["primal"] <= 1e-9 and res["dual"] <= 1e-8 * scale and res["complementarity"] <= 1e-8 * scale
+        assert sol.obj == pytest.approx(0.5 * sol.x @ P @ sol.x + qp.q @ sol.x, rel=1e-12, abs=1e-12)
 
 
 # -- preferred formulations, names, statuses ------------------------------------------------

@@ -27,7 +27,6 @@ CROSS = ["osqp", "clarabel", "daqp", "qpsolvers:daqp", "qpsolvers:proxqp", "qpso
 # sparse states became deviations from the reference and their tolerances 1e-12.)
 ACCURACY: dict[tuple[str, str], tuple[float, str]] = {}
 UNSUPPORTED = {
-    ("qpsolvers:quadprog", "sparse"): "quadprog needs a positive definite P; the sparse P is singular",
     ("qpsolvers:highs", "sparse"): "HiGHS 1.16 stops with a solve error on the sparse formulation (singular P)",
 }
 
@@ -295,29 +294,37 @@ def test_fast_move_keeps_every_limit(fast_move, backend):
 @pytest.fixture(scope="module")
 def fast_move_osqp(fast_move):
     # OSQP is first order: on these QPs it needs many iterations (docs/constrained.md), so it
-    # runs at N = 10 here to keep the suite short.
+    # runs at N = 10 here to keep the suite short. Its default tolerance is 1e-4
+    # (SolverSettings.default("osqp")).
     return simulate(fast_move, solver="osqp", horizon=10)
 
 
 @pytest.mark.slow
 def test_fast_move_with_osqp_keeps_the_torque_limits(fast_move_osqp):
-    # Hard limits hold on every step, solved or fallen back (the clipped fallback clips torque).
+    # Planned torques within the hard limits up to OSQP's own primal tolerance (eps_abs +
+    # eps_rel |bound|); applied torques within them (the drive saturates).
     r = fast_move_osqp
-    assert r.summary()["tau_limit_excess"] <= 1e-6
+    eps = SolverSettings.default("osqp").eps_abs
+    assert eps == 1e-4
+    excess = np.max(np.abs(r.tau_planned) - r.limits.tau_max, axis=0)  # per joint (N m)
+    assert np.all(excess <= eps * (1 + r.limits.tau_max))
+    assert excess[0] > -1e-3  # joint 1's limit binds
     assert np.all(np.abs(r.tau_applied) <= r.limits.tau_max + 1e-6)
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "OSQP at its default settings (max_iter 10000, eps 1e-6) does not converge on ~40 % of the fast "
-    "move's QPs at N = 10 (flat in U at the paper's qu = 1e-3); those steps fall back and the speed "
-    "limit breaks (0.46 rad/s over). Before the sparse states became deviations from the reference, "
-    "OSQP reported these steps 'solved_inaccurate' only because its relative tolerance scaled with "
-    "|w|. docs/constrained.md"))
 def test_fast_move_with_osqp_keeps_the_speed_limits(fast_move_osqp):
     s = fast_move_osqp.summary()
     assert s["qd_limit_excess"] <= 1e-3 * np.min(fast_move_osqp.limits.qd_max)
     assert s["fallbacks"] <= 0.02 * s["steps"], s["statuses"]
+
+
+@pytest.mark.slow
+def test_osqp_at_1e_6_does_not_converge_on_the_fast_move(fast_move):
+    # Why OSQP's default is 1e-4 (SolverSettings.default): at the generic 1e-6 it stops at the
+    # 10 000-iteration limit on many of the fast move's steps, which then fall back.
+    r = simulate(fast_move, solver="osqp", horizon=10, settings=SolverSettings(eps_abs=1e-6, eps_rel=1e-6))
+    assert r.summary()["fallbacks"] > 0.2 * r.summary()["steps"]
 
 
 @pytest.mark.slow

@@ -195,6 +195,18 @@ def test_family_modules_list_their_installed_solvers():
         qpsolvers_.make(None, None)
 
 
+def test_default_settings_per_backend():
+    # get_backend(name) without settings: OSQP (any route) at 1e-4, the others at 1e-6;
+    # settings that are given pass through unchanged.
+    for name in ("osqp", "qpsolvers:osqp", "cvxpy:OSQP", "cvxpy"):
+        be = get_backend(name)
+        assert be.settings == SolverSettings.default(name) and be.settings.eps_abs == be.settings.eps_rel == 1e-4
+    for name in ("clarabel", "daqp", "qpsolvers:proxqp", "cvxpy:CLARABEL"):
+        assert get_backend(name).settings == SolverSettings() == SolverSettings.default(name)
+    given = SolverSettings(eps_abs=1e-7, eps_rel=1e-7)
+    assert get_backend("osqp", given).settings is given
+
+
 def test_tight_settings_per_backend():
     assert SolverSettings.tight().eps_abs == 1e-10
     assert SolverSettings.tight("qpsolvers:daqp").eps_abs == 1e-10

@@ -88,6 +88,8 @@ def get_backend(name: str, settings: SolverSettings | None = None) -> Backend:
     """
     if name in _registry:
         return _registry[name](settings)
+    if settings is None and (name in _BUILTIN or name.partition(":")[0] in _FAMILIES):
+        settings = SolverSettings.default(name)
     if name in _BUILTIN:
         factory = _load_builtin(name)
         if factory is None:

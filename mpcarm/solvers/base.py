@@ -55,6 +55,21 @@ class SolverSettings:
     options: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
+    def default(cls, backend: str | None = None) -> SolverSettings:
+        """The settings a backend gets when none are given (``get_backend(name)``, ``MPC(solver=name)``).
+
+        1e-6 by default. 1e-4 for OSQP, by any route (and ``"cvxpy"``, which picks OSQP for these
+        QPs): first order, it needs about 30 000 iterations for 1e-6 on the fast move's QPs and
+        falls back at the 10 000-iteration limit on a third of the steps; at 1e-4 it solves every
+        step (13 ms median at N = 20) and its planned torques exceed the hard limits by at most
+        its tolerance (measured 2e-5 N m; 6.5e-4 at OSQP's own default 1e-3). docs/constrained.md.
+        """
+        name = (backend or "").lower()
+        if "osqp" in name or name == "cvxpy":
+            return cls(eps_abs=1e-4, eps_rel=1e-4)
+        return cls()
+
+    @classmethod
     def tight(cls, backend: str | None = None) -> SolverSettings:
         """Tolerances for cross-checks between backends, for the backend ``backend``.
 

@@ -149,6 +149,23 @@ formulation, whose Hessian is singular in the predicted velocities, it often sto
 "Solve error" (HiGHS 1.16), while it solves the condensed formulation exactly.
 """
 
+DEFINITE_ONLY = ("quadprog",)
+"""Solvers that need a Hessian definite on the whole space, not only on the feasible set.
+
+quadprog (Goldfarb-Idnani) factors P and stops on a singular one. The sparse formulation's P is
+singular in the predicted velocities, so for these solvers the backend hands qpsolvers
+``P + rho A_eq' A_eq`` and ``q - rho A_eq' b`` instead
+(:data:`AUGMENT_RHO`): the added term ``rho |A_eq z - b|^2`` is zero on the feasible set, so the
+optimum, the objective there and the multipliers are those of the QP; and ``P + rho A_eq'A_eq``
+is definite whenever P is definite on the null space of ``A_eq`` (here: the velocities are
+fixed by the inputs through the model rows). A QP without equality rows is passed unchanged.
+(HiGHS 1.16, which also stops with "Solve error" on the sparse form, fails on most of the fast
+move's sparse QPs even so, and is not augmented: use it on the condensed form.)
+"""
+
+AUGMENT_RHO = 1.0
+"""rho of :data:`DEFINITE_ONLY` (the QP's objective is scaled to a Hessian of order one)."""
+
 WARM_STARTED = ("osqp", "proxqp", "daqp")
 """Solvers whose qpsolvers interface uses ``initvals``.
 
@@ -285,10 +302,14 @@ class QpsolversBackend(Backend):
         Aeq = sp.csc_matrix(A[self._eq])
         b = qp.u[self._eq].copy()
         P = sp.csc_matrix(qp.P_full())
+        q = np.asarray(qp.q, dtype=float).copy()
+        if self.sub in DEFINITE_ONLY and Aeq.shape[0]:  # rho |A_eq z - b|^2: zero where feasible
+            P = sp.csc_matrix(P + AUGMENT_RHO * (Aeq.T @ Aeq))
+            q -= AUGMENT_RHO * (Aeq.T @ b)
         dense = self._dense(qp)
         conv: Callable[[sp.spmatrix], Any] = (lambda M: M.toarray()) if dense else sp.csc_matrix
         self.problem = qpsolvers.Problem(
-            conv(P), np.asarray(qp.q, dtype=float).copy(),
+            conv(P), q,
             conv(G) if G.shape[0] else None, h if G.shape[0] else None,
             conv(Aeq) if Aeq.shape[0] else None, b if Aeq.shape[0] else None,
         )
