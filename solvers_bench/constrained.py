@@ -27,10 +27,9 @@ from solvers_bench.micro import machine_info  # noqa: E402
 PARTS = ("model", "build", "solve", "total")
 # Pairs left out of the default run, with the reason (``--include-slow`` runs them).
 SLOW = {
-    ("osqp", "condensed"): "OSQP on the dense condensed QP: ~0.5 s per step and many fallbacks (max_iter)",
-    ("qpsolvers:osqp", "condensed"): "as osqp condensed: ~0.5 s per step and many fallbacks",
+    ("osqp", "condensed"): "OSQP on the dense condensed QP: ~0.16 s per step, a quarter of the steps fall back",
+    ("qpsolvers:osqp", "condensed"): "as osqp condensed: slow, many fallbacks",
     ("qpsolvers:highs", "sparse"): "HiGHS fails on the sparse formulation (singular P), ~0.1 s per step",
-    ("qpsolvers:quadprog", "sparse"): "quadprog needs a positive definite P: every step falls back",
 }
 
 
