@@ -119,7 +119,7 @@ def excluded(backend: str, formulation: str) -> str | None:
     if backend.startswith("cvxpy") and formulation == "sparse":
         return "cvxpy with the sparse formulation takes seconds per step"
     if backend in ("osqp", "qpsolvers:osqp") and formulation == "condensed":
-        return "OSQP with the condensed formulation takes ~0.5 s per step on the fast move"
+        return "OSQP with the condensed formulation: ~0.16 s per step on the fast move, a quarter falling back"
     return None
 
 

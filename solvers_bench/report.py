@@ -26,8 +26,8 @@ LIMITATIONS = """\
   is an initial guess only; backends without warm-start support run cold (closed loop) and, in the
   open-loop "warm" rows, only reuse the set-up solver (update).
 - cvxpy with the sparse formulation (seconds per step) and OSQP with the condensed formulation
-  (~0.5 s per step on the fast move) are excluded from the grids; cvxpy backends are not in the
-  default grid at all.
+  (~0.16 s per step on the fast move, a quarter of the steps falling back) are excluded from the
+  grids; cvxpy backends are not in the default grid at all.
 - The open-loop QPs are captured from the closed-loop runs of one backend on one arm model: they are
   a small, correlated test set, not a general QP benchmark; the success tolerances are absolute.
 - Closed-loop tracking errors depend on the problem and on truncated runs (`max_steps`), not only on the solver.
