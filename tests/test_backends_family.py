@@ -314,20 +314,10 @@ def test_cvxpy_keyword_table_and_dpp(qps):
     be = get_backend("cvxpy", tight)
     be.setup(qp0)
     problem = be.problem
-    assert problem.is_dpp()
+    assert problem.is_dpp(quad_form_dpp="qp") and not problem.is_dpp()  # quad_form(z, P): DPP for QP solvers
     be.solve()
     be.update(qp1)
     assert be.problem is problem  # same pattern: parameters assigned, nothing rebuilt
-
-
-def test_hessian_factor_of_a_singular_matrix():
-    from mpcarm.solvers.cvxpy_ import hessian_factor
-
-    rng = np.random.default_rng(0)
-    B = rng.standard_normal((6, 3))
-    P = B @ B.T  # rank 3
-    L = hessian_factor(P)
-    np.testing.assert_allclose(L @ L.T, P, atol=1e-12)
 
 
 def test_cvxpy_rebuilds_when_the_finite_bounds_change(qps, references):

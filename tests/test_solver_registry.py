@@ -210,6 +210,8 @@ def test_default_settings_per_backend():
 def test_tight_settings_per_backend():
     assert SolverSettings.tight().eps_abs == 1e-10
     assert SolverSettings.tight("qpsolvers:daqp").eps_abs == 1e-10
+    assert SolverSettings.tight("cvxpy:PROXQP").eps_abs == 1e-12  # through CVXPY only
+    assert SolverSettings.tight("qpsolvers:proxqp").eps_abs == 1e-10
     for name in ("clarabel", "qpsolvers:piqp", "cvxpy:CLARABEL"):  # interior point: 1e-12
         assert SolverSettings.tight(name).eps_abs == SolverSettings.tight(name).eps_rel == 1e-12
     for name in ("osqp", "qpsolvers:osqp", "cvxpy:OSQP", "cvxpy"):  # first order: 1e-8

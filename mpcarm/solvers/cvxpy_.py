@@ -5,14 +5,17 @@ finite bounds; every later QP only assigns the parameters' values, so CVXPY comp
 problem once (DPP: the map from parameters to solver data is cached) and a step costs the
 re-evaluation of that map plus the solver call.
 
-DPP forbids a parameter inside ``quad_form``, so the objective takes the Hessian by a factor:
-at each update ``P = L L'`` is computed by a symmetric eigendecomposition (``L = V sqrt(max(w,
-0))``, robust to a positive semidefinite, singular P such as the sparse formulation's), and
+The objective is ``0.5 quad_form(z, P) + q'z`` with P a positive semidefinite parameter
+(``cp.Parameter(PSD=True)``): since CVXPY 1.9 that is DPP for solvers that take a quadratic
+objective, so the solver receives P itself. (The earlier form, ``0.5 ||L' z||^2`` with ``P = L L'``
+by an eigendecomposition, was DPP in older CVXPY too, but CVXPY turns it into extra variables
+``t = L' z`` and equality rows, which made the QPs harder: on the fast move at N = 10, cvxpy:HIGHS
+fell back on 51 steps that way and on none this way, cvxpy:OSQP on 191 and 173.)
 
-    minimise   0.5 ||L' z||^2 + q'z
+    minimise   0.5 z' P z + q'z
     subject to A_up z <= u_up,   A_lo z >= l_lo,   A_eq z == b,
 
-with dense parameters ``L`` (n, n), ``A_up``, ``A_lo``, ``A_eq`` (rows of A with a finite upper
+with dense parameters ``P`` (n, n), ``A_up``, ``A_lo``, ``A_eq`` (rows of A with a finite upper
 side, a finite lower side, ``l == u``). CVXPY has no parameter with a sparsity pattern, so the
 sparse formulation becomes large dense parameters (and a large parameter-to-data map): CVXPY
 is slow on it, which is why the backend's ``preferred_formulation`` is ``"condensed"``.
@@ -30,7 +33,6 @@ from typing import Any
 
 import cvxpy as cp
 import numpy as np
-import scipy.linalg
 
 from mpcarm.control.qp import QP
 from mpcarm.solvers._settings import Value as _Value
@@ -146,17 +148,6 @@ def solver_keywords(solver: str | None, settings: SolverSettings) -> dict[str, A
     return kwargs
 
 
-def hessian_factor(P_full: np.ndarray) -> np.ndarray:
-    """A factor L (n, n) with ``L L' = P`` for a symmetric positive semidefinite P.
-
-    By ``scipy.linalg.eigh``: ``L = V sqrt(max(w, 0))``; eigenvalues below round-off (negative
-    ones included) are set to zero, so a singular P is factored exactly.
-    """
-    w, V = scipy.linalg.eigh(P_full)
-    w = np.where(w > 1e-14 * max(1.0, float(np.max(np.abs(w), initial=0.0))), w, 0.0)
-    return V * np.sqrt(w)
-
-
 class CvxpyBackend(Backend):
     """A DPP-parametrised CVXPY problem, built once per pattern (see the module docstring).
 
@@ -199,9 +190,9 @@ class CvxpyBackend(Backend):
         n = qp.n
         self._eq, self._up, self._lo, self._key = eq, up, lo, key
         self.z = cp.Variable(n, name="z")
-        self._L = cp.Parameter((n, n), name="L")
+        self._P = cp.Parameter((n, n), name="P", PSD=True)
         self._q = cp.Parameter(n, name="q")
-        objective = cp.Minimize(0.5 * cp.sum_squares(self._L.T @ self.z) + self._q @ self.z)
+        objective = cp.Minimize(0.5 * cp.quad_form(self.z, self._P) + self._q @ self.z)
         self._con: dict[str, cp.Constraint] = {}
         self._par: dict[str, tuple[cp.Parameter, cp.Parameter]] = {}
         for kind, rows in (("up", up), ("lo", lo), ("eq", eq)):
@@ -213,8 +204,8 @@ class CvxpyBackend(Backend):
             self._con[kind] = expr <= b if kind == "up" else expr >= b if kind == "lo" else expr == b
             self._par[kind] = (A, b)
         self.problem = cp.Problem(objective, list(self._con.values()))
-        if not self.problem.is_dpp():  # pragma: no cover - a guard on the construction above
-            raise AssertionError("the CVXPY problem of the QP must be DPP")
+        if not self.problem.is_dpp(quad_form_dpp="qp"):  # pragma: no cover - a guard on the construction above
+            raise AssertionError("the CVXPY problem of the QP must be DPP (for a QP solver)")
         if self.sub is None:
             self._solver_name = _default_solver(self.problem)
         self._warm = False
@@ -223,7 +214,8 @@ class CvxpyBackend(Backend):
 
     def _assign(self, qp: QP) -> None:
         self.qp = qp
-        self._L.value = hessian_factor(qp.P_full().toarray())
+        P = qp.P_full().toarray()
+        self._P.value = 0.5 * (P + P.T)  # exactly symmetric, as CVXPY's PSD check wants
         self._q.value = np.asarray(qp.q, dtype=float)
         A = qp.A.tocsr()
         for kind, rows in (("up", self._up), ("lo", self._lo), ("eq", self._eq)):
