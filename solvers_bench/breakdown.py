@@ -16,7 +16,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import time  # noqa: E402
-from collections import defaultdict  # noqa: E402
+from collections import Counter, defaultdict  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -24,17 +24,24 @@ import numpy as np  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
 
 
-def _timed(fn: Callable, sink: list[float]) -> Callable:
+def _timed(fn: Callable, sink: list[float], paths: Counter | None = None) -> Callable:
     def wrapper(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
         t0 = time.perf_counter()
         out = fn(*args, **kwargs)
         sink.append(time.perf_counter() - t0)
+        if paths is not None and isinstance(getattr(out, "raw", None), dict):
+            paths[out.raw.get("path", "-")] += 1
         return out
     return wrapper
 
 
-def run(problem_path: str, backend: str, formulation: str, horizon: int, warmup: int) -> list[tuple[str, float, float]]:
-    """(call, median ms, p99 ms) for each timed call, then the step parts of the simulation."""
+def run(problem_path: str, backend: str, formulation: str, horizon: int, warmup: int,
+        paths: Counter | None = None) -> list[tuple[str, float, float]]:
+    """(call, median ms, p99 ms) for each timed call, then the step parts of the simulation.
+
+    ``paths``, if given, counts the solves by ``Solution.raw["path"]`` (the daqp backend's
+    "active set check" or "daqp"; "-" for backends that do not say).
+    """
     from mpcarm.control import mpc, qp
     from mpcarm.problem import load_problem
     from mpcarm.simulation import simulate
@@ -48,7 +55,7 @@ def run(problem_path: str, backend: str, formulation: str, horizon: int, warmup:
     originals = [(owner, name, getattr(owner, name)) for owner, name, _ in patched]
     try:
         for owner, name, label in patched:
-            setattr(owner, name, _timed(getattr(owner, name), times[label]))
+            setattr(owner, name, _timed(getattr(owner, name), times[label], paths if name == "solve" else None))
         result = simulate(load_problem(problem_path), solver=backend, formulation=formulation, horizon=horizon)
     finally:
         for owner, name, fn in originals:
@@ -74,12 +81,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--horizon", type=int, default=20)
     parser.add_argument("--warmup", type=int, default=10)
     args = parser.parse_args(argv)
+    paths: Counter = Counter()
     with threadpool_limits(limits=1):
-        rows = run(args.problem, args.backend, args.formulation, args.horizon, args.warmup)
+        rows = run(args.problem, args.backend, args.formulation, args.horizon, args.warmup, paths)
     print(f"{args.backend}, {args.formulation}, N = {args.horizon}, {time.strftime('%Y-%m-%d %H:%M:%S %Z')}\n")
     print("| call | median (ms) | p99 (ms) |\n|---|---|---|")
     for label, med, p99 in rows:
         print(f"| {label} | {med:.3f} | {p99:.3f} |")
+    print("\nSolves by path (Solution.raw['path']): " + ", ".join(f"{k} {v}" for k, v in paths.most_common()))
     return 0
 
 

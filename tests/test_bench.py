@@ -132,10 +132,15 @@ def test_study_dask_local_cluster(tmp_path: Path) -> None:
 
 
 def test_breakdown_times_each_call_of_a_step():
+    from collections import Counter
+
     from solvers_bench import breakdown
 
+    paths = Counter()
     rows = {label: (med, p99) for label, med, p99 in breakdown.run(
-        str(Path(__file__).resolve().parents[1] / "problems" / "limits_fast_move.toml"), "daqp", "condensed", 5, 10)}
+        str(Path(__file__).resolve().parents[1] / "problems" / "limits_fast_move.toml"), "daqp", "condensed", 5, 10,
+        paths)}
+    assert set(paths) <= {"active set check", "daqp"} and paths["active set check"] > 0
     for label in ("QP builder: update", "daqp: update", "daqp: solve", "controller: KKT check", "step: total"):
         assert rows[label][0] > 0 and rows[label][1] >= rows[label][0]
     assert rows["step: total"][0] > rows["daqp: solve"][0]

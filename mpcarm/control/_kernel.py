@@ -346,18 +346,6 @@ def csr_matvec(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, x: np.
 
 
 @njit(cache=True)
-def csr_rows_dense(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, rows: np.ndarray,
-                   n: int) -> np.ndarray:
-    """The rows ``rows`` of a CSR matrix with n columns, as a dense (len(rows), n) array."""
-    out = np.zeros((len(rows), n))
-    for r in range(len(rows)):
-        i = rows[r]
-        for p in range(indptr[i], indptr[i + 1]):
-            out[r, indices[p]] = data[p]
-    return out
-
-
-@njit(cache=True)
 def kkt_reduce(Ax: np.ndarray, lo: np.ndarray, up: np.ndarray, r: np.ndarray,
                q: np.ndarray) -> tuple[float, float, float, float]:
     """The norms of :func:`kkt_check` from ``A x`` and the stationarity residual ``r``."""
