@@ -205,8 +205,7 @@ class DAQPBackend(Backend):
     def _solve_full(self) -> Solution:
         """The whole QP to DAQP at once (its own factorisation; proximal if H is singular)."""
         qp = self.qp
-        P = self.qp.P.toarray()
-        H = P + np.triu(P, 1).T
+        H = qp.P_dense if qp.P_dense is not None else qp.P_full().toarray()
         x, _, flag, info = daqp.solve(H, qp.q, self._A, self._u, self._l, **self._daqp_kwargs())
         status = _STATUS.get(int(flag), Status.NUMERICAL_ERROR)
         if not status.ok:
