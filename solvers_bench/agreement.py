@@ -43,9 +43,6 @@ def main(argv: list[str] | None = None) -> int:
     for backend in args.backends or [b for b in available() if b not in ("qr", "qpsolvers:daqp")]:
         settings = SolverSettings.tight(backend)
         for form in ("condensed", "sparse"):
-            if backend.startswith("cvxpy") and form == "sparse" and backend != "cvxpy:DAQP":
-                rows.append(f"| {backend} | {form} | not run (cvxpy's dense parameters: seconds per QP) | |")
-                continue
             errs, failed = [], 0
             for (f, qp), z in zip(qps, refs, strict=True):
                 if f != form:

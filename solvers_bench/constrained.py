@@ -30,6 +30,9 @@ SLOW = {
     ("osqp", "condensed"): "OSQP on the dense condensed QP: ~0.16 s per step, a quarter of the steps fall back",
     ("qpsolvers:osqp", "condensed"): "as osqp condensed: slow, many fallbacks",
     ("qpsolvers:highs", "sparse"): "HiGHS fails on the sparse formulation (singular P), ~0.1 s per step",
+    ("cvxpy:HIGHS", "sparse"): "as qpsolvers:highs sparse",
+    ("cvxpy:OSQP", "condensed"): "OSQP on the condensed QP through CVXPY: ~1.1 s per step, 104 of 265 steps fall back",
+    ("cvxpy", "condensed"): "as cvxpy:OSQP condensed (CVXPY picks OSQP)",
 }
 
 
@@ -55,10 +58,6 @@ def run(problem_path: str, horizon: int, warmup: int, backends: list[str] | None
                 "max_abs_tau": s["max_abs_tau"]}
     for name in backends or [b for b in available() if b != "qr"]:
         for form in ("condensed", "sparse"):
-            if name.startswith("cvxpy") and form == "sparse" and not include_slow:
-                rows.append({"backend": name, "formulation": form,
-                             "error": "skipped: cvxpy's dense parameters make the sparse form take seconds per step"})
-                continue
             if (name, form) in SLOW and not include_slow:
                 rows.append({"backend": name, "formulation": form, "error": "skipped: " + SLOW[(name, form)]})
                 continue
@@ -141,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--warmup", type=int, default=10)
     parser.add_argument("--backends", nargs="*", help="default: every installed constrained backend")
     parser.add_argument("--json", help="also write the results to this file")
-    parser.add_argument("--include-slow", action="store_true", help="also run cvxpy with the sparse formulation")
+    parser.add_argument("--include-slow", action="store_true", help="also run the pairs of SLOW")
     parser.add_argument("--rounds", type=int, default=3, help="rounds of the fast pairs (default 3)")
     parser.add_argument("--rounds-below", type=float, default=20.0, help="ms: pairs faster than this get --rounds")
     args = parser.parse_args(argv)

@@ -36,8 +36,8 @@ LIMITATIONS: dict[tuple[str, str], tuple[str, str]] = {
         "xfail", "HiGHS 1.16's QP solver stops with 'Solve error' on the sparse formulation (singular P); "
         "it solves the condensed one, its preferred formulation"),
     ("cvxpy:HIGHS", "sparse"): (
-        "xfail_norun", "HiGHS 1.16's QP solver fails or hits the iteration limit (~5 s) on the sparse "
-        "formulation (singular P); it solves the condensed one"),
+        "xfail", "HiGHS 1.16's QP solver stops with 'Solve error' on the sparse formulation (as through "
+        "qpsolvers); it solves the condensed one, its preferred formulation"),
 }
 
 
@@ -236,10 +236,14 @@ def test_definite_only_solvers_get_the_augmented_hessian(qps):
 
 
 # -- preferred formulations, names, statuses ------------------------------------------------
-def test_names_and_preferred_formulations():
+def test_names_and_preferred_formulations(qps):
+    from mpcarm.solvers import cvxpy_
+
     expected = {"qpsolvers:daqp": "condensed", "qpsolvers:quadprog": "condensed", "qpsolvers:proxqp": "condensed",
                 "qpsolvers:highs": "condensed", "qpsolvers:piqp": "sparse", "qpsolvers:osqp": "sparse",
-                "qpsolvers:clarabel": "sparse", "qpsolvers:scs": "sparse", "cvxpy": "condensed"}
+                "qpsolvers:clarabel": "sparse", "qpsolvers:scs": "sparse", "cvxpy:OSQP": "sparse",
+                "cvxpy:PROXQP": "sparse", "cvxpy:CLARABEL": "condensed", "cvxpy:DAQP": "condensed",
+                "cvxpy:HIGHS": "condensed", "cvxpy:PIQP": "condensed"}
     for name, form in expected.items():
         if name not in FAMILY:
             continue
@@ -248,7 +252,15 @@ def test_names_and_preferred_formulations():
         assert be.preferred_formulation == form, name
     for name in FAMILY:
         if name.startswith("cvxpy:"):
-            assert get_backend(name).preferred_formulation == "condensed"
+            sparse = name.removeprefix("cvxpy:") in cvxpy_.SPARSE_PREFERRED
+            assert get_backend(name).preferred_formulation == ("sparse" if sparse else "condensed"), name
+    # "cvxpy": the formulation of the solver CVXPY picks for these QPs
+    be = get_backend("cvxpy")
+    be.setup(qps[("sparse", "active", 0)])
+    sol = be.solve()
+    assert sol.status.ok
+    picked = be.problem.solver_stats.solver_name
+    assert be.preferred_formulation == get_backend(f"cvxpy:{picked}").preferred_formulation, picked
 
 
 def _infeasible_qp() -> QP:
@@ -337,6 +349,70 @@ def test_cvxpy_rebuilds_when_the_finite_bounds_change(qps, references):
     ref.setup(qp_free)
     ref_sol = ref.solve()
     _check(qp_free, sol, qp_free.inputs(ref_sol.x), qp_free.objective(ref_sol.x), what=("cvxpy", "rebuilt"))
+
+
+def test_cvxpy_parameters_have_the_qps_sparsity_pattern(qps):
+    """A as sparse parameters (the stored entries, explicit zeros included); a diagonal P as a vector."""
+    from mpcarm.solvers import cvxpy_
+
+    for form in FORMULATIONS:
+        qp = qps[(form, "active", 0)]
+        be = get_backend("cvxpy:CLARABEL", SolverSettings.tight())
+        be.setup(qp)
+        entries = {p.name(): len(p.sparse_idx[0]) for p in be.problem.parameters() if p.sparse_idx is not None}
+        A = qp.A.tocsr()
+        eq, up, lo, _ = qp.row_split()  # a row bounded on both sides is in up and in lo
+        assert sum(entries.values()) == sum(A[rows].nnz for rows in (eq, up, lo))  # its stored entries
+        assert qp.A.nnz < qp.A.shape[0] * qp.A.shape[1]
+        P_params = [p for p in be.problem.parameters() if p.name().startswith("P")]
+        assert len(P_params) == 1
+        diagonal = form == "sparse"  # the sparse formulation's P is diagonal
+        assert P_params[0].shape == ((qp.n,) if diagonal else (qp.n, qp.n)), form
+        assert be.problem.is_dpp(quad_form_dpp="qp")
+    assert cvxpy_.SPARSE_PREFERRED  # documented per solver
+
+
+def test_cvxpy_rebuilds_when_the_pattern_changes(qps, references):
+    """A stored entry fewer in A (its smallest, ~1e-16): a new problem (the patterns are fixed), the same answer."""
+    import scipy.sparse as sp
+
+    qp0 = qps[("condensed", "active", 0)]
+    be = get_backend("cvxpy:CLARABEL", SolverSettings.tight())
+    be.setup(qp0)
+    problem = be.problem
+    qp_less = qp0.copy()
+    A = sp.csc_matrix(qp0.A, copy=True)
+    smallest = np.argmin(np.abs(A.data))
+    assert abs(A.data[smallest]) < 1e-12
+    A.data[smallest] = 0.0
+    A.eliminate_zeros()
+    qp_less.A = A
+    be.update(qp_less)
+    assert be.problem is not problem
+    _check(qp_less, be.solve(), *references[("active", 0)], what=("cvxpy", "new pattern"))
+
+
+@pytest.mark.parametrize("backend", FAMILY)
+def test_update_then_warm_started_solve_equals_fresh_setup(qps, backend):
+    """The closed loop's sequence (update, warm start from the previous solution, solve) on new data.
+
+    Catches warm-start paths that fail only when the data changed (CVXPY's ProxQP update:
+    ``cvxpy_.NO_WARM_START``).
+    """
+    form = "condensed"
+    qp0, qp1 = qps[(form, "active", 0)], qps[(form, "active", 1)]
+    be = get_backend(backend, _settings(backend))
+    be.setup(qp0)
+    first = be.solve()
+    be.update(qp1)
+    be.warm_start(first.x, first.y)
+    updated = be.solve()
+    fresh = get_backend(backend, _settings(backend))
+    fresh.setup(qp1)
+    ref = fresh.solve()
+    assert updated.status.ok and ref.status.ok, (backend, updated.status, updated.raw if not updated.status.ok else "")
+    U, Uf = qp1.inputs(updated.x), qp1.inputs(ref.x)
+    assert np.max(np.abs(U - Uf)) <= 1e-5 * np.max(np.abs(Uf)), backend
 
 
 def test_qpsolvers_status_strings():

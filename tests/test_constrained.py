@@ -20,7 +20,7 @@ CONSTRAINED = [b for b in available() if b != "qr"]
 # Backends cross-checked here on QPs captured from closed-loop runs (the families' other members
 # are checked on constructed QPs in test_backends_family.py, cvxpy's compile being slow).
 CROSS = ["osqp", "clarabel", "daqp", "qpsolvers:daqp", "qpsolvers:proxqp", "qpsolvers:piqp", "qpsolvers:quadprog",
-         "qpsolvers:highs", "cvxpy:DAQP", "cvxpy:PIQP"]
+         "qpsolvers:highs", "cvxpy:DAQP", "cvxpy:PIQP", "cvxpy:PROXQP"]
 # Agreement with DAQP reached at tight tolerances (SolverSettings.tight(backend); measured:
 # docs/constrained.md). The target is 1e-5 relative; pairs that do not reach it would be listed
 # here with the reason. (Clarabel and PIQP on the sparse form needed 2e-3 and 2e-4 before the
@@ -291,12 +291,15 @@ def test_fast_move_keeps_every_limit(fast_move, backend):
     assert s["fallbacks"] <= 0.02 * s["steps"], s["statuses"]
 
 
-@pytest.fixture(scope="module")
-def fast_move_osqp(fast_move):
+OSQP_ROUTES = ["osqp", "cvxpy:OSQP", "cvxpy"]  # "cvxpy": CVXPY's own choice for a QP, OSQP
+
+
+@pytest.fixture(scope="module", params=OSQP_ROUTES)
+def fast_move_osqp(request, fast_move):
     # OSQP is first order: on these QPs it needs many iterations (docs/constrained.md), so it
-    # runs at N = 10 here to keep the suite short. Its default tolerance is 1e-4
-    # (SolverSettings.default("osqp")).
-    return simulate(fast_move, solver="osqp", horizon=10)
+    # runs at N = 10 here to keep the suite short. Its default tolerance is 1e-4 on every route
+    # (SolverSettings.default); every route gets the sparse formulation ("auto").
+    return simulate(fast_move, solver=request.param, horizon=10)
 
 
 @pytest.mark.slow
@@ -304,7 +307,8 @@ def test_fast_move_with_osqp_keeps_the_torque_limits(fast_move_osqp):
     # Planned torques within the hard limits up to OSQP's own primal tolerance (eps_abs +
     # eps_rel |bound|); applied torques within them (the drive saturates).
     r = fast_move_osqp
-    eps = SolverSettings.default("osqp").eps_abs
+    assert r.formulation == "sparse"
+    eps = SolverSettings.default(r.solver).eps_abs
     assert eps == 1e-4
     excess = np.max(np.abs(r.tau_planned) - r.limits.tau_max, axis=0)  # per joint (N m)
     assert np.all(excess <= eps * (1 + r.limits.tau_max))

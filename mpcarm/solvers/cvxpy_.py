@@ -15,10 +15,14 @@ fell back on 51 steps that way and on none this way, cvxpy:OSQP on 191 and 173.)
     minimise   0.5 z' P z + q'z
     subject to A_up z <= u_up,   A_lo z >= l_lo,   A_eq z == b,
 
-with dense parameters ``P`` (n, n), ``A_up``, ``A_lo``, ``A_eq`` (rows of A with a finite upper
-side, a finite lower side, ``l == u``). CVXPY has no parameter with a sparsity pattern, so the
-sparse formulation becomes large dense parameters (and a large parameter-to-data map): CVXPY
-is slow on it, which is why the backend's ``preferred_formulation`` is ``"condensed"``.
+with ``A_up``, ``A_lo``, ``A_eq`` (rows of A with a finite upper side, a finite lower side,
+``l == u``) **sparse parameters** with the QP's fixed pattern (``cp.Parameter(shape,
+sparsity=...)``, explicit zeros kept), so CVXPY's parameter-to-data map grows with the stored
+entries, not with m n. P is a dense PSD parameter, or, when it is diagonal (the sparse
+formulation), a non-negative vector ``p`` with the objective ``0.5 p'(z**2) + q'z``. Both
+formulations are therefore cheap to pass through CVXPY; a change of pattern or of the set of
+finite bounds rebuilds the problem. Which one ``formulation="auto"`` picks depends on the solver
+(:data:`SPARSE_PREFERRED`).
 
 ``"cvxpy"`` lets CVXPY choose the solver (its default for a QP); ``"cvxpy:<SOLVER>"`` names one
 of :func:`installed`. Generic settings go to each solver's keywords through
@@ -33,6 +37,7 @@ from typing import Any
 
 import cvxpy as cp
 import numpy as np
+import scipy.sparse as sp
 
 from mpcarm.control.qp import QP
 from mpcarm.solvers._settings import Value as _Value
@@ -98,6 +103,25 @@ _STATUS = {
 }
 
 
+SPARSE_PREFERRED = ("OSQP", "PROXQP")
+"""CVXPY solvers that get the sparse formulation under ``formulation="auto"``; the rest get the condensed one.
+
+Measured on the fast move (docs/constrained.md): OSQP, first order, converges on the sparse form
+(as natively) and needs more than its 10 000 iterations on many condensed QPs; ProxQP reports
+some condensed QPs infeasible (CVXPY's interface does not pass ``eps_primal_inf`` or
+``primal_infeasibility_solving``, which the qpsolvers route uses) and none of the sparse ones.
+"""
+
+NO_WARM_START = ("PROXQP",)
+"""CVXPY solvers never solved with ``warm_start=True``.
+
+PROXQP: CVXPY 1.9.3's update of its cached ProxQP solver passes the inequality bounds as
+``ub=``/``lb=`` (``proxqp_qpif.py``, ``VAR_MAP``), which proxsuite's ``update`` does not take:
+a ``TypeError`` at every warm-started solve whose bounds changed (123 of the fast move's 275
+steps at N = 10 fell back on it).
+"""
+
+
 def _qp_capable(name: str) -> bool:
     """Whether CVXPY can pass a QP to the solver ``name`` (QP interface, quadratic objective or SOC)."""
     from cvxpy.constraints import SOC
@@ -137,6 +161,26 @@ def _default_solver(problem: cp.Problem) -> str | None:
         return None
 
 
+def _structure(qp: QP) -> tuple[np.ndarray, ...]:
+    """What the built problem depends on: the split of the rows by kind and the patterns of A and P."""
+    A, P = sp.csc_matrix(qp.A), sp.csc_matrix(qp.P)
+    return (qp.row_split()[3], A.indptr.copy(), A.indices.copy(), P.indptr.copy(), P.indices.copy(),
+            np.array(A.shape), np.array(P.shape))
+
+
+def _same_structure(a: tuple[np.ndarray, ...], b: tuple[np.ndarray, ...]) -> bool:
+    return all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+
+
+def _default_qp_solver() -> str | None:
+    """The solver CVXPY picks for a small QP of the form this backend builds (None if unknown)."""
+    z = cp.Variable(2)
+    P = cp.Parameter((2, 2), PSD=True, value=np.eye(2))
+    A = cp.Parameter((1, 2), sparsity=([0], [0]))
+    A.value_sparse = sp.coo_array(([1.0], ([0], [0])), shape=(1, 2))
+    return _default_solver(cp.Problem(cp.Minimize(cp.quad_form(z, P)), [A @ z <= 1.0]))
+
+
 def solver_keywords(solver: str | None, settings: SolverSettings) -> dict[str, Any]:
     """Keywords of ``problem.solve`` for the CVXPY solver ``solver`` (:data:`TOLERANCE_KEYWORDS`)."""
     kwargs: dict[str, Any] = {}
@@ -167,10 +211,13 @@ class CvxpyBackend(Backend):
 
     Warm start: ``warm_start(x)`` sets ``z.value`` and the next solve passes
     ``warm_start=True``; CVXPY then reuses the cached solver of the previous solve where its
-    interface can (OSQP, SCS, PROXQP, ...), and the others ignore it.
+    interface can (OSQP, SCS, ...), and the others ignore it. Not for the solvers of
+    :data:`NO_WARM_START` (PROXQP: CVXPY's update path is broken).
+
+    The preferred formulation is that of :data:`SPARSE_PREFERRED` for the solver (for
+    ``"cvxpy"``: the solver CVXPY picks for a QP).
     """
 
-    preferred_formulation = "condensed"
     supports_warm_start = True
 
     def __init__(self, sub: str | None = None, settings: SolverSettings | None = None) -> None:
@@ -178,60 +225,78 @@ class CvxpyBackend(Backend):
         self.sub = sub.upper() if sub else None
         self.name = "cvxpy" if self.sub is None else f"cvxpy:{self.sub}"
         self.problem: cp.Problem | None = None
-        self._key: np.ndarray | None = None
+        self._key: tuple[np.ndarray, ...] | None = None
         self._warm = False
         self._setup_time = 0.0
-        self._solver_name: str | None = self.sub
+        self._solver_name: str | None = self.sub if self.sub is not None else _default_qp_solver()
+        self.preferred_formulation = "sparse" if self._solver_name in SPARSE_PREFERRED else "condensed"
 
     def setup(self, qp: QP) -> None:
-        """Build the parametrised problem for the QP's dimensions and finite bounds, then set its values."""
+        """Build the parametrised problem for the QP's dimensions, patterns and finite bounds, then set its values."""
         t0 = time.perf_counter()
-        eq, up, lo, key = qp.row_split()
+        eq, up, lo, _ = qp.row_split()
         n = qp.n
-        self._eq, self._up, self._lo, self._key = eq, up, lo, key
+        # A's stored entries (explicit zeros included: the fixed pattern), numbered 1.. in the
+        # order of qp.A.data, as a row-sorted CSR: row slices give each parameter's pattern and
+        # where its values are in qp.A.data.
+        A = sp.csc_matrix(qp.A)
+        numbered = sp.csc_matrix((np.arange(1, A.nnz + 1, dtype=float), A.indices, A.indptr), shape=A.shape).tocsr()
+        numbered.sort_indices()
+        P = sp.csc_matrix(qp.P)
+        self._eq, self._up, self._lo = eq, up, lo
+        self._key = _structure(qp)
         self.z = cp.Variable(n, name="z")
-        self._P = cp.Parameter((n, n), name="P", PSD=True)
+        self._diagonal_P = bool(np.all(P.indices == np.repeat(np.arange(n), np.diff(P.indptr))))
+        if self._diagonal_P:  # the sparse formulation: 0.5 sum p_i z_i^2
+            self._P = cp.Parameter(n, name="P_diag", nonneg=True)
+            quadratic = 0.5 * (self._P @ cp.square(self.z))
+        else:
+            self._P = cp.Parameter((n, n), name="P", PSD=True)
+            quadratic = 0.5 * cp.quad_form(self.z, self._P)
         self._q = cp.Parameter(n, name="q")
-        objective = cp.Minimize(0.5 * cp.quad_form(self.z, self._P) + self._q @ self.z)
+        objective = cp.Minimize(quadratic + self._q @ self.z)
         self._con: dict[str, cp.Constraint] = {}
-        self._par: dict[str, tuple[cp.Parameter, cp.Parameter]] = {}
+        self._par: dict[str, tuple[cp.Parameter, cp.Parameter, np.ndarray, tuple[np.ndarray, np.ndarray]]] = {}
         for kind, rows in (("up", up), ("lo", lo), ("eq", eq)):
             if len(rows) == 0:
                 continue
-            A = cp.Parameter((len(rows), n), name=f"A_{kind}")
+            sub = numbered[rows]
+            # row-major and sorted: the canonical COO order in which CVXPY stores the values
+            coords = (np.repeat(np.arange(len(rows)), np.diff(sub.indptr)), sub.indices.copy())
+            pos = sub.data.astype(np.intp) - 1
+            Ap = cp.Parameter((len(rows), n), name=f"A_{kind}", sparsity=coords)
             b = cp.Parameter(len(rows), name=f"b_{kind}")
-            expr = A @ self.z
+            expr = Ap @ self.z
             self._con[kind] = expr <= b if kind == "up" else expr >= b if kind == "lo" else expr == b
-            self._par[kind] = (A, b)
+            self._par[kind] = (Ap, b, pos, coords)
         self.problem = cp.Problem(objective, list(self._con.values()))
         if not self.problem.is_dpp(quad_form_dpp="qp"):  # pragma: no cover - a guard on the construction above
             raise AssertionError("the CVXPY problem of the QP must be DPP (for a QP solver)")
         if self.sub is None:
-            self._solver_name = _default_solver(self.problem)
+            self._solver_name = _default_solver(self.problem) or self._solver_name
         self._warm = False
         self._assign(qp)
         self._setup_time = time.perf_counter() - t0
 
     def _assign(self, qp: QP) -> None:
         self.qp = qp
-        P = qp.P_full().toarray()
-        self._P.value = 0.5 * (P + P.T)  # exactly symmetric, as CVXPY's PSD check wants
+        if self._diagonal_P:
+            self._P.value = sp.csc_matrix(qp.P).diagonal()
+        else:
+            P = qp.P_full().toarray()
+            self._P.value = 0.5 * (P + P.T)  # exactly symmetric, as CVXPY's PSD check wants
         self._q.value = np.asarray(qp.q, dtype=float)
-        A = qp.A.tocsr()
+        data = np.asarray(qp.A.data, dtype=float)
         for kind, rows in (("up", self._up), ("lo", self._lo), ("eq", self._eq)):
             if kind not in self._par:
                 continue
-            Ap, bp = self._par[kind]
-            Ap.value = A[rows].toarray()
+            Ap, bp, pos, coords = self._par[kind]
+            Ap.value_sparse = sp.coo_array((data[pos], coords), shape=Ap.shape)
             bp.value = (qp.l if kind == "lo" else qp.u)[rows].astype(float)
 
     def update(self, qp: QP) -> None:
-        """Assign the parameters (rebuild if the set of finite bounds changed)."""
-        if self.problem is None or self.qp is None or qp.n != self.qp.n:
-            self.setup(qp)
-            return
-        _, _, _, key = qp.row_split()
-        if not np.array_equal(key, self._key):
+        """Assign the parameters (rebuild if the set of finite bounds or a sparsity pattern changed)."""
+        if self.problem is None or self._key is None or not _same_structure(_structure(qp), self._key):
             self.setup(qp)
             return
         t0 = time.perf_counter()
@@ -251,7 +316,7 @@ class CvxpyBackend(Backend):
             raise RuntimeError(f"{self.name}: solve() before setup()")
         qp = self.qp
         kwargs = solver_keywords(self._solver_name, self.settings)
-        warm, self._warm = self._warm, False
+        warm, self._warm = self._warm and self._solver_name not in NO_WARM_START, False
         t0 = time.perf_counter()
         try:
             with warnings.catch_warnings():
