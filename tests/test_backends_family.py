@@ -242,8 +242,8 @@ def test_names_and_preferred_formulations(qps):
     expected = {"qpsolvers:daqp": "condensed", "qpsolvers:quadprog": "condensed", "qpsolvers:proxqp": "condensed",
                 "qpsolvers:highs": "condensed", "qpsolvers:piqp": "sparse", "qpsolvers:osqp": "sparse",
                 "qpsolvers:clarabel": "sparse", "qpsolvers:scs": "sparse", "cvxpy:OSQP": "sparse",
-                "cvxpy:PROXQP": "sparse", "cvxpy:CLARABEL": "condensed", "cvxpy:DAQP": "condensed",
-                "cvxpy:HIGHS": "condensed", "cvxpy:PIQP": "condensed"}
+                "cvxpy:PROXQP": "sparse", "cvxpy:CLARABEL": "sparse", "cvxpy:DAQP": "condensed",
+                "cvxpy:HIGHS": "condensed", "cvxpy:PIQP": "sparse", "cvxpy:SCS": "sparse"}
     for name, form in expected.items():
         if name not in FAMILY:
             continue
@@ -252,8 +252,8 @@ def test_names_and_preferred_formulations(qps):
         assert be.preferred_formulation == form, name
     for name in FAMILY:
         if name.startswith("cvxpy:"):
-            sparse = name.removeprefix("cvxpy:") in cvxpy_.SPARSE_PREFERRED
-            assert get_backend(name).preferred_formulation == ("sparse" if sparse else "condensed"), name
+            condensed = name.removeprefix("cvxpy:") in cvxpy_.CONDENSED_PREFERRED
+            assert get_backend(name).preferred_formulation == ("condensed" if condensed else "sparse"), name
     # "cvxpy": the formulation of the solver CVXPY picks for these QPs
     be = get_backend("cvxpy")
     be.setup(qps[("sparse", "active", 0)])
@@ -353,8 +353,6 @@ def test_cvxpy_rebuilds_when_the_finite_bounds_change(qps, references):
 
 def test_cvxpy_parameters_have_the_qps_sparsity_pattern(qps):
     """A as sparse parameters (the stored entries, explicit zeros included); a diagonal P as a vector."""
-    from mpcarm.solvers import cvxpy_
-
     for form in FORMULATIONS:
         qp = qps[(form, "active", 0)]
         be = get_backend("cvxpy:CLARABEL", SolverSettings.tight())
@@ -369,7 +367,6 @@ def test_cvxpy_parameters_have_the_qps_sparsity_pattern(qps):
         diagonal = form == "sparse"  # the sparse formulation's P is diagonal
         assert P_params[0].shape == ((qp.n,) if diagonal else (qp.n, qp.n)), form
         assert be.problem.is_dpp(quad_form_dpp="qp")
-    assert cvxpy_.SPARSE_PREFERRED  # documented per solver
 
 
 def test_cvxpy_rebuilds_when_the_pattern_changes(qps, references):

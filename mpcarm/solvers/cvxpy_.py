@@ -22,7 +22,7 @@ entries, not with m n. P is a dense PSD parameter, or, when it is diagonal (the 
 formulation), a non-negative vector ``p`` with the objective ``0.5 p'(z**2) + q'z``. Both
 formulations are therefore cheap to pass through CVXPY; a change of pattern or of the set of
 finite bounds rebuilds the problem. Which one ``formulation="auto"`` picks depends on the solver
-(:data:`SPARSE_PREFERRED`).
+(:data:`CONDENSED_PREFERRED`).
 
 ``"cvxpy"`` lets CVXPY choose the solver (its default for a QP); ``"cvxpy:<SOLVER>"`` names one
 of :func:`installed`. Generic settings go to each solver's keywords through
@@ -103,13 +103,16 @@ _STATUS = {
 }
 
 
-SPARSE_PREFERRED = ("OSQP", "PROXQP")
-"""CVXPY solvers that get the sparse formulation under ``formulation="auto"``; the rest get the condensed one.
+CONDENSED_PREFERRED = ("DAQP", "HIGHS")
+"""CVXPY solvers that get the condensed formulation under ``formulation="auto"``; the rest get the sparse one.
 
-Measured on the fast move (docs/constrained.md): OSQP, first order, converges on the sparse form
-(as natively) and needs more than its 10 000 iterations on many condensed QPs; ProxQP reports
-some condensed QPs infeasible (CVXPY's interface does not pass ``eps_primal_inf`` or
-``primal_infeasibility_solving``, which the qpsolvers route uses) and none of the sparse ones.
+Measured in closed loop on the fast move at N = 20 (docs/constrained.md): DAQP (dense) takes
+11 ms a step condensed, 16 ms sparse; HiGHS fails on the sparse form (as through qpsolvers). The
+others are faster on the sparse form (PIQP 11 ms against 29, Clarabel 20 against 56, SCS 22
+against 32), and two do not solve the condensed one: OSQP (first order) needs more than its
+10 000 iterations on many condensed QPs, and ProxQP reports some infeasible (CVXPY's interface
+passes neither ``eps_primal_inf`` nor ``primal_infeasibility_solving``, which the qpsolvers
+route uses).
 """
 
 NO_WARM_START = ("PROXQP",)
@@ -214,7 +217,7 @@ class CvxpyBackend(Backend):
     interface can (OSQP, SCS, ...), and the others ignore it. Not for the solvers of
     :data:`NO_WARM_START` (PROXQP: CVXPY's update path is broken).
 
-    The preferred formulation is that of :data:`SPARSE_PREFERRED` for the solver (for
+    The preferred formulation depends on the solver (:data:`CONDENSED_PREFERRED`; for
     ``"cvxpy"``: the solver CVXPY picks for a QP).
     """
 
@@ -229,7 +232,7 @@ class CvxpyBackend(Backend):
         self._warm = False
         self._setup_time = 0.0
         self._solver_name: str | None = self.sub if self.sub is not None else _default_qp_solver()
-        self.preferred_formulation = "sparse" if self._solver_name in SPARSE_PREFERRED else "condensed"
+        self.preferred_formulation = "condensed" if self._solver_name in CONDENSED_PREFERRED else "sparse"
 
     def setup(self, qp: QP) -> None:
         """Build the parametrised problem for the QP's dimensions, patterns and finite bounds, then set its values."""
