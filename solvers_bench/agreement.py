@@ -39,9 +39,11 @@ def main(argv: list[str] | None = None) -> int:
         be.setup(qp)
         refs.append(be.solve().x)
     rows = [f"Measured {time.strftime('%Y-%m-%d')} with `python -m solvers_bench.agreement`: {len(qps)} QPs.", "",
-            "| backend | formulation | max relative difference in U | failed solves |", "|---|---|---|---|"]
+            "| backend | formulation (* = the backend's preferred) | max relative difference in U | failed solves |",
+            "|---|---|---|---|"]
     for backend in args.backends or [b for b in available() if b not in ("qr", "qpsolvers:daqp")]:
         settings = SolverSettings.tight(backend)
+        preferred = get_backend(backend, settings).preferred_formulation
         for form in ("condensed", "sparse"):
             errs, failed = [], 0
             for (f, qp), z in zip(qps, refs, strict=True):
@@ -60,7 +62,8 @@ def main(argv: list[str] | None = None) -> int:
                 U, Ur = qp.inputs(sol.x), qp.inputs(z)
                 errs.append(np.linalg.norm(U - Ur) / max(np.linalg.norm(Ur), 1.0))
             worst = f"{max(errs):.1e}" if errs else "–"
-            rows.append(f"| {backend} | {form} | {worst} | {failed} of {sum(1 for f, _ in qps if f == form)} |")
+            mark = " *" if form == preferred else ""
+            rows.append(f"| {backend} | {form}{mark} | {worst} | {failed} of {sum(1 for f, _ in qps if f == form)} |")
             print(rows[-1], flush=True)
     print()
     print("\n".join(rows))

@@ -116,10 +116,8 @@ def problem_name(name: str) -> str:
 
 def excluded(backend: str, formulation: str) -> str | None:
     """Why a (backend, formulation) pair is left out of the grids, or None."""
-    if backend.startswith("cvxpy") and formulation == "sparse":
-        return "cvxpy with the sparse formulation takes seconds per step"
-    if backend in ("osqp", "qpsolvers:osqp") and formulation == "condensed":
-        return "OSQP with the condensed formulation: ~0.16 s per step on the fast move, a quarter falling back"
+    if backend in ("osqp", "qpsolvers:osqp", "cvxpy:OSQP", "cvxpy") and formulation == "condensed":
+        return "OSQP on the condensed formulation: 0.16 s (native) to 1.1 s (cvxpy) per step, many falling back"
     return None
 
 

@@ -33,7 +33,8 @@ CASES = ("active", "inactive")
 # to fail; "xfail_norun": the same, too slow to run.
 LIMITATIONS: dict[tuple[str, str], tuple[str, str]] = {
     ("qpsolvers:highs", "sparse"): (
-        "xfail", "HiGHS 1.16's QP solver stops with 'Solve error' on the sparse formulation (singular P); "
+        "xfail", "HiGHS 1.16's QP solver stops with 'Solve error' on the sparse formulation (equality rows left "
+        "violated by ~3e-5); "
         "it solves the condensed one, its preferred formulation"),
     ("cvxpy:HIGHS", "sparse"): (
         "xfail", "HiGHS 1.16's QP solver stops with 'Solve error' on the sparse formulation (as through "

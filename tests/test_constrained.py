@@ -20,14 +20,23 @@ CONSTRAINED = [b for b in available() if b != "qr"]
 # Backends cross-checked here on QPs captured from closed-loop runs (the families' other members
 # are checked on constructed QPs in test_backends_family.py, cvxpy's compile being slow).
 CROSS = ["osqp", "clarabel", "daqp", "qpsolvers:daqp", "qpsolvers:proxqp", "qpsolvers:piqp", "qpsolvers:quadprog",
-         "qpsolvers:highs", "cvxpy:DAQP", "cvxpy:PIQP", "cvxpy:PROXQP"]
+         "qpsolvers:highs", "cvxpy:DAQP", "cvxpy:PIQP", "cvxpy:PROXQP", "cvxpy:OSQP"]
 # Agreement with DAQP reached at tight tolerances (SolverSettings.tight(backend); measured:
 # docs/constrained.md). The target is 1e-5 relative; pairs that do not reach it would be listed
 # here with the reason. (Clarabel and PIQP on the sparse form needed 2e-3 and 2e-4 before the
 # sparse states became deviations from the reference and their tolerances 1e-12.)
 ACCURACY: dict[tuple[str, str], tuple[float, str]] = {}
+OSQP_ROUTES = ["osqp", "cvxpy:OSQP", "cvxpy"]  # "cvxpy": CVXPY's own choice for a QP, OSQP
+# Failed solves allowed on the 15 captured QPs of a backend's *other* formulation (on its preferred
+# one: none), measured in docs/constrained.md, with the reason.
+KNOWN_FAILURES: dict[tuple[str, str], tuple[int, str]] = {
+    ("osqp", "condensed"): (1, "first order: 200 000 iterations are not enough for 1e-8 on one condensed QP"),
+    ("cvxpy:OSQP", "condensed"): (2, "as osqp condensed"),
+    ("cvxpy:PROXQP", "condensed"): (1, "ProxQP's infeasibility test, not adjustable through CVXPY"),
+}
 UNSUPPORTED = {
-    ("qpsolvers:highs", "sparse"): "HiGHS 1.16 stops with a solve error on the sparse formulation (singular P)",
+    ("qpsolvers:highs", "sparse"): (
+        "HiGHS 1.16 stops with a solve error on the sparse formulation (equality rows left violated by ~3e-5)"),
 }
 
 
@@ -106,7 +115,9 @@ def test_backends_agree_and_satisfy_kkt(captured, backend, form):
             assert res["dual"] <= 1e-4 * scale, (backend, name, form, k, res)
             assert res["complementarity"] <= 1e-4 * scale, (backend, name, form, k, res)
             assert res["dual_sign"] <= 1e-6 * scale
-    assert failures <= 1, f"{backend} failed {failures} captured QPs"
+    allowed = KNOWN_FAILURES.get((backend, form), (0, ""))[0]
+    assert allowed == 0 or form != get_backend(backend).preferred_formulation
+    assert failures <= allowed, f"{backend} failed {failures} captured QPs"
 
 
 def test_reference_solution_satisfies_kkt(captured):
@@ -169,10 +180,11 @@ def test_condensed_and_sparse_give_the_same_first_move(tight_limits):
 @pytest.mark.parametrize("backend", ["osqp", "clarabel", "daqp"])
 @pytest.mark.parametrize("form", ["condensed", "sparse"])
 def test_update_then_solve_equals_fresh_setup(captured, backend, form):
-    # OSQP's update keeps the equilibration and step size of the first setup, so on the hard
-    # fast-move QPs its update path converges to a different accuracy than a fresh setup
-    # (docs/constrained.md); it is compared on the paper demo's QPs, where both converge.
-    problem = "paper_demo" if backend == "osqp" else "limits_fast_move"
+    # OSQP on the fast move's condensed QPs: a fresh setup stops at the iteration limit on one
+    # of them (the agreement table's "1 of 15", docs/constrained.md) while the update path
+    # converges; there it is compared on the paper demo's condensed QPs, where both converge.
+    # On its preferred, sparse formulation it is compared on the fast move's.
+    problem = "paper_demo" if (backend, form) == ("osqp", "condensed") else "limits_fast_move"
     seq = [qp for name, f, _, qp in captured if f == form and name == problem]
     settings = _tight(backend)
     be = get_backend(backend, settings)
@@ -278,7 +290,7 @@ def test_soft_constraints_keep_the_qp_feasible_outside_a_limit():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("backend", [b for b in CROSS if b != "osqp"])
+@pytest.mark.parametrize("backend", [b for b in CROSS if b not in OSQP_ROUTES])  # OSQP: below
 def test_fast_move_keeps_every_limit(fast_move, backend):
     # N = 10 keeps the suite short; the benchmark (docs/constrained.md) runs N = 20.
     r = simulate(fast_move, solver=backend, horizon=10)
@@ -289,9 +301,6 @@ def test_fast_move_keeps_every_limit(fast_move, backend):
     assert s["qd_limit_excess"] <= 1e-3 * np.min(lim.qd_max)  # soft: at most 1e-3 of the limit
     assert s["q_limit_excess"] <= 0
     assert s["fallbacks"] <= 0.02 * s["steps"], s["statuses"]
-
-
-OSQP_ROUTES = ["osqp", "cvxpy:OSQP", "cvxpy"]  # "cvxpy": CVXPY's own choice for a QP, OSQP
 
 
 @pytest.fixture(scope="module", params=OSQP_ROUTES)

@@ -146,7 +146,9 @@ DENSE_PREFERRED = ("daqp", "quadprog", "proxqp", "highs")
 
 The dense solvers, and HiGHS: its (active-set) QP solver is sparse, but on the sparse
 formulation, whose Hessian is singular in the predicted velocities, it often stops with
-"Solve error" (HiGHS 1.16), while it solves the condensed formulation exactly.
+"Solve error" (HiGHS 1.16: its QP solver ends with the model's equality rows violated by up to
+3e-5, which HiGHS' own optimality check then rejects), while it solves the condensed
+formulation exactly.
 """
 
 DEFINITE_ONLY = ("quadprog",)
