@@ -222,6 +222,8 @@ BAD: dict[str, tuple[Callable[[], object], type, str | None]] = {
         "path.segments[0]"),
     "make_reference segment 1e16 m away": (lambda: make_reference(ARM, Path(start=START, segments=[
         Line(to=[0.45, -0.13, 1e16, -0.3, 0.0])]), PL), PathError, None),
+    "make_reference arc 1e300 m away": (lambda: make_reference(ARM, Path(start=START, segments=[
+        Arc(via=[0.45, 1e300, 0.45], to=[0.45, -0.13, -1e300, -0.3, 0.0])]), PL), PathError, None),
     "make_reference segment turning 1e17 rad": (lambda: make_reference(ARM, Path(start=START, segments=[
         Line(to=[0.45, -0.13, 0.45, -0.3, 1e17])]), PL), PathError, None),
     # QPBuilder (type gaps: see the xfail list below)

@@ -96,7 +96,8 @@ def inverse_kinematics(
         m = -sigma * s * sb * sc  # radial offset in the arm plane
         n = sigma * s * cc  # tangential offset, across the plane
         dz = sigma * s * cb * sc
-        disc = r_xy**2 - n**2
+        with np.errstate(over="ignore", invalid="ignore"):  # huge targets: caught as out of reach below
+            disc = r_xy**2 - n**2
         bad = disc < -_REACH_TOL * max(s, _REACH_TOL)  # round-off on the base-axis circle
         if np.any(bad):
             _fail(y, bad, "too close to the base axis",

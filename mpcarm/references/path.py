@@ -135,7 +135,15 @@ class SegmentGeometry:
         self.angle = 0.0
         if isinstance(segment, Line):
             self.kind = "line"
-            length = float(np.linalg.norm(p1 - p0))
+            with np.errstate(over="ignore"):
+                length = float(np.linalg.norm(p1 - p0))
+            if not np.isfinite(length):
+                raise PathError(
+                    index,
+                    f"line from {p0.tolist()} to {p1.tolist()}: its length overflows floating point",
+                    reason="outside reach",
+                    target=self.end,
+                )
             if length < MIN_LENGTH:
                 raise PathError(
                     index,
@@ -155,8 +163,13 @@ class SegmentGeometry:
             arr.setflags(write=False)
 
     def _resolve_arc(self, p0: np.ndarray, pv: np.ndarray, p1: np.ndarray) -> float:
-        a, b = pv - p0, p1 - p0
-        dists = (np.linalg.norm(a), np.linalg.norm(p1 - pv), np.linalg.norm(b))
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):  # huge or collinear: checked below
+            a, b = pv - p0, p1 - p0
+            dists = (np.linalg.norm(a), np.linalg.norm(p1 - pv), np.linalg.norm(b))
+            axb = np.cross(a, b)
+            nrm = float(np.linalg.norm(axb))
+            # Circumcentre of the triangle p0, pv, p1.
+            centre = p0 + np.cross(a @ a * b - b @ b * a, axb) / (2.0 * nrm**2)
         if min(dists) < MIN_LENGTH:
             raise PathError(
                 self.index,
@@ -165,8 +178,15 @@ class SegmentGeometry:
                 reason="degenerate arc",
                 target=self.end,
             )
-        axb = np.cross(a, b)
-        nrm = float(np.linalg.norm(axb))
+        overflow = PathError(
+            self.index,
+            f"arc through start {p0.tolist()}, via {pv.tolist()} and end {p1.tolist()}: its circle "
+            "cannot be computed in floating point (coordinates too large)",
+            reason="degenerate arc",
+            target=self.end,
+        )
+        if not (np.all(np.isfinite(dists)) and np.isfinite(nrm)):
+            raise overflow
         if nrm < MIN_SINE * dists[0] * dists[2]:
             raise PathError(
                 self.index,
@@ -175,8 +195,8 @@ class SegmentGeometry:
                 reason="degenerate arc",
                 target=self.end,
             )
-        # Circumcentre of the triangle p0, pv, p1.
-        centre = p0 + np.cross(a @ a * b - b @ b * a, axb) / (2.0 * nrm**2)
+        if not np.all(np.isfinite(centre)):
+            raise overflow
         radius = float(np.linalg.norm(p0 - centre))
         normal = axb / nrm  # p0 -> pv -> p1 turns positively about the triangle normal
         u = (p0 - centre) / radius
