@@ -289,7 +289,7 @@ class CvxpyBackend(Backend):
             P = qp.P_full().toarray()
             self._P.value = 0.5 * (P + P.T)  # exactly symmetric, as CVXPY's PSD check wants
         self._q.value = np.asarray(qp.q, dtype=float)
-        data = np.asarray(qp.A.data, dtype=float)
+        data = np.asarray(sp.csc_matrix(qp.A).data, dtype=float)  # the order numbered in setup
         for kind, rows in (("up", self._up), ("lo", self._lo), ("eq", self._eq)):
             if kind not in self._par:
                 continue
