@@ -11,6 +11,7 @@ from mpcarm.control import _kernel
 from mpcarm.control.constraints import LimitSettings
 from mpcarm.control.mpc import MPC
 from mpcarm.control.qp import QP, QPBuilder, StepModel
+from mpcarm.exceptions import ParameterError
 from mpcarm.problem import load_problem
 from mpcarm.simulation import simulate
 from mpcarm.solvers import SolverSettings, available, get_backend
@@ -220,6 +221,18 @@ def test_qp_export_round_trip(captured, tmp_path):
     np.testing.assert_array_equal(back.q, qp.q)
     np.testing.assert_array_equal(back.l, qp.l)
     assert back.formulation == qp.formulation and back.scale == qp.scale and back.u_slice == qp.u_slice
+
+
+def test_qp_load_rejects_a_hessian_with_entries_below_the_diagonal(captured, tmp_path):
+    import scipy.sparse as sp
+
+    _, _, _, qp = captured[0]
+    full = qp.copy()
+    full.P = qp.P_full().tocsc()  # both triangles: every backend would count the off-diagonal twice
+    assert sp.tril(full.P, -1).nnz > 0
+    full.save(tmp_path / "full.npz")
+    with pytest.raises(ParameterError, match="upper triangle"):
+        QP.load(tmp_path / "full.npz")
 
 
 def test_pattern_is_fixed_and_keeps_explicit_zeros():

@@ -51,7 +51,9 @@ class QP:
     Attributes
     ----------
     P : scipy.sparse.csc_matrix, shape (n, n)
-        Upper triangle of the Hessian (fixed pattern, explicit zeros kept).
+        Upper triangle of the Hessian (fixed pattern, explicit zeros kept), as OSQP takes it: every
+        backend reads each stored entry as one of a symmetric pair, so a QP built by hand must
+        not store entries below the diagonal (:meth:`load` rejects them).
     q : numpy.ndarray, shape (n,)
     A : scipy.sparse.csc_matrix, shape (m, n)
     l, u : numpy.ndarray, shape (m,)
@@ -203,6 +205,10 @@ class QP:
             P = sp.csc_matrix((d["P_data"], d["P_indices"], d["P_indptr"]), shape=tuple(d["P_shape"]))
             A = sp.csc_matrix((d["A_data"], d["A_indices"], d["A_indptr"]), shape=tuple(d["A_shape"]))
             us, ss = d["u_slice"], d["s_slice"]
+            below = P.indices > np.repeat(np.arange(P.shape[1]), np.diff(P.indptr))
+            if np.any(below):
+                raise ParameterError("P", f"{path}: P must hold the upper triangle of the Hessian only (OSQP's "
+                                     f"convention); {int(np.sum(below))} stored entries lie below the diagonal", path)
             return cls(P=P, q=d["q"].copy(), A=A, l=d["l"].copy(), u=d["u"].copy(),
                        formulation=str(d["formulation"]), constant=float(d["constant"]), scale=float(d["scale"]),
                        u_scale=float(d["u_scale"]),

@@ -1,16 +1,17 @@
 """The QP as a DPP-parametrised CVXPY problem (``"cvxpy"``, ``"cvxpy:<SOLVER>"``).
 
-The problem is built **once**, in ``setup``, from the QP's dimensions and the set of its
-finite bounds; every later QP only assigns the parameters' values, so CVXPY compiles the
-problem once (DPP: the map from parameters to solver data is cached) and a step costs the
-re-evaluation of that map plus the solver call.
+The problem is built **once**, in ``setup``, from the QP's dimensions, the patterns of A and P
+and the set of its finite bounds; every later QP with the same structure only assigns the
+parameters' values, so CVXPY compiles the problem once (DPP: the map from parameters to solver
+data is cached) and a step costs the re-evaluation of that map plus the solver call.
 
 The objective is ``0.5 quad_form(z, P) + q'z`` with P a positive semidefinite parameter
-(``cp.Parameter(PSD=True)``): since CVXPY 1.9 that is DPP for solvers that take a quadratic
-objective, so the solver receives P itself. (The earlier form, ``0.5 ||L' z||^2`` with ``P = L L'``
-by an eigendecomposition, was DPP in older CVXPY too, but CVXPY turns it into extra variables
-``t = L' z`` and equality rows, which made the QPs harder: on the fast move at N = 10, cvxpy:HIGHS
-fell back on 51 steps that way and on none this way, cvxpy:OSQP on 191 and 173.)
+(``cp.Parameter(PSD=True)``; since CVXPY 1.9 that is DPP for solvers that take a quadratic
+objective, so the solver receives P itself), or ``0.5 p'(z**2) + q'z`` with a non-negative vector
+``p`` when P is diagonal. (The first form of this backend, ``0.5 ||L' z||^2`` with ``P = L L'`` by an
+eigendecomposition, was DPP in older CVXPY too, but CVXPY turns it into extra variables
+``t = L' z`` and equality rows, which made the condensed QPs harder: on the fast move at N = 10,
+cvxpy:HIGHS fell back on 51 steps that way and on none with ``quad_form``.)
 
     minimise   0.5 z' P z + q'z
     subject to A_up z <= u_up,   A_lo z >= l_lo,   A_eq z == b,
@@ -120,8 +121,8 @@ NO_WARM_START = ("PROXQP",)
 
 PROXQP: CVXPY 1.9.3's update of its cached ProxQP solver passes the inequality bounds as
 ``ub=``/``lb=`` (``proxqp_qpif.py``, ``VAR_MAP``), which proxsuite's ``update`` does not take:
-a ``TypeError`` at every warm-started solve whose bounds changed (123 of the fast move's 275
-steps at N = 10 fell back on it).
+a ``TypeError`` at every warm-started solve whose bounds changed (on the condensed form, 123 of
+the fast move's 275 steps at N = 10 fell back on it).
 """
 
 
@@ -326,7 +327,7 @@ class CvxpyBackend(Backend):
                 if not self.settings.verbose:
                     warnings.simplefilter("ignore")  # "Solution may be inaccurate": the status says it
                 self.problem.solve(solver=self.sub, warm_start=warm, verbose=self.settings.verbose, **kwargs)
-        except (cp.error.SolverError, ValueError, ArithmeticError) as exc:
+        except (cp.error.SolverError, ValueError, ArithmeticError, TypeError) as exc:  # TypeError: see NO_WARM_START
             return Solution(status=Status.ERROR, setup_time=self._setup_time,
                             solve_time=time.perf_counter() - t0, raw=exc)
         elapsed = time.perf_counter() - t0
