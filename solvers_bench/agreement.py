@@ -4,8 +4,10 @@
 ``limits_fast_move`` (limits active) and ``paper_demo`` (inactive) at N = 10, both
 formulations, solves each with DAQP at tight tolerances (the reference: a dual active-set
 method is exact once its active set is found) and with every other backend, and prints the
-largest relative difference in U (``||U - U_ref|| / max(||U_ref||, 1 rad/s^2)``) and the number
-of failed solves, as the table quoted in ``docs/constrained.md``.
+largest and the median relative difference in U (``||U - U_ref|| / max(||U_ref||, 1 rad/s^2)``),
+the largest relative difference in the objective J and the number of failed solves, as the
+tables quoted in ``docs/constrained.md``. ``--settings default`` solves with each backend's
+``SolverSettings.default`` (what it runs with in closed loop) instead of ``.tight``.
 """
 
 from __future__ import annotations
@@ -25,6 +27,8 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = argparse.ArgumentParser(prog="python -m solvers_bench.agreement", description=__doc__.splitlines()[0])
     parser.add_argument("--backends", nargs="*", help="default: every installed backend but qr")
+    parser.add_argument("--settings", choices=("tight", "default"), default="tight",
+                        help="each backend's SolverSettings.tight (the cross-checks) or .default (what it runs with)")
     args = parser.parse_args(argv)
     root = Path(__file__).resolve().parents[1] / "problems"
     qps = []
@@ -38,14 +42,16 @@ def main(argv: list[str] | None = None) -> int:
         be = get_backend("qpsolvers:daqp", SolverSettings.tight())
         be.setup(qp)
         refs.append(be.solve().x)
-    rows = [f"Measured {time.strftime('%Y-%m-%d')} with `python -m solvers_bench.agreement`: {len(qps)} QPs.", "",
-            "| backend | formulation (* = the backend's preferred) | max relative difference in U | failed solves |",
-            "|---|---|---|---|"]
+    command = "python -m solvers_bench.agreement" + ("" if args.settings == "tight" else " --settings default")
+    rows = [f"Measured {time.strftime('%Y-%m-%d')} with `{command}`: {len(qps)} QPs.", "",
+            "| backend | formulation (* = the backend's preferred) | relative difference in U: max / median "
+            "| relative difference in J: max | failed solves |",
+            "|---|---|---|---|---|"]
     for backend in args.backends or [b for b in available() if b not in ("qr", "qpsolvers:daqp")]:
-        settings = SolverSettings.tight(backend)
+        settings = SolverSettings.tight(backend) if args.settings == "tight" else SolverSettings.default(backend)
         preferred = get_backend(backend, settings).preferred_formulation
         for form in ("condensed", "sparse"):
-            errs, failed = [], 0
+            errs, jerrs, failed = [], [], 0
             for (f, qp), z in zip(qps, refs, strict=True):
                 if f != form:
                     continue
@@ -61,7 +67,9 @@ def main(argv: list[str] | None = None) -> int:
                     continue
                 U, Ur = qp.inputs(sol.x), qp.inputs(z)
                 errs.append(np.linalg.norm(U - Ur) / max(np.linalg.norm(Ur), 1.0))
-            worst = f"{max(errs):.1e}" if errs else "–"
+                J, Jr = qp.objective(sol.x), qp.objective(z)
+                jerrs.append(abs(J - Jr) / max(abs(Jr), 1e-12))
+            worst = f"{max(errs):.1e} / {np.median(errs):.1e} | {max(jerrs):.1e}" if errs else "– | –"
             mark = " *" if form == preferred else ""
             rows.append(f"| {backend} | {form}{mark} | {worst} | {failed} of {sum(1 for f, _ in qps if f == form)} |")
             print(rows[-1], flush=True)

@@ -87,7 +87,7 @@ def active_set_check(M: np.ndarray, W: np.ndarray, sign: np.ndarray, v: np.ndarr
         lam = np.zeros(kk)
         b = np.zeros(kk)
         if kk:
-            Mk = np.asfortranarray(M) if kk == k else np.asfortranarray(M[idx])  # M: from dtrsm, Fortran order (no copy)
+            Mk = np.asfortranarray(M) if kk == k else np.asfortranarray(M[idx])  # M from dtrsm: F order, no copy
             for i in range(kk):
                 r = W[idx[i]]
                 b[i] = up[r] if sign[idx[i]] > 0 else lo[r]
