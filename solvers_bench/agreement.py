@@ -5,9 +5,10 @@
 formulations, solves each with DAQP at tight tolerances (the reference: a dual active-set
 method is exact once its active set is found) and with every other backend, and prints the
 largest and the median relative difference in U (``||U - U_ref|| / max(||U_ref||, 1 rad/s^2)``),
-the largest relative difference in the objective J and the number of failed solves, as the
-tables quoted in ``docs/constrained.md``. ``--settings default`` solves with each backend's
-``SolverSettings.default`` (what it runs with in closed loop) instead of ``.tight``.
+the largest relative difference in the objective J (``|J - J_ref| / max(|J_ref|, 1e-8)``) and
+the number of failed solves, as the tables quoted in ``docs/constrained.md``.
+``--settings default`` solves with each backend's ``SolverSettings.default`` (what it runs with
+in closed loop) instead of ``.tight``.
 """
 
 from __future__ import annotations
@@ -68,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
                 U, Ur = qp.inputs(sol.x), qp.inputs(z)
                 errs.append(np.linalg.norm(U - Ur) / max(np.linalg.norm(Ur), 1.0))
                 J, Jr = qp.objective(sol.x), qp.objective(z)
-                jerrs.append(abs(J - Jr) / max(abs(Jr), 1e-12))
+                jerrs.append(abs(J - Jr) / max(abs(Jr), 1e-8))  # J of an inactive QP can be ~0: floor 1e-8
             worst = f"{max(errs):.1e} / {np.median(errs):.1e} | {max(jerrs):.1e}" if errs else "– | –"
             mark = " *" if form == preferred else ""
             rows.append(f"| {backend} | {form}{mark} | {worst} | {failed} of {sum(1 for f, _ in qps if f == form)} |")

@@ -146,3 +146,16 @@ def test_breakdown_times_each_call_of_a_step():
     assert rows["step: total"][0] > rows["daqp: solve"][0]
     from mpcarm.solvers.daqp_ import DAQPBackend
     assert not hasattr(DAQPBackend.solve, "__wrapped__") and DAQPBackend.solve.__name__ == "solve"  # restored
+
+
+def test_agreement_table(capsys: pytest.CaptureFixture[str]) -> None:
+    """``solvers_bench.agreement``: DAQP's own backend against DAQP through qpsolvers, both settings."""
+    from solvers_bench import agreement
+
+    for settings in ("tight", "default"):
+        assert agreement.main(["--backends", "daqp", "--settings", settings]) == 0
+        table = capsys.readouterr().out.split("\n\n")[-1]
+        rows = {line.split(" | ")[1]: line.split(" | ") for line in table.splitlines() if line.startswith("| daqp |")}
+        assert set(rows) == {"condensed *", "sparse"}  # its preferred formulation is marked
+        worst_u = float(rows["condensed *"][2].split(" / ")[0])
+        assert worst_u < 1e-8 and rows["condensed *"][4].startswith("0 of 15")
