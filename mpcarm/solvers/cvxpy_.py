@@ -165,11 +165,14 @@ def _default_solver(problem: cp.Problem) -> str | None:
         return None
 
 
-def _structure(qp: QP) -> tuple[np.ndarray, ...]:
-    """What the built problem depends on: the split of the rows by kind and the patterns of A and P."""
+def _structure(qp: QP, copy: bool = True) -> tuple[np.ndarray, ...]:
+    """What the built problem depends on: the split of the rows by kind and the patterns of A and P.
+
+    ``copy=False`` returns views of the QP's index arrays, to compare with a stored structure.
+    """
     A, P = sp.csc_matrix(qp.A), sp.csc_matrix(qp.P)
-    return (qp.row_split()[3], A.indptr.copy(), A.indices.copy(), P.indptr.copy(), P.indices.copy(),
-            np.array(A.shape), np.array(P.shape))
+    parts = (A.indptr, A.indices, P.indptr, P.indices)
+    return (qp.row_split()[3], *(x.copy() if copy else x for x in parts), np.array(A.shape), np.array(P.shape))
 
 
 def _same_structure(a: tuple[np.ndarray, ...], b: tuple[np.ndarray, ...]) -> bool:
@@ -300,7 +303,7 @@ class CvxpyBackend(Backend):
 
     def update(self, qp: QP) -> None:
         """Assign the parameters (rebuild if the set of finite bounds or a sparsity pattern changed)."""
-        if self.problem is None or self._key is None or not _same_structure(_structure(qp), self._key):
+        if self.problem is None or self._key is None or not _same_structure(_structure(qp, copy=False), self._key):
             self.setup(qp)
             return
         t0 = time.perf_counter()
