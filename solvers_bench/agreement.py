@@ -8,7 +8,7 @@ largest and the median relative difference in U (``||U - U_ref|| / max(||U_ref||
 the largest relative difference in the objective J (``|J - J_ref| / max(|J_ref|, 1e-8)``) and
 the number of failed solves, as the tables quoted in ``docs/constrained.md``.
 ``--settings default`` solves with each backend's ``SolverSettings.default`` (what it runs with
-in closed loop) instead of ``.tight``.
+in closed loop) instead of ``.tight``; ``--eps E`` with one tolerance E for every backend.
 """
 
 from __future__ import annotations
@@ -30,7 +30,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--backends", nargs="*", help="default: every installed backend but qr")
     parser.add_argument("--settings", choices=("tight", "default"), default="tight",
                         help="each backend's SolverSettings.tight (the cross-checks) or .default (what it runs with)")
+    parser.add_argument("--eps", type=float, help="instead: one tolerance (eps_abs = eps_rel) for every backend")
     args = parser.parse_args(argv)
+    if args.eps is not None and not (args.eps > 0):
+        parser.error(f"--eps must be a positive number, got {args.eps}")
     root = Path(__file__).resolve().parents[1] / "problems"
     qps = []
     for name in ("limits_fast_move", "paper_demo"):
@@ -43,13 +46,19 @@ def main(argv: list[str] | None = None) -> int:
         be = get_backend("qpsolvers:daqp", SolverSettings.tight())
         be.setup(qp)
         refs.append(be.solve().x)
-    command = "python -m solvers_bench.agreement" + ("" if args.settings == "tight" else " --settings default")
+    command = "python -m solvers_bench.agreement" + (
+        f" --eps {args.eps:g}" if args.eps is not None else "" if args.settings == "tight" else " --settings default")
     rows = [f"Measured {time.strftime('%Y-%m-%d')} with `{command}`: {len(qps)} QPs.", "",
             "| backend | formulation (* = the backend's preferred) | relative difference in U: max / median "
             "| relative difference in J: max | failed solves |",
             "|---|---|---|---|---|"]
     for backend in args.backends or [b for b in available() if b not in ("qr", "qpsolvers:daqp")]:
-        settings = SolverSettings.tight(backend) if args.settings == "tight" else SolverSettings.default(backend)
+        if args.eps is not None:
+            settings = SolverSettings(eps_abs=args.eps, eps_rel=args.eps, max_iter=200000)
+        elif args.settings == "tight":
+            settings = SolverSettings.tight(backend)
+        else:
+            settings = SolverSettings.default(backend)
         preferred = get_backend(backend, settings).preferred_formulation
         for form in ("condensed", "sparse"):
             errs, jerrs, failed = [], [], 0

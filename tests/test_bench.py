@@ -149,11 +149,11 @@ def test_breakdown_times_each_call_of_a_step():
 
 
 def test_agreement_table(capsys: pytest.CaptureFixture[str]) -> None:
-    """``solvers_bench.agreement``: DAQP's own backend against DAQP through qpsolvers, both settings."""
+    """``solvers_bench.agreement``: DAQP's own backend against DAQP through qpsolvers, at each kind of settings."""
     from solvers_bench import agreement
 
-    for settings in ("tight", "default"):
-        assert agreement.main(["--backends", "daqp", "--settings", settings]) == 0
+    for args in (["--settings", "tight"], ["--settings", "default"], ["--eps", "1e-8"]):
+        assert agreement.main(["--backends", "daqp", *args]) == 0
         table = capsys.readouterr().out.split("\n\n")[-1]
         rows = {line.split(" | ")[1]: line.split(" | ") for line in table.splitlines() if line.startswith("| daqp |")}
         assert set(rows) == {"condensed *", "sparse"}  # its preferred formulation is marked
