@@ -159,3 +159,18 @@ def test_agreement_table(capsys: pytest.CaptureFixture[str]) -> None:
         assert set(rows) == {"condensed *", "sparse"}  # its preferred formulation is marked
         worst_u = float(rows["condensed *"][2].split(" / ")[0])
         assert worst_u < 1e-8 and rows["condensed *"][4].startswith("0 of 15")
+
+
+def test_rebuild_comparison_agrees_with_daqp() -> None:
+    """``solvers_bench.rebuild``: the rebuilt QPs (qpsolvers, a new CVXPY problem) give DAQP's U."""
+    from solvers_bench import rebuild
+
+    res = rebuild.run(horizon=5, every=100)
+    assert res["qps"] >= 2
+    rows = res["rows"]
+    exact = ("qpsolvers (DAQP), dense QP rebuilt", "cvxpy (DAQP), problem rebuilt", "mpcarm cvxpy:DAQP, built once")
+    assert set(rows) >= {*exact, "mpcarm daqp, built once"}
+    for label in exact:
+        assert rows[label]["max_u_diff"] < 1e-6, label  # exact active-set solutions of the same QPs
+    assert all(np.isfinite(r["median"]) and r["median"] > 0 for r in rows.values())
+    assert "| variant |" in rebuild.markdown(res)
