@@ -29,9 +29,9 @@ PARTS = ("model", "build", "solve", "total")
 SLOW = {
     ("osqp", "condensed"): "OSQP on the dense condensed QP: ~0.16 s per step, a quarter of the steps fall back",
     ("qpsolvers:osqp", "condensed"): "as osqp condensed: slow, many fallbacks",
-    ("qpsolvers:highs", "sparse"): "HiGHS fails on the sparse formulation (solve error), ~0.1 s per step",
+    ("qpsolvers:highs", "sparse"): "HiGHS fails on most of the sparse formulation's QPs (solve error)",
     ("cvxpy:HIGHS", "sparse"): "as qpsolvers:highs sparse",
-    ("cvxpy:OSQP", "condensed"): "OSQP on the condensed QP through CVXPY: ~1.1 s per step, 104 of 265 steps fall back",
+    ("cvxpy:OSQP", "condensed"): "OSQP on the condensed QP through CVXPY: ~0.37 s per step, 108 of 265 steps fall back",
     ("cvxpy", "condensed"): "as cvxpy:OSQP condensed (CVXPY picks OSQP)",
 }
 

@@ -8,7 +8,7 @@ every limit on) and times, per QP, one BLAS thread:
   Hessian, the rows split into ``G z <= h`` and ``A_eq z = b``) and ``qpsolvers.solve_qp``
   with DAQP: what a straightforward implementation does at every step, given the QP matrices;
 - ``cvxpy, problem rebuilt``: a new ``cvxpy.Problem`` with these arrays as constants, compiled
-  and solved (CLARABEL, CVXPY's default, and DAQP) at every step;
+  and solved (CLARABEL and DAQP) at every step;
 - the same QPs through mpcarm's backends, set up once and updated in place (``daqp``,
   ``cvxpy:DAQP``, ``cvxpy:CLARABEL``; update + solve).
 

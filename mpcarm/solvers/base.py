@@ -76,8 +76,8 @@ class SolverSettings:
         1e-10 by default. 1e-12 for the interior-point solvers (Clarabel, PIQP, by any route):
         the fast move's QPs are flat in U (``qu = 1e-3``), and their relative gap at 1e-10 still
         leaves U off by up to 5e-5. (ProxQP reaches 1e-5 at 1e-10 and takes minutes at 1e-12 through
-        qpsolvers; through CVXPY, which hands it the QP with the rows split by side, it needs 1e-12
-        for J to 1e-5 and takes a second.)
+        qpsolvers; through CVXPY, which hands it the QP with the rows split by side, it needs 1e-12,
+        measured when the cvxpy backend posed the condensed form for every solver.)
         1e-8 for OSQP (any route): first order, it cannot reach 1e-10 within the iteration
         limit; below 1e-7 the backends switch it to its high-accuracy settings and polish
         (:func:`mpcarm.solvers._settings.osqp_sigma`). ``"cvxpy"`` (CVXPY's choice of solver)

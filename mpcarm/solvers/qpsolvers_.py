@@ -58,9 +58,9 @@ from mpcarm.solvers.base import Backend, Solution, SolverSettings, Status
 # Solvers of qpsolvers.available_solvers that we leave out, with the reason. Every solver
 # qpsolvers ships at the time of writing solves a convex QP with linear equalities and
 # inequalities, which is all our QPs need, so the list is empty. (Solvers that only take a
-# positive definite P, such as quadprog, are kept: they solve the condensed formulation,
-# whose Hessian is definite; the sparse formulation's Hessian is singular in the predicted
-# velocities, and they report an error on it.)
+# positive definite P, such as quadprog, are kept: the condensed formulation's Hessian is
+# definite, and the sparse one's, singular in the predicted velocities, is augmented for them:
+# DEFINITE_ONLY.)
 EXCLUDED: dict[str, str] = {}
 
 
@@ -144,11 +144,10 @@ SOLVER_DEFAULTS: dict[str, dict[str, Any]] = {
 DENSE_PREFERRED = ("daqp", "quadprog", "proxqp", "highs")
 """Solvers whose preferred formulation is the condensed (dense) one.
 
-The dense solvers, and HiGHS: its (active-set) QP solver is sparse, but on the sparse
-formulation, whose Hessian is singular in the predicted velocities, it often stops with
-"Solve error" (HiGHS 1.16: its QP solver ends with the model's equality rows violated by up to
-3e-5, which HiGHS' own optimality check then rejects), while it solves the condensed
-formulation exactly.
+The dense solvers, and HiGHS: its (active-set) QP solver is sparse, but on most of the sparse
+formulation's QPs (13 of 15 captured ones) it stops with "Solve error" (HiGHS 1.16: its QP
+solver ends with the model's equality rows violated by up to 3e-5, which HiGHS' own optimality
+check then rejects), while it solves the condensed formulation exactly.
 """
 
 DEFINITE_ONLY = ("quadprog",)
