@@ -178,15 +178,17 @@ class SegmentGeometry:
                 reason="degenerate arc",
                 target=self.end,
             )
-        overflow = PathError(
-            self.index,
-            f"arc through start {p0.tolist()}, via {pv.tolist()} and end {p1.tolist()}: its circle "
-            "cannot be computed in floating point (coordinates too large)",
-            reason="degenerate arc",
-            target=self.end,
-        )
+        def overflow() -> PathError:
+            return PathError(
+                self.index,
+                f"arc through start {p0.tolist()}, via {pv.tolist()} and end {p1.tolist()}: its circle "
+                "cannot be computed in floating point (coordinates too large)",
+                reason="degenerate arc",
+                target=self.end,
+            )
+
         if not (np.all(np.isfinite(dists)) and np.isfinite(nrm)):
-            raise overflow
+            raise overflow()
         if nrm < MIN_SINE * dists[0] * dists[2]:
             raise PathError(
                 self.index,
@@ -196,7 +198,7 @@ class SegmentGeometry:
                 target=self.end,
             )
         if not np.all(np.isfinite(centre)):
-            raise overflow
+            raise overflow()
         radius = float(np.linalg.norm(p0 - centre))
         normal = axb / nrm  # p0 -> pv -> p1 turns positively about the triangle normal
         u = (p0 - centre) / radius
