@@ -2,6 +2,7 @@
 
 from mpcarm.arm import Arm, ArmParameters
 from mpcarm.exceptions import (
+    FormulationWarning,
     InfeasibleError,
     MpcarmError,
     ParameterError,
@@ -17,6 +18,7 @@ __version__ = "0.1.0"
 __all__ = [
     "Arm",
     "ArmParameters",
+    "FormulationWarning",
     "InfeasibleError",
     "MpcarmError",
     "ParameterError",

@@ -26,12 +26,13 @@ from __future__ import annotations
 import argparse
 import re
 import sys
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NoReturn, TextIO
 
 from mpcarm import __version__
-from mpcarm.exceptions import MpcarmError
+from mpcarm.exceptions import FormulationWarning, MpcarmError
 
 PROG = "mpcarm"
 
@@ -275,6 +276,18 @@ def _error(message: str) -> None:
     print(f"error: {message}", file=sys.stderr)
 
 
+def _one_line_warnings(show: Any) -> Any:
+    """``warnings.showwarning`` that prints mpcarm's FormulationWarning as one line (others as before)."""
+
+    def showwarning(message, category, filename, lineno, file=None, line=None) -> None:  # noqa: ANN001
+        if issubclass(category, FormulationWarning):
+            print(f"warning: {message}", file=sys.stderr)
+        else:
+            show(message, category, filename, lineno, file, line)
+
+    return showwarning
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``mpcarm`` console script.
 
@@ -298,8 +311,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return exc.code if isinstance(exc.code, int) else 0
         if args.command is None:
             raise UsageError(f"missing command, e.g. '{PROG} run PROBLEM' (see '{PROG} --help')")
-        run_command(args.problem, solver=args.solver, horizon=args.horizon, formulation=args.formulation, out=args.out,
-                    force=args.force)
+        with warnings.catch_warnings():
+            warnings.showwarning = _one_line_warnings(warnings.showwarning)
+            run_command(args.problem, solver=args.solver, horizon=args.horizon, formulation=args.formulation,
+                        out=args.out, force=args.force)
         return 0
     except KeyboardInterrupt:
         if debug:

@@ -177,3 +177,12 @@ class InfeasibleError(SolverError, ValueError):
     step : int or None
         Controller step index.
     """
+
+
+class FormulationWarning(UserWarning):
+    """A backend was asked for a QP formulation on which its solver is known to fail often.
+
+    Issued by :class:`mpcarm.control.mpc.MPC` when ``formulation`` overrides the backend's
+    preference with one listed in its ``poor_formulations`` (measured in docs/constrained.md):
+    the run goes on, but many steps will fall back.
+    """

@@ -6,3 +6,11 @@ controller step) with one BLAS thread and reports medians and p99.
 closed-loop and open-loop timing grid, its report, the constrained-vs-unconstrained study
 and the QP test-set export (see ``docs/benchmarks.md``).
 """
+
+import warnings
+
+from mpcarm.exceptions import FormulationWarning
+
+# The benchmarks run every backend on both formulations on purpose, the known-poor pairs too
+# (their results are in the tables): the controller's warning about them is not news here.
+warnings.filterwarnings("ignore", category=FormulationWarning)

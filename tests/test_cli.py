@@ -244,3 +244,18 @@ def test_run_with_a_constrained_solver_and_formulation(tmp_path, capsys):
     assert summary["solver"] == "qpsolvers:daqp" and summary["formulation"] == "condensed"
     assert summary["tau_limit_excess"] <= 1e-6
     assert "formulation" in out
+
+
+def test_a_known_poor_formulation_is_one_warning_line(tmp_path, capsys):
+    from mpcarm.cli import main as cli_main
+
+    problem = tmp_path / "tiny.toml"
+    problem.write_text(TINY.format(horizon=3))
+    code = cli_main(["run", str(problem), "--solver", "qpsolvers:highs", "--formulation", "sparse",
+                     "--out", str(tmp_path / "hs")])
+    err = capsys.readouterr().err
+    assert code == 0  # a warning, not an error: the run goes on (and records its fallbacks)
+    lines = [line for line in err.splitlines() if line.strip()]
+    warning_lines = [line for line in lines if line.startswith("warning: ")]
+    assert len(warning_lines) == 1 and "qpsolvers:highs on the sparse formulation" in warning_lines[0]
+    assert not any("FormulationWarning" in line or "warnings.warn" in line for line in lines)

@@ -11,7 +11,7 @@ from mpcarm.control import _kernel
 from mpcarm.control.constraints import LimitSettings
 from mpcarm.control.mpc import MPC
 from mpcarm.control.qp import QP, QPBuilder, StepModel
-from mpcarm.exceptions import ParameterError
+from mpcarm.exceptions import FormulationWarning, ParameterError
 from mpcarm.problem import load_problem
 from mpcarm.simulation import simulate
 from mpcarm.solvers import SolverSettings, available, get_backend
@@ -255,7 +255,23 @@ def test_auto_formulation_follows_the_backend():
     assert MPC(arm, solver="clarabel").formulation == "sparse"
     assert MPC(arm, solver="qpsolvers:daqp").formulation == "condensed"
     assert MPC(arm, solver="daqp").formulation == "condensed"
-    assert MPC(arm, solver="osqp", formulation="condensed").formulation == "condensed"
+    with pytest.warns(FormulationWarning, match="iteration limit"):  # an override OSQP is known to fail on
+        assert MPC(arm, solver="osqp", formulation="condensed").formulation == "condensed"
+
+
+@pytest.mark.parametrize(("backend", "form"), [("osqp", "condensed"), ("qpsolvers:osqp", "condensed"),
+                                               ("qpsolvers:highs", "sparse"), ("cvxpy:HIGHS", "sparse"),
+                                               ("cvxpy:OSQP", "condensed"), ("cvxpy:PROXQP", "condensed")])
+def test_a_known_poor_formulation_warns_and_auto_does_not(backend, form):
+    import warnings
+
+    arm = Arm.default()
+    with pytest.warns(FormulationWarning, match=backend):
+        MPC(arm, solver=backend, formulation=form)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", FormulationWarning)
+        ctrl = MPC(arm, solver=backend)  # "auto": the preferred formulation, no warning
+    assert ctrl.formulation != form
 
 
 def test_soft_constraints_are_exact_when_the_hard_problem_is_feasible():

@@ -16,6 +16,7 @@ through the block structure of eq. (13); the general forms in ``linear_like.py``
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,7 +29,7 @@ from mpcarm.control.constraints import LimitSettings
 from mpcarm.control.linear_like import NX
 from mpcarm.control.qp import FORMULATIONS, QP, QPBuilder, StepModel
 from mpcarm.control.square_root import solve_reversed
-from mpcarm.exceptions import InfeasibleError, ParameterError, SolverError
+from mpcarm.exceptions import FormulationWarning, InfeasibleError, ParameterError, SolverError
 
 FALLBACK_SHIFTED = "fallback_shifted"
 FALLBACK_CLIPPED = "fallback_clipped"
@@ -229,6 +230,11 @@ class MPC:
 
             self.backend = get_backend(solver, settings)
             self.formulation = self.backend.preferred_formulation if formulation == "auto" else formulation
+            poor = self.backend.poor_formulations.get(self.formulation)
+            if poor:
+                warnings.warn(f"{solver} on the {self.formulation} formulation: {poor}; formulation='auto' "
+                              f"gives it the {self.backend.preferred_formulation} one",
+                              FormulationWarning, stacklevel=2)
             self.builder = QPBuilder(self.formulation, self.horizon, self.weights.qy, self.weights.qu, self.limits,
                                      Ts=self.Ts)
             self.builder.want_ls = self.backend.needs_square_root_form

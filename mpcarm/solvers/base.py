@@ -126,6 +126,15 @@ class Solution:
         return self.x is not None and bool(np.all(np.isfinite(self.x)))
 
 
+OSQP_ON_CONDENSED = ("OSQP (first order) stops at its iteration limit on a quarter to 40 % of the fast move's "
+                     "condensed QPs, and their fallbacks broke the speed limit (docs/constrained.md)")
+"""Why OSQP, by any route, lists the condensed formulation in ``poor_formulations``."""
+
+HIGHS_ON_SPARSE = ("HiGHS 1.16 stops with 'Solve error' on most sparse QPs (13 of 15 captured ones; 246 of 265 "
+                   "fast-move steps fell back and broke the speed limit by 0.43 rad/s, docs/constrained.md)")
+"""Why HiGHS, by any route, lists the sparse formulation in ``poor_formulations``."""
+
+
 class Backend(ABC):
     """A QP solver behind one interface: ``setup``, ``update``, ``warm_start``, ``solve``.
 
@@ -139,6 +148,9 @@ class Backend(ABC):
     needs_square_root_form: ClassVar[bool] = False
     uses_dense_form: ClassVar[bool] = False
     """The backend reads ``QP.P_dense`` and ``QP.A_dense`` (the builder then fills them, condensed form)."""
+    poor_formulations: ClassVar[dict[str, str]] = {}
+    """Formulations on which the solver is known to fail often -> why (measured). Asking for one
+    explicitly makes the controller issue a :class:`mpcarm.FormulationWarning`."""
 
     def __init__(self, settings: SolverSettings | None = None) -> None:
         self.settings = settings if settings is not None else SolverSettings()

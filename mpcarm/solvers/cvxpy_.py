@@ -50,7 +50,7 @@ from mpcarm.solvers._settings import osqp_delta as _osqp_delta
 from mpcarm.solvers._settings import osqp_polish_refine_iter as _osqp_polish_refine_iter
 from mpcarm.solvers._settings import osqp_sigma as _osqp_sigma
 from mpcarm.solvers._settings import time_limit as _time_limit
-from mpcarm.solvers.base import Backend, Solution, SolverSettings, Status
+from mpcarm.solvers.base import HIGHS_ON_SPARSE, OSQP_ON_CONDENSED, Backend, Solution, SolverSettings, Status
 
 TOLERANCE_KEYWORDS: dict[str, dict[str, _Value]] = {
     # CVXPY solver name: {keyword of problem.solve: value from the generic settings}
@@ -237,6 +237,12 @@ class CvxpyBackend(Backend):
         self._setup_time = 0.0
         self._solver_name: str | None = self.sub if self.sub is not None else _default_qp_solver()
         self.preferred_formulation = "condensed" if self._solver_name in CONDENSED_PREFERRED else "sparse"
+        self.poor_formulations = {
+            "OSQP": {"condensed": OSQP_ON_CONDENSED},
+            "HIGHS": {"sparse": HIGHS_ON_SPARSE},
+            "PROXQP": {"condensed": "ProxQP through CVXPY reports 61 of the fast move's 265 condensed QPs infeasible "
+                                    "(CVXPY passes it no infeasibility settings, docs/constrained.md)"},
+        }.get(self._solver_name or "", {})
 
     def setup(self, qp: QP) -> None:
         """Build the parametrised problem for the QP's dimensions, patterns and finite bounds, then set its values."""

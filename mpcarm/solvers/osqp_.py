@@ -9,7 +9,7 @@ import osqp
 
 from mpcarm.control.qp import QP
 from mpcarm.solvers._settings import osqp_delta, osqp_polish_refine_iter, osqp_sigma
-from mpcarm.solvers.base import Backend, Solution, Status
+from mpcarm.solvers.base import OSQP_ON_CONDENSED, Backend, Solution, Status
 
 _S = osqp.SolverStatus
 _STATUS = {
@@ -35,6 +35,7 @@ class OSQPBackend(Backend):
     name = "osqp"
     preferred_formulation = "sparse"
     supports_warm_start = True
+    poor_formulations = {"condensed": OSQP_ON_CONDENSED}
 
     def _osqp_settings(self) -> dict:
         s = self.settings

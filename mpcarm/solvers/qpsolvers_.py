@@ -53,7 +53,7 @@ from mpcarm.solvers._settings import osqp_delta as _osqp_delta
 from mpcarm.solvers._settings import osqp_polish_refine_iter as _osqp_polish_refine_iter
 from mpcarm.solvers._settings import osqp_sigma as _osqp_sigma
 from mpcarm.solvers._settings import time_limit as _time_limit
-from mpcarm.solvers.base import Backend, Solution, SolverSettings, Status
+from mpcarm.solvers.base import HIGHS_ON_SPARSE, OSQP_ON_CONDENSED, Backend, Solution, SolverSettings, Status
 
 # Solvers of qpsolvers.available_solvers that we leave out, with the reason. Every solver
 # qpsolvers ships at the time of writing solves a convex QP with linear equalities and
@@ -281,6 +281,8 @@ class QpsolversBackend(Backend):
         self.name = f"qpsolvers:{sub}"
         self.preferred_formulation = "condensed" if sub in DENSE_PREFERRED else "sparse"
         self.supports_warm_start = sub in WARM_STARTED
+        poor = {"osqp": {"condensed": OSQP_ON_CONDENSED}, "highs": {"sparse": HIGHS_ON_SPARSE}}
+        self.poor_formulations = poor.get(sub, {})
         self.problem: qpsolvers.Problem | None = None
         self._initvals: np.ndarray | None = None
         self._setup_time = 0.0
