@@ -15,8 +15,7 @@ from typing import Any
 import numpy as np
 
 from mpcarm.arm.parameters import NJ, ArmParameters
-from mpcarm.control.constraints import GROUPS, LimitSettings
-from mpcarm.control.mpc import Weights
+from mpcarm.control.settings import GROUPS, LimitSettings, Weights
 from mpcarm.exceptions import MpcarmError, ParameterError, PathError, ProblemFileError
 from mpcarm.references import Arc, Line, Path, PathLimits
 

@@ -42,16 +42,17 @@ def run(problem_path: str, backend: str, formulation: str, horizon: int, warmup:
     ``paths``, if given, counts the solves by ``Solution.raw["path"]`` (the daqp backend's
     "active set check" or "daqp"; "-" for backends that do not say).
     """
-    from mpcarm.control import mpc, qp
+    from mpcarm.control import safeguard
     from mpcarm.problem import load_problem
+    from mpcarm.qp import Builder
     from mpcarm.simulation import simulate
     from mpcarm.solvers import get_backend
 
     times: dict[str, list[float]] = defaultdict(list)
     cls = type(get_backend(backend))
-    patched = [(qp.QPBuilder, "update", "QP builder: update"), (cls, "update", f"{backend}: update"),
+    patched = [(Builder, "update", "QP builder: update"), (cls, "update", f"{backend}: update"),
                (cls, "warm_start", f"{backend}: warm_start"), (cls, "solve", f"{backend}: solve"),
-               (mpc.MPC, "_reject", "controller: KKT check")]
+               (safeguard, "check", "controller: acceptance check")]
     originals = [(owner, name, getattr(owner, name)) for owner, name, _ in patched]
     try:
         for owner, name, label in patched:

@@ -1,6 +1,6 @@
 """``python -m solvers_bench export RESULTS_DIR --out DIR``: the captured QPs as a documented ``.npz`` test set.
 
-One file per QP (written by ``mpcarm.control.qp.QP.save``; CSC parts of P (upper triangle) and
+One file per QP (written by ``mpcarm.qp.QP.save``; CSC parts of P (upper triangle) and
 A, q, l, u, formulation, scalings), one ``NAME.solution.npz`` per QP with the reference primal
 ``x`` and dual ``y`` of a tight DAQP solve, and ``index.csv``. The format is in docs/benchmarks.md;
 it needs numpy and scipy only to read.
@@ -25,7 +25,7 @@ def export(results: Path, out: Path, backend: str = "qpsolvers:daqp") -> int:
     """Copy the captured QPs of ``results`` to ``out`` with reference solutions; return the number of QPs."""
     from tqdm import tqdm
 
-    from mpcarm.control.qp import QP
+    from mpcarm.qp import QP
     from mpcarm.solvers import SolverSettings, get_backend
 
     index = read_rows(results / QP_DIR / QP_INDEX)

@@ -85,7 +85,7 @@ def run_open_loop(grid: Grid, out: Path, available: list[str], progress: bool = 
     """
     from tqdm import tqdm
 
-    from mpcarm.control.qp import QP
+    from mpcarm.qp import QP
 
     index = read_rows(out / QP_DIR / QP_INDEX)
     seqs: dict[tuple[str, str, str], list[dict[str, str]]] = {}

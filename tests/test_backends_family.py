@@ -17,11 +17,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from qp_support import QPBuilder, StepModel
 
 from mpcarm import Arm
 from mpcarm.control import _kernel
 from mpcarm.control.constraints import LimitSettings
-from mpcarm.control.qp import QP, QPBuilder, StepModel
+from mpcarm.qp import QP
 from mpcarm.solvers import SolverSettings, Status, available, get_backend
 
 FAMILY = [n for n in available() if n.startswith("qpsolvers:") or n.startswith("cvxpy")]

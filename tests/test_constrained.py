@@ -5,14 +5,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from qp_support import QPBuilder, StepModel
 
 from mpcarm import Arm
 from mpcarm.control import _kernel
 from mpcarm.control.constraints import LimitSettings
 from mpcarm.control.mpc import MPC
-from mpcarm.control.qp import QP, QPBuilder, StepModel
 from mpcarm.exceptions import FormulationWarning, ParameterError
 from mpcarm.problem import load_problem
+from mpcarm.qp import QP
 from mpcarm.simulation import simulate
 from mpcarm.solvers import SolverSettings, available, get_backend
 
@@ -497,7 +498,7 @@ def test_dense_mirrors_are_the_sparse_matrices():
     lim = replace(lim, du_max=np.full(5, 20.0))  # every limit group on, soft and hard rows
     sm = replace(sm, u_prev=np.zeros(5))
     b = QPBuilder("condensed", N, np.ones(5), np.full(5, 1e-3), lim)
-    assert set(b.groups) == {"torque", "velocity", "position", "du"}
+    assert {g.name for g in b.groups} == {"torque", "velocity", "position", "du"}
     b.want_dense = True
     for _ in range(2):  # the second update refills the same arrays
         qp = b.update(sm)

@@ -8,8 +8,8 @@ from mpcarm import Arm, ParameterError
 from mpcarm.control import MPC, Weights
 from mpcarm.control.linear_like import C_OUT, discretize, linear_like_model
 from mpcarm.control.prediction import prediction_matrices
-from mpcarm.control.square_root import solve_square_root, stacked_system
 from mpcarm.exceptions import SolverNotFound
+from mpcarm.qp.square_root import solve_square_root, stacked_system
 
 RNG = np.random.default_rng(7)
 
@@ -172,7 +172,7 @@ def test_bad_inputs_raise_parameter_error(arm):
 
 @pytest.mark.parametrize("N", [1, 3, 20, 60])
 def test_structured_qr_equals_dense_qr(arm, N):
-    from mpcarm.control.square_root import solve_mpc_square_root
+    from mpcarm.qp.square_root import solve_mpc_square_root
 
     x = random_state()
     model = linear_like_model(*arm.dynamics(x[:5], x[5:]))

@@ -15,6 +15,7 @@ from pathlib import Path as FsPath
 
 import numpy as np
 import pytest
+from qp_support import QPBuilder
 
 import mpcarm
 from mpcarm import (
@@ -32,7 +33,6 @@ from mpcarm import (
 from mpcarm.cli import main
 from mpcarm.control.constraints import LimitSettings
 from mpcarm.control.mpc import MPC, Weights
-from mpcarm.control.qp import QPBuilder
 from mpcarm.problem import load_problem, problem_from_dict
 from mpcarm.references import Arc, Line, Path, PathLimits, make_reference
 from mpcarm.simulation import simulate

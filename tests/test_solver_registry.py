@@ -11,8 +11,8 @@ import scipy.sparse as sp
 
 import mpcarm
 import mpcarm.solvers as solvers
-from mpcarm.control.qp import QP
 from mpcarm.exceptions import MpcarmError, SolverNotFound
+from mpcarm.qp import QP
 from mpcarm.solvers import Backend, Solution, SolverSettings, Status, available, get_backend
 
 REQUIRED = ("qr", "osqp", "clarabel", "qpsolvers:daqp", "qpsolvers:proxqp", "qpsolvers:piqp",

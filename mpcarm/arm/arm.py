@@ -171,6 +171,22 @@ class Arm:
         """
         return self._rb.terms(_vector(q, "q"), _vector(qd, "qd"))
 
+    def terms(self, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(M, N, g) of eq. (11) at one state, without input checks: the controller's hot path.
+
+        ``q`` and ``qd`` must be float arrays of shape (5,) (:meth:`dynamics` checks them).
+        """
+        return self._rb.terms(q, qd)
+
+    @property
+    def dynamics_data(self) -> tuple:
+        """The arm as the flat arrays of the compiled dynamics, then gravity (m/s^2).
+
+        ``(theta_gain, d, a, alpha_off, alpha_gain, h0, masses, coms, inertias, gravity)``, the leading
+        arguments of :data:`mpcarm.arm.dynamics.compiled_terms` and of the plant's compiled RK4.
+        """
+        return (*self._rb._chain, self._rb.gravity)
+
     def mass_matrix(self, q: object) -> np.ndarray:
         """M(q), shape (5, 5) (kg m^2)."""
         return self._rb.mass_matrix(_vector(q, "q"))

@@ -90,3 +90,8 @@ class RigidBodyModel:
         frames = self.dh.frames(np.asarray(q, dtype=float))
         c = frames[1:, :3, 3] + np.einsum("bij,bj->bi", frames[1:, :3, :3], self.coms)
         return float(self.gravity * np.dot(self.masses, c[:, 2]))
+
+
+compiled_terms = _kernel.terms
+"""The compiled (M, N, g) of eq. (11): ``compiled_terms(*Arm.dynamics_data, q, qd)``, for other
+compiled kernels (the plant's RK4 in :mod:`mpcarm.simulation._kernel`); no input checks."""

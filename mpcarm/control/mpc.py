@@ -4,69 +4,40 @@ At every step the controller
 
 1. evaluates the dynamics (M, N, g) at the measured state (eq. 11),
 2. forms the linear-like model (13)-(15) and discretises it at Ts (eq. 16),
-3. builds the predictions F, G (eq. 23-24), frozen over the horizon as in the paper,
-4. minimises the criterion (17)-(22) by the square-root method (25)-(28),
+3. describes the step's optimal-control problem stage by stage (:class:`mpcarm.qp.StageProblem`;
+   the model frozen over the horizon, as in the paper),
+4. solves it: the paper's square-root method (25)-(28) (the "qr" backend), or a QP backend on the
+   condensed or sparse formulation (:mod:`mpcarm.qp`), with the acceptance check and fallback of
+   :mod:`mpcarm.control.safeguard`,
 5. applies the first move ``u_k`` as torque ``tau = M u + g`` (eq. 15).
 
-The step uses the compiled kernels of :mod:`mpcarm.control._kernel`, which evaluate steps 2-3
-through the block structure of eq. (13); the general forms in ``linear_like.py``,
-``prediction.py`` and ``square_root.py`` are what the tests compare them with.
+Settings (:class:`Weights`, :class:`LimitSettings`) live in :mod:`mpcarm.control.settings`.
 """
 
 from __future__ import annotations
 
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import lapack
 
+from mpcarm import _validate
 from mpcarm.arm.arm import Arm
 from mpcarm.arm.parameters import NJ
-from mpcarm.control import _kernel
-from mpcarm.control.constraints import LimitSettings
+from mpcarm.control import _kernel, safeguard
+from mpcarm.control.constraints import limit_groups
 from mpcarm.control.linear_like import NX
-from mpcarm.control.qp import FORMULATIONS, QP, QPBuilder, StepModel
-from mpcarm.control.square_root import solve_reversed
-from mpcarm.exceptions import FormulationWarning, InfeasibleError, ParameterError, SolverError
+from mpcarm.control.safeguard import FALLBACK_CLIPPED, FALLBACK_SHIFTED, Rejection
+from mpcarm.control.settings import LimitSettings, Weights
+from mpcarm.exceptions import FormulationWarning, ParameterError
+from mpcarm.qp import FORMULATIONS, QP, Layout, StageProblem, make_builder
+from mpcarm.solvers import get_backend
+from mpcarm.solvers.base import Backend, SolverSettings
+from mpcarm.solvers.qr_ import QRBackend
 
-FALLBACK_SHIFTED = "fallback_shifted"
-FALLBACK_CLIPPED = "fallback_clipped"
-
-
-def _positive_vector(value: object, name: str, allow_zero: bool = False) -> np.ndarray:
-    try:
-        arr = np.broadcast_to(np.asarray(value, dtype=float), (NJ,)).copy()
-    except (TypeError, ValueError) as exc:
-        raise ParameterError(name, f"must be a number or 5 numbers, got {value!r}", value) from exc
-    if not np.all(np.isfinite(arr)):
-        raise ParameterError(name, "must be finite", value)
-    if np.any(arr < 0.0) or (not allow_zero and np.any(arr == 0.0)):
-        bound = ">= 0" if allow_zero else "> 0"
-        raise ParameterError(name, f"every weight must be {bound}, got {arr.tolist()}", value)
-    return arr
-
-
-@dataclass(frozen=True)
-class Weights:
-    """Diagonal penalisation matrices of eq. (18) and (22).
-
-    Attributes
-    ----------
-    qy : numpy.ndarray, shape (5,)
-        Diagonal of Q_yW, per joint output weight (1/rad).
-    qu : numpy.ndarray, shape (5,)
-        Diagonal of Q_u, per joint input weight (s^2/rad). Must be > 0 so that the
-        stacked matrix of eq. (27) has full column rank.
-    """
-
-    qy: np.ndarray = field(default_factory=lambda: np.ones(NJ))
-    qu: np.ndarray = field(default_factory=lambda: np.full(NJ, 0.01))
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "qy", _positive_vector(self.qy, "weights.qy", allow_zero=True))
-        object.__setattr__(self, "qu", _positive_vector(self.qu, "weights.qu"))
+__all__ = ["FALLBACK_CLIPPED", "FALLBACK_SHIFTED", "MPC", "StepResult", "Weights"]
 
 
 @dataclass(frozen=True)
@@ -171,7 +142,7 @@ class MPC:
         solver: str = "qr",
         formulation: str = "auto",
         limits: LimitSettings | None = None,
-        settings: object | None = None,
+        settings: SolverSettings | None = None,
         time_budget: float | None = None,
         strict: bool = False,
         check_kkt: bool = True,
@@ -179,37 +150,21 @@ class MPC:
     ) -> None:
         if not isinstance(arm, Arm):
             raise ParameterError("arm", f"must be an Arm, got {type(arm).__name__}", arm)
-        if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or not 1 <= horizon <= 1000:
-            raise ParameterError("horizon", f"must be an integer in [1, 1000], got {horizon!r}", horizon)
-        try:
-            if isinstance(Ts, (bool, str, bytes)):
-                raise TypeError(type(Ts).__name__)
-            Ts = float(Ts)
-        except (TypeError, ValueError) as exc:
-            raise ParameterError("Ts", f"must be a number of seconds, got {Ts!r}", Ts) from exc
-        if not np.isfinite(Ts) or not 1e-5 <= Ts <= 1.0:
-            raise ParameterError("Ts", f"must lie in [1e-5, 1] s, got {Ts}", Ts)
+        horizon = _validate.horizon_steps("horizon", horizon)
+        Ts = _validate.period("Ts", Ts)
         if time_budget is not None:
-            if isinstance(time_budget, bool) or not isinstance(time_budget, (int, float, np.integer, np.floating)) \
-                    or not (np.isfinite(time_budget) and time_budget > 0):
-                raise ParameterError("time_budget", f"must be a finite number of seconds > 0, got {time_budget!r}",
-                                     time_budget)
-            time_budget = float(time_budget)
+            time_budget = _validate.number("time_budget", time_budget, lower=0.0, strict=True)
         if not isinstance(solver, str):
             raise ParameterError("solver", f"must be a backend name (str), got {solver!r}", solver)
         if limits is not None and not isinstance(limits, LimitSettings):
             raise ParameterError("limits", f"must be a LimitSettings, got {type(limits).__name__}", limits)
-        if settings is not None:
-            from mpcarm.solvers.base import SolverSettings
-
-            if not isinstance(settings, SolverSettings):
-                raise ParameterError("settings", f"must be a SolverSettings, got {type(settings).__name__}",
-                                     settings)
+        if settings is not None and not isinstance(settings, SolverSettings):
+            raise ParameterError("settings", f"must be a SolverSettings, got {type(settings).__name__}", settings)
         if not isinstance(formulation, str) or formulation not in ("auto",) + FORMULATIONS:
             raise ParameterError("formulation", f"must be 'auto', 'condensed' or 'sparse', got {formulation!r}",
                                  formulation)
         self.arm = arm
-        self.horizon = int(horizon)
+        self.horizon = horizon
         self.Ts = Ts
         self.weights = weights if weights is not None else Weights()
         if not isinstance(self.weights, Weights):
@@ -220,23 +175,21 @@ class MPC:
         self.strict = bool(strict)
         self.check_kkt = bool(check_kkt)
         self.use_warm_start = bool(warm_start)
-        self._qyw = np.tile(self.weights.qy, self.horizon)
-        self._qu_rev = np.tile(self.weights.qu, self.horizon)[::-1].copy()
-        self.backend = None
-        self.builder: QPBuilder | None = None
+        self.backend: Backend = get_backend(solver, settings)
+        self.constrained = not self.backend.reads_problem
+        groups = limit_groups(self.limits) if self.constrained else ()
+        self.layout = Layout(self.horizon, self.Ts, self.weights.qy, self.weights.qu, groups)
+        self._qr = self.backend if isinstance(self.backend, QRBackend) else QRBackend()  # the fallback's solver
+        self.builder = None
         self.formulation = "condensed"  # of the qr path
-        if solver != "qr":
-            from mpcarm.solvers import get_backend  # here: a missing backend only fails when asked for
-
-            self.backend = get_backend(solver, settings)
+        if self.constrained:
             self.formulation = self.backend.preferred_formulation if formulation == "auto" else formulation
             poor = self.backend.poor_formulations.get(self.formulation)
             if poor:
                 warnings.warn(f"{solver} on the {self.formulation} formulation: {poor}; formulation='auto' "
                               f"gives it the {self.backend.preferred_formulation} one",
                               FormulationWarning, stacklevel=2)
-            self.builder = QPBuilder(self.formulation, self.horizon, self.weights.qy, self.weights.qu, self.limits,
-                                     Ts=self.Ts)
+            self.builder = make_builder(self.formulation, self.layout)
             self.builder.want_ls = self.backend.needs_square_root_form
             self.builder.want_dense = self.backend.uses_dense_form
         self.reset()
@@ -250,6 +203,7 @@ class MPC:
         self._u_prev: np.ndarray | None = None
         self.k = 0
         self.last_qp: QP | None = None
+        self.last_problem: StageProblem | None = None
 
     def check_inputs(self, x: object, w: object) -> tuple[np.ndarray, np.ndarray]:
         """Validate a state (10,) and a reference window (N, 5)."""
@@ -270,6 +224,18 @@ class MPC:
         return x, w
 
     # -- the step ------------------------------------------------------------------------
+    def problem(self, x: np.ndarray, w: np.ndarray) -> StageProblem:
+        """The stage-wise problem of a step at state x (10,) with references w (N, 5): eq. (11), (13)-(16)."""
+        M, N, g = self.arm.terms(x[:NJ], x[NJ:])
+        if not (np.all(np.isfinite(M)) and np.all(np.isfinite(N)) and np.all(np.isfinite(g))):
+            raise ParameterError("x", "the dynamics at this state overflow (joint speeds far too large?); "
+                                 "check the measured state", x)
+        _, K, info = lapack.dposv(M, N)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"mass matrix is not positive definite (dposv info={info})")
+        E, phi1, phi2 = _kernel.zoh_blocks(-K, self.Ts)
+        return StageProblem.frozen(self.layout, x, w, E, phi1, phi2, M, g, u_prev=self._u_prev)
+
     def step(self, x: object, w: object) -> StepResult:
         """One control step.
 
@@ -282,24 +248,10 @@ class MPC:
         """
         t0 = time.perf_counter()
         x, w = self.check_inputs(x, w)
-        # Model (eq. 11, 13-16): dynamics at x_k, K = -M^-1 N, exact ZOH blocks of A_d, B_d.
-        M, N, g = self.arm._rb.terms(x[:NJ], x[NJ:])  # x was validated above
-        if not (np.all(np.isfinite(M)) and np.all(np.isfinite(N)) and np.all(np.isfinite(g))):
-            raise ParameterError("x", "the dynamics at this state overflow (joint speeds far too large?); "
-                                 "check the measured state", x)
-        _, K, info = lapack.dposv(M, N)
-        if info != 0:
-            raise np.linalg.LinAlgError(f"mass matrix is not positive definite (dposv info={info})")
-        E, phi1, phi2 = _kernel.zoh_blocks(-K, self.Ts)
+        pb = self.problem(x, w)
+        self.last_problem = pb
         t1 = time.perf_counter()
-        Wk, Hq, Ek, Hv = _kernel.markov(E, phi1, phi2, self.horizon)
-        Fx = _kernel.free_response(x, Wk)
-        if self.backend is None:
-            res = self._step_qr(x, w, M, g, Fx, Hq, t0, t1)
-        else:
-            sm = StepModel(x=x, w=w, M=M, g=g, E=E, phi1=phi1, phi2=phi2, W=Wk, Hq=Hq, Ek=Ek, Hv=Hv,
-                           u_prev=self._u_prev)
-            res = self._step_qp(sm, Fx, t0, t1)
+        res = self._step_qp(pb, t0, t1) if self.constrained else self._step_qr(pb, t0, t1)
         if not (np.all(np.isfinite(res.tau)) and np.all(np.isfinite(res.U)) and np.all(np.isfinite(res.Y))):
             raise ParameterError("x", "the step gives non-finite torques or predictions at this state (joint "
                                  "speeds far too large?); check the measured state and its units (rad, rad/s)", x)
@@ -307,24 +259,27 @@ class MPC:
         self.k += 1
         return res
 
-    def _square_root(self, w: np.ndarray, Fx: np.ndarray, Hq: np.ndarray):  # noqa: ANN202
-        B = _kernel.reversed_scaled_toeplitz(Hq, self._qyw).T
-        rhs = (self._qyw * (w.ravel() - Fx))[::-1]
-        return B, rhs
+    def _predict(self, pb: StageProblem, U: np.ndarray) -> np.ndarray:
+        """Predicted outputs (N, 5) of the plan U (N 5,): ``F x + G U`` (eq. 23-24)."""
+        _, Hq, _, _ = pb.markov()
+        Fx, _ = pb.free_response(speeds=False)
+        return (Fx + _kernel.forced_response(Hq, U)).reshape(self.horizon, NJ)
 
-    def _step_qr(self, x, w, M, g, Fx, Hq, t0, t1) -> StepResult:  # noqa: ANN001
-        # Build (eq. 23-24, 27): Q_YW G reversed for the QR, and the right-hand side.
-        B, rhs = self._square_root(w, Fx, Hq)
+    def _step_qr(self, pb: StageProblem, t0: float, t1: float) -> StepResult:
+        pb.markov()  # eq. (23)-(24): the build
+        pb.free_response(speeds=False)
         t2 = time.perf_counter()
-        sol = solve_reversed(B, self._qu_rev, rhs, NJ)  # eq. (28)
+        self._qr.update(pb)
+        sol = self._qr.solve()  # eq. (27)-(28)
         t3 = time.perf_counter()
-        u = sol.U[:NJ]
-        tau = M @ u + g  # eq. (15)
-        Y = (Fx + _kernel.forced_response(Hq, sol.U)).reshape(self.horizon, NJ)
+        U = sol.x
+        u = U[:NJ]
+        tau = pb.M[0] @ u + pb.g[0]  # eq. (15)
+        Y = self._predict(pb, U)
         t4 = time.perf_counter()
         timings = {"model": t1 - t0, "build": t2 - t1, "solve": t3 - t2, "total": t4 - t0}
-        self._plan = sol.U.reshape(self.horizon, NJ)
-        return StepResult(tau=tau, u=u, U=self._plan.copy(), Y=Y, cost=sol.cost, c_z=sol.c_z, timings=timings,
+        self._plan = U.reshape(self.horizon, NJ)
+        return StepResult(tau=tau, u=u, U=self._plan.copy(), Y=Y, cost=sol.obj, c_z=sol.raw.c_z, timings=timings,
                           iterations=1)
 
     def _shifted(self, z: np.ndarray) -> np.ndarray:
@@ -338,12 +293,9 @@ class MPC:
             out[b.x_off:b.u_off] = np.concatenate([X[1:], X[-1:]]).ravel()
         return out
 
-    def _step_qp(self, sm: StepModel, Fx: np.ndarray, t0: float, t1: float) -> StepResult:
-        qp = self.builder.update(sm)
-        self.last_qp = qp
-        t2 = time.perf_counter()
+    def _solve(self, qp: QP) -> tuple[object, Rejection | None]:
+        """Set up or update the backend, warm-start it, solve, and check the answer."""
         backend = self.backend
-        reason, sol = "", None
         try:
             if not self._set_up:
                 backend.setup(qp)
@@ -358,22 +310,20 @@ class MPC:
             ts = time.perf_counter()
             sol = backend.solve()
             solve_wall = time.perf_counter() - ts
-            reason = self._reject(qp, sol, solve_wall)
+            return sol, safeguard.check(qp, sol, solve_wall, self.time_budget, self.check_kkt)
         except Exception as exc:  # noqa: BLE001 - any solver failure falls back, never stops the run
-            reason = f"exception: {type(exc).__name__}: {exc}"
-            sol = None  # whatever the backend returned is not used
             self._set_up = False  # set up again at the next step
+            return None, safeguard.exception_rejection(exc)  # whatever the backend returned is not used
+
+    def _step_qp(self, pb: StageProblem, t0: float, t1: float) -> StepResult:
+        qp = self.builder.update(pb)
+        self.last_qp = qp
+        t2 = time.perf_counter()
+        sol, rejection = self._solve(qp)
         t3 = time.perf_counter()
-        if reason and self.strict:
-            status = ("exception" if sol is None or reason.startswith("exception")
-                      else sol.status.value if reason.startswith("status")
-                      else "non_finite" if reason.startswith("non-finite")
-                      else "time_budget" if reason.startswith("time budget")
-                      else "kkt")
-            if status in ("primal_infeasible", "dual_infeasible"):
-                raise InfeasibleError(self.solver, status, reason + "; soften or widen the limits", step=self.k)
-            raise SolverError(self.solver, status, reason, step=self.k)
-        if not reason:
+        if rejection is not None and self.strict:
+            safeguard.raise_for(rejection, self.solver, self.k)
+        if rejection is None:
             z = sol.x
             U = qp.inputs(z)
             self._z, self._y = z, sol.y
@@ -381,67 +331,31 @@ class MPC:
             status = sol.status.value
             cost = qp.objective(z)
         else:
-            status, U = self._fallback(sm, Fx)
+            status, U = self._fallback(pb)
             self._z, self._y = None, None
-            cost = float("nan")
         u = U[:NJ]
-        tau = sm.M @ u + sm.g
-        Y = (Fx + _kernel.forced_response(sm.Hq, U)).reshape(self.horizon, NJ)
-        if reason:
-            r = self._qyw * (Y.ravel() - sm.w.ravel())
+        tau = pb.M[0] @ u + pb.g[0]
+        Y = self._predict(pb, U)
+        if rejection is not None:
+            r = np.tile(self.weights.qy, self.horizon) * (Y.ravel() - pb.w.ravel())
             cost = float(r @ r + np.sum((np.tile(self.weights.qu, self.horizon) * U) ** 2))
         t4 = time.perf_counter()
         timings = {"model": t1 - t0, "build": t2 - t1, "solve": t3 - t2, "total": t4 - t0}
         return StepResult(
             tau=tau, u=u.copy(), U=U.reshape(self.horizon, NJ).copy(), Y=Y, cost=cost, c_z=None, timings=timings,
             status=status, solver_status=sol.status.value if sol is not None else "exception",
-            iterations=sol.iterations if sol is not None else None, fallback_reason=reason,
+            iterations=sol.iterations if sol is not None else None,
+            fallback_reason="" if rejection is None else rejection.reason,
         )
 
-    def _reject(self, qp: QP, sol, solve_wall: float) -> str:  # noqa: ANN001
-        """Why a solution cannot be used ('' when it can)."""
-        if not sol.status.ok:
-            return f"status {sol.status.value}"
-        if not sol.is_finite() or sol.x.shape != (qp.n,):
-            return "non-finite or malformed solution"
-        if self.time_budget is not None and solve_wall > self.time_budget:
-            return f"time budget: {solve_wall * 1e3:.3f} ms > {self.time_budget * 1e3:.3f} ms"
-        if self.check_kkt:
-            # primal residual within 1e-3 (1 + max |u|), dual (when the backend gives y) within
-            # 1e-3 (1 + max |q|); one compiled pass over P and A (_kernel.kkt_check), or BLAS
-            # products on the dense mirrors when the QP has them
-            with_dual = sol.y is not None and sol.y.shape == (qp.m,) and bool(np.all(np.isfinite(sol.y)))
-            y = sol.y if with_dual else np.zeros(qp.m)
-            x = np.asarray(sol.x, dtype=float)
-            if qp.A_dense is not None and qp.P_dense is not None:  # BLAS products on the dense mirrors
-                if with_dual:  # A'y over the rows with nonzero multipliers only (a few dozen of hundreds)
-                    active = np.flatnonzero(y)
-                    r = qp.P_dense @ x + qp.q + qp.A_dense[active].T @ y[active]
-                else:
-                    r = np.zeros(qp.n)
-                primal, u_scale, dual, q_scale = _kernel.kkt_reduce(qp.A_dense @ x, qp.l, qp.u, r, qp.q)
-            else:
-                P, A = qp.P, qp.A
-                primal, u_scale, dual, q_scale = _kernel.kkt_check(
-                    P.indptr, P.indices, P.data, qp.q, A.indptr, A.indices, A.data, qp.l, qp.u,
-                    x, np.asarray(y, dtype=float), with_dual)
-            if not primal <= 1e-3 * u_scale:
-                return f"KKT check: primal residual {primal:.3g}"
-            if with_dual and not dual <= 1e-3 * q_scale:
-                return f"KKT check: dual residual {dual:.3g}"
-        return ""
-
-    def _fallback(self, sm: StepModel, Fx: np.ndarray) -> tuple[str, np.ndarray]:
+    def _fallback(self, pb: StageProblem) -> tuple[str, np.ndarray]:
         """The documented fallback order: shifted previous plan, then clipped unconstrained."""
-        if self._plan is not None and len(self._plan) > 1:
-            plan = self._plan[1:]  # what is left of the last good plan
-            U = np.concatenate([plan, np.repeat(plan[-1:], self.horizon - len(plan), axis=0)])
-            self._plan = plan
-            return FALLBACK_SHIFTED, U.ravel()
-        B, rhs = self._square_root(sm.w, Fx, sm.Hq)
-        U = solve_reversed(B, self._qu_rev, rhs, NJ).U.reshape(self.horizon, NJ)
-        lim = self.limits
-        tau = np.clip(U[0] @ sm.M.T + sm.g, -lim.tau_max, lim.tau_max)
-        U[0] = np.linalg.solve(sm.M, tau - sm.g)  # the first move with its torque clipped
+        shifted = safeguard.shifted_plan(self._plan, self.horizon)
+        if shifted is not None:
+            U, self._plan = shifted
+            return FALLBACK_SHIFTED, U
+        self._qr.update(pb)
+        U = self._qr.solve().x.reshape(self.horizon, NJ)
+        U = safeguard.clip_first_move(U, pb.M[0], pb.g[0], self.limits.tau_max)
         self._plan = None
         return FALLBACK_CLIPPED, U.ravel()

@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from mpcarm.arm import _kernel
 from mpcarm.arm.arm import Arm
 from mpcarm.arm.parameters import NJ
 from mpcarm.exceptions import ParameterError
+from mpcarm.simulation import _kernel
 
 
 class Plant:
@@ -35,17 +35,17 @@ class Plant:
         self.arm = arm
         self.Ts = float(Ts)
         self.substeps = int(substeps)
-        self._rb = arm._rb
+        self._data = arm.dynamics_data
 
     def derivative(self, x: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """``dx/dt = [qd, M^-1 (tau - N qd - g)]`` (eq. 12), shape (10,)."""
         q, qd = x[:NJ], x[NJ:]
-        M, N, g = self._rb.terms(q, qd)
+        M, N, g = self.arm.terms(np.ascontiguousarray(q, dtype=float), np.ascontiguousarray(qd, dtype=float))
         return np.concatenate([qd, np.linalg.solve(M, tau - N @ qd - g)])
 
     def _rk4(self, x: np.ndarray, tau: np.ndarray, n: int) -> np.ndarray:
-        """N RK4 substeps of :meth:`derivative` over one period, compiled (:func:`mpcarm.arm._kernel.rk4`)."""
-        return _kernel.rk4(*self._rb._chain, self._rb.gravity, np.asarray(x, dtype=float),
+        """N RK4 substeps of :meth:`derivative` over one period, compiled (:func:`mpcarm.simulation._kernel.rk4`)."""
+        return _kernel.rk4(*self._data, np.asarray(x, dtype=float),
                            np.asarray(tau, dtype=float), self.Ts, n)
 
     def step(self, x: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, float]:

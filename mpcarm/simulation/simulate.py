@@ -14,8 +14,8 @@ import numpy as np
 
 from mpcarm.arm.arm import Arm
 from mpcarm.arm.parameters import NJ
-from mpcarm.control.constraints import LimitSettings
 from mpcarm.control.mpc import MPC
+from mpcarm.control.settings import LimitSettings
 from mpcarm.exceptions import ParameterError
 from mpcarm.problem import Problem
 from mpcarm.references import JointReference, make_reference

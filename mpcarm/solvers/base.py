@@ -9,7 +9,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from mpcarm.control.qp import QP
+from mpcarm.qp.qp import QP
 
 
 class Status(enum.StrEnum):
@@ -146,6 +146,8 @@ class Backend(ABC):
     preferred_formulation: ClassVar[str] = "sparse"
     supports_warm_start: ClassVar[bool] = False
     needs_square_root_form: ClassVar[bool] = False
+    reads_problem: ClassVar[bool] = False
+    """The backend reads the stage-wise problem (:class:`mpcarm.qp.StageProblem`) instead of a QP."""
     uses_dense_form: ClassVar[bool] = False
     """The backend reads ``QP.P_dense`` and ``QP.A_dense`` (the builder then fills them, condensed form)."""
     poor_formulations: ClassVar[dict[str, str]] = {}

@@ -17,7 +17,7 @@ import clarabel
 import numpy as np
 import scipy.sparse as sp
 
-from mpcarm.control.qp import QP
+from mpcarm.qp.qp import QP
 from mpcarm.solvers.base import Backend, Solution, Status
 
 _STATUS = {

@@ -49,8 +49,8 @@ import numpy as np
 from scipy.linalg.blas import dtrsm
 from scipy.linalg.lapack import dpotrf, dtrtrs
 
-from mpcarm.control import _kernel
-from mpcarm.control.qp import QP
+from mpcarm.qp import _kernel
+from mpcarm.qp.qp import QP
 from mpcarm.solvers import _kernel as _ldp
 from mpcarm.solvers.base import Backend, Solution, Status
 

@@ -7,7 +7,7 @@ import time
 import numpy as np
 import osqp
 
-from mpcarm.control.qp import QP
+from mpcarm.qp.qp import QP
 from mpcarm.solvers._settings import osqp_delta, osqp_polish_refine_iter, osqp_sigma
 from mpcarm.solvers.base import OSQP_ON_CONDENSED, Backend, Solution, Status
 

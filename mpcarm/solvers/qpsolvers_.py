@@ -43,7 +43,7 @@ import numpy as np
 import qpsolvers
 import scipy.sparse as sp
 
-from mpcarm.control.qp import QP
+from mpcarm.qp.qp import QP
 from mpcarm.solvers._settings import Value as _Value
 from mpcarm.solvers._settings import eps_abs as _eps_abs
 from mpcarm.solvers._settings import eps_rel as _eps_rel

@@ -1,10 +1,15 @@
 """The paper's unconstrained square-root solution (eq. 25-28) behind the backend interface.
 
-It minimises the criterion of the condensed QP without its constraints, by the QR of the
-stacked matrix of eq. (27) (``QP.ls``), and sets the slacks to zero. It is the baseline the
-constrained backends are compared with; the controller's own "qr" path
-(:class:`mpcarm.control.MPC` with ``solver="qr"``) runs the same method on the structured
-data directly.
+It minimises the criterion (18) without the limits, by the QR of the stacked matrix of eq. (27)
+(:mod:`mpcarm.qp.square_root`), and is the baseline the constrained backends are compared with.
+It reads either
+
+* the stage-wise problem itself (:class:`mpcarm.qp.StageProblem`, what the controller gives it):
+  the structured QR of :func:`~mpcarm.qp.square_root.solve_reversed` on the Markov blocks, the
+  controller's "qr" path and its fallback; the solution's ``x`` is then the input sequence U
+  (N 5,) and ``raw`` the :class:`~mpcarm.qp.square_root.SquareRootSolution`; or
+* a condensed QP with its square-root form (``QP.ls``; the builder fills it when
+  ``want_ls`` is set): a dense Householder QR; ``x`` is then the QP's z with the slacks zero.
 """
 
 from __future__ import annotations
@@ -13,31 +18,49 @@ import time
 
 import numpy as np
 
-from mpcarm.control.qp import QP
-from mpcarm.control.square_root import solve_square_root
 from mpcarm.exceptions import ParameterError
+from mpcarm.qp import _kernel
+from mpcarm.qp.problem import NJ, Layout, StageProblem
+from mpcarm.qp.qp import QP
+from mpcarm.qp.square_root import solve_reversed, solve_square_root
 from mpcarm.solvers.base import Backend, Solution, Status
 
 
 class QRBackend(Backend):
-    """Unconstrained least squares by QR (ignores l <= A z <= u). Condensed only."""
+    """Unconstrained least squares by QR (ignores the limits). The stage-wise problem or a condensed QP."""
 
     name = "qr"
     preferred_formulation = "condensed"
     needs_square_root_form = True
+    reads_problem = True
 
-    def setup(self, qp: QP) -> None:
-        if qp.formulation != "condensed" or qp.ls is None:
-            raise ParameterError("formulation", "the qr backend needs the condensed formulation with its square-root "
-                                 "form (QPBuilder.want_ls = True)", qp.formulation)
-        self.qp = qp
+    def __init__(self, settings: object | None = None) -> None:
+        super().__init__(settings)  # type: ignore[arg-type]
+        self.problem: StageProblem | None = None
+        self._layout: Layout | None = None
 
-    def update(self, qp: QP) -> None:
+    def setup(self, qp: QP | StageProblem) -> None:
+        if isinstance(qp, StageProblem):
+            if qp.layout is not self._layout:  # the tiled weights, once per layout
+                self._layout = qp.layout
+                N = qp.N
+                self._qyw = np.tile(qp.layout.qy, N)
+                self._qu_rev = np.tile(qp.layout.qu, N)[::-1].copy()
+            self.problem, self.qp = qp, None
+            return
+        if not isinstance(qp, QP) or qp.formulation != "condensed" or qp.ls is None:
+            raise ParameterError("formulation", "the qr backend needs the stage-wise problem, or the condensed QP "
+                                 "with its square-root form (builder.want_ls = True)", getattr(qp, "formulation", qp))
+        self.qp, self.problem = qp, None
+
+    def update(self, qp: QP | StageProblem) -> None:
         self.setup(qp)
 
     def solve(self) -> Solution:
-        qp = self.qp
         t0 = time.perf_counter()
+        if self.problem is not None:
+            return self._solve_problem(self.problem, t0)
+        qp = self.qp
         A_ls, b_ls = qp.ls
         sol = solve_square_root(np.asfortranarray(A_ls), b_ls)
         x = np.zeros(qp.n)
@@ -46,3 +69,13 @@ class QRBackend(Backend):
         obj = float(0.5 * x @ qp.hess_dot(x) + qp.q @ x)  # scaled, like every backend's
         return Solution(status=Status.SOLVED, x=x, y=None, obj=obj, iterations=1, setup_time=0.0,
                         solve_time=solve_time, raw=sol)
+
+    def _solve_problem(self, pb: StageProblem, t0: float) -> Solution:
+        """Eq. (27)-(28) on the Markov blocks: ``Q_YW G`` reversed for LAPACK's ``tpqrt``."""
+        _, Hq, _, _ = pb.markov()
+        Fx, _ = pb.free_response(speeds=False)
+        B = _kernel.reversed_scaled_toeplitz(Hq, self._qyw).T
+        rhs = (self._qyw * (pb.w.ravel() - Fx))[::-1]
+        sol = solve_reversed(B, self._qu_rev, rhs, NJ)
+        return Solution(status=Status.SOLVED, x=sol.U, y=None, obj=sol.cost, iterations=1, setup_time=0.0,
+                        solve_time=time.perf_counter() - t0, raw=sol)

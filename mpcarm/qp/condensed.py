@@ -1,0 +1,88 @@
+"""The condensed formulation: the predictions of eq. (24) substituted, U (and the slacks) only.
+
+``z = [U, s]``. With ``Y = F x + G U`` (eq. 23-24; :meth:`StageProblem.markov` gives the blocks),
+the criterion (18) is ``U' (G' Q_YW' Q_YW G + Q_U' Q_U) U + 2 U' G' Q_YW' Q_YW (F x - W) + const``:
+
+    P = 2 (G' Q_YW' Q_YW G + Q_U' Q_U),     q = 2 G' Q_YW' Q_YW (F x - W),
+
+and the state limits become dense lower block-triangular rows ``G_v U``, ``G U`` with the free
+response ``F x`` moved into the bounds. The objective is divided by the largest diagonal entry of
+P (``QP.scale``). For the "qr" backend the builder also returns the square-root form of the same
+cost, eq. (27): ``QP.ls = (A_ls, b_ls)`` with ``J = |A_ls U - b_ls|^2``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mpcarm.qp import _kernel
+from mpcarm.qp._builder import Builder, Pattern
+from mpcarm.qp.problem import NJ, StageProblem
+
+
+class CondensedBuilder(Builder):
+    """Set up the condensed QP's pattern once; fill it with :meth:`update` (see the module docstring)."""
+
+    formulation = "condensed"
+
+    def _buffer_offsets(self) -> dict[str, int]:
+        """``[1, M, phi1, phi2, E, Hq, Hv]``: the Markov blocks of the state rows follow the model's."""
+        off = super()._buffer_offsets()
+        b = NJ * NJ
+        off["Hq"] = off["end"]
+        off["Hv"] = off["Hq"] + self.N * b
+        off["end"] = off["Hv"] + self.N * b
+        return off
+
+    def _buffer(self, pb: StageProblem) -> np.ndarray:
+        _, Hq, _, Hv = pb.markov()
+        return np.concatenate((super()._buffer(pb), Hq.ravel(), Hv.ravel()))
+
+    def state_rows(self, kind: str) -> tuple:
+        # dense lower block-triangular rows over U, the Markov blocks H_{i-j}[a, b]
+        N = self.N
+        idx = [(i, j, a, b) for i in range(N) for j in range(i + 1) for a in range(NJ) for b in range(NJ)]
+        i, j, a, b = (np.array(t) for t in zip(*idx, strict=True))
+        src = self._off["Hv" if kind == "velocity" else "Hq"] + NJ * NJ * (i - j) + NJ * a + b
+        return NJ * i + a, self._ucol(j, b), src, 1.0
+
+    def state_offset(self, kind: str) -> tuple:
+        # the free response leaves the rest to G U
+        return self._boff[kind] + np.arange(NJ * self.N), -1.0
+
+    def _hessian_pattern(self, P: Pattern) -> int:
+        nU = NJ * self.N
+        r, c = np.triu_indices(nU)
+        P.add(self.u_off + r, self.u_off + c, nU * r + c)
+        return nU * nU
+
+    def _cost(self, pb: StageProblem) -> tuple[float, float]:
+        _, Hq, _, _ = pb.markov()
+        Fx, Fv = pb.free_response()
+        self._free = (Fx, Fv)
+        w = pb.w.ravel()
+        qyw2 = self._qyw2
+        self._H, h_max = _kernel.condensed_hessian(Hq, self.qy2, self._qu2N)
+        self.q[self.u_off:self.s_off] = 2.0 * _kernel.toeplitz_tmatvec(Hq, qyw2 * (Fx - w))
+        return float(np.sum(qyw2 * (Fx - w) ** 2)), h_max
+
+    def _fill_head(self, scale: float, dense: bool) -> None:
+        nU = self.s_off - self.u_off
+        head_2d = self._P_buffer[: self._n_head].reshape(nU, nU)
+        block = self._dense[0][self.u_off:self.s_off, self.u_off:self.s_off] if dense else head_2d
+        _kernel.scaled_copies(self._H, 1.0 / scale, head_2d, block, dense)
+
+    def _state_vectors(self, pb: StageProblem) -> None:
+        nr = NJ * self.N
+        self._bound_vec[:nr] = self._free[0]
+        self._bound_vec[nr:2 * nr] = self._free[1]
+
+    def _finish(self, pb: StageProblem) -> tuple | None:
+        if not self.want_ls:
+            return None
+        _, Hq, _, _ = pb.markov()
+        G = _kernel.toeplitz(Hq)
+        qyw = np.sqrt(self._qyw2)
+        A_ls = np.vstack([qyw[:, None] * G, np.diag(np.sqrt(self._qu2N))])
+        b_ls = np.concatenate([qyw * (pb.w.ravel() - self._free[0]), np.zeros(NJ * self.N)])
+        return A_ls, b_ls

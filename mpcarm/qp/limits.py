@@ -1,0 +1,135 @@
+"""The limit groups of the optimal-control problem, one class per group.
+
+Each group is ``5 N`` rows, one per joint and stage of the horizon, ``lo <= a z + offset <= hi``.
+A group knows which expression of the decision variables its rows bound (the inputs ``u_j``,
+their differences, or the predicted states) and what per-step offset its bounds carry; the
+formulation (:mod:`mpcarm.qp.condensed`, :mod:`mpcarm.qp.sparse`) says how those expressions
+read in its variables. Adding a group touches one class here.
+
+Groups, in the order their rows appear in the QP (:data:`GROUP_ORDER`):
+
+* :class:`TorqueLimit`: ``-tau_max <= M u_j + g <= tau_max`` (eq. 15, M and g of the stage);
+* :class:`VelocityLimit`: ``lo <= qd_{k+i} <= hi`` on the predicted joint speeds;
+* :class:`PositionLimit`: ``lo <= q_{k+i} <= hi`` on the predicted joint angles;
+* :class:`RateLimit`: ``|u_j - u_{j-1}| <= du_max`` (``u_{-1}`` the previous move; free at the
+  first move of a run).
+
+A **soft** group gets one slack per joint, ``s >= 0``, shared by all the rows of that joint over
+the horizon, relaxing both sides (``lo - s <= a z <= hi + s``), at the cost ``l1 s + l2 s^2 / 2``
+(see :mod:`mpcarm.control.constraints` for why and how the penalties are chosen).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, ClassVar
+
+import numpy as np
+
+from mpcarm import _validate
+
+if TYPE_CHECKING:  # pragma: no cover
+    from mpcarm.qp._builder import Builder
+
+NJ = 5
+
+
+@dataclass(frozen=True, eq=False)
+class LimitGroup:
+    """A group of ``5 N`` limit rows, per joint ``lower <= expression <= upper``.
+
+    Attributes
+    ----------
+    lower, upper : numpy.ndarray, shape (5,)
+        Per-joint bounds in the group's units (N m, rad/s, rad, rad/s^2); ``-inf``/``inf`` for
+        a free side.
+    soft : bool
+        Relax the group by a slack per joint (exact L1 penalty).
+    l1, l2 : float
+        The slacks' linear and quadratic penalties (units of J per unit of violation).
+    """
+
+    name: ClassVar[str] = ""
+    lower: np.ndarray
+    upper: np.ndarray
+    soft: bool = False
+    l1: float = 10.0
+    l2: float = 0.1
+
+    def __post_init__(self) -> None:
+        lo = _validate.joint_bounds(f"{self.name}.lower", self.lower, finite=False)
+        hi = _validate.joint_bounds(f"{self.name}.upper", self.upper, finite=False)
+        _validate.ordered(self.name, lo, hi)
+        object.__setattr__(self, "lower", lo)
+        object.__setattr__(self, "upper", hi)
+        object.__setattr__(self, "soft", bool(self.soft))
+        object.__setattr__(self, "l1", _validate.number(f"{self.name}.l1", self.l1, lower=0.0, strict=True))
+        object.__setattr__(self, "l2", _validate.number(f"{self.name}.l2", self.l2, lower=0.0, strict=True))
+
+    def rows(self, f: Builder) -> tuple[np.ndarray, np.ndarray, np.ndarray | int, np.ndarray | float]:
+        """The group's pattern: (local row, column, value source, value coefficient) of its entries."""
+        raise NotImplementedError
+
+    def offset(self, f: Builder) -> tuple[np.ndarray | int, np.ndarray | float]:
+        """Per-row ``(src, coef)`` of the step's offset: bounds are ``lower/upper + coef * vec[src]``."""
+        return 0, 0.0
+
+    def first_rows_free(self, has_previous_move: bool) -> bool:
+        """True when the rows of the first move have no bound this step."""
+        return False
+
+
+class TorqueLimit(LimitGroup):
+    """``lower - g <= M u_j <= upper - g`` for every move j of the horizon (eq. 15)."""
+
+    name = "torque"
+
+    def rows(self, f: Builder) -> tuple:
+        return f.input_rows("M")
+
+    def offset(self, f: Builder) -> tuple:
+        return f.bound_src("g"), -1.0
+
+
+class RateLimit(LimitGroup):
+    """``lower <= u_j - u_{j-1} <= upper``; ``u_{-1}`` is the previous move of the run."""
+
+    name = "du"
+
+    def rows(self, f: Builder) -> tuple:
+        return f.difference_rows()
+
+    def offset(self, f: Builder) -> tuple:
+        first = np.arange(NJ * f.N) < NJ
+        return np.where(first, f.bound_src("u_prev"), 0), np.where(first, 1.0, 0.0)
+
+    def first_rows_free(self, has_previous_move: bool) -> bool:
+        return not has_previous_move
+
+
+class VelocityLimit(LimitGroup):
+    """``lower <= qd_{k+i} <= upper`` on the predicted joint speeds, i = 1..N."""
+
+    name = "velocity"
+
+    def rows(self, f: Builder) -> tuple:
+        return f.state_rows("velocity")
+
+    def offset(self, f: Builder) -> tuple:
+        return f.state_offset("velocity")
+
+
+class PositionLimit(LimitGroup):
+    """``lower <= q_{k+i} <= upper`` on the predicted joint angles, i = 1..N."""
+
+    name = "position"
+
+    def rows(self, f: Builder) -> tuple:
+        return f.state_rows("position")
+
+    def offset(self, f: Builder) -> tuple:
+        return f.state_offset("position")
+
+
+GROUP_ORDER: tuple[type[LimitGroup], ...] = (TorqueLimit, VelocityLimit, PositionLimit, RateLimit)
+"""The order of the groups' rows in the QP."""

@@ -1,0 +1,208 @@
+"""One step's optimal-control problem, stage by stage: pure data, read by builders and solvers.
+
+The controller describes the problem it solves at step k; the formulations
+(:mod:`mpcarm.qp.condensed`, :mod:`mpcarm.qp.sparse`) turn the description into a QP, and a
+backend may read it directly (the "qr" backend does: :mod:`mpcarm.solvers.qr_`). acados keeps the
+same split (``AcadosOcp`` is data, the solver reads it).
+
+The problem, over stages i = 0..N-1 with ``x_0`` the measured state::
+
+    minimise   sum_i  |qy (q_{i+1} - w_i)|^2 + |qu u_i|^2                          (eq. 18)
+    subject to x_{i+1} = A_i x_i + B_i u_i + c_i                                   (eq. 16)
+               every limit group's rows (mpcarm.qp.limits), hard or soft
+
+with the linear-like model's blocks ``A_i = [[I, Phi1_i], [0, E_i]]``, ``B_i = [[Phi2_i], [Phi1_i]]``
+(eq. 13-16) and ``c_i`` an affine term (zero in the paper's model). :class:`Layout` is the part that
+fixes the QP's sparsity pattern (set once per controller); :class:`StageProblem` adds the numbers
+of one step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mpcarm import _validate
+from mpcarm.exceptions import ParameterError
+from mpcarm.qp import _kernel
+from mpcarm.qp.limits import GROUP_ORDER, LimitGroup
+
+NJ = 5
+"""Inputs (joints) per stage."""
+NX = 2 * NJ
+"""States per stage, ``x = [q, qd]``."""
+
+
+@dataclass(frozen=True, eq=False)
+class Layout:
+    """The fixed structure of the problem: horizon, weights and limit groups.
+
+    Attributes
+    ----------
+    horizon : int
+        N, 1..1000.
+    Ts : float
+        Sampling period (s); sets the input scaling of the sparse form.
+    qy, qu : numpy.ndarray, shape (5,)
+        Square-root weights of eq. (18): the cost is ``|qy e|^2 + |qu u|^2`` (1/rad, s^2/rad);
+        ``qu > 0``.
+    groups : tuple of LimitGroup
+        The enabled limit groups, in :data:`mpcarm.qp.limits.GROUP_ORDER` (sorted on creation).
+    """
+
+    horizon: int
+    Ts: float
+    qy: np.ndarray
+    qu: np.ndarray
+    groups: tuple[LimitGroup, ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "horizon", _validate.horizon_steps("horizon", self.horizon))
+        object.__setattr__(self, "Ts", _validate.period("Ts", self.Ts))
+        object.__setattr__(self, "qy", _validate.weights("weights.qy", self.qy, positive=False))
+        object.__setattr__(self, "qu", _validate.weights("weights.qu", self.qu, positive=True))
+        groups = tuple(self.groups)
+        for g in groups:
+            if not isinstance(g, LimitGroup):
+                raise ParameterError("groups", f"must be LimitGroup objects, got {type(g).__name__}", g)
+        kinds = [type(g) for g in groups]
+        if len(set(kinds)) != len(kinds):
+            raise ParameterError("groups", "each limit group may appear once", [g.name for g in groups])
+        order = {cls: i for i, cls in enumerate(GROUP_ORDER)}
+        unknown = [g.name for g in groups if type(g) not in order]
+        if unknown:
+            raise ParameterError("groups", f"unknown limit group {unknown[0]!r}", unknown)
+        object.__setattr__(self, "groups", tuple(sorted(groups, key=lambda g: order[type(g)])))
+
+    @property
+    def soft_groups(self) -> tuple[LimitGroup, ...]:
+        """The soft groups, in QP order (each has one slack per joint)."""
+        return tuple(g for g in self.groups if g.soft)
+
+    def group(self, name: str) -> LimitGroup | None:
+        """The enabled group called ``name`` (``"torque"``, ``"velocity"``, ``"position"``, ``"du"``)."""
+        return next((g for g in self.groups if g.name == name), None)
+
+
+@dataclass
+class StageProblem:
+    """One step's optimal-control problem: the layout plus the numbers of the step.
+
+    Stage arrays have a leading axis of length N, or of length 1 for a time-invariant problem (the
+    paper's model, frozen over the horizon: one model for every stage; :meth:`frozen` makes one
+    from the 5x5 blocks without copies).
+
+    Attributes
+    ----------
+    layout : Layout
+    x0 : numpy.ndarray, shape (10,)
+        The measured (or estimated) state ``[q, qd]`` (rad, rad/s).
+    w : numpy.ndarray, shape (N, 5)
+        Joint-angle references for steps k+1..k+N (rad).
+    E, phi1, phi2 : numpy.ndarray, shape (N or 1, 5, 5)
+        Blocks of ``A_i``, ``B_i`` (eq. 16).
+    M : numpy.ndarray, shape (N or 1, 5, 5)
+        Mass matrix of each stage's torque rows ``tau = M u + g`` (kg m^2).
+    g : numpy.ndarray, shape (N or 1, 5)
+        Gravity torque of each stage (N m).
+    c : numpy.ndarray or None, shape (N or 1, 10)
+        Affine term of the dynamics (rad, rad/s per step); None for zero.
+    u_prev : numpy.ndarray or None, shape (5,)
+        The previous move (rad/s^2), for the rate rows; None at the first step of a run.
+    time_invariant : bool
+        Every stage has the same E, phi1, phi2, M, g (stage arrays of length 1).
+    """
+
+    layout: Layout
+    x0: np.ndarray
+    w: np.ndarray
+    E: np.ndarray
+    phi1: np.ndarray
+    phi2: np.ndarray
+    M: np.ndarray
+    g: np.ndarray
+    c: np.ndarray | None = None
+    u_prev: np.ndarray | None = None
+    time_invariant: bool = True
+    _markov: tuple[np.ndarray, ...] | None = field(default=None, repr=False)
+    _free: tuple[np.ndarray, np.ndarray | None] | None = field(default=None, repr=False)
+
+    @classmethod
+    def frozen(cls, layout: Layout, x0: np.ndarray, w: np.ndarray, E: np.ndarray, phi1: np.ndarray,
+               phi2: np.ndarray, M: np.ndarray, g: np.ndarray, c: np.ndarray | None = None,
+               u_prev: np.ndarray | None = None) -> StageProblem:
+        """The paper's problem: one model (5x5 blocks, M, g of x_k) for every stage, no copies."""
+        return cls(layout=layout, x0=x0, w=w, E=E[None], phi1=phi1[None], phi2=phi2[None], M=M[None], g=g[None],
+                   c=None if c is None else np.reshape(c, (-1, NX)), u_prev=u_prev, time_invariant=True)
+
+    @property
+    def N(self) -> int:
+        """The horizon."""
+        return self.layout.horizon
+
+    def stage(self, arr: np.ndarray, i: int) -> np.ndarray:
+        """Stage i's entry of a stage array (length N, or 1 for every stage)."""
+        return arr[0] if len(arr) == 1 else arr[i]
+
+    def A(self, i: int) -> np.ndarray:
+        """``A_i = [[I, Phi1_i], [0, E_i]]``, shape (10, 10)."""
+        out = np.zeros((NX, NX))
+        out[:NJ, :NJ] = np.eye(NJ)
+        out[:NJ, NJ:] = self.stage(self.phi1, i)
+        out[NJ:, NJ:] = self.stage(self.E, i)
+        return out
+
+    def B(self, i: int) -> np.ndarray:
+        """``B_i = [[Phi2_i], [Phi1_i]]``, shape (10, 5)."""
+        return np.concatenate([self.stage(self.phi2, i), self.stage(self.phi1, i)])
+
+    def affine(self, i: int) -> np.ndarray:
+        """``c_i``, shape (10,)."""
+        return np.zeros(NX) if self.c is None else np.asarray(self.stage(self.c, i), dtype=float)
+
+    def stages(self, arr: np.ndarray) -> np.ndarray:
+        """A stage array with its leading axis of length N (a broadcast view if it has length 1)."""
+        return np.broadcast_to(arr, (self.N,) + arr.shape[1:])
+
+    def markov(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The prediction blocks ``W, Hq, Ek, Hv`` of eq. (24) (:func:`mpcarm.qp._kernel.markov`).
+
+        Computed once per problem; a time-invariant problem only.
+        """
+        if self._markov is None:
+            self._require_time_invariant("the condensed predictions of eq. (24)")
+            self._markov = _kernel.markov(np.ascontiguousarray(self.E[0]), np.ascontiguousarray(self.phi1[0]),
+                                          np.ascontiguousarray(self.phi2[0]), self.N)
+        return self._markov
+
+    def free_response(self, speeds: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """Predicted joint angles and speeds with U = 0, each (N 5,): ``F x_0`` plus the affine term.
+
+        ``speeds=False`` skips the speeds (None); both are computed once per problem.
+        """
+        if self._free is None or (speeds and self._free[1] is None):
+            W, _, Ek, _ = self.markov()
+            Fx = _kernel.free_response(self.x0, W)
+            Fv = (Ek @ self.x0[NJ:]).ravel() if speeds else None
+            if self.c is not None:
+                aq, av = _kernel.affine_response(W, Ek, np.ascontiguousarray(self.stages(self.c), dtype=float))
+                Fx = Fx + aq
+                Fv = Fv + av if speeds else None
+            self._free = (Fx, Fv)
+        return self._free
+
+    def simulate(self, U: np.ndarray) -> np.ndarray:
+        """The states ``x_1..x_N`` the stage dynamics give for inputs U (N 5,), shape (N, 10)."""
+        U = np.asarray(U, dtype=float).reshape(self.N, NJ)
+        X = np.empty((self.N, NX))
+        x = np.asarray(self.x0, dtype=float)
+        for i in range(self.N):
+            x = self.A(i) @ x + self.B(i) @ U[i] + self.affine(i)
+            X[i] = x
+        return X
+
+    def _require_time_invariant(self, what: str) -> None:
+        if not self.time_invariant:
+            raise ParameterError("time_invariant", f"{what} need one model for every stage; this problem's "
+                                 "stages differ (use the sparse formulation)", False)

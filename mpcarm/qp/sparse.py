@@ -1,0 +1,94 @@
+"""The sparse formulation: states and inputs as variables, the model (16) as banded equality rows.
+
+``z = [e_1..e_N, U Ts, s]`` with the states as deviations from the reference,
+``e_i = x_{k+i} - [w_i; 0]``. The dynamics ``x_{i+1} = A_i x_i + B_i u_i + c_i`` become
+
+    e_1 - B_0 u_0 = A_0 x_k + c_0 - [w_1; 0],
+    e_{i+1} - A_i e_i - B_i u_i = A_i [w_i; 0] - [w_{i+1}; 0] + c_i = [w_i - w_{i+1}; 0] + c_i
+
+(the last form since ``A_i [w; 0] = [w; 0]`` for the linear-like model), and the state limits
+are simple rows. In these coordinates the cost ``qy^2 |e_q|^2 + qu^2 |u|^2`` has no linear term
+and no constant: the objective is of the size of J, not of ``|w|^2``, which an interior point
+method's relative gap needs. The inputs are scaled by Ts so that their columns are of the size
+of the states'. Stages may differ (``time_varying=True``): every block is read per stage.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mpcarm.qp._builder import Builder, Pattern
+from mpcarm.qp.problem import NJ, NX, Layout, StageProblem
+
+
+class SparseBuilder(Builder):
+    """Set up the sparse QP's pattern once; fill it with :meth:`update` (see the module docstring)."""
+
+    formulation = "sparse"
+    supports_time_varying = True
+
+    def _input_scale(self, layout: Layout) -> float:
+        return 1.0 / layout.Ts
+
+    def _n_states(self) -> int:
+        return NX * self.N
+
+    def _dynamics(self, A: Pattern) -> int:
+        N, off, st = self.N, self._off, self._stage_stride()
+        i, a = np.meshgrid(np.arange(1, N + 1), np.arange(NX), indexing="ij")
+        A.add((NX * (i - 1) + a).ravel(), self._xcol(i, a).ravel())  # identity
+        # -A_{i-1} = -[[I, Phi1], [0, E]] (the zero block kept as explicit zeros)
+        i, a, b = np.meshgrid(np.arange(2, N + 1), np.arange(NX), np.arange(NX), indexing="ij")
+        top, left = a < NJ, b < NJ
+        stage = st * (i - 1)
+        src = np.where(top & ~left, off["phi1"] + stage + NJ * a + (b - NJ),
+                       np.where(~top & ~left, off["E"] + stage + NJ * (a - NJ) + (b - NJ), 0))
+        coef = np.where(top & left, -(a == b).astype(float), np.where(~top & left, 0.0, -1.0))
+        A.add((NX * (i - 1) + a).ravel(), self._xcol(i - 1, b).ravel(), src, coef)
+        # -B_{i-1} = -[Phi2; Phi1] (in the columns of u Ts)
+        i, a, b = np.meshgrid(np.arange(1, N + 1), np.arange(NX), np.arange(NJ), indexing="ij")
+        stage = st * (i - 1)
+        src = np.where(a < NJ, off["phi2"] + stage + NJ * a + b, off["phi1"] + stage + NJ * (a - NJ) + b)
+        A.add((NX * (i - 1) + a).ravel(), self._ucol(i - 1, b).ravel(), src, -self.u_scale)
+        return NX * N
+
+    def state_rows(self, kind: str) -> tuple:
+        offset = NJ if kind == "velocity" else 0
+        i, a = np.meshgrid(np.arange(1, self.N + 1), np.arange(NJ), indexing="ij")
+        return (NJ * (i - 1) + a).ravel(), self._xcol(i, offset + a).ravel(), 0, 1.0
+
+    def state_offset(self, kind: str) -> tuple:
+        if kind == "velocity":  # e_v = qd: the reference speed is 0
+            return 0, 0.0
+        return self._boff["w"] + np.arange(NJ * self.N), -1.0  # e_q = q - w
+
+    def _hessian_pattern(self, P: Pattern) -> int:
+        P.add(np.arange(self.s_off), np.arange(self.s_off), np.arange(self.s_off))
+        return self.s_off
+
+    def _cost(self, pb: StageProblem) -> tuple[float, float]:
+        N = self.N
+        diag = np.zeros(self.s_off)
+        xdiag = np.zeros((N, NX))
+        xdiag[:, :NJ] = 2.0 * self.qy2
+        diag[: NX * N] = xdiag.ravel()
+        diag[self.u_off:] = 2.0 * self._qu2N * self.u_scale**2
+        self._head = diag
+        self.q[: self.s_off] = 0.0
+        # e_1 - B u_0 = A x_k + c_0 - [w_1; 0];  e_i - A e_{i-1} - B u_{i-1} = [w_{i-1} - w_i; 0] + c_{i-1}
+        rhs = np.zeros((N, NX))
+        rhs[0] = pb.A(0) @ pb.x0
+        rhs[0, :NJ] -= pb.w[0]
+        rhs[1:, :NJ] = pb.w[:-1] - pb.w[1:]
+        if pb.c is not None:
+            rhs += pb.stages(pb.c)
+        self._dynamics_rhs = rhs.ravel()
+        return 0.0, float(np.max(np.abs(diag)))
+
+    def _fill_head(self, scale: float, dense: bool) -> None:
+        np.multiply(self._head, 1.0 / scale, out=self._P_buffer[: self._n_head])
+
+    def _fill_bounds(self, pb: StageProblem) -> None:
+        super()._fill_bounds(pb)
+        self.l[: NX * self.N] = self._dynamics_rhs
+        self.u[: NX * self.N] = self._dynamics_rhs
