@@ -186,3 +186,29 @@ class FormulationWarning(UserWarning):
     preference with one listed in its ``poor_formulations`` (measured in docs/constrained.md):
     the run goes on, but many steps will fall back.
     """
+
+
+class NoSolverProfile(SolverNotFound):
+    """No solver profile (:mod:`mpcarm.solvers.profiles`) matches a backend name.
+
+    A :class:`SolverNotFound`, so a ``LookupError``.
+
+    Attributes
+    ----------
+    solver : str
+        The name that was asked for.
+    reason : str
+        What did not match.
+    available : list of str
+        The solvers that have a profile.
+    """
+
+    def __init__(self, solver: str, reason: str, known: list[str]) -> None:
+        self.solver = solver
+        self.reason = reason
+        self.available = list(known)
+        Exception.__init__(
+            self,
+            f"no solver profile for {solver!r}: {reason}; names are '<solver>' (native), 'qpsolvers:<solver>', "
+            f"'cvxpy:<SOLVER>' or 'cvxpy', for the solvers {', '.join(self.available)} (mpcarm/solvers/profiles.py)",
+        )

@@ -238,7 +238,7 @@ def test_definite_only_solvers_get_the_augmented_hessian(qps):
 
 # -- preferred formulations, names, statuses ------------------------------------------------
 def test_names_and_preferred_formulations(qps):
-    from mpcarm.solvers import cvxpy_
+    from mpcarm.solvers import profiles
 
     expected = {"qpsolvers:daqp": "condensed", "qpsolvers:quadprog": "condensed", "qpsolvers:proxqp": "condensed",
                 "qpsolvers:highs": "condensed", "qpsolvers:piqp": "sparse", "qpsolvers:osqp": "sparse",
@@ -253,8 +253,7 @@ def test_names_and_preferred_formulations(qps):
         assert be.preferred_formulation == form, name
     for name in FAMILY:
         if name.startswith("cvxpy:"):
-            condensed = name.removeprefix("cvxpy:") in cvxpy_.CONDENSED_PREFERRED
-            assert get_backend(name).preferred_formulation == ("condensed" if condensed else "sparse"), name
+            assert get_backend(name).preferred_formulation == profiles.profile(name).preferred_on("cvxpy"), name
     # "cvxpy": the formulation of the solver CVXPY picks for these QPs
     be = get_backend("cvxpy")
     be.setup(qps[("sparse", "active", 0)])
@@ -317,7 +316,7 @@ def test_cvxpy_keyword_table_and_dpp(qps):
     from mpcarm.solvers import cvxpy_
 
     tight = SolverSettings.tight()
-    # below 1e-7, OSQP's high-accuracy settings come with the tolerances (mpcarm.solvers._settings)
+    # below 1e-7, OSQP's high-accuracy settings come with the tolerances (mpcarm.solvers.profiles.osqp_sigma)
     assert cvxpy_.solver_keywords("OSQP", tight) == {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 200000,
                                                      "sigma": 1e-9, "delta": 1e-10, "polish_refine_iter": 30}
     assert cvxpy_.solver_keywords("OSQP", SolverSettings()) == {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 10000}

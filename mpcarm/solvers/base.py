@@ -58,37 +58,29 @@ class SolverSettings:
     def default(cls, backend: str | None = None) -> SolverSettings:
         """The settings a backend gets when none are given (``get_backend(name)``, ``MPC(solver=name)``).
 
-        1e-6 by default. 1e-4 for OSQP, by any route (and ``"cvxpy"``, which picks OSQP for these
-        QPs): first order, it needs about 30 000 iterations for 1e-6 on the fast move's QPs and
-        falls back at the 10 000-iteration limit on a third of the steps; at 1e-4 it solves every
-        step (13 ms median at N = 20) and its planned torques exceed the hard limits by at most
-        its tolerance (measured 2e-5 N m; 6.5e-4 at OSQP's own default 1e-3). docs/constrained.md.
+        The tolerances of the backend's solver profile (:mod:`mpcarm.solvers.profiles`: 1e-6,
+        1e-4 for OSQP by any route, ``"cvxpy"`` included, which picks OSQP for these QPs); the
+        generic ones for a backend without a profile (a plug-in) or ``None``.
         """
-        name = (backend or "").lower()
-        if "osqp" in name or name == "cvxpy":
-            return cls(eps_abs=1e-4, eps_rel=1e-4)
-        return cls()
+        from mpcarm.solvers.profiles import GENERIC_DEFAULT, find
+
+        found = find(backend)
+        t = GENERIC_DEFAULT if found is None else found[0].default
+        return cls(eps_abs=t.eps_abs, eps_rel=t.eps_rel, max_iter=t.max_iter)
 
     @classmethod
     def tight(cls, backend: str | None = None) -> SolverSettings:
         """Tolerances for cross-checks between backends, for the backend ``backend``.
 
-        1e-10 by default. 1e-12 for the interior-point solvers (Clarabel, PIQP, by any route):
-        the fast move's QPs are flat in U (``qu = 1e-3``), and their relative gap at 1e-10 still
-        leaves U off by up to 5e-5. (ProxQP reaches 1e-5 at 1e-10 and takes minutes at 1e-12 through
-        qpsolvers; through CVXPY, which hands it the QP with the rows split by side, it needs 1e-12,
-        measured when the cvxpy backend posed the condensed form for every solver.)
-        1e-8 for OSQP (any route): first order, it cannot reach 1e-10 within the iteration
-        limit; below 1e-7 the backends switch it to its high-accuracy settings and polish
-        (:func:`mpcarm.solvers._settings.osqp_sigma`). ``"cvxpy"`` (CVXPY's choice of solver)
-        counts as OSQP, the solver CVXPY picks for these QPs.
+        The tight tolerances of the backend's solver profile on its route
+        (:mod:`mpcarm.solvers.profiles`: 1e-10; 1e-12 for the interior point solvers, 1e-8 for
+        OSQP); the generic ones for a backend without a profile or ``None``.
         """
-        name = (backend or "").lower()
-        if "osqp" in name or name == "cvxpy":  # CVXPY's own choice for these QPs is OSQP
-            return cls(eps_abs=1e-8, eps_rel=1e-8, max_iter=200000)
-        if any(s in name for s in ("clarabel", "piqp")) or name == "cvxpy:proxqp":
-            return cls(eps_abs=1e-12, eps_rel=1e-12, max_iter=200000)
-        return cls(eps_abs=1e-10, eps_rel=1e-10, max_iter=200000)
+        from mpcarm.solvers.profiles import GENERIC_TIGHT, find
+
+        found = find(backend)
+        t = GENERIC_TIGHT if found is None else found[0].tight_on(found[1])
+        return cls(eps_abs=t.eps_abs, eps_rel=t.eps_rel, max_iter=t.max_iter)
 
 
 @dataclass
@@ -126,20 +118,13 @@ class Solution:
         return self.x is not None and bool(np.all(np.isfinite(self.x)))
 
 
-OSQP_ON_CONDENSED = ("OSQP (first order) stops at its iteration limit on a quarter to 40 % of the fast move's "
-                     "condensed QPs, and their fallbacks broke the speed limit (docs/constrained.md)")
-"""Why OSQP, by any route, lists the condensed formulation in ``poor_formulations``."""
-
-HIGHS_ON_SPARSE = ("HiGHS 1.16 stops with 'Solve error' on most sparse QPs (13 of 15 captured ones; 246 of 265 "
-                   "fast-move steps fell back and broke the speed limit by 0.43 rad/s, docs/constrained.md)")
-"""Why HiGHS, by any route, lists the sparse formulation in ``poor_formulations``."""
-
-
 class Backend(ABC):
     """A QP solver behind one interface: ``setup``, ``update``, ``warm_start``, ``solve``.
 
     ``setup`` is called once with the first QP of a controller; later QPs have the same
-    sparsity pattern and go through ``update``. Subclasses set the class attributes.
+    sparsity pattern and go through ``update``. Subclasses set the class attributes; what
+    they know about their solver (preferred and poor formulations, keywords) comes from its
+    profile (:mod:`mpcarm.solvers.profiles`).
     """
 
     name: ClassVar[str] = ""
@@ -149,8 +134,8 @@ class Backend(ABC):
     uses_dense_form: ClassVar[bool] = False
     """The backend reads ``QP.P_dense`` and ``QP.A_dense`` (the builder then fills them, condensed form)."""
     poor_formulations: ClassVar[dict[str, str]] = {}
-    """Formulations on which the solver is known to fail often -> why (measured). Asking for one
-    explicitly makes the controller issue a :class:`mpcarm.FormulationWarning`."""
+    """Formulations on which the solver is known to fail often -> why (``docs/results/``). Asking for
+    one explicitly makes the controller issue a :class:`mpcarm.FormulationWarning`."""
 
     def __init__(self, settings: SolverSettings | None = None) -> None:
         self.settings = settings if settings is not None else SolverSettings()

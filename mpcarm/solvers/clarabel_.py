@@ -19,6 +19,9 @@ import scipy.sparse as sp
 
 from mpcarm.control.qp import QP
 from mpcarm.solvers.base import Backend, Solution, Status
+from mpcarm.solvers.profiles import PROFILES
+
+_PROFILE = PROFILES["clarabel"]
 
 _STATUS = {
     "Solved": Status.SOLVED,
@@ -35,28 +38,21 @@ _STATUS = {
 
 
 class ClarabelBackend(Backend):
-    """Clarabel. Prefers the sparse formulation."""
+    """Clarabel. Formulations and settings: its profile (:mod:`mpcarm.solvers.profiles`)."""
 
     name = "clarabel"
-    preferred_formulation = "sparse"
+    preferred_formulation = _PROFILE.preferred_on("native")
     supports_warm_start = False
+    poor_formulations = _PROFILE.poor_on("native")
 
     def _settings(self) -> clarabel.DefaultSettings:
-        s = self.settings
+        """``clarabel.DefaultSettings`` with the attributes of the profile's native map, then ``options``.
+
+        Presolve and equilibration are off (data updates need the one; the other would be kept
+        from the first QP by updates: the profile's comments).
+        """
         st = clarabel.DefaultSettings()
-        st.verbose = s.verbose
-        st.presolve_enable = False  # required for data updates
-        # Equilibration is computed at setup and kept by updates, so an updated solver would
-        # not solve exactly what a fresh one does; the QP builder scales the problem itself.
-        st.equilibrate_enable = False
-        st.tol_gap_abs = s.eps_abs
-        st.tol_gap_rel = s.eps_rel
-        st.tol_feas = s.eps_abs
-        st.tol_ktratio = min(1e-6, s.eps_rel)
-        st.max_iter = min(s.max_iter, 1000)
-        if s.time_limit is not None:
-            st.time_limit = s.time_limit
-        for k, v in s.options.items():
+        for k, v in _PROFILE.keywords_on("native", self.settings).items():
             setattr(st, k, v)
         return st
 

@@ -10,8 +10,8 @@ The objective is ``0.5 quad_form(z, P) + q'z`` with P a positive semidefinite pa
 objective, so the solver receives P itself), or ``0.5 p'(z**2) + q'z`` with a non-negative vector
 ``p`` when P is diagonal. (The first form of this backend, ``0.5 ||L' z||^2`` with ``P = L L'`` by an
 eigendecomposition, was DPP in older CVXPY too, but CVXPY turns it into extra variables
-``t = L' z`` and equality rows, which made the condensed QPs harder: on the fast move at N = 10,
-cvxpy:HIGHS fell back on 51 steps that way and on none with ``quad_form``.)
+``t = L' z`` and equality rows, which made the condensed QPs harder: cvxpy:HIGHS fell back on
+many of the fast move's steps that way and on none with ``quad_form``; docs/results/.)
 
     minimise   0.5 z' P z + q'z
     subject to A_up z <= u_up,   A_lo z >= l_lo,   A_eq z == b,
@@ -22,12 +22,14 @@ sparsity=...)``, explicit zeros kept), so CVXPY's parameter-to-data map grows wi
 entries, not with m n. P is a dense PSD parameter, or, when it is diagonal (the sparse
 formulation), a non-negative vector ``p`` with the objective ``0.5 p'(z**2) + q'z``. Both
 formulations are therefore cheap to pass through CVXPY; a change of pattern or of the set of
-finite bounds rebuilds the problem. Which one ``formulation="auto"`` picks depends on the solver
-(:data:`CONDENSED_PREFERRED`).
+finite bounds rebuilds the problem.
 
 ``"cvxpy"`` lets CVXPY choose the solver (its default for a QP); ``"cvxpy:<SOLVER>"`` names one
-of :func:`installed`. Generic settings go to each solver's keywords through
-:data:`TOLERANCE_KEYWORDS`.
+of :func:`installed`. What this module knows about each solver (the formulation
+``formulation="auto"`` gives it, the formulations it fails on, its tolerances and the map from
+:class:`SolverSettings` to the keywords of ``problem.solve``) is in the solver's profile, route
+``"cvxpy"`` (:mod:`mpcarm.solvers.profiles`); for ``"cvxpy"``, that of the solver CVXPY picks. A
+solver without a profile gets the sparse formulation and no keyword.
 """
 
 from __future__ import annotations
@@ -41,57 +43,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from mpcarm.control.qp import QP
-from mpcarm.solvers._settings import Value as _Value
-from mpcarm.solvers._settings import eps_abs as _eps_abs
-from mpcarm.solvers._settings import eps_rel as _eps_rel
-from mpcarm.solvers._settings import highs_regularization as _highs_regularization
-from mpcarm.solvers._settings import max_iter as _max_iter
-from mpcarm.solvers._settings import osqp_delta as _osqp_delta
-from mpcarm.solvers._settings import osqp_polish_refine_iter as _osqp_polish_refine_iter
-from mpcarm.solvers._settings import osqp_sigma as _osqp_sigma
-from mpcarm.solvers._settings import time_limit as _time_limit
-from mpcarm.solvers.base import HIGHS_ON_SPARSE, OSQP_ON_CONDENSED, Backend, Solution, SolverSettings, Status
-
-TOLERANCE_KEYWORDS: dict[str, dict[str, _Value]] = {
-    # CVXPY solver name: {keyword of problem.solve: value from the generic settings}
-    "CLARABEL": {"tol_feas": _eps_abs, "tol_gap_abs": _eps_abs, "tol_gap_rel": _eps_rel,
-                 "max_iter": _max_iter, "time_limit": _time_limit},
-    "CVXOPT": {"abstol": _eps_abs, "feastol": _eps_abs, "reltol": _eps_rel, "max_iters": _max_iter},
-    "DAQP": {"primal_tol": _eps_abs, "dual_tol": _eps_abs, "iter_limit": _max_iter},
-    "ECOS": {"abstol": _eps_abs, "feastol": _eps_abs, "reltol": _eps_rel, "max_iters": _max_iter},
-    "HIGHS": {"primal_feasibility_tolerance": _eps_abs, "dual_feasibility_tolerance": _eps_abs,
-              "qp_regularization_value": _highs_regularization, "qp_iteration_limit": _max_iter,
-              "time_limit": _time_limit},
-    "OSQP": {"eps_abs": _eps_abs, "eps_rel": _eps_rel, "max_iter": _max_iter, "time_limit": _time_limit,
-             "sigma": _osqp_sigma, "delta": _osqp_delta, "polish_refine_iter": _osqp_polish_refine_iter},
-    "PIQP": {"eps_abs": _eps_abs, "eps_rel": _eps_rel, "eps_duality_gap_abs": _eps_abs,
-             "eps_duality_gap_rel": _eps_rel, "max_iter": _max_iter},
-    "PROXQP": {"eps_abs": _eps_abs, "eps_rel": _eps_rel, "max_iter": _max_iter},
-    "SCS": {"eps_abs": _eps_abs, "eps_rel": _eps_rel, "max_iters": _max_iter, "time_limit_secs": _time_limit},
-}
-"""Generic settings -> keywords of ``problem.solve(solver=...)`` (CVXPY passes them on).
-
-======== =================================== =========== ================== ===============
-solver   eps_abs                             eps_rel     max_iter           time_limit
-======== =================================== =========== ================== ===============
-CLARABEL tol_feas, tol_gap_abs               tol_gap_rel max_iter           time_limit
-CVXOPT   abstol, feastol                     reltol      max_iters          --
-DAQP     primal_tol, dual_tol                --          iter_limit         --
-ECOS     abstol, feastol                     reltol      max_iters          --
-HIGHS    primal/dual_feasibility_tolerance,  --          qp_iteration_limit time_limit
-         qp_regularization_value (<= 1e-7)
-OSQP     eps_abs                             eps_rel     max_iter           time_limit
-         (below 1e-7 also sigma, delta, polish_refine_iter: OSQP's high-accuracy mode)
-PIQP     eps_abs, eps_duality_gap_abs        eps_rel,    max_iter           --
-                                             eps_duality_gap_rel
-PROXQP   eps_abs                             eps_rel     max_iter           --
-SCS      eps_abs                             eps_rel     max_iters          time_limit_secs
-======== =================================== =========== ================== ===============
-
-A solver missing from the table gets no keyword; ``SolverSettings.options`` are passed through
-unchanged and override the table. For ``"cvxpy"`` (CVXPY's choice) the keywords are those of
-the solver CVXPY picks for the problem.
-"""
+from mpcarm.solvers import profiles
+from mpcarm.solvers.base import Backend, Solution, SolverSettings, Status
 
 _STATUS = {
     cp.OPTIMAL: Status.SOLVED,
@@ -104,25 +57,13 @@ _STATUS = {
 }
 
 
-CONDENSED_PREFERRED = ("DAQP", "HIGHS")
-"""CVXPY solvers that get the condensed formulation under ``formulation="auto"``; the rest get the sparse one.
-
-Measured in closed loop on the fast move at N = 20 (docs/constrained.md): DAQP (dense) takes
-11 ms a step condensed, 16 ms sparse; HiGHS fails on the sparse form (as through qpsolvers). The
-others are faster on the sparse form (PIQP 11 ms against 29, Clarabel 20 against 56, SCS 22
-against 32), and two do not solve the condensed one: OSQP (first order) needs more than its
-10 000 iterations on many condensed QPs, and ProxQP reports some infeasible (CVXPY's interface
-passes neither ``eps_primal_inf`` nor ``primal_infeasibility_solving``, which the qpsolvers
-route uses).
-"""
-
 NO_WARM_START = ("PROXQP",)
 """CVXPY solvers never solved with ``warm_start=True``.
 
 PROXQP: CVXPY 1.9.3's update of its cached ProxQP solver passes the inequality bounds as
 ``ub=``/``lb=`` (``proxqp_qpif.py``, ``VAR_MAP``), which proxsuite's ``update`` does not take:
-a ``TypeError`` at every warm-started solve whose bounds changed (on the condensed form, 123 of
-the fast move's 275 steps at N = 10 fell back on it).
+a ``TypeError`` at every warm-started solve whose bounds changed (on the condensed form, many of
+the fast move's steps fell back on it; docs/results/).
 """
 
 
@@ -189,14 +130,13 @@ def _default_qp_solver() -> str | None:
 
 
 def solver_keywords(solver: str | None, settings: SolverSettings) -> dict[str, Any]:
-    """Keywords of ``problem.solve`` for the CVXPY solver ``solver`` (:data:`TOLERANCE_KEYWORDS`)."""
-    kwargs: dict[str, Any] = {}
-    for key, value in TOLERANCE_KEYWORDS.get((solver or "").upper(), {}).items():
-        v = value(settings)
-        if v is not None:
-            kwargs[key] = v
-    kwargs.update(settings.options)
-    return kwargs
+    """Keywords of ``problem.solve`` for the CVXPY solver ``solver``: its profile's cvxpy map, then ``options``.
+
+    ``None`` (a solver not known yet) gets ``options`` only.
+    """
+    if not solver:
+        return dict(settings.options)
+    return profiles.keywords(f"cvxpy:{solver}", settings)
 
 
 class CvxpyBackend(Backend):
@@ -221,8 +161,8 @@ class CvxpyBackend(Backend):
     interface can (OSQP, SCS, ...), and the others ignore it. Not for the solvers of
     :data:`NO_WARM_START` (PROXQP: CVXPY's update path is broken).
 
-    The preferred formulation depends on the solver (:data:`CONDENSED_PREFERRED`; for
-    ``"cvxpy"``: the solver CVXPY picks for a QP).
+    The preferred and poor formulations are those of the solver's profile on the cvxpy route (for
+    ``"cvxpy"``: of the solver CVXPY picks for a QP).
     """
 
     supports_warm_start = True
@@ -236,13 +176,9 @@ class CvxpyBackend(Backend):
         self._warm = False
         self._setup_time = 0.0
         self._solver_name: str | None = self.sub if self.sub is not None else _default_qp_solver()
-        self.preferred_formulation = "condensed" if self._solver_name in CONDENSED_PREFERRED else "sparse"
-        self.poor_formulations = {
-            "OSQP": {"condensed": OSQP_ON_CONDENSED},
-            "HIGHS": {"sparse": HIGHS_ON_SPARSE},
-            "PROXQP": {"condensed": "ProxQP through CVXPY reports 61 of the fast move's 265 condensed QPs infeasible "
-                                    "(CVXPY passes it no infeasibility settings, docs/constrained.md)"},
-        }.get(self._solver_name or "", {})
+        solver = f"cvxpy:{self._solver_name}" if self._solver_name else "cvxpy"
+        self.preferred_formulation = profiles.preferred_formulation(solver)
+        self.poor_formulations = profiles.poor_formulations(solver)
 
     def setup(self, qp: QP) -> None:
         """Build the parametrised problem for the QP's dimensions, patterns and finite bounds, then set its values."""

@@ -8,8 +8,10 @@ import numpy as np
 import osqp
 
 from mpcarm.control.qp import QP
-from mpcarm.solvers._settings import osqp_delta, osqp_polish_refine_iter, osqp_sigma
-from mpcarm.solvers.base import OSQP_ON_CONDENSED, Backend, Solution, Status
+from mpcarm.solvers.base import Backend, Solution, Status
+from mpcarm.solvers.profiles import PROFILES
+
+_PROFILE = PROFILES["osqp"]
 
 _S = osqp.SolverStatus
 _STATUS = {
@@ -30,24 +32,16 @@ def _clip_inf(v: np.ndarray) -> np.ndarray:
 
 
 class OSQPBackend(Backend):
-    """OSQP (operator splitting, ADMM). Prefers the sparse formulation."""
+    """OSQP (operator splitting, ADMM). Formulations and settings: its profile (:mod:`mpcarm.solvers.profiles`)."""
 
     name = "osqp"
-    preferred_formulation = "sparse"
+    preferred_formulation = _PROFILE.preferred_on("native")
     supports_warm_start = True
-    poor_formulations = {"condensed": OSQP_ON_CONDENSED}
+    poor_formulations = _PROFILE.poor_on("native")
 
     def _osqp_settings(self) -> dict:
-        s = self.settings
-        opts = {"verbose": s.verbose, "eps_abs": s.eps_abs, "eps_rel": s.eps_rel, "max_iter": s.max_iter,
-                "polishing": True, "warm_starting": True}
-        if s.time_limit is not None:
-            opts["time_limit"] = s.time_limit
-        # High-accuracy mode below 1e-7 (shared with the qpsolvers and cvxpy routes to OSQP).
-        high = {"sigma": osqp_sigma(s), "delta": osqp_delta(s), "polish_refine_iter": osqp_polish_refine_iter(s)}
-        opts.update({k: v for k, v in high.items() if v is not None})
-        opts.update(s.options)
-        return opts
+        """Keywords of ``OSQP.setup``: the profile's native map (high-accuracy mode below 1e-7), then ``options``."""
+        return _PROFILE.keywords_on("native", self.settings)
 
     def setup(self, qp: QP) -> None:
         t0 = time.perf_counter()

@@ -28,7 +28,10 @@ CSC for the sparse ones (osqp, clarabel, highs, scs, ...); for solvers that take
 piqp), the format follows the QP's formulation: dense for the condensed one, CSC for the sparse
 one (qpsolvers then picks the solver's matching dense or sparse back end).
 
-Generic settings are mapped to each solver's own keywords by the table :data:`TOLERANCE_KEYWORDS`.
+What this module knows about each solver (its preferred formulation, the formulations it fails
+on, its tolerances and the map from :class:`SolverSettings` to its keywords through qpsolvers)
+is in the solver's profile, route ``"qpsolvers"`` (:mod:`mpcarm.solvers.profiles`); a solver
+without a profile gets the sparse formulation and no keyword.
 """
 
 from __future__ import annotations
@@ -44,16 +47,8 @@ import qpsolvers
 import scipy.sparse as sp
 
 from mpcarm.control.qp import QP
-from mpcarm.solvers._settings import Value as _Value
-from mpcarm.solvers._settings import eps_abs as _eps_abs
-from mpcarm.solvers._settings import eps_rel as _eps_rel
-from mpcarm.solvers._settings import highs_regularization as _highs_regularization
-from mpcarm.solvers._settings import max_iter as _max_iter
-from mpcarm.solvers._settings import osqp_delta as _osqp_delta
-from mpcarm.solvers._settings import osqp_polish_refine_iter as _osqp_polish_refine_iter
-from mpcarm.solvers._settings import osqp_sigma as _osqp_sigma
-from mpcarm.solvers._settings import time_limit as _time_limit
-from mpcarm.solvers.base import HIGHS_ON_SPARSE, OSQP_ON_CONDENSED, Backend, Solution, SolverSettings, Status
+from mpcarm.solvers import profiles
+from mpcarm.solvers.base import Backend, Solution, SolverSettings, Status
 
 # Solvers of qpsolvers.available_solvers that we leave out, with the reason. Every solver
 # qpsolvers ships at the time of writing solves a convex QP with linear equalities and
@@ -62,93 +57,6 @@ from mpcarm.solvers.base import HIGHS_ON_SPARSE, OSQP_ON_CONDENSED, Backend, Sol
 # definite, and the sparse one's, singular in the predicted velocities, is augmented for them:
 # DEFINITE_ONLY.)
 EXCLUDED: dict[str, str] = {}
-
-
-
-TOLERANCE_KEYWORDS: dict[str, dict[str, _Value]] = {
-    # solver: {solver keyword: value from the generic settings}
-    # After qpbenchmark's solver_settings.py (set_eps_abs, set_eps_rel, set_time_limit) plus the
-    # iteration limits; the keywords are those of each solver's page in qpsolvers' docs.
-    "clarabel": {"tol_feas": _eps_abs, "tol_gap_abs": _eps_abs, "tol_gap_rel": _eps_rel,
-                 "max_iter": _max_iter, "time_limit": _time_limit},
-    "cvxopt": {"feastol": _eps_abs, "maxiters": _max_iter},
-    "daqp": {"primal_tol": _eps_abs, "dual_tol": _eps_abs, "iter_limit": _max_iter, "time_limit": _time_limit},
-    "ecos": {"feastol": _eps_abs, "max_iters": _max_iter},
-    "gurobi": {"FeasibilityTol": _eps_abs, "OptimalityTol": _eps_abs, "TimeLimit": _time_limit},
-    "highs": {"primal_feasibility_tolerance": _eps_abs, "dual_feasibility_tolerance": _eps_abs,
-              "qp_regularization_value": _highs_regularization, "qp_iteration_limit": _max_iter,
-              "time_limit": _time_limit},
-    "hpipm": {"tol_stat": _eps_abs, "tol_eq": _eps_abs, "tol_ineq": _eps_abs, "tol_dual_gap": _eps_abs,
-              "iter_max": _max_iter},
-    "osqp": {"eps_abs": _eps_abs, "eps_rel": _eps_rel, "max_iter": _max_iter, "time_limit": _time_limit,
-             "sigma": _osqp_sigma, "delta": _osqp_delta, "polish_refine_iter": _osqp_polish_refine_iter},
-    "piqp": {"eps_abs": _eps_abs, "eps_rel": _eps_rel, "eps_duality_gap_abs": _eps_abs,
-             "eps_duality_gap_rel": _eps_rel, "max_iter": _max_iter},
-    "proxqp": {"eps_abs": _eps_abs, "eps_rel": _eps_rel, "eps_duality_gap_abs": _eps_abs,
-               "eps_duality_gap_rel": _eps_rel, "max_iter": _max_iter},
-    "qpalm": {"eps_abs": _eps_abs, "eps_rel": _eps_rel, "max_iter": _max_iter, "time_limit": _time_limit},
-    "qpoases": {"time_limit": _time_limit},
-    "scs": {"eps_abs": _eps_abs, "eps_rel": _eps_rel, "max_iters": _max_iter, "time_limit_secs": _time_limit},
-    # quadprog (dual active set, exact up to round-off) has no tolerance or limit keyword.
-    "quadprog": {},
-}
-"""Generic settings -> each solver's keyword arguments of :func:`qpsolvers.solve_problem`.
-
-======== ============================ ================ ================== =================
-solver   eps_abs                      eps_rel          max_iter           time_limit
-======== ============================ ================ ================== =================
-clarabel tol_feas, tol_gap_abs        tol_gap_rel      max_iter           time_limit
-cvxopt   feastol                      --               maxiters           --
-daqp     primal_tol, dual_tol         --               iter_limit         time_limit
-ecos     feastol                      --               max_iters          --
-gurobi   FeasibilityTol,              --               --                 TimeLimit
-         OptimalityTol
-highs    primal_feasibility_tolerance, --              qp_iteration_limit time_limit
-         dual_feasibility_tolerance,
-         qp_regularization_value
-         (= min(1e-7, eps_abs))
-hpipm    tol_stat, tol_eq, tol_ineq,  --               iter_max           --
-         tol_dual_gap
-osqp     eps_abs                      eps_rel          max_iter           time_limit
-         (below 1e-7 also sigma, delta, polish_refine_iter: OSQP's high-accuracy mode)
-piqp     eps_abs, eps_duality_gap_abs eps_rel,         max_iter           --
-                                      eps_duality_gap_rel
-proxqp   eps_abs, eps_duality_gap_abs eps_rel,         max_iter           --
-                                      eps_duality_gap_rel
-qpalm    eps_abs                      eps_rel          max_iter           time_limit
-qpoases  --                           --               --                 time_limit
-scs      eps_abs                      eps_rel          max_iters          time_limit_secs
-quadprog --                           --               --                 --
-======== ============================ ================ ================== =================
-
-A generic setting a solver has no keyword for is not passed (``--``); a solver missing from
-the table gets no keyword at all. A ``time_limit`` of ``None`` is not passed. Then come the
-fixed :data:`SOLVER_DEFAULTS`, and last ``SolverSettings.options``, passed through unchanged,
-which override both.
-"""
-
-SOLVER_DEFAULTS: dict[str, dict[str, Any]] = {
-    # ProxQP: without check_duality_gap the eps_duality_gap_* keywords above are not used, and
-    # the slacks' L1 penalty (large) then turns a 1e-9 violation of s >= 0 into an objective
-    # error of 1e-5. Its infeasibility test (eps_primal_inf, not reachable through qpsolvers)
-    # wrongly declares some of our feasible QPs infeasible; primal_infeasibility_solving makes
-    # it solve the closest feasible problem instead, which is the QP itself when it is
-    # feasible (checked in :meth:`QpsolversBackend.solve`).
-    "proxqp": {"check_duality_gap": True, "primal_infeasibility_solving": True},
-    # OSQP (>= 1.0 names): polish the ADMM solution on its active set, as the "osqp" backend
-    # does; this recovers the exact solution from a moderately accurate iterate.
-    "osqp": {"polishing": True},
-}
-"""Fixed keywords per solver, needed for our QPs (see the comments in the source)."""
-
-DENSE_PREFERRED = ("daqp", "quadprog", "proxqp", "highs")
-"""Solvers whose preferred formulation is the condensed (dense) one.
-
-The dense solvers, and HiGHS: its (active-set) QP solver is sparse, but on most of the sparse
-formulation's QPs (13 of 15 captured ones) it stops with "Solve error" (HiGHS 1.16: its QP
-solver ends with the model's equality rows violated by up to 3e-5, which HiGHS' own optimality
-check then rejects), while it solves the condensed formulation exactly.
-"""
 
 DEFINITE_ONLY = ("quadprog",)
 """Solvers that need a Hessian definite on the whole space, not only on the feasible set.
@@ -218,15 +126,8 @@ def make(sub: str | None, settings: SolverSettings | None = None) -> QpsolversBa
 
 
 def solver_keywords(sub: str, settings: SolverSettings) -> dict[str, Any]:
-    """Keyword arguments of ``solve_problem`` for the solver ``sub`` (see :data:`TOLERANCE_KEYWORDS`)."""
-    kwargs: dict[str, Any] = {}
-    for key, value in TOLERANCE_KEYWORDS.get(sub, {}).items():
-        v = value(settings)
-        if v is not None:
-            kwargs[key] = v
-    kwargs.update(SOLVER_DEFAULTS.get(sub, {}))
-    kwargs.update(settings.options)
-    return kwargs
+    """Keyword arguments of ``solve_problem`` for the solver ``sub``: its profile's qpsolvers map, then ``options``."""
+    return profiles.keywords(f"qpsolvers:{sub}", settings)
 
 
 def _extras_status(extras: Any) -> str:
@@ -264,7 +165,7 @@ class QpsolversBackend(Backend):
     sub : str
         The qpsolvers solver name, e.g. ``"daqp"``.
     settings : SolverSettings, optional
-        Mapped through :data:`TOLERANCE_KEYWORDS`; ``options`` are passed to the solver.
+        Mapped by the solver's profile (:mod:`mpcarm.solvers.profiles`); ``options`` are passed to the solver.
 
     Notes
     -----
@@ -273,16 +174,13 @@ class QpsolversBackend(Backend):
     Use the ``"osqp"`` or ``"clarabel"`` backends for a loop that updates one solver in place.
     """
 
-    preferred_formulation = "condensed"
-
     def __init__(self, sub: str, settings: SolverSettings | None = None) -> None:
         super().__init__(settings)
         self.sub = sub
         self.name = f"qpsolvers:{sub}"
-        self.preferred_formulation = "condensed" if sub in DENSE_PREFERRED else "sparse"
+        self.preferred_formulation = profiles.preferred_formulation(self.name)
+        self.poor_formulations = profiles.poor_formulations(self.name)
         self.supports_warm_start = sub in WARM_STARTED
-        poor = {"osqp": {"condensed": OSQP_ON_CONDENSED}, "highs": {"sparse": HIGHS_ON_SPARSE}}
-        self.poor_formulations = poor.get(sub, {})
         self.problem: qpsolvers.Problem | None = None
         self._initvals: np.ndarray | None = None
         self._setup_time = 0.0
