@@ -16,7 +16,7 @@ import pytest
 import scipy.sparse as sp
 
 from mpcarm.control.qp import QP
-from mpcarm.exceptions import NoSolverProfile, SolverNotFound
+from mpcarm.exceptions import NoSolverProfile, ParameterError, SolverNotFound
 from mpcarm.solvers import SolverSettings, Status, available, get_backend, profiles
 
 BUILT_IN = [n for n in available() if n in ("qr", "osqp", "clarabel", "daqp") or n.startswith(("qpsolvers", "cvxpy"))]
@@ -98,6 +98,11 @@ def test_an_unknown_name_raises_a_clear_error(name, what):
     assert isinstance(err, SolverNotFound) and isinstance(err, LookupError)
     assert err.solver == name and repr(name) in str(err)
     assert "osqp" in err.available and "mpcarm/solvers/profiles.py" in str(err)
+
+
+def test_a_profile_with_an_unknown_route_is_refused():
+    with pytest.raises(ParameterError, match="unknown routes"):
+        profiles.SolverProfile(name="mysolver", routes={"julia": profiles.Route()})
 
 
 def test_settings_of_a_name_without_profile_are_the_generic_ones():

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import TYPE_CHECKING, Any
 
-from mpcarm.exceptions import NoSolverProfile
+from mpcarm.exceptions import NoSolverProfile, ParameterError
 
 if TYPE_CHECKING:
     from mpcarm.solvers.base import SolverSettings
@@ -196,7 +196,8 @@ class SolverProfile:
         object.__setattr__(self, "poor_formulations", _frozen(self.poor_formulations))
         unknown = set(self.routes) - set(ROUTES)
         if unknown:
-            raise ValueError(f"profile {self.name!r}: unknown routes {sorted(unknown)}; routes are {ROUTES}")
+            raise ParameterError(f"{self.name}.routes", f"unknown routes {sorted(unknown)}; routes are {ROUTES}",
+                                 sorted(self.routes))
 
     def route(self, route: str) -> Route:
         """The :class:`Route` ``route``; an empty one (no keyword) if the profile has none."""
