@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from mpcarm.qp.qp import QP
 from mpcarm.exceptions import NoSolverProfile, ParameterError, SolverNotFound
+from mpcarm.qp.qp import QP
 from mpcarm.solvers import SolverSettings, Status, available, get_backend, profiles
 
 BUILT_IN = [n for n in available() if n in ("qr", "osqp", "clarabel", "daqp") or n.startswith(("qpsolvers", "cvxpy"))]
