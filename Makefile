@@ -1,12 +1,14 @@
 # Two commands do all the set-up on a fresh machine with Python 3.11 and make:
 #   make demo   -- create .venv if missing, install mpcarm with what it needs, run the demo
 #   make test   -- the same set-up, then lint and the whole test suite
+#   make results        -- run every measuring command and regenerate docs/results/ (takes hours)
+#   make results-quick  -- the same with few repeats and small grids (minutes; noisy figures)
 PYTHON ?= python3.11
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test lint bench results results-quick clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -27,6 +29,12 @@ test: $(STAMP) lint
 
 bench: $(STAMP)
 	$(BIN)/python -m solvers_bench.micro
+
+results: $(STAMP)
+	$(BIN)/python -m solvers_bench.results_md
+
+results-quick: $(STAMP)
+	$(BIN)/python -m solvers_bench.results_md --quick
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -13,9 +13,12 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
+import json  # noqa: E402
 import shlex  # noqa: E402
 import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
+
+from solvers_bench.results_md import add_results_options  # noqa: E402
 
 
 class UserError(Exception):
@@ -51,8 +54,10 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--max-steps", type=int, help="truncate every closed-loop run to this many steps")
     r.add_argument("--capture-every", type=int)
     r.add_argument("--no-open-loop", action="store_true")
+    add_results_options(r, "bench")
     rp = sub.add_parser("report", help="report.md/html and plots of a results directory")
-    rp.add_argument("results")
+    rp.add_argument("results_dir", metavar="results")
+    add_results_options(rp, "bench")
     s = sub.add_parser("study", help="parallel studies (no timing)")
     s.add_argument("name", choices=["constrained-vs-unconstrained"])
     s.add_argument("--quick", action="store_true")
@@ -62,6 +67,7 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--backends", type=_csv(str), help="constrained backends compared with qr")
     s.add_argument("--mc-samples", type=int)
     s.add_argument("--max-steps", type=int)
+    add_results_options(s, "study")
     e = sub.add_parser("export", help="captured QPs as an .npz test set")
     e.add_argument("results")
     e.add_argument("--out", required=True)
@@ -103,8 +109,26 @@ def _run(args: argparse.Namespace, command: str) -> int:
         if grid.open_loop:
             ran, skipped = run_open_loop(grid, out, avail)
             print(f"open loop: {ran} solves, {skipped} already done", file=sys.stderr)
-    print(write_report(out))
+    report = write_report(out)
+    print(report)
+    _write_results(args, out, report, "Solver benchmark: closed loop and open loop", ("Plots",))
     return 0
+
+
+def _write_results(args: argparse.Namespace, out: Path, report: Path, title: str, drop: tuple[str, ...]) -> None:
+    """With ``--results DIR``: the report's tables as ``DIR/NAME.md``, under the run's command and machine."""
+    if not args.results:
+        return
+    from solvers_bench.results import MACHINE_JSON
+    from solvers_bench.results_md import from_report, write_result
+
+    machine = json.loads((out / MACHINE_JSON).read_text()) if (out / MACHINE_JSON).exists() else {}
+    command = machine.get("command", "(command not recorded in machine.json)")
+    note = (f"The measurement is in the results directory `{out.name}` (plots there); this file holds its "
+            "report's tables.")
+    path = write_result(args.results_name, title, command, from_report(report.read_text(), drop), machine,
+                        args.results, machine.get("date"), note)
+    print(f"written {path}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -119,19 +143,25 @@ def main(argv: list[str] | None = None) -> int:
             from solvers_bench.report import write_report
             from solvers_bench.study import STUDY_CSV, write_study_report
 
-            res = Path(args.results)
+            res = Path(args.results_dir)
             if not res.is_dir():
                 raise UserError(f"no results directory {res}")
             if (res / STUDY_CSV).exists():
-                print(write_study_report(res))
+                report = write_study_report(res)
+                print(report)
+                _write_results(args, res, report, "Constrained against unconstrained MPC", ("Trajectories",))
             else:
-                print(write_report(res))
+                report = write_report(res)
+                print(report)
+                _write_results(args, res, report, "Solver benchmark: closed loop and open loop", ("Plots",))
             return 0
         if args.cmd == "study":
             from solvers_bench.study import main_study
 
-            print(main_study(Path(args.out), args.quick, args.scheduler, list(args.problems or []) or None,
-                             list(args.backends or []) or None, args.mc_samples, args.max_steps, command))
+            report = main_study(Path(args.out), args.quick, args.scheduler, list(args.problems or []) or None,
+                                list(args.backends or []) or None, args.mc_samples, args.max_steps, command)
+            print(report)
+            _write_results(args, Path(args.out), report, "Constrained against unconstrained MPC", ("Trajectories",))
             return 0
         if args.cmd == "export":
             from solvers_bench.export import export

@@ -25,12 +25,14 @@ def main(argv: list[str] | None = None) -> int:
     from mpcarm.problem import load_problem
     from mpcarm.simulation import simulate
     from mpcarm.solvers import SolverSettings, available, get_backend
+    from solvers_bench.results_md import add_results_options, command_line, write_result
 
     parser = argparse.ArgumentParser(prog="python -m solvers_bench.agreement", description=__doc__.splitlines()[0])
     parser.add_argument("--backends", nargs="*", help="default: every installed backend but qr")
     parser.add_argument("--settings", choices=("tight", "default"), default="tight",
                         help="each backend's SolverSettings.tight (the cross-checks) or .default (what it runs with)")
     parser.add_argument("--eps", type=float, help="instead: one tolerance (eps_abs = eps_rel) for every backend")
+    add_results_options(parser, "agreement")
     args = parser.parse_args(argv)
     if args.eps is not None and not (args.eps > 0):
         parser.error(f"--eps must be a positive number, got {args.eps}")
@@ -85,6 +87,12 @@ def main(argv: list[str] | None = None) -> int:
             print(rows[-1], flush=True)
     print()
     print("\n".join(rows))
+    if args.results:
+        which = (f"one tolerance {args.eps:g} for every backend" if args.eps is not None
+                 else f"each backend's SolverSettings.{args.settings}")
+        path = write_result(args.results_name, f"Agreement of every backend with DAQP ({which})",
+                            command_line("solvers_bench.agreement", argv), "\n".join(rows), out_dir=args.results)
+        print(f"written {path}")
     return 0
 
 

@@ -23,6 +23,8 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
 
+from solvers_bench.results_md import add_results_options, command_line, write_result  # noqa: E402
+
 
 def _timed(fn: Callable, sink: list[float], paths: Counter | None = None) -> Callable:
     def wrapper(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
@@ -80,16 +82,31 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--formulation", default="condensed")
     parser.add_argument("--horizon", type=int, default=20)
     parser.add_argument("--warmup", type=int, default=10)
+    add_results_options(parser, "breakdown")
     args = parser.parse_args(argv)
     paths: Counter = Counter()
     with threadpool_limits(limits=1):
         rows = run(args.problem, args.backend, args.formulation, args.horizon, args.warmup, paths)
-    print(f"{args.backend}, {args.formulation}, N = {args.horizon}, {time.strftime('%Y-%m-%d %H:%M:%S %Z')}\n")
-    print("| call | median (ms) | p99 (ms) |\n|---|---|---|")
-    for label, med, p99 in rows:
-        print(f"| {label} | {med:.3f} | {p99:.3f} |")
-    print("\nSolves by path (Solution.raw['path']): " + ", ".join(f"{k} {v}" for k, v in paths.most_common()))
+    date = time.strftime("%Y-%m-%d %H:%M:%S %Z")
+    print(f"{args.backend}, {args.formulation}, N = {args.horizon}, {date}\n")
+    print(markdown(rows, paths))
+    if args.results:
+        title = (f"Where a step spends its time: {args.backend}, {args.formulation}, N = {args.horizon}, "
+                 f"{Path(args.problem).stem}")
+        body = (f"The first {args.warmup} steps left out; each call timed with `perf_counter` (the wrappers add "
+                "about a microsecond per call).\n\n" + markdown(rows, paths))
+        path = write_result(args.results_name, title, command_line("solvers_bench.breakdown", argv), body,
+                            out_dir=args.results, date=date)
+        print(f"written {path}")
     return 0
+
+
+def markdown(rows: list[tuple[str, float, float]], paths: Counter) -> str:
+    """The rows of :func:`run` as a markdown table, and the solves by path."""
+    lines = ["| call | median (ms) | p99 (ms) |", "|---|---|---|"]
+    lines += [f"| {label} | {med:.3f} | {p99:.3f} |" for label, med, p99 in rows]
+    lines += ["", "Solves by path (Solution.raw['path']): " + ", ".join(f"{k} {v}" for k, v in paths.most_common())]
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ import numpy as np  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
 
 from solvers_bench.micro import machine_info  # noqa: E402
+from solvers_bench.results_md import add_results_options, command_line, write_result  # noqa: E402
 
 PARTS = ("model", "build", "solve", "total")
 # Pairs left out of the default run, with the reason (``--include-slow`` runs them).
@@ -143,6 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--include-slow", action="store_true", help="also run the pairs of SLOW")
     parser.add_argument("--rounds", type=int, default=3, help="rounds of the fast pairs (default 3)")
     parser.add_argument("--rounds-below", type=float, default=20.0, help="ms: pairs faster than this get --rounds")
+    add_results_options(parser, "constrained")
     args = parser.parse_args(argv)
     with threadpool_limits(limits=1):
         res = run(args.problem, args.horizon, args.warmup, args.backends, args.include_slow, args.rounds,
@@ -152,6 +154,11 @@ def main(argv: list[str] | None = None) -> int:
     print(markdown(res))
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2))
+    if args.results:
+        path = write_result(args.results_name, f"Constrained backends in closed loop: {res['problem']}, "
+                            f"N = {res['horizon']}", command_line("solvers_bench.constrained", argv), markdown(res),
+                            res["machine"], args.results, res["date"])
+        print(f"written {path}")
     return 0
 
 

@@ -24,6 +24,8 @@ from importlib import metadata  # noqa: E402
 import numpy as np  # noqa: E402
 from threadpoolctl import threadpool_info, threadpool_limits  # noqa: E402
 
+from solvers_bench.results_md import add_results_options, command_line, write_result  # noqa: E402
+
 
 def machine_info() -> dict[str, object]:
     """CPU, cores, BLAS libraries with their thread counts, and package versions."""
@@ -113,7 +115,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="repeat each measurement this often and keep the round with the lowest median "
                              "(the machine is shared; the spread of the round medians is reported)")
     parser.add_argument("--json", help="also write the results to this file")
+    add_results_options(parser, "micro")
     args = parser.parse_args(argv)
+
     def best(measure: Callable[[], dict], key: Callable[[dict], float]) -> dict:
         rounds = [measure() for _ in range(max(1, args.rounds))]
         out = min(rounds, key=key)
@@ -144,6 +148,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(results, fh, indent=2)
+    if args.results:
+        path = write_result(args.results_name, "Per-step building blocks: dynamics and the qr controller step",
+                            command_line("solvers_bench.micro", argv), markdown(results), results["machine"],
+                            args.results, results["date"])
+        print(f"written {path}")
     return 0
 
 

@@ -14,7 +14,7 @@ every limit on) and times, per QP, one BLAS thread:
 
 The rebuilt variants start from the finished QP: a straightforward implementation would also
 form the prediction matrices (eq. 23-24) in numpy at every step, which mpcarm's QP builder does
-in about 0.12 ms (docs/constrained.md), so their times are a lower bound.
+in a fraction of the solve's time (``docs/results/breakdown.md``), so their times are a lower bound.
 """
 
 from __future__ import annotations
@@ -31,6 +31,8 @@ from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+
+from solvers_bench.results_md import add_results_options, command_line, write_result  # noqa: E402
 
 
 def _dense_parts(qp) -> tuple:  # noqa: ANN001
@@ -113,13 +115,15 @@ def run(horizon: int, every: int) -> dict:
                 err = max(err, float(np.linalg.norm(U - Ur) / max(np.linalg.norm(Ur), 1.0)))
             t = np.array(times[1:]) * 1e3  # the first call of each variant includes its set-up / compilation
             rows[label] = {"median": float(np.median(t)), "p99": float(np.percentile(t, 99)), "max_u_diff": err}
-    return {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "horizon": horizon, "qps": len(qps), "rows": rows}
+    return {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "horizon": horizon, "every": every, "qps": len(qps),
+            "rows": rows}
 
 
 def markdown(res: dict) -> str:
     """The result as a markdown table."""
     lines = [f"Measured {res['date']} with `python -m solvers_bench.rebuild --horizon {res['horizon']}`: "
-             f"{res['qps']} QPs of `limits_fast_move` (condensed, every limit on), one BLAS thread; ms per QP "
+             f"{res['qps']} QPs (every {res['every']}th step) of `limits_fast_move` (condensed, every limit on), "
+             "one BLAS thread; ms per QP "
              "(the first QP of each variant left out).", "",
              "| variant | median (ms) | p99 (ms) | largest difference in U from DAQP |", "|---|---|---|---|"]
     for label, row in res["rows"].items():
@@ -132,10 +136,17 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m solvers_bench.rebuild", description=__doc__.splitlines()[0])
     parser.add_argument("--horizon", type=int, default=20)
     parser.add_argument("--every", type=int, default=5, help="capture every n-th step's QP")
+    add_results_options(parser, "rebuild")
     args = parser.parse_args(argv)
     if args.horizon < 1 or args.every < 1:
         parser.error("--horizon and --every must be positive integers")
-    print(markdown(run(args.horizon, args.every)))
+    res = run(args.horizon, args.every)
+    print(markdown(res))
+    if args.results:
+        path = write_result(args.results_name, "Building the QP once against rebuilding it at every step",
+                            command_line("solvers_bench.rebuild", argv), markdown(res), out_dir=args.results,
+                            date=res["date"])
+        print(f"written {path}")
     return 0
 
 
