@@ -11,10 +11,13 @@ import numpy as np
 
 from solvers_bench.markdown_html import to_html
 from solvers_bench.results import CLOSED_CSV, MACHINE_JSON, OPEN_CSV, STEPS_DIR, atomic_write_text, read_rows
-from solvers_bench.shgeom import normalised_shgeom
+from solvers_bench.shgeom import SHIFT, dwarfing_time_limit, normalised_shgeom
 
-#: Shift (microseconds) of the shifted geometric mean, and the time a failed solve counts as.
-SHIFT_US = 10.0
+#: Shift (microseconds) of the shifted geometric mean (qpbenchmark's sh = 10).
+SHIFT_US = SHIFT
+#: The least time limit (microseconds) a failed solve counts as: a thousand control periods of
+#: the problems (Ts = 10 ms); raised when a success is so slow that it would not dwarf it.
+TIME_LIMIT_FLOOR_US = 1e7
 
 LIMITATIONS = """\
 - Times are wall-clock `perf_counter` around Python calls: the Python wrapper of each solver
@@ -82,14 +85,26 @@ def closed_loop_table(rows: list[dict[str, str]]) -> tuple[str, dict[tuple[str, 
     return "\n".join(lines), agg
 
 
-def open_loop_table(rows: list[dict[str, str]], timeout_us: float) -> tuple[str, dict[str, dict[str, float]]]:
-    """qpbenchmark-style table per (backend, start) over the QPs every solver saw."""
+def open_loop_table(rows: list[dict[str, str]], deadline_us: float
+                    ) -> tuple[str, dict[str, dict[str, float]], dict[str, float]]:
+    """qpbenchmark-style table per (backend, start) over the QPs every solver saw.
+
+    Returns
+    -------
+    table : str
+        Markdown.
+    stats : dict
+        Per "backend formulation (start)": QPs, success rate, deadline misses, shifted geometric mean, ...
+    time_limits : dict
+        Per formulation, the time (us) a failed solve counted as.
+    """
     by: dict[str, dict[tuple[str, ...], dict[str, str]]] = defaultdict(dict)
     for r in rows:
         by[f"{r['backend']} {r['formulation']} ({r['start']})"][(r["problem"], r["horizon"], r["step"])] = r
     stats: dict[str, dict[str, float]] = {}
+    limits: dict[str, float] = {}
     if not by:
-        return "(no open-loop rows)", stats
+        return "(no open-loop rows)", stats, limits
     times, succ = {}, {}
     norm: dict[str, float] = {}
     # Each formulation is its own test set: compare solvers on the QPs they all attempted.
@@ -103,19 +118,41 @@ def open_loop_table(rows: list[dict[str, str]], timeout_us: float) -> tuple[str,
             s = np.array([d[q]["success"] == "True" for q in qs])
             times[name], succ[name] = t, s
             stats[name] = {"qps": len(qs), "success_rate": float(np.mean(s)) if len(s) else float("nan"),
-                           "median_ms": float(np.nanmedian(t) / 1e3) if len(t) else float("nan"),
+                           "deadline_misses": int(np.sum(t[s] > deadline_us)),
+                           "median_ms": float(np.median(t[s]) / 1e3) if s.any() else float("nan"),
                            "max_primal": max((_f(d[q], "primal") for q in qs), default=float("nan")),
                            "max_dual": max((_f(d[q], "dual") for q in qs), default=float("nan"))}
-        norm |= normalised_shgeom({n: times[n] for n in names}, {n: succ[n] for n in names}, timeout_us, SHIFT_US)
+        slowest = max((float(times[n][succ[n]].max()) for n in names if succ[n].any()), default=0.0)
+        limits[form] = dwarfing_time_limit(slowest, SHIFT_US, TIME_LIMIT_FLOOR_US)
+        norm |= normalised_shgeom({n: times[n] for n in names}, {n: succ[n] for n in names}, limits[form], SHIFT_US)
     lines = ["| backend formulation (start) | QPs | success rate (%) | shifted geom. mean (best = 1) "
-             "| median time (ms) "
-             "| max primal residual | max dual residual |", "|---|---|---|---|---|---|---|"]
+             "| median time of the successes (ms) | successes slower than Ts "
+             "| max primal residual | max dual residual |", "|---|---|---|---|---|---|---|---|"]
     for name in sorted(stats, key=lambda n: (n.split(" ")[1], norm[n])):
         s = stats[name]
         s["shgeom"] = norm[name]
         lines.append(f"| {name} | {s['qps']:.0f} | {100 * s['success_rate']:.1f} | {norm[name]:.2f} | "
-                     f"{s['median_ms']:.3f} | {s['max_primal']:.1e} | {s['max_dual']:.1e} |")
-    return "\n".join(lines), stats
+                     f"{_num(s['median_ms'], '.3f')} | {s['deadline_misses']} | {s['max_primal']:.1e} | "
+                     f"{s['max_dual']:.1e} |")
+    return "\n".join(lines), stats, limits
+
+
+def solver_options() -> list[str]:
+    """Where mpcarm's options for a solver reached through qpsolvers differ from the solver's defaults."""
+    from mpcarm.solvers import qpsolvers_
+
+    out = [f"- `qpsolvers:{solver}`, both formulations: "
+           + ", ".join(f"`{k}={v!r}`" for k, v in opts.items()) + " (the solver's default differs; the reason is "
+           "in `mpcarm/solvers/qpsolvers_.py`, `SOLVER_DEFAULTS`)"
+           for solver, opts in qpsolvers_.SOLVER_DEFAULTS.items()]
+    out += [f"- `qpsolvers:{solver}`, sparse formulation: the solver gets the augmented Hessian "
+            f"`P + rho A_eq' A_eq` (and `q - rho A_eq' b`), rho = {qpsolvers_.AUGMENT_RHO:g}, because it needs a "
+            "Hessian definite on the whole space (`DEFINITE_ONLY`); the optimum is the QP's" for solver in
+            qpsolvers_.DEFINITE_ONLY]
+    out.append("- The tolerances and iteration limits every backend gets from `SolverSettings.default` are mapped to "
+               "each solver's keywords (`TOLERANCE_KEYWORDS` in `mpcarm/solvers/qpsolvers_.py`; the native "
+               "backends in their modules).")
+    return out
 
 
 def _plots(out: Path, rows: list[dict[str, str]], agg: dict, ostats: dict) -> list[tuple[str, str]]:
@@ -215,7 +252,7 @@ def write_report(out: str | Path) -> Path:
     orows = read_rows(out / OPEN_CSV)
     ts_ms = float(next((r["Ts_ms"] for r in rows if r.get("Ts_ms")), 10.0))
     ctab, agg = closed_loop_table(rows)
-    otab, ostats = open_loop_table(orows, ts_ms * 1e3)
+    otab, ostats, limits = open_loop_table(orows, ts_ms * 1e3)
     figs = _plots(out, rows, agg, ostats)
     excl = json.loads((out / "excluded.json").read_text()) if (out / "excluded.json").exists() else []
     errors = [r for r in rows if r["status"] != "ok"]
@@ -240,14 +277,23 @@ def write_report(out: str | Path) -> Path:
                                           for r in errors] + [""]
     if excl:
         md += ["Excluded from the grid:", ""] + [f"- {b} ({f}): {why}" for b, f, why in excl] + [""]
+    limit_text = ", ".join(f"{form} {t / 1e6:.3g} s" for form, t in limits.items())
     md += ["## Open loop", "",
            f"{len(orows)} solves of the captured QPs. Success: status ok and primal, dual and complementarity "
-           "residuals (inf-norm, absolute) within 1e-4. Shifted geometric mean as in qpbenchmark: "
-           f"exp(mean(log(t + sh))) - sh with t in microseconds, sh = {SHIFT_US:g} us, a failure counted at "
-           f"Ts = {ts_ms * 1e3:g} us, normalised so that the best of each formulation is 1.0; computed over the QPs "
-           "every "
-           "(backend, start) attempted. Time: perf_counter around setup + solve (cold) or update + warm_start + "
-           "solve (warm).", "", otab, "", "## Plots", ""]
+           "residuals (inf-norm, absolute) within 1e-4. Time: perf_counter around setup + solve (cold) or update + "
+           "warm_start + solve (warm).", "",
+           "The ranking is qpbenchmark's shifted geometric mean of the solve times, exp(mean(log(t + sh))) - sh, "
+           f"t in microseconds and sh = {SHIFT_US:g} us, normalised so that the best (backend, start) of each "
+           "formulation scores 1.0, over the QPs every (backend, start) attempted. As in qpbenchmark, a successful "
+           "solve counts at its measured time, however slow, and a failed one at a time limit far above every "
+           "success: the smallest limit, at least a thousand control periods, for which a solver that fails half "
+           "the QPs scores worse than any solver that solves them all (`solvers_bench.shgeom."
+           f"dwarfing_time_limit`); here {limit_text}. So a solver that fails QPs ranks behind one that solves "
+           "them, and speed separates solvers that solve equally many. The control period is a separate matter: "
+           "the column 'successes slower than Ts' counts the solves that succeeded but missed the "
+           f"Ts = {ts_ms:g} ms deadline, and the median time is that of the successes.", "",
+           otab, "", "Solver options that differ from the solvers' defaults:", "", *solver_options(), "",
+           "## Plots", ""]
     for title, name in figs:
         md += [f"### {title}", "", f"![{title}]({name})", ""]
     md += ["## Limitations", "", "What the numbers do not show:", "", LIMITATIONS]

@@ -24,7 +24,7 @@ def test_shgeom_matches_qpbenchmark_definition() -> None:
     with pytest.raises(ValueError):
         shgeom(np.array([-1.0]), 10.0)
     norm = normalised_shgeom({"a": np.array([1.0, 2.0]), "b": np.array([1.0, 2.0])},
-                             {"a": np.array([True, True]), "b": np.array([True, False])}, timeout=1000.0)
+                             {"a": np.array([True, True]), "b": np.array([True, False])}, time_limit=1000.0)
     assert norm["a"] == 1.0 and norm["b"] > 10.0
 
 
@@ -61,7 +61,8 @@ def test_run_writes_rows_machine_and_report(results: Path) -> None:
     machine = json.loads((results / "machine.json").read_text())
     assert machine["cores"] >= 1 and machine["versions"]["numpy"] and "thread_env" in machine
     md = (results / "report.md").read_text()
-    for section in ("## Closed loop", "## Open loop", "## Limitations", "shifted geom. mean"):
+    for section in ("## Closed loop", "## Open loop", "## Limitations", "shifted geom. mean",
+                    "successes slower than Ts", "Solver options that differ", "check_duality_gap"):
         assert section in md
     assert (results / "report.html").read_text().count("<img") >= 4
     for png in ("steps_paper_demo.png", "horizon_paper_demo.png", "open_loop.png", "pareto.png", "tracking.png"):
