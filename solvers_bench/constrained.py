@@ -28,11 +28,12 @@ from solvers_bench.results_md import add_results_options, command_line, write_re
 PARTS = ("model", "build", "solve", "total")
 # Pairs left out of the default run, with the reason (``--include-slow`` runs them).
 SLOW = {
-    ("osqp", "condensed"): "OSQP on the dense condensed QP: ~0.16 s per step, a quarter of the steps fall back",
+    ("osqp", "condensed"): "OSQP on the dense condensed QP: slower than the control period, many steps fall back "
+                           "(docs/results/constrained.md, run with --include-slow)",
     ("qpsolvers:osqp", "condensed"): "as osqp condensed: slow, many fallbacks",
     ("qpsolvers:highs", "sparse"): "HiGHS fails on most of the sparse formulation's QPs (solve error)",
     ("cvxpy:HIGHS", "sparse"): "as qpsolvers:highs sparse",
-    ("cvxpy:OSQP", "condensed"): "OSQP on the condensed QP through CVXPY: ~0.37 s per step, 108 of 265 steps fall back",
+    ("cvxpy:OSQP", "condensed"): "OSQP on the condensed QP through CVXPY: slower still, many steps fall back",
     ("cvxpy", "condensed"): "as cvxpy:OSQP condensed (CVXPY picks OSQP)",
 }
 

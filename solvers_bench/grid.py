@@ -117,7 +117,8 @@ def problem_name(name: str) -> str:
 def excluded(backend: str, formulation: str) -> str | None:
     """Why a (backend, formulation) pair is left out of the grids, or None."""
     if backend in ("osqp", "qpsolvers:osqp", "cvxpy:OSQP", "cvxpy") and formulation == "condensed":
-        return "OSQP on the condensed formulation: 0.16 s (native) to 0.45 s per step, many falling back"
+        return ("OSQP on the condensed formulation: slower than the control period per step, many steps falling back "
+                "(docs/results/constrained.md)")
     return None
 
 

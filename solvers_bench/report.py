@@ -28,8 +28,8 @@ LIMITATIONS = """\
 - The qpsolvers backends are stateless: every solve sets the solver up again, and their "warm start"
   is an initial guess only; backends without warm-start support run cold (closed loop) and, in the
   open-loop "warm" rows, only reuse the set-up solver (update).
-- OSQP with the condensed formulation, by any route (0.16 s natively to 0.45 s through qpsolvers per
-  step on the fast move, a quarter to 40 % of the steps falling back), is excluded from the grids; cvxpy backends are
+- OSQP with the condensed formulation, by any route (slower than the control period per step on the fast
+  move, with many steps falling back: docs/results/constrained.md), is excluded from the grids; cvxpy backends are
   not in the default grid at all.
 - The open-loop QPs are captured from the closed-loop runs of one backend on one arm model: they are
   a small, correlated test set, not a general QP benchmark; the success tolerances are absolute.

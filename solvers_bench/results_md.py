@@ -156,8 +156,7 @@ def _jobs(quick: bool) -> list[tuple[str, list[str]]]:
         ]
     return [
         ("solvers_bench.micro", []),
-        ("solvers_bench.constrained", []),
-        ("solvers_bench.constrained", ["--horizon", "10", "--results-name", "constrained_N10"]),
+        ("solvers_bench.constrained", ["--include-slow"]),
         ("solvers_bench.agreement", []),
         ("solvers_bench.agreement", ["--settings", "default", "--results-name", "agreement_default"]),
         ("solvers_bench.breakdown", []),
