@@ -147,6 +147,8 @@ def _jobs(quick: bool) -> list[tuple[str, list[str]]]:
             ("solvers_bench.constrained", ["--horizon", "10", "--rounds", "1",
                                            "--backends", "daqp", "clarabel", "osqp", "qpsolvers:daqp"]),
             ("solvers_bench.agreement", ["--backends", "daqp", "clarabel", "osqp"]),
+            ("solvers_bench.agreement", ["--backends", "daqp", "clarabel", "osqp", "--settings", "default",
+                                         "--results-name", "agreement_default"]),
             ("solvers_bench.breakdown", ["--horizon", "10"]),
             ("solvers_bench.rebuild", ["--horizon", "10", "--every", "40"]),
             ("solvers_bench", ["study", "constrained-vs-unconstrained", "--quick", "--max-steps", "40",

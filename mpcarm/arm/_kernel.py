@@ -3,8 +3,9 @@
 The algorithm is the spatial-algebra one documented in ``docs/dynamics.md``, written as
 plain loops and compiled by numba (``cache=True``: compiled once per machine, then loaded
 from ``__pycache__``). At 5 joints numpy's per-call overhead, not arithmetic, dominates a
-vectorised version (about 60 us); the compiled loops take a few microseconds, which matters
-because the controller evaluates the dynamics at every step.
+vectorised version, which is many times slower than these compiled loops (their time, as
+``Arm.dynamics``: ``docs/results/micro.md``); that matters because the controller evaluates the
+dynamics at every step.
 """
 
 from __future__ import annotations
