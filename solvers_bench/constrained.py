@@ -23,15 +23,17 @@ import numpy as np  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
 
 from solvers_bench.micro import machine_info  # noqa: E402
+from solvers_bench.results_md import add_results_options, command_line, write_result  # noqa: E402
 
 PARTS = ("model", "build", "solve", "total")
 # Pairs left out of the default run, with the reason (``--include-slow`` runs them).
 SLOW = {
-    ("osqp", "condensed"): "OSQP on the dense condensed QP: ~0.16 s per step, a quarter of the steps fall back",
+    ("osqp", "condensed"): "OSQP on the dense condensed QP: slower than the control period, many steps fall back "
+                           "(docs/results/constrained.md, run with --include-slow)",
     ("qpsolvers:osqp", "condensed"): "as osqp condensed: slow, many fallbacks",
     ("qpsolvers:highs", "sparse"): "HiGHS fails on most of the sparse formulation's QPs (solve error)",
     ("cvxpy:HIGHS", "sparse"): "as qpsolvers:highs sparse",
-    ("cvxpy:OSQP", "condensed"): "OSQP on the condensed QP through CVXPY: ~0.37 s per step, 108 of 265 steps fall back",
+    ("cvxpy:OSQP", "condensed"): "OSQP on the condensed QP through CVXPY: slower still, many steps fall back",
     ("cvxpy", "condensed"): "as cvxpy:OSQP condensed (CVXPY picks OSQP)",
 }
 
@@ -143,6 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--include-slow", action="store_true", help="also run the pairs of SLOW")
     parser.add_argument("--rounds", type=int, default=3, help="rounds of the fast pairs (default 3)")
     parser.add_argument("--rounds-below", type=float, default=20.0, help="ms: pairs faster than this get --rounds")
+    add_results_options(parser, "constrained")
     args = parser.parse_args(argv)
     with threadpool_limits(limits=1):
         res = run(args.problem, args.horizon, args.warmup, args.backends, args.include_slow, args.rounds,
@@ -152,6 +155,11 @@ def main(argv: list[str] | None = None) -> int:
     print(markdown(res))
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2))
+    if args.results:
+        path = write_result(args.results_name, f"Constrained backends in closed loop: {res['problem']}, "
+                            f"N = {res['horizon']}", command_line("solvers_bench.constrained", argv), markdown(res),
+                            res["machine"], args.results, res["date"])
+        print(f"written {path}")
     return 0
 
 
