@@ -194,6 +194,9 @@ def format_summary(summary: dict[str, Any], files: dict[str, Path] | None = None
             text += f" ({s['deadline_misses']} steps over Ts = {_g(float(s['Ts']) * 1e3)} ms)"
         rows.append(("controller step time", text))
     add("fallbacks", "fallbacks")
+    add("inaccurate solves", "inaccurate",
+        fmt=lambda v: f"{v} (solver said solved_inaccurate; used, since within the KKT check of docs/simulation.md)"
+        if v else "0")
     if isinstance(s.get("statuses"), dict):
         rows.append(("statuses", ", ".join(f"{k} {v}" for k, v in s["statuses"].items())))
     add("wall time", "wall_time_s", fmt=lambda v: f"{v:.2f} s")

@@ -76,7 +76,7 @@ def _run(args: argparse.Namespace, command: str) -> int:
     from solvers_bench.grid import DEFAULT, FULL, QUICK, problem_path
     from solvers_bench.open_loop import run_open_loop
     from solvers_bench.report import write_report
-    from solvers_bench.results import write_machine
+    from solvers_bench.results import QP_DIR, QP_INDEX, write_machine
 
     grid = QUICK if args.quick else FULL if getattr(args, "full", False) else DEFAULT
     over = {k: getattr(args, k) for k in ("problems", "backends", "horizons", "formulations", "repeats", "max_steps",
@@ -100,6 +100,9 @@ def _run(args: argparse.Namespace, command: str) -> int:
     with threadpool_limits(limits=1):
         ran, skipped = run_closed_loop(grid, out, avail)
         print(f"closed loop: {ran} runs, {skipped} already done", file=sys.stderr)
+        if not (out / QP_DIR / QP_INDEX).exists():
+            print("no QPs captured (no constrained backend in the grid): `export` has nothing to write and the "
+                  "open-loop pass nothing to solve", file=sys.stderr)
         if grid.open_loop:
             ran, skipped = run_open_loop(grid, out, avail)
             print(f"open loop: {ran} solves, {skipped} already done", file=sys.stderr)

@@ -32,7 +32,7 @@ PARTS = ("model", "build", "solve", "total")
 KEY = ("problem", "backend", "formulation", "horizon", "start", "repeat")
 FIELDS = (*KEY, "status", "error", "steps", "timed_steps", "Ts_ms",
           *(f"{p}_{s}_ms" for p in PARTS for s in ("median", "p99", "max")),
-          "deadline_misses", "fallbacks", "iterations_median", "iterations_max", "statuses",
+          "deadline_misses", "fallbacks", "inaccurate", "iterations_median", "iterations_max", "statuses",
           "cartesian_rms_mm", "cartesian_max_mm", "joint_rms_rad", "joint_max_rad",
           "tau_limit_excess", "qd_limit_excess", "q_limit_excess", "max_abs_tau", "energy_tau2_Ts", "wall_s",
           "captured_qps")
@@ -89,7 +89,7 @@ def run_cell(cell: Cell, grid: Grid, problems: _Problems, out: Path, capture: bo
         row[f"{p}_max_ms"] = float(np.max(ms[:, i]))
     its = res.iterations[grid.warmup:] if res.iterations is not None else None
     row.update(
-        deadline_misses=int(np.sum(st[:, 3] > problem.Ts)), fallbacks=s["fallbacks"],
+        deadline_misses=int(np.sum(st[:, 3] > problem.Ts)), fallbacks=s["fallbacks"], inaccurate=s["inaccurate"],
         iterations_median=float(np.median(its)) if its is not None and len(its) and np.all(its >= 0) else "",
         iterations_max=int(np.max(its)) if its is not None and len(its) and np.all(its >= 0) else "",
         statuses=s["statuses"],
@@ -124,7 +124,11 @@ def _save_qps(out: Path, cell: Cell, qps: list) -> None:
 
 
 def capture_backend(grid: Grid, available: list[str]) -> str | None:
-    """The backend whose runs supply the open-loop QPs: ``grid.capture_backend`` or the first constrained one."""
+    """The backend whose runs supply the captured QPs: ``grid.capture_backend`` or the first constrained one.
+
+    Its repeat-0 runs are captured: the warm ones when it supports warm starts, else the cold ones
+    (clarabel, the default, is an interior-point solver without warm start).
+    """
     cands = [grid.capture_backend] + [b for b in grid.backends if b != "qr"]
     return next((b for b in cands if b in available and b in grid.backends), None)
 
@@ -146,7 +150,8 @@ def run_closed_loop(grid: Grid, out: Path, available: list[str], progress: bool 
     problems = _Problems(grid)
     atomic_write_text(out / "excluded.json", json.dumps([list(e) for e in excluded], indent=1) + "\n")
     for cell in tqdm(todo, desc="closed loop", unit="run", disable=not progress):
-        capture = (grid.open_loop and cell.backend == cap and cell.repeat == 0
+        # captured with or without the open-loop pass, so that `export` works after `run --no-open-loop`
+        capture = (cell.backend == cap and cell.repeat == 0
                    and (cell.start == "warm" or not supports_warm_start(cell.backend)))
         table.append(run_cell(cell, grid, problems, out, capture))
     return len(todo), len(cells) - len(todo)

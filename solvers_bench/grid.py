@@ -41,7 +41,8 @@ class Grid:
     capture_every : int
         Keep every ``capture_every``-th QP of the capture runs for the open-loop pass.
     capture_backend : str
-        The backend whose warm, repeat-0 runs supply the captured QPs.
+        The backend whose repeat-0 runs supply the captured QPs (its warm runs when it supports
+        warm starts, else its cold ones; clarabel has none). Captured also without ``open_loop``.
     open_loop : bool
         Run the open-loop pass.
     """

@@ -64,20 +64,21 @@ def closed_loop_table(rows: list[dict[str, str]]) -> tuple[str, dict[tuple[str, 
             groups[(r["problem"], r["horizon"], r["backend"], r["formulation"], r["start"])].append(r)
     agg: dict[tuple[str, ...], dict[str, float]] = {}
     cols = ("total_median_ms", "total_p99_ms", "total_max_ms", "solve_median_ms", "iterations_median",
-            "deadline_misses", "fallbacks", "cartesian_rms_mm", "joint_rms_rad", "tau_limit_excess",
+            "deadline_misses", "fallbacks", "inaccurate", "cartesian_rms_mm", "joint_rms_rad", "tau_limit_excess",
             "qd_limit_excess", "timed_steps")
     for k, rs in groups.items():
         agg[k] = {c: float(np.nanmedian([_f(r, c) for r in rs])) if any(np.isfinite(_f(r, c)) for r in rs)
                   else float("nan") for c in cols} | {"repeats": len(rs)}
     lines = ["| problem | N | backend | formulation | start | total median | p99 | max | solve median | iterations "
-             "| deadline misses | fallbacks | Cartesian RMS (mm) | joint RMS (rad) | tau excess (N m) "
-             "| qd excess (rad/s) | repeats |", "|" + "---|" * 17]
+             "| deadline misses | fallbacks | inaccurate | Cartesian RMS (mm) | joint RMS (rad) | tau excess (N m) "
+             "| qd excess (rad/s) | repeats |", "|" + "---|" * 18]
     for k in sorted(agg, key=lambda k: (k[0], int(k[1]), agg[k]["total_median_ms"])):
         a = agg[k]
         lines.append(f"| {k[0]} | {k[1]} | {k[2]} | {k[3]} | {k[4]} | {a['total_median_ms']:.3f} | "
                      f"{a['total_p99_ms']:.3f} | {a['total_max_ms']:.2f} | {a['solve_median_ms']:.3f} | "
                      f"{_num(a['iterations_median'], '.0f')} | {a['deadline_misses']:.0f}/{a['timed_steps']:.0f} | "
-                     f"{a['fallbacks']:.0f} | {a['cartesian_rms_mm']:.3f} | {a['joint_rms_rad']:.2e} | "
+                     f"{a['fallbacks']:.0f} | {_num(a['inaccurate'], '.0f')} | {a['cartesian_rms_mm']:.3f} | "
+                     f"{a['joint_rms_rad']:.2e} | "
                      f"{a['tau_limit_excess']:.3g} | {a['qd_limit_excess']:.3g} | {a['repeats']} |")
     return "\n".join(lines), agg
 
@@ -232,7 +233,10 @@ def write_report(out: str | Path) -> Path:
         "## Closed loop", "",
         f"{len(rows)} runs. Times in ms per controller step (model + build + solve), first "
         f"{machine.get('grid', {}).get('warmup', '?')} steps discarded; deadline misses count steps longer than "
-        f"Ts = {ts_ms:g} ms. Each cell is the median over repeats of the per-run statistic.", "",
+        f"Ts = {ts_ms:g} ms; fallbacks count the steps whose solve the controller rejected, *inaccurate* the "
+        "steps it used although the solver called them `solved_inaccurate` (they passed its KKT check, "
+        "docs/simulation.md: a plan feasible to about 1e-3, of unknown optimality). Each cell is the median over "
+        "repeats of the per-run statistic.", "",
         ctab, "",
     ]
     if errors:

@@ -24,7 +24,8 @@ NEAR = 0.98
 KEY = ("case",)
 FIELDS = ("case", "part", "problem", "controller", "payload", "mass_scale", "seed", "noise_q", "status", "error",
           "steps", "cartesian_rms_mm", "cartesian_max_mm", "joint_rms_rad", "tau_limit_excess", "qd_limit_excess",
-          "q_limit_excess", "max_abs_tau", "energy_tau2_Ts", "near_tau", "near_qd", "fallbacks")
+          "q_limit_excess", "max_abs_tau", "energy_tau2_Ts", "near_tau", "near_qd", "fallbacks",
+          "inaccurate")
 
 
 def make_cases(problems: list[str], constrained: list[str], mc_samples: int, max_steps: int | None) -> list[dict]:
@@ -71,7 +72,8 @@ def run_case(case: dict) -> dict[str, Any]:
     lim = r.limits
     row |= {"problem": p.name, "status": "ok", "error": "", "steps": s["steps"],
             **{k: s[k] for k in ("cartesian_rms_mm", "cartesian_max_mm", "joint_rms_rad", "tau_limit_excess",
-                                 "qd_limit_excess", "q_limit_excess", "max_abs_tau", "energy_tau2_Ts", "fallbacks")},
+                                 "qd_limit_excess", "q_limit_excess", "max_abs_tau", "energy_tau2_Ts", "fallbacks",
+                                 "inaccurate")},
             "near_tau": np.mean(np.abs(r.tau_planned) >= NEAR * lim.tau_max, axis=0).tolist(),
             "near_qd": np.mean(np.abs(r.qd) >= NEAR * lim.qd_max, axis=0).tolist()}
     out: dict[str, Any] = {"row": row}
@@ -168,7 +170,7 @@ def write_study_report(out: Path) -> Path:
           "## Nominal runs", "",
           "| problem | payload (kg) | controller | Cartesian RMS / max (mm) | joint RMS (rad) | tau excess (N m) "
           "| qd excess (rad/s) | q excess (rad) | peak tau per joint (N m) | energy | near tau | near qd "
-          "| fallbacks |", "|" + "---|" * 13]
+          "| fallbacks | inaccurate |", "|" + "---|" * 14]
     for r in sorted(nom, key=lambda r: (r["problem"], float(r["payload"]), r["controller"] != "qr")):
         md.append(f"| {r['problem']} | {float(r['payload']):g} | {r['controller']} | "
                   f"{float(r['cartesian_rms_mm']):.3f} / {float(r['cartesian_max_mm']):.3f} | "
@@ -176,7 +178,7 @@ def write_study_report(out: Path) -> Path:
                   f"{float(r['qd_limit_excess']):.3g} | {float(r['q_limit_excess']):.3g} | "
                   f"{fmt(_j(r, 'max_abs_tau'))} | "
                   f"{float(r['energy_tau2_Ts']):.4g} | {fmt(_j(r, 'near_tau'))} | {fmt(_j(r, 'near_qd'))} | "
-                  f"{r['fallbacks']} |")
+                  f"{r['fallbacks']} | {r.get('inaccurate') or '-'} |")
     md += ["", "## What the limits cost and what they save", ""]
     by = {(r["problem"], float(r["payload"]), r["controller"]): r for r in nom}
     for (prob, payload, ctrl), r in sorted(by.items()):
@@ -190,7 +192,13 @@ def write_study_report(out: Path) -> Path:
                   f"{float(r['tau_limit_excess']):.3g} N m; speed excess {float(base['qd_limit_excess']):.3g} -> "
                   f"{float(r['qd_limit_excess']):.3g} rad/s; energy {float(base['energy_tau2_Ts']):.4g} -> "
                   f"{float(r['energy_tau2_Ts']):.4g}.")
-    md += ["", "## Monte Carlo", "",
+    md += ["", "Where the limits bind and the constrained controllers' tracking errors are large (the fast move, "
+           "`limits_fast_move`), the error comes from the reference, not from the solvers: the reference is timed "
+           "by the path-parameter limits of `[path.limits]` (`v_max`, `a_max`, `j_max` of the path), which ignore "
+           "the arm's joint limits of `[limits]`, so the limited arm falls behind it and the error is that lag. "
+           "It stays until the references are timed with the joint limits (limit-aware references, not yet in "
+           "mpcarm), and says nothing of how a constrained controller tracks a feasible reference.",
+           "", "## Monte Carlo", "",
            "Payload uniform in [0, 0.25] kg (unknown to the controller), plant masses and inertias scaled by a "
            "factor uniform in [0.9, 1.1], measurement noise 1e-4 rad and 1e-3 rad/s with one seed per sample. "
            "Mean ± standard deviation (max) over the samples.", "",

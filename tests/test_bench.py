@@ -55,13 +55,14 @@ def test_run_writes_rows_machine_and_report(results: Path) -> None:
     for r in closed:
         assert float(r["total_median_ms"]) > 0 and int(r["timed_steps"]) == 30
         assert float(r["cartesian_rms_mm"]) >= 0
+        assert int(r["inaccurate"]) == json.loads(r["statuses"]).get("solved_inaccurate", 0)
     opened = read_rows(results / "open_loop.csv")
     assert opened and {r["start"] for r in opened} == {"cold", "warm"}
     assert all(r["success"] == "True" for r in opened)
     machine = json.loads((results / "machine.json").read_text())
     assert machine["cores"] >= 1 and machine["versions"]["numpy"] and "thread_env" in machine
     md = (results / "report.md").read_text()
-    for section in ("## Closed loop", "## Open loop", "## Limitations", "shifted geom. mean"):
+    for section in ("## Closed loop", "## Open loop", "## Limitations", "shifted geom. mean", "| inaccurate |"):
         assert section in md
     assert (results / "report.html").read_text().count("<img") >= 4
     for png in ("steps_paper_demo.png", "horizon_paper_demo.png", "open_loop.png", "pareto.png", "tracking.png"):
@@ -118,6 +119,7 @@ def test_study_process_pool(tmp_path: Path) -> None:
     assert len(rows) == 6 and all(r["status"] == "ok" for r in rows)
     md = (tmp_path / "study.md").read_text()
     assert "What the limits cost" in md and "Monte Carlo" in md
+    assert "path-parameter limits" in md and "| inaccurate |" in md  # why the fast move lags; honest statuses
     assert (tmp_path / "overlay_limits_fast_move_p0.25.png").exists()
     assert len(json.loads(rows[0]["near_tau"])) == 5
 
@@ -174,3 +176,34 @@ def test_rebuild_comparison_agrees_with_daqp() -> None:
         assert rows[label]["max_u_diff"] < 1e-6, label  # exact active-set solutions of the same QPs
     assert all(np.isfinite(r["median"]) and r["median"] > 0 for r in rows.values())
     assert "| variant |" in rebuild.markdown(res)
+
+
+def test_no_open_loop_still_captures_and_export_writes_readme(tmp_path: Path) -> None:
+    """``run --no-open-loop`` captures the QPs; ``export`` documents them, with the rows free on both sides."""
+    from solvers_bench.export import load_qp
+
+    res, out = tmp_path / "res", tmp_path / "set"
+    assert main(["run", "--quick", "--no-open-loop", "--problems", "limits_fast_move", "--backends", "clarabel",
+                 "--formulations", "sparse", "--horizons", "5", "--max-steps", "25", "--out", str(res)]) == 0
+    assert not (res / "open_loop.csv").exists() or not read_rows(res / "open_loop.csv")
+    assert main(["export", str(res), "--out", str(out)]) == 0
+    rows = read_rows(out / "index.csv")
+    assert {r["step"] for r in rows} >= {"0"}
+    text = (out / "README.md").read_text()
+    for needle in ("## Format", "## Sign convention of y", "## Licence", "## Provenance", "[start, stop]",
+                   "Explicit zeros are kept", "A'y = 0", json.loads((res / "machine.json").read_text())["command"]):
+        assert needle in text, needle
+    for r in rows:
+        qp = load_qp(out / r["file"])
+        free = np.flatnonzero(np.isneginf(qp["l"]) & np.isposinf(qp["u"]))
+        listed = [line for line in text.splitlines() if line.startswith(f"| {r['file']} |")]
+        assert bool(listed) == bool(len(free)), r["file"]
+        if len(free):  # the first move's rate-limit rows, free at step 0 only
+            assert r["step"] == "0"
+            ranges = [tuple(map(int, part.split("-"))) for part in listed[0].split("|")[2].split(",")]
+            assert [i for r0, *r1 in ranges for i in range(r0, (r1 or [r0])[0] + 1)] == free.tolist()
+            with np.load(out / r["solution"]) as sol:
+                assert np.all(sol["y"][free] == 0.0)  # as the README says: they constrain nothing
+        with np.load(out / r["file"]) as d:
+            u0, u1 = d["u_slice"]
+            assert 0 <= u0 < u1 <= qp["P"].shape[0] and d["s_slice"].shape == (2,)

@@ -10,7 +10,9 @@ from scipy.integrate import solve_ivp
 
 from mpcarm import Arm
 from mpcarm.problem import load_problem
+from mpcarm.references import make_reference
 from mpcarm.simulation import Plant, simulate
+from solvers_bench.grid import truncate
 
 PROBLEMS = Path(__file__).resolve().parents[1] / "problems"
 REQUIRED_KEYS = {
@@ -139,3 +141,43 @@ def test_save_writes_npz_and_summary(demo_run, tmp_path):
     assert REQUIRED_KEYS <= set(s)
     assert set(s["step_ms"]) >= {"median", "p99", "max"}
     assert not list((tmp_path / "out").glob("*.tmp"))
+
+
+def _documented_keys(doc: str) -> set[str]:
+    """The backticked names in the first cell of each row of the summary table of docs/simulation.md."""
+    import re
+
+    table = doc.split("`summary.json` keys:", 1)[1].split("\n\n", 2)[1]
+    return {name for line in table.splitlines() if line.startswith("| ")
+            for name in re.findall(r"`([^`]+)`", line.split("|")[1])}
+
+
+def test_every_summary_key_is_documented():
+    """Every key of ``summary()`` on a real short run appears in the summary table of docs/simulation.md."""
+    p = load_problem(PROBLEMS / "paper_demo.toml")
+    ref = make_reference(Arm(p.controller_arm()), p.path, p.path_limits, Ts=p.Ts, hold_start=p.hold_start,
+                         hold_end=p.hold_end)
+    keys = set(simulate(p, horizon=5, reference=truncate(ref, 15)).summary())
+    documented = _documented_keys((PROBLEMS.parent / "docs" / "simulation.md").read_text())
+    assert keys - documented == set()
+
+
+def test_inaccurate_solves_are_counted_apart_from_fallbacks():
+    """OSQP cold with a low iteration limit: steps it calls solved_inaccurate are used (not fallbacks) and counted."""
+    from mpcarm.cli import format_summary
+    from mpcarm.solvers import SolverSettings
+
+    p = load_problem(PROBLEMS / "limits_fast_move.toml")
+    ref = make_reference(Arm(p.controller_arm()), p.path, p.path_limits, Ts=p.Ts, hold_start=p.hold_start,
+                         hold_end=p.hold_end)
+    settings = replace(SolverSettings.default("osqp"), max_iter=200)
+    r = simulate(p, solver="osqp", horizon=5, reference=truncate(ref, 40), warm_start=False, settings=settings)
+    s = r.summary()
+    inaccurate = r.status == "solved_inaccurate"
+    assert s["inaccurate"] == int(np.sum(inaccurate)) > 0
+    assert s["statuses"]["solved_inaccurate"] == s["inaccurate"]
+    assert s["fallbacks"] == int(np.sum(np.char.startswith(r.status, "fallback")))
+    assert np.all(np.isfinite(r.cost[inaccurate]))  # the plan was used: J of the QP's own solution
+    text = format_summary(s)
+    row = next(line for line in text.splitlines() if line.strip().startswith("inaccurate solves"))
+    assert row.split()[2] == str(s["inaccurate"]) and "solved_inaccurate" in row

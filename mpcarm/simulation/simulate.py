@@ -20,6 +20,7 @@ from mpcarm.exceptions import ParameterError
 from mpcarm.problem import Problem
 from mpcarm.references import JointReference, make_reference
 from mpcarm.simulation.plant import Plant
+from mpcarm.solvers import Status
 
 
 def _atomic_write(path: FsPath, write: Any) -> None:
@@ -136,6 +137,7 @@ class SimulationResult:
             "step_ms_parts": parts,
             "deadline_misses": int(np.sum(self.step_times[:, 3] > self.problem.Ts)),
             "fallbacks": int(self.fallbacks),
+            "inaccurate": int(np.sum(self.status == Status.SOLVED_INACCURATE.value)),
             "iterations": ({"median": float(np.median(self.iterations)), "max": int(np.max(self.iterations))}
                            if self.iterations is not None and len(self.iterations) and np.all(self.iterations >= 0)
                            else None),
