@@ -69,7 +69,7 @@ def _family_names(family: str) -> list[str]:
 
 
 def available() -> list[str]:
-    """Names of the installed backends, e.g. ``["qr", "osqp", "clarabel", "qpsolvers:daqp", ...]``."""
+    """Names of the installed backends, e.g. ``["qr", "osqp", "clarabel", "daqp", "qpsolvers:daqp", ..., "cvxpy"]``."""
     names = [n for n in _BUILTIN if _load_builtin(n) is not None]
     for family in _FAMILIES:
         names += _family_names(family)
