@@ -1,9 +1,10 @@
 """Command line of mpcarm: ``mpcarm run PROBLEM``.
 
-``mpcarm run PROBLEM [--solver S] [--formulation F] [--horizon N] [--out DIR] [--force] [--debug]`` loads a
-problem file (:func:`mpcarm.problem.load_problem`), runs the closed loop
+``mpcarm run PROBLEM [--solver S] [--formulation F] [--horizon N] [--out DIR] [--format png,svg,pdf] [--force]
+[--debug]`` loads a problem file (:func:`mpcarm.problem.load_problem`), runs the closed loop
 (:func:`mpcarm.simulation.simulate`), prints a summary table and writes ``result.npz``,
-``summary.json`` and ``fig6.png`` into ``DIR`` (default ``runs/<problem name>``).
+``summary.json`` and ``fig6.png`` (and ``fig6.svg``, ``fig6.pdf`` with ``--format``) into ``DIR``
+(default ``runs/<problem name>``).
 
 Exit codes
 ----------
@@ -62,6 +63,17 @@ def _horizon(text: str) -> int:
     return value
 
 
+def _formats(text: str) -> tuple[str, ...]:
+    """``--format``: comma-separated figure formats out of png, svg, pdf."""
+    from mpcarm.report.figure6 import FORMATS
+
+    names = tuple(dict.fromkeys(x.strip().lower() for x in text.split(",") if x.strip()))
+    bad = [x for x in names if x not in FORMATS]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"must be one or more of {', '.join(FORMATS)} (comma-separated), got {text!r}")
+    return names
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``mpcarm``.
 
@@ -79,7 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
         "run",
         help="run the closed loop of a problem file",
         description="Run the closed loop of a problem file; write result.npz, summary.json "
-                    "and fig6.png into the output folder.",
+                    "and fig6.png (or the fig6.* of --format) into the output folder.",
     )
     run.add_argument("problem", metavar="PROBLEM", help="problem file (TOML)")
     run.add_argument("--solver", metavar="S", default=None,
@@ -90,6 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="prediction horizon (overrides the problem's mpc.horizon)")
     run.add_argument("--out", metavar="DIR", default=None,
                      help="output folder (default: runs/<problem name>)")
+    run.add_argument("--format", metavar="F[,F]", type=_formats, default=("png",), dest="formats",
+                     help="figure formats, comma-separated: png (default), svg, pdf (vector); one fig6.<F> each")
     run.add_argument("--force", action="store_true",
                      help="write into DIR even if it is not empty (overwrites the run's files)")
     run.add_argument("--debug", action="store_true",
@@ -222,6 +236,7 @@ def run_command(
     out: str | Path | None = None,
     force: bool = False,
     stdout: TextIO | None = None,
+    formats: Sequence[str] = ("png",),
 ) -> dict[str, Path]:
     """Load, simulate, save and summarise one problem (the body of ``mpcarm run``).
 
@@ -241,12 +256,14 @@ def run_command(
         Write into a non-empty output folder.
     stdout : file, optional
         Where the summary goes (default ``sys.stdout``).
+    formats : sequence of str
+        Figure formats (``png``, ``svg``, ``pdf``): one ``fig6.<format>`` each.
 
     Returns
     -------
     dict of str to pathlib.Path
         The written files (absolute paths) by name: ``result.npz``, ``summary.json``,
-        ``fig6.png``.
+        ``fig6.png`` (or the ``fig6.*`` of ``formats``).
 
     Raises
     ------
@@ -254,18 +271,21 @@ def run_command(
         A user error (see the module docstring); nothing is written then.
     """
     from mpcarm.problem import load_problem
-    from mpcarm.report.figure6 import save_figure6
+    from mpcarm.report.figure6 import figure6, figure_format, save_figure6
     from mpcarm.simulation import simulate
 
     stream = sys.stdout if stdout is None else stdout
+    for f in formats:
+        figure_format(f"fig6.{f}")  # an unknown format fails before the run
     problem = load_problem(problem_file)
     out_dir = Path(out) if out is not None else Path("runs") / _slug(problem.name)
     check_output_dir(out_dir, force)
     result = simulate(problem, solver=solver, horizon=horizon, formulation=formulation)
     out_dir.mkdir(parents=True, exist_ok=True)
     npz, summ = result.save(out_dir)
-    fig = save_figure6(result, out_dir / "fig6.png")
-    files = {p.name: p.resolve() for p in (npz, summ, fig)}
+    drawn = figure6(result)
+    figs = [save_figure6(result, out_dir / f"fig6.{f}", figure=drawn) for f in formats]
+    files = {p.name: p.resolve() for p in (npz, summ, *figs)}
     print(format_summary(result.summary(), files), file=stream)
     return files
 
@@ -317,7 +337,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         with warnings.catch_warnings():
             warnings.showwarning = _one_line_warnings(warnings.showwarning)
             run_command(args.problem, solver=args.solver, horizon=args.horizon, formulation=args.formulation,
-                        out=args.out, force=args.force)
+                        out=args.out, force=args.force, formats=args.formats)
         return 0
     except KeyboardInterrupt:
         if debug:

@@ -259,3 +259,21 @@ def test_a_known_poor_formulation_is_one_warning_line(tmp_path, capsys):
     warning_lines = [line for line in lines if line.startswith("warning: ")]
     assert len(warning_lines) == 1 and "qpsolvers:highs on the sparse formulation" in warning_lines[0]
     assert not any("FormulationWarning" in line or "warnings.warn" in line for line in lines)
+
+
+def test_format_writes_vector_figures(tmp_path: Path) -> None:
+    """``--format svg,pdf`` writes fig6.svg and fig6.pdf (and no PNG); a bad format is a one-line error."""
+    out = tmp_path / "vec"
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        code = main(["run", str(tiny_problem(tmp_path)), "--out", str(out), "--format", "svg,pdf"])
+    assert code == 0
+    assert sorted(p.name for p in out.iterdir()) == ["fig6.pdf", "fig6.svg", "result.npz", "summary.json"]
+    assert (out / "fig6.pdf").read_bytes().startswith(b"%PDF-") and b"<svg" in (out / "fig6.svg").read_bytes()
+    assert str(out / "fig6.svg") in buf.getvalue()
+
+
+def test_bad_format_is_a_user_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["run", str(tiny_problem(tmp_path)), "--out", str(tmp_path / "x"), "--format", "png,jpg"]) == 2
+    assert "--format" in error_lines(capsys.readouterr().err)[0]
+    assert not (tmp_path / "x").exists()

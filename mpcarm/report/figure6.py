@@ -8,18 +8,25 @@ Layout (6 rows x 2 columns; the left column holds positions, the right orientati
    :class:`~mpcarm.references.JointReference` (analytic derivatives of the timed path);
    the actual ones are finite differences (:func:`numpy.gradient`) of the simulated
    coordinates.
-5. Joint coordinates ``q1 .. q5`` (rad) left; tracking errors right (joint errors in mrad,
-   norm of the Cartesian position error in mm).
+5. Joint coordinates ``q1 .. q5`` (rad) left; tracking errors right: the joint errors
+   (mrad) on the left axis, the norm of the Cartesian position error (mm) on its own right
+   axis (one unit per axis).
 6. Control actions ``tau`` (N m) designed by the MPC left (planned, and applied after
    actuator saturation when the two differ); the MPC parameters used right.
 
-Throughout, the reference is drawn solid and the actual (simulated) trajectory dashed,
-one colour per coordinate. The caption under the axes repeats the MPC parameters
-(horizon N, Ts, the diagonals of Q_yW and Q_u, solver), the operating point, the payload
-and the tracking numbers (RMS and maximum Cartesian error, mm).
+Throughout, one colour per coordinate; the reference is a wide, light solid band and the
+actual (simulated) trajectory a thin dashed line with sparse markers on top of it, so that
+the two stay distinguishable where the tracking is exact (they coincide to the line width
+at the paper demo's errors). Each coordinate has its own marker, and coordinates sharing
+an axis place their markers at staggered samples, so that a coordinate whose curve lies
+under another (x under z, both 0.45 m, at point T) still shows. Legends sit above their
+axes, outside the data. The caption under the axes repeats the MPC parameters (horizon N,
+Ts, the diagonals of Q_yW and Q_u, solver), the operating point, the payload and the
+tracking numbers (RMS and maximum Cartesian error, mm).
 
 The figure is built on a bare :class:`matplotlib.figure.Figure` with an Agg canvas, so
-no pyplot global state is touched and no display is needed.
+no pyplot global state is touched and no display is needed. :func:`save_figure6` writes
+PNG, SVG or PDF (vector).
 """
 
 from __future__ import annotations
@@ -29,6 +36,7 @@ import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import matplotlib
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
@@ -45,14 +53,25 @@ FIGSIZE = (12.0, 14.0)
 DPI = 120
 """Resolution of the saved PNG (dots per inch)."""
 
+FORMATS = ("png", "svg", "pdf")
+"""File formats :func:`save_figure6` writes (SVG and PDF are vector formats)."""
+
+TITLE_LABEL = "Fig. 6"
+"""Default label that starts the title (``figure6(..., label=None)`` leaves it out)."""
+
 _POS = ("x", "y", "z")
 _ORI = ("b_y", "c_x")
 _ORI_TEX = (r"$b_y$", r"$c_x$")
 _POS_COLOURS = ("tab:blue", "tab:orange", "tab:green")
 _ORI_COLOURS = ("tab:purple", "tab:brown")
 _JOINT_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple")
-_REF = {"linestyle": "-", "linewidth": 1.6}
-_ACT = {"linestyle": "--", "linewidth": 1.2}
+_REF = {"linestyle": "-", "linewidth": 3.6, "alpha": 0.3, "solid_capstyle": "butt"}
+_ACT = {"linestyle": "--", "linewidth": 1.0, "markersize": 4.0, "markerfacecolor": "white",
+        "markeredgewidth": 0.9}
+_POS_MARKERS = ("o", "s", "^")
+_ORI_MARKERS = ("D", "v")
+_JOINT_MARKERS = ("o", "s", "^", "D", "v")
+_N_MARKS = 14  # markers per actual line
 _DERIV_NAMES = ("coordinates", "velocities", "accelerations", "jerks")
 _POS_UNITS = ("m", "m/s", r"m/s$^2$", r"m/s$^3$")
 _ORI_UNITS = ("rad", "rad/s", r"rad/s$^2$", r"rad/s$^3$")
@@ -123,8 +142,13 @@ def figure6_caption(result: SimulationResult) -> str:
         f"Tracking of point {p.path.point}: Cartesian error RMS {err['cart_rms']:.3g} mm, "
         f"max {err['cart_max']:.3g} mm; joint error RMS {err['joint_rms']:.3g} rad, "
         f"max {err['joint_max']:.3g} rad.  "
-        "Reference: solid lines; actual (simulated): dashed lines."
+        "Reference: wide light lines; actual (simulated): dashed lines with markers."
     )
+
+
+def _actual_handles(names: tuple[str, ...], colours: tuple[str, ...], markers: tuple[str, ...]) -> list[Line2D]:
+    """Legend handles of the coordinates: their colour and marker (the style legend explains the lines)."""
+    return [Line2D([], [], color=c, marker=m, label=n, **_ACT) for n, c, m in zip(names, colours, markers, strict=True)]
 
 
 def _parameter_text(result: SimulationResult) -> str:
@@ -149,6 +173,13 @@ def _parameter_text(result: SimulationResult) -> str:
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
 
 
+def _legend_above(ax: Axes, handles: list | None = None, ncol: int = 5) -> None:
+    """A frameless legend above the axes, right-aligned: outside the data."""
+    kw = {"handles": handles} if handles is not None else {}
+    ax.legend(**kw, loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=ncol, fontsize=7.5, frameon=False,
+              borderaxespad=0.15, handlelength=2.6, columnspacing=1.0)
+
+
 def _style_axes(ax: Axes, ylabel: str, show_x: bool) -> None:
     ax.set_ylabel(ylabel, fontsize=9)
     ax.grid(True, linewidth=0.4, alpha=0.6)
@@ -167,12 +198,21 @@ def _plot_pair(
     act: np.ndarray,
     names: tuple[str, ...],
     colours: tuple[str, ...],
+    markers: tuple[str, ...],
     clip: bool = False,
 ) -> bool:
-    """Plot reference (solid) and actual (dashed) columns; return True when clipped."""
+    """Plot reference (wide light band) and actual (dashed, markers) columns; return True when clipped.
+
+    All reference bands are drawn first, then the actual lines on top, in the order of ``names``;
+    the markers of coordinate j start at sample ``j * spacing / len(names)``, so curves lying on
+    one another keep their own markers visible.
+    """
+    spacing = max(len(t) // _N_MARKS, 1)
     for j, (name, colour) in enumerate(zip(names, colours, strict=True)):
-        ax.plot(t, ref[:, j], color=colour, label=name, **_REF)
-        ax.plot(t, act[:, j], color=colour, **_ACT)
+        ax.plot(t, ref[:, j], color=colour, label=f"{name} reference", **_REF)
+    for j, (name, colour, marker) in enumerate(zip(names, colours, markers, strict=True)):
+        ax.plot(t, act[:, j], color=colour, marker=marker, markevery=(j * spacing // len(names), spacing),
+                label=name, **_ACT)
     if not clip:
         return False
     lo, hi = float(np.min(ref)), float(np.max(ref))
@@ -185,7 +225,8 @@ def _plot_pair(
     return False
 
 
-def figure6(result: SimulationResult, path: str | os.PathLike[str] | None = None) -> Figure:
+def figure6(result: SimulationResult, path: str | os.PathLike[str] | None = None, *,
+            label: str | None = TITLE_LABEL) -> Figure:
     """Draw the paper's Fig. 6 for a closed-loop run.
 
     Parameters
@@ -193,19 +234,24 @@ def figure6(result: SimulationResult, path: str | os.PathLike[str] | None = None
     result : SimulationResult
         The run, from :func:`mpcarm.simulation.simulate`.
     path : str or os.PathLike, optional
-        When given, the figure is also written there as PNG (see :func:`save_figure6`).
+        When given, the figure is also written there, in the format of its suffix (see
+        :func:`save_figure6`).
+    label : str or None
+        What the title starts with (default ``"Fig. 6"``); None or ``""`` leaves it out, for a
+        paper that numbers its own figures.
 
     Returns
     -------
     matplotlib.figure.Figure
         A 12 x 14 inch figure with a 6 x 2 grid of axes (the bottom-right one holds the
-        parameter text and has its frame turned off); the caption is a figure text
-        under the axes, the title the figure's suptitle.
+        parameter text and has its frame turned off) and one more axes, the right-hand
+        (Cartesian error, mm) axis twinned with the tracking-error panel; the caption is a
+        figure text under the axes, the title the figure's suptitle.
     """
     fig = Figure(figsize=FIGSIZE, dpi=DPI)
     FigureCanvasAgg(fig)
-    grid = fig.add_gridspec(6, 2, left=0.075, right=0.985, top=0.945, bottom=0.075,
-                            hspace=0.28, wspace=0.17)
+    grid = fig.add_gridspec(6, 2, left=0.075, right=0.93, top=0.925, bottom=0.075,
+                            hspace=0.42, wspace=0.2)
     n = len(result.t)
     t = np.asarray(result.t)
     ref = result.reference
@@ -221,31 +267,37 @@ def figure6(result: SimulationResult, path: str | os.PathLike[str] | None = None
     # Rows 1-4: Cartesian coordinates and their derivatives.
     for k in range(4):
         left, right = axes[k]
-        clipped = _plot_pair(left, t, ref_y[k][:, :3], act_y[k][:, :3], _POS, _POS_COLOURS, clip=k == 3)
-        clipped |= _plot_pair(right, t, ref_y[k][:, 3:], act_y[k][:, 3:], _ORI_TEX, _ORI_COLOURS,
+        clipped = _plot_pair(left, t, ref_y[k][:, :3], act_y[k][:, :3], _POS, _POS_COLOURS, _POS_MARKERS,
+                             clip=k == 3)
+        clipped |= _plot_pair(right, t, ref_y[k][:, 3:], act_y[k][:, 3:], _ORI_TEX, _ORI_COLOURS, _ORI_MARKERS,
                               clip=k == 3)
-        note = "\n(actual clipped)" if clipped else ""
+        note = "\n[actual clipped]" if clipped else ""
         _style_axes(left, f"position {_DERIV_NAMES[k]}\n({_POS_UNITS[k]}){note}", show_x=False)
         _style_axes(right, f"orientation {_DERIV_NAMES[k]}\n({_ORI_UNITS[k]}){note}", show_x=False)
-    axes[0][0].legend(loc="best", framealpha=0.85, ncol=3, fontsize=8, frameon=True)
-    axes[0][1].legend(loc="best", framealpha=0.85, ncol=2, fontsize=8, frameon=True)
-    axes[0][0].set_title(f"Position of point {result.problem.path.point}", fontsize=10)
-    axes[0][1].set_title(f"Orientation of point {result.problem.path.point}", fontsize=10)
+    _legend_above(axes[0][0], _actual_handles(_POS, _POS_COLOURS, _POS_MARKERS), ncol=3)
+    _legend_above(axes[0][1], _actual_handles(_ORI_TEX, _ORI_COLOURS, _ORI_MARKERS), ncol=2)
+    axes[0][0].set_title(f"Position of point {result.problem.path.point}", fontsize=10, loc="left")
+    axes[0][1].set_title(f"Orientation of point {result.problem.path.point}", fontsize=10, loc="left")
 
     # Row 5: joint coordinates and tracking errors.
     q_names = tuple(f"$q_{j + 1}$" for j in range(5))
     ax_q, ax_e = axes[4]
-    _plot_pair(ax_q, t, np.asarray(result.q_ref), np.asarray(result.q), q_names, _JOINT_COLOURS)
+    _plot_pair(ax_q, t, np.asarray(result.q_ref), np.asarray(result.q), q_names, _JOINT_COLOURS, _JOINT_MARKERS)
     _style_axes(ax_q, "joint coordinates\n(rad)", show_x=False)
-    ax_q.legend(loc="best", framealpha=0.85, ncol=5, fontsize=8, frameon=True)
+    _legend_above(ax_q, _actual_handles(q_names, _JOINT_COLOURS, _JOINT_MARKERS))
     e_q = (np.asarray(result.q) - np.asarray(result.q_ref)) * 1e3
     for j in range(5):
-        ax_e.plot(t, e_q[:, j], color=_JOINT_COLOURS[j], linewidth=1.0,
-                  label=f"$q_{j + 1} - q_{{{j + 1},ref}}$")
+        ax_e.plot(t, e_q[:, j], color=_JOINT_COLOURS[j], linewidth=1.0, label=rf"$\Delta q_{j + 1}$")
     e_cart = np.linalg.norm(np.asarray(result.y)[:, :3] - np.asarray(result.y_ref)[:, :3], axis=1) * 1e3
-    ax_e.plot(t, e_cart, color="black", linewidth=1.6, label=r"$\|e_{xyz}\|$ (mm)")
-    _style_axes(ax_e, "tracking errors\n(mrad; mm)", show_x=False)
-    ax_e.legend(loc="best", framealpha=0.85, ncol=3, fontsize=7, frameon=True)
+    _style_axes(ax_e, "joint errors\n" + r"$\Delta q = q - q_{ref}$ (mrad)", show_x=False)
+    ax_c = ax_e.twinx()  # the Cartesian error in its own unit, on its own axis
+    ax_c.plot(t, e_cart, color="black", linewidth=1.1, label=r"$\|e_{xyz}\|$ (right)")
+    ax_c.set_ylabel("Cartesian position error (mm)", fontsize=9)
+    ax_c.tick_params(labelsize=8)
+    ax_c.margins(x=0.0)
+    ax_c.set_ylim(0.0, 1.05 * max(float(np.max(e_cart)), 1e-12))
+    handles = ax_e.get_lines() + ax_c.get_lines()
+    _legend_above(ax_e, handles, ncol=6)
 
     # Row 6: control actions and the MPC parameters.
     ax_u, ax_p = axes[5]
@@ -258,9 +310,9 @@ def figure6(result: SimulationResult, path: str | os.PathLike[str] | None = None
             ax_u.step(tu, result.tau_applied[:, j], where="post", color=_JOINT_COLOURS[j],
                       linestyle="--", linewidth=1.0)
     _style_axes(ax_u, "control actions\n(N m)", show_x=True)
-    ax_u.legend(loc="best", framealpha=0.85, ncol=5, fontsize=8, frameon=True)
+    _legend_above(ax_u)
     ax_u.set_title("planned (solid)" + (", applied after saturation (dashed)" if saturated
-                                        else " = applied (no saturation)"), fontsize=9)
+                                        else " = applied (no saturation)"), fontsize=9, loc="left", pad=14)
     for row in range(4):
         axes[row][1].tick_params(labelbottom=False)
     axes[4][1].tick_params(labelbottom=True)
@@ -273,12 +325,12 @@ def figure6(result: SimulationResult, path: str | os.PathLike[str] | None = None
 
     style_legend = [
         Line2D([], [], color="0.2", label="reference", **_REF),
-        Line2D([], [], color="0.2", label="actual (simulated)", **_ACT),
+        Line2D([], [], color="0.2", marker="o", label="actual (simulated)", **_ACT),
     ]
     fig.legend(handles=style_legend, loc="upper right", ncol=2, fontsize=9, frameon=False,
                bbox_to_anchor=(0.985, 0.995))
     p = result.problem
-    title = f"Fig. 6 - closed-loop run '{p.name}'"
+    title = f"{label} - closed-loop run '{p.name}'" if label else f"Closed-loop run '{p.name}'"
     if p.description:
         title += f"\n{p.description}"
     fig.suptitle(title, x=0.075, ha="left", y=0.995, va="top", fontsize=11)
@@ -288,12 +340,30 @@ def figure6(result: SimulationResult, path: str | os.PathLike[str] | None = None
     return fig
 
 
+def figure_format(path: str | os.PathLike[str], fmt: str | None = None) -> str:
+    """The file format of Fig. 6 for ``path``: ``fmt`` if given, else the suffix (``png``, ``svg``, ``pdf``).
+
+    Raises
+    ------
+    ParameterError
+        The format (or the suffix) is not one of :data:`FORMATS`.
+    """
+    from mpcarm.exceptions import ParameterError
+
+    name = (fmt if fmt is not None else Path(path).suffix.lstrip(".")).lower()
+    if name not in FORMATS:
+        what = f"format {fmt!r}" if fmt is not None else f"the suffix of {os.fspath(path)!r}"
+        raise ParameterError("format", f"{what} is not one of {', '.join(FORMATS)}", fmt or os.fspath(path))
+    return name
+
+
 def save_figure6(
     result: SimulationResult,
     path: str | os.PathLike[str],
     figure: Figure | None = None,
+    fmt: str | None = None,
 ) -> Path:
-    """Write Fig. 6 of a run as PNG, atomically.
+    """Write Fig. 6 of a run as PNG, SVG or PDF, atomically.
 
     The image goes to a temporary file in the destination folder, which is then renamed
     over ``path`` (:func:`os.replace`), so a reader never sees a half-written file.
@@ -306,19 +376,32 @@ def save_figure6(
         Destination file; its folder must exist.
     figure : matplotlib.figure.Figure, optional
         An already drawn :func:`figure6` of ``result`` (saves drawing it again).
+    fmt : {"png", "svg", "pdf"}, optional
+        File format; default: the suffix of ``path``. SVG and PDF are vector figures (text
+        kept as text in SVG, fonts embedded in PDF); PNG is written at :data:`DPI`.
 
     Returns
     -------
     pathlib.Path
         ``path``.
+
+    Raises
+    ------
+    ParameterError
+        An unknown format (or suffix, when ``fmt`` is not given).
     """
     dest = Path(path)
+    kind = figure_format(dest, fmt)
     fig = figure6(result) if figure is None else figure
     fd, tmp_name = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
     tmp = Path(tmp_name)
     try:
         with os.fdopen(fd, "wb") as fh:
-            fig.savefig(fh, format="png", dpi=DPI)
+            if kind == "svg":
+                with matplotlib.rc_context({"svg.fonttype": "none"}):  # text stays text (editable, searchable)
+                    fig.savefig(fh, format=kind)
+            else:
+                fig.savefig(fh, format=kind, dpi=DPI)
         os.chmod(tmp, 0o644)
         os.replace(tmp, dest)
     finally:
