@@ -1,4 +1,4 @@
-"""``python -m solvers_bench {run,report,study,export}``: the benchmark harness's command line.
+"""``python -m solvers_bench {run,report,study,export,realtime}``: the benchmark harness's command line.
 
 One BLAS thread is set before numpy is imported (timing runs are serial; study workers
 inherit the setting). User errors print one line ``error: ...`` and exit with status 2.
@@ -62,6 +62,14 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--backends", type=_csv(str), help="constrained backends compared with qr")
     s.add_argument("--mc-samples", type=int)
     s.add_argument("--max-steps", type=int)
+    rt = sub.add_parser("realtime", help="jitter and deadline misses per backend and horizon, pinned to one core")
+    rt.add_argument("--quick", action="store_true", help="paper_demo, qr and daqp, N 5, 60 steps (seconds)")
+    rt.add_argument("--out", default="realtime_results")
+    rt.add_argument("--problem", help="problem name or .toml path (default limits_fast_move)")
+    rt.add_argument("--backends", type=_csv(str))
+    rt.add_argument("--horizons", type=_csv(int))
+    rt.add_argument("--max-steps", type=int)
+    rt.add_argument("--core", type=int, help="core to pin to (default: the last one this process may use)")
     e = sub.add_parser("export", help="captured QPs as an .npz test set")
     e.add_argument("results")
     e.add_argument("--out", required=True)
@@ -110,6 +118,27 @@ def _run(args: argparse.Namespace, command: str) -> int:
     return 0
 
 
+def _realtime(args: argparse.Namespace, command: str) -> int:
+    from mpcarm.solvers import available
+    from solvers_bench.grid import problem_path
+    from solvers_bench.realtime import DEFAULT, QUICK, main_realtime
+
+    grid = QUICK if args.quick else DEFAULT
+    prob = args.problem or grid.problem
+    if not problem_path(prob).exists():
+        raise UserError(f"no problem file {problem_path(prob)}")
+    unknown = [b for b in args.backends or () if b not in available()]
+    if unknown:
+        raise UserError(f"backend(s) not available: {', '.join(unknown)} (available: {', '.join(available())})")
+    if any(h < 1 for h in args.horizons or ()) or (args.max_steps is not None and args.max_steps < 1):
+        raise UserError("horizons and --max-steps must be >= 1")
+    if args.core is not None and hasattr(os, "sched_getaffinity") and args.core not in os.sched_getaffinity(0):
+        raise UserError(f"--core {args.core} is not a core this process may use ({sorted(os.sched_getaffinity(0))})")
+    print(main_realtime(Path(args.out), args.quick, args.problem, args.backends, args.horizons, args.max_steps,
+                        args.core, command))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit status."""
     argv = sys.argv[1:] if argv is None else argv
@@ -136,6 +165,8 @@ def main(argv: list[str] | None = None) -> int:
             print(main_study(Path(args.out), args.quick, args.scheduler, list(args.problems or []) or None,
                              list(args.backends or []) or None, args.mc_samples, args.max_steps, command))
             return 0
+        if args.cmd == "realtime":
+            return _realtime(args, command)
         if args.cmd == "export":
             from solvers_bench.export import export
 

@@ -102,6 +102,9 @@ def test_export_readable_with_numpy_scipy(results: Path, tmp_path: Path) -> None
     ["report", "/nonexistent/dir"],
     ["export", "/nonexistent/dir", "--out", "/tmp/x"],
     ["study", "other-study"],
+    ["realtime", "--backends", "nope"],
+    ["realtime", "--problem", "no_such_problem"],
+    ["realtime", "--core", "9999"],
 ])
 def test_user_errors_one_line_exit_2(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
     assert main(argv) == 2
@@ -207,3 +210,48 @@ def test_no_open_loop_still_captures_and_export_writes_readme(tmp_path: Path) ->
         with np.load(out / r["file"]) as d:
             u0, u1 = d["u_slice"]
             assert 0 <= u0 < u1 <= qp["P"].shape[0] and d["s_slice"].shape == (2,)
+
+
+def test_longest_run_of_misses() -> None:
+    from solvers_bench.realtime import longest_run
+
+    assert longest_run(np.array([], dtype=bool)) == 0
+    assert longest_run(np.array([False, True, True, False, True, True, True])) == 3
+    assert longest_run(np.ones(4, dtype=bool)) == 4
+
+
+def test_realtime_quick_run_structure(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``realtime --quick``: pinned to one core, one BLAS thread, load recorded; numbers agree with the samples."""
+    import os
+
+    affinity = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    assert main(["realtime", "--quick", "--out", str(tmp_path)]) == 0
+    assert (os.sched_getaffinity(0) if affinity is not None else None) == affinity  # restored
+    data = json.loads((tmp_path / "realtime.json").read_text())
+    m = data["machine"]
+    if affinity is not None:
+        assert m["core"] in affinity and m["affinity_before"] == sorted(affinity)
+    assert len(m["load_before"]) == 3 and len(m["load_after"]) == 3 and set(m["blas_threads"]) == {1}
+    deadlines = data["grid"]["deadlines_ms"]
+    assert deadlines == [10.0, 5.0, 2.0]
+    assert {(r["backend"], r["horizon"]) for r in data["runs"]} == {("qr", 5), ("daqp", 5)}
+    for r in data["runs"]:
+        with np.load(tmp_path / "realtime_steps" / r["samples"]) as d:
+            t = d["total_ms"]
+        assert r["steps"] == len(t) > 0 and r["median_ms"] == pytest.approx(np.median(t))
+        assert r["median_ms"] <= r["p90_ms"] <= r["p99_ms"] <= r["p99.9_ms"] <= r["max_ms"]
+        for dl in deadlines:
+            late = [x > dl for x in t]
+            worst, run = 0, 0
+            for flag in late:  # the longest run of consecutive misses, counted step by step
+                run = run + 1 if flag else 0
+                worst = max(worst, run)
+            assert r["misses"][f"{dl:g}"] == sum(late) and r["worst_run"][f"{dl:g}"] == worst
+    md = (tmp_path / "realtime.md").read_text()
+    for needle in ("## Distribution (ms)", "## Deadline misses", "worst run at 2 ms", "Machine load", "pinned to core",
+                   "![step-time histogram](realtime_hist.png)", "![step-time CDF](realtime_cdf.png)"):
+        assert needle in md, needle
+    assert sum(line.startswith("| qr | 5 |") for line in md.splitlines()) == 2  # one row in each table
+    for png in ("realtime_hist.png", "realtime_cdf.png"):
+        assert (tmp_path / png).read_bytes().startswith(b"\x89PNG") and (tmp_path / png).stat().st_size > 5000
+    assert str(tmp_path / "realtime.md") in capsys.readouterr().out

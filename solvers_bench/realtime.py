@@ -1,0 +1,312 @@
+"""``python -m solvers_bench realtime``: jitter and deadlines of the controller step, per backend and horizon.
+
+What an embedded user asks before choosing a backend: not the median step time but its
+distribution, how often a step misses its sampling period, and how many misses come in a row
+(one late step is absorbed by holding the torque; a run of them is not).
+
+The process is pinned to one core (``os.sched_setaffinity``) and runs with one BLAS thread
+(the thread variables set by ``solvers_bench.__main__`` and ``threadpoolctl``), serially, and
+records the machine load (``os.getloadavg``) before and after, since other work on the machine
+shows up in the tail. Each (backend, horizon) is one closed-loop :func:`mpcarm.simulation.simulate`
+run; its per-step ``total`` time (model + build + solve + torque) after ``warmup`` discarded
+steps is the sample. Deadlines are checked at Ts = 10, 5 and 2 ms whatever the problem's own Ts
+(the step's work does not depend on Ts, the controller's model does: a 2 ms column answers
+"could this backend run at 500 Hz", on this problem's QP sizes).
+
+Output in ``--out``: ``realtime.json`` (every number), ``realtime.md`` (tables), ``realtime_hist.png``
+(histograms) and ``realtime_cdf.png`` (empirical CDFs with the deadlines), ``realtime_steps/*.npz``
+(the samples).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from solvers_bench.results import atomic_save_npz, atomic_write_text, write_machine
+
+DEADLINES_MS = (10.0, 5.0, 2.0)
+"""Sampling periods (ms) at which deadline misses are counted."""
+
+PERCENTILES = (50.0, 90.0, 99.0, 99.9)
+
+
+@dataclass(frozen=True)
+class RealtimeGrid:
+    """What the real-time study runs.
+
+    Attributes
+    ----------
+    problem : str
+        Problem name (``problems/NAME.toml``) or path.
+    backends : tuple of str
+        Backends (missing ones are skipped and listed).
+    horizons : tuple of int
+    max_steps : int or None
+        Truncate the run to this many steps (None: the whole reference).
+    warmup : int
+        Steps left out of the sample.
+    deadlines_ms : tuple of float
+    core : int or None
+        The core to pin the process to (None: the last core the process may use).
+    """
+
+    problem: str
+    backends: tuple[str, ...]
+    horizons: tuple[int, ...]
+    max_steps: int | None = None
+    warmup: int = 10
+    deadlines_ms: tuple[float, ...] = DEADLINES_MS
+    core: int | None = None
+
+
+DEFAULT = RealtimeGrid(problem="limits_fast_move", backends=("qr", "osqp", "clarabel", "daqp", "qpsolvers:daqp"),
+                       horizons=(10, 20))
+QUICK = RealtimeGrid(problem="paper_demo", backends=("qr", "daqp"), horizons=(5,), max_steps=60)
+
+
+def longest_run(mask: np.ndarray) -> int:
+    """Length of the longest run of consecutive True values in ``mask`` (0 when there is none).
+
+    Parameters
+    ----------
+    mask : numpy.ndarray of bool, shape (K,)
+
+    Returns
+    -------
+    int
+    """
+    m = np.asarray(mask, dtype=bool)
+    if not m.any():
+        return 0
+    edges = np.diff(np.concatenate([[0], m.astype(np.int8), [0]]))
+    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    return int(np.max(stops - starts))
+
+
+def step_statistics(total_ms: np.ndarray, deadlines_ms: Sequence[float]) -> dict[str, Any]:
+    """Distribution, deadline misses and the worst run of consecutive misses of one sample of step times.
+
+    Parameters
+    ----------
+    total_ms : numpy.ndarray, shape (K,)
+        Step times (ms), in the order of the steps.
+    deadlines_ms : sequence of float
+
+    Returns
+    -------
+    dict
+        ``steps``, ``median_ms``, ``p90_ms``, ``p99_ms``, ``p99.9_ms``, ``max_ms``, ``mean_ms``,
+        ``std_ms`` and, per deadline ``D`` (as text, e.g. ``"10"``), ``misses[D]`` (steps longer
+        than D), ``miss_rate[D]`` and ``worst_run[D]`` (longest run of consecutive misses).
+    """
+    t = np.asarray(total_ms, dtype=float)
+    out: dict[str, Any] = {"steps": int(len(t))}
+    for p in PERCENTILES:
+        out["median_ms" if p == 50.0 else f"p{p:g}_ms"] = float(np.percentile(t, p))
+    out |= {"max_ms": float(np.max(t)), "mean_ms": float(np.mean(t)), "std_ms": float(np.std(t))}
+    out["misses"], out["miss_rate"], out["worst_run"] = {}, {}, {}
+    for d in deadlines_ms:
+        late = t > d
+        key = f"{d:g}"
+        out["misses"][key] = int(np.sum(late))
+        out["miss_rate"][key] = float(np.mean(late)) if len(t) else 0.0
+        out["worst_run"][key] = longest_run(late)
+    return out
+
+
+def pin_to_one_core(core: int | None = None) -> tuple[int | None, set[int] | None]:
+    """Pin this process to one core; return (the core, the previous affinity), or (None, None) where unsupported."""
+    if not hasattr(os, "sched_setaffinity"):
+        return None, None
+    before = os.sched_getaffinity(0)
+    chosen = max(before) if core is None else core
+    if chosen not in before:
+        raise ValueError(f"core {chosen} is not one this process may use ({sorted(before)})")
+    os.sched_setaffinity(0, {chosen})
+    return chosen, before
+
+
+def _load() -> list[float] | None:
+    try:
+        return [float(x) for x in os.getloadavg()]
+    except (AttributeError, OSError):
+        return None
+
+
+def run_realtime(grid: RealtimeGrid, out: Path, command: str = "", progress: bool = True) -> dict[str, Any]:
+    """Run the study and write its files into ``out``; return what ``realtime.json`` holds.
+
+    Parameters
+    ----------
+    grid : RealtimeGrid
+    out : pathlib.Path
+    command : str
+        The command line, recorded.
+    progress : bool
+        Show a progress bar.
+
+    Returns
+    -------
+    dict
+        ``machine`` (with ``core``, ``load_before``, ``load_after``, BLAS threads), ``grid``,
+        ``skipped`` (backends not installed) and ``runs``: one entry per (backend, horizon)
+        with ``backend``, ``horizon``, ``formulation``, ``fallbacks``, ``inaccurate`` and the
+        numbers of :func:`step_statistics`.
+    """
+    from threadpoolctl import threadpool_info, threadpool_limits
+    from tqdm import tqdm
+
+    from mpcarm import Arm
+    from mpcarm.problem import load_problem
+    from mpcarm.references import make_reference
+    from mpcarm.simulation import simulate
+    from mpcarm.solvers import available
+    from solvers_bench.grid import problem_path, truncate
+
+    out.mkdir(parents=True, exist_ok=True)
+    problem = load_problem(problem_path(grid.problem))
+    ref = truncate(make_reference(Arm(problem.controller_arm()), problem.path, problem.path_limits, Ts=problem.Ts,
+                                  hold_start=problem.hold_start, hold_end=problem.hold_end), grid.max_steps)
+    avail = set(available())
+    backends = [b for b in grid.backends if b in avail]
+    skipped = [b for b in grid.backends if b not in avail]
+    cells = [(b, h) for b in backends for h in grid.horizons]
+    runs: list[dict[str, Any]] = []
+    load_before = _load()
+    core, before = pin_to_one_core(grid.core)
+    try:
+        with threadpool_limits(limits=1):
+            blas_threads = [lib.get("num_threads") for lib in threadpool_info()]
+            for backend, horizon in tqdm(cells, desc="realtime", unit="run", disable=not progress):
+                res = simulate(problem, solver=backend, horizon=horizon, reference=ref)
+                total_ms = res.step_times[grid.warmup:, 3] * 1e3 if len(res.step_times) > grid.warmup \
+                    else res.step_times[:, 3] * 1e3
+                s = res.summary()
+                name = f"{backend.replace(':', '-')}__N{horizon}.npz"
+                atomic_save_npz(out / "realtime_steps" / name, total_ms=total_ms, status=res.status.astype("U32"))
+                runs.append({"backend": backend, "horizon": horizon, "formulation": s["formulation"],
+                             "fallbacks": s["fallbacks"], "inaccurate": s["inaccurate"], "samples": name,
+                             **step_statistics(total_ms, grid.deadlines_ms)})
+    finally:
+        if before is not None:
+            os.sched_setaffinity(0, before)
+    load_after = _load()
+    machine = write_machine(out, {"command": command, "realtime_grid": asdict(grid)})
+    data = {"machine": {"cpu": machine.get("cpu"), "cores": machine.get("cores"), "core": core,
+                        "affinity_before": sorted(before) if before is not None else None,
+                        "load_before": load_before, "load_after": load_after, "blas_threads": blas_threads,
+                        "date": machine.get("date"), "command": command},
+            "grid": asdict(grid), "problem": problem.name, "Ts_problem_ms": problem.Ts * 1e3,
+            "skipped": skipped, "runs": runs}
+    atomic_write_text(out / "realtime.json", json.dumps(data, indent=2) + "\n")
+    _plots(out, data)
+    atomic_write_text(out / "realtime.md", markdown(data))
+    return data
+
+
+def _label(r: dict[str, Any]) -> str:
+    return f"{r['backend']} N={r['horizon']}"
+
+
+def _plots(out: Path, data: dict[str, Any]) -> None:
+    """``realtime_hist.png`` and ``realtime_cdf.png``."""
+    from matplotlib.figure import Figure
+
+    runs = data["runs"]
+    samples = [np.load(out / "realtime_steps" / r["samples"])["total_ms"] for r in runs]
+    deadlines = data["grid"]["deadlines_ms"]
+    lo = max(min((float(np.min(s)) for s in samples if len(s)), default=0.01), 1e-3)
+    hi = max(max((float(np.max(s)) for s in samples if len(s)), default=10.0), max(deadlines))
+    bins = np.geomspace(lo * 0.9, hi * 1.1, 60)
+    for kind in ("hist", "cdf"):
+        fig = Figure(figsize=(9, 5), dpi=100, layout="constrained")
+        ax = fig.add_subplot()
+        for i, (r, s) in enumerate(zip(runs, samples, strict=True)):
+            colour = f"C{i % 10}"
+            if kind == "hist":
+                ax.hist(s, bins=bins, histtype="step", color=colour, label=_label(r))
+            else:
+                x = np.sort(s)
+                ax.step(x, np.arange(1, len(x) + 1) / len(x), where="post", color=colour, label=_label(r))
+        for d in deadlines:
+            ax.axvline(d, color="k", ls=":", lw=0.9)
+            ax.annotate(f"Ts = {d:g} ms", (d, 1.0), xycoords=("data", "axes fraction"), rotation=90, va="top",
+                        ha="right", fontsize=7)
+        ax.set_xscale("log")
+        ax.set_xlabel("controller step time (ms)")
+        ax.set_ylabel("steps" if kind == "hist" else "fraction of steps ≤ t")
+        ax.set_title(f"{data['problem']}: step-time {'histogram' if kind == 'hist' else 'CDF'} "
+                     f"(one core, one BLAS thread)")
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+        fig.savefig(out / f"realtime_{kind}.png")
+
+
+def markdown(data: dict[str, Any]) -> str:
+    """The report ``realtime.md`` of :func:`run_realtime`'s data."""
+    m, runs = data["machine"], data["runs"]
+    dl = [f"{d:g}" for d in data["grid"]["deadlines_ms"]]
+
+    def load(v: list[float] | None) -> str:
+        return "?" if v is None else " / ".join(f"{x:.2f}" for x in v)
+
+    lines = [
+        "# Real-time study: jitter and deadlines", "",
+        f"Command `{m['command'] or 'python -m solvers_bench realtime'}`, date {m['date']}. Problem "
+        f"`{data['problem']}` (its own Ts {data['Ts_problem_ms']:g} ms), "
+        f"{runs[0]['steps'] if runs else 0} timed steps per run after {data['grid']['warmup']} discarded. "
+        f"Process pinned to core {m['core']} of {m['cpu']} ({m['cores']} cores), BLAS threads {m['blas_threads']}, "
+        "runs serial. Step time: `perf_counter` around the controller step (model, build, solve, torque).", "",
+        f"Machine load (1 / 5 / 15 min) before {load(m['load_before'])}, after {load(m['load_after'])}: a load "
+        "near or above the number of cores means other work shared the CPU and the tail (p99.9, max, runs of "
+        "misses) is partly theirs.", "",
+        "## Distribution (ms)", "",
+        "| backend | N | formulation | median | p90 | p99 | p99.9 | max | mean ± std | fallbacks | inaccurate |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in runs:
+        lines.append(f"| {r['backend']} | {r['horizon']} | {r['formulation']} | {r['median_ms']:.3f} | "
+                     f"{r['p90_ms']:.3f} | {r['p99_ms']:.3f} | {r['p99.9_ms']:.3f} | {r['max_ms']:.3f} | "
+                     f"{r['mean_ms']:.3f} ± {r['std_ms']:.3f} | {r['fallbacks']} | {r['inaccurate']} |")
+    lines += ["", "## Deadline misses", "",
+              "Steps longer than Ts, of the timed steps, and the worst run of consecutive misses (a controller "
+              "that holds the last torque over a late step survives one miss; a run of them is a run of "
+              "open-loop periods).", "",
+              "| backend | N | " + " | ".join(f"misses at {d} ms | worst run at {d} ms" for d in dl) + " |",
+              "|---|---|" + "---|---|" * len(dl)]
+    for r in runs:
+        cells = " | ".join(f"{r['misses'][d]}/{r['steps']} ({100 * r['miss_rate'][d]:.1f} %) | {r['worst_run'][d]}"
+                           for d in dl)
+        lines.append(f"| {r['backend']} | {r['horizon']} | {cells} |")
+    if data["skipped"]:
+        lines += ["", f"Not installed, skipped: {', '.join(data['skipped'])}."]
+    lines += ["", "## Plots", "", "![step-time histogram](realtime_hist.png)", "",
+              "![step-time CDF](realtime_cdf.png)", "",
+              "## Limitations", "",
+              "- A Python process on a general-purpose OS, not a real-time kernel: the tail includes the "
+              "interpreter, the garbage collector and the scheduler; a C controller on an RTOS has another.",
+              "- One run per cell on one machine; the p99.9 and the max rest on a few steps.",
+              "- The deadline columns other than the problem's own Ts reuse its step times: the QP sizes do "
+              "not depend on Ts, but the limits that bind (and the solver's work) may.", ""]
+    return "\n".join(lines)
+
+
+def main_realtime(out: Path, quick: bool, problem: str | None, backends: Sequence[str] | None,
+                  horizons: Sequence[int] | None, max_steps: int | None, core: int | None, command: str,
+                  progress: bool = True) -> Path:
+    """Build the grid from the command line, run it, and return the path of ``realtime.md``."""
+    import dataclasses
+
+    grid = QUICK if quick else DEFAULT
+    over = {k: v for k, v in (("problem", problem), ("backends", tuple(backends or ()) or None),
+                              ("horizons", tuple(horizons or ()) or None), ("max_steps", max_steps),
+                              ("core", core)) if v is not None}
+    grid = dataclasses.replace(grid, **over)
+    run_realtime(grid, out, command, progress)
+    return out / "realtime.md"
