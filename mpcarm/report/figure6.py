@@ -216,7 +216,9 @@ def _plot_pair(
     if not clip:
         return False
     lo, hi = float(np.min(ref)), float(np.max(ref))
-    span = max(hi - lo, 1e-12)
+    if hi - lo <= 1e-9:  # a flat reference gives no range to clip to (it would zoom into round-off)
+        return False
+    span = hi - lo
     a_lo, a_hi = np.nanmin(act), np.nanmax(act)
     if np.isfinite(a_lo) and (a_lo < lo - _JERK_CLIP * span or a_hi > hi + _JERK_CLIP * span):
         pad = 0.5 * span
