@@ -1,4 +1,4 @@
-"""``python -m solvers_bench {run,report,study,export}``: the benchmark harness's command line.
+"""``python -m solvers_bench {run,report,study,export,realtime}``: the benchmark harness's command line.
 
 One BLAS thread is set before numpy is imported (timing runs are serial; study workers
 inherit the setting). User errors print one line ``error: ...`` and exit with status 2.
@@ -68,6 +68,14 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--mc-samples", type=int)
     s.add_argument("--max-steps", type=int)
     add_results_options(s, "study")
+    rt = sub.add_parser("realtime", help="jitter and deadline misses per backend and horizon, pinned to one core")
+    rt.add_argument("--quick", action="store_true", help="paper_demo, qr and daqp, N 5, 60 steps (seconds)")
+    rt.add_argument("--out", default="realtime_results")
+    rt.add_argument("--problem", help="problem name or .toml path (default limits_fast_move)")
+    rt.add_argument("--backends", type=_csv(str))
+    rt.add_argument("--horizons", type=_csv(int))
+    rt.add_argument("--max-steps", type=int)
+    rt.add_argument("--core", type=int, help="core to pin to (default: the last one this process may use)")
     e = sub.add_parser("export", help="captured QPs as an .npz test set")
     e.add_argument("results")
     e.add_argument("--out", required=True)
@@ -82,7 +90,7 @@ def _run(args: argparse.Namespace, command: str) -> int:
     from solvers_bench.grid import DEFAULT, FULL, QUICK, problem_path
     from solvers_bench.open_loop import run_open_loop
     from solvers_bench.report import write_report
-    from solvers_bench.results import write_machine
+    from solvers_bench.results import QP_DIR, QP_INDEX, write_machine
 
     grid = QUICK if args.quick else FULL if getattr(args, "full", False) else DEFAULT
     over = {k: getattr(args, k) for k in ("problems", "backends", "horizons", "formulations", "repeats", "max_steps",
@@ -106,6 +114,9 @@ def _run(args: argparse.Namespace, command: str) -> int:
     with threadpool_limits(limits=1):
         ran, skipped = run_closed_loop(grid, out, avail)
         print(f"closed loop: {ran} runs, {skipped} already done", file=sys.stderr)
+        if not (out / QP_DIR / QP_INDEX).exists():
+            print("no QPs captured (no constrained backend in the grid): `export` has nothing to write and the "
+                  "open-loop pass nothing to solve", file=sys.stderr)
         if grid.open_loop:
             ran, skipped = run_open_loop(grid, out, avail)
             print(f"open loop: {ran} solves, {skipped} already done", file=sys.stderr)
@@ -129,6 +140,27 @@ def _write_results(args: argparse.Namespace, out: Path, report: Path, title: str
     path = write_result(args.results_name, title, command, from_report(report.read_text(), drop), machine,
                         args.results, machine.get("date"), note)
     print(f"written {path}")
+
+
+def _realtime(args: argparse.Namespace, command: str) -> int:
+    from mpcarm.solvers import available
+    from solvers_bench.grid import problem_path
+    from solvers_bench.realtime import DEFAULT, QUICK, main_realtime
+
+    grid = QUICK if args.quick else DEFAULT
+    prob = args.problem or grid.problem
+    if not problem_path(prob).exists():
+        raise UserError(f"no problem file {problem_path(prob)}")
+    unknown = [b for b in args.backends or () if b not in available()]
+    if unknown:
+        raise UserError(f"backend(s) not available: {', '.join(unknown)} (available: {', '.join(available())})")
+    if any(h < 1 for h in args.horizons or ()) or (args.max_steps is not None and args.max_steps < 1):
+        raise UserError("horizons and --max-steps must be >= 1")
+    if args.core is not None and hasattr(os, "sched_getaffinity") and args.core not in os.sched_getaffinity(0):
+        raise UserError(f"--core {args.core} is not a core this process may use ({sorted(os.sched_getaffinity(0))})")
+    print(main_realtime(Path(args.out), args.quick, args.problem, args.backends, args.horizons, args.max_steps,
+                        args.core, command))
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -163,6 +195,8 @@ def main(argv: list[str] | None = None) -> int:
             print(report)
             _write_results(args, Path(args.out), report, "Constrained against unconstrained MPC", ("Trajectories",))
             return 0
+        if args.cmd == "realtime":
+            return _realtime(args, command)
         if args.cmd == "export":
             from solvers_bench.export import export
 

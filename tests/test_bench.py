@@ -55,6 +55,7 @@ def test_run_writes_rows_machine_and_report(results: Path) -> None:
     for r in closed:
         assert float(r["total_median_ms"]) > 0 and int(r["timed_steps"]) == 30
         assert float(r["cartesian_rms_mm"]) >= 0
+        assert int(r["inaccurate"]) == json.loads(r["statuses"]).get("solved_inaccurate", 0)
     opened = read_rows(results / "open_loop.csv")
     assert opened and {r["start"] for r in opened} == {"cold", "warm"}
     assert all(r["success"] == "True" for r in opened)
@@ -62,7 +63,7 @@ def test_run_writes_rows_machine_and_report(results: Path) -> None:
     assert machine["cores"] >= 1 and machine["versions"]["numpy"] and "thread_env" in machine
     md = (results / "report.md").read_text()
     for section in ("## Closed loop", "## Open loop", "## Limitations", "shifted geom. mean",
-                    "successes slower than Ts", "Solver options that differ", "check_duality_gap"):
+                    "successes slower than Ts", "Solver options that differ", "check_duality_gap", "| inaccurate |"):
         assert section in md
     assert (results / "report.html").read_text().count("<img") >= 4
     for png in ("steps_paper_demo.png", "horizon_paper_demo.png", "open_loop.png", "pareto.png", "tracking.png"):
@@ -102,6 +103,9 @@ def test_export_readable_with_numpy_scipy(results: Path, tmp_path: Path) -> None
     ["report", "/nonexistent/dir"],
     ["export", "/nonexistent/dir", "--out", "/tmp/x"],
     ["study", "other-study"],
+    ["realtime", "--backends", "nope"],
+    ["realtime", "--problem", "no_such_problem"],
+    ["realtime", "--core", "9999"],
 ])
 def test_user_errors_one_line_exit_2(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
     assert main(argv) == 2
@@ -119,6 +123,7 @@ def test_study_process_pool(tmp_path: Path) -> None:
     assert len(rows) == 6 and all(r["status"] == "ok" for r in rows)
     md = (tmp_path / "study.md").read_text()
     assert "What the limits cost" in md and "Monte Carlo" in md
+    assert "path-parameter limits" in md and "| inaccurate |" in md  # why the fast move lags; honest statuses
     assert (tmp_path / "overlay_limits_fast_move_p0.25.png").exists()
     assert len(json.loads(rows[0]["near_tau"])) == 5
 
@@ -175,3 +180,79 @@ def test_rebuild_comparison_agrees_with_daqp() -> None:
         assert rows[label]["max_u_diff"] < 1e-6, label  # exact active-set solutions of the same QPs
     assert all(np.isfinite(r["median"]) and r["median"] > 0 for r in rows.values())
     assert "| variant |" in rebuild.markdown(res)
+
+
+def test_no_open_loop_still_captures_and_export_writes_readme(tmp_path: Path) -> None:
+    """``run --no-open-loop`` captures the QPs; ``export`` documents them, with the rows free on both sides."""
+    from solvers_bench.export import load_qp
+
+    res, out = tmp_path / "res", tmp_path / "set"
+    assert main(["run", "--quick", "--no-open-loop", "--problems", "limits_fast_move", "--backends", "clarabel",
+                 "--formulations", "sparse", "--horizons", "5", "--max-steps", "25", "--out", str(res)]) == 0
+    assert not (res / "open_loop.csv").exists() or not read_rows(res / "open_loop.csv")
+    assert main(["export", str(res), "--out", str(out)]) == 0
+    rows = read_rows(out / "index.csv")
+    assert {r["step"] for r in rows} >= {"0"}
+    text = (out / "README.md").read_text()
+    for needle in ("## Format", "## Sign convention of y", "## Licence", "## Provenance", "[start, stop]",
+                   "Explicit zeros are kept", "A'y = 0", json.loads((res / "machine.json").read_text())["command"]):
+        assert needle in text, needle
+    for r in rows:
+        qp = load_qp(out / r["file"])
+        free = np.flatnonzero(np.isneginf(qp["l"]) & np.isposinf(qp["u"]))
+        listed = [line for line in text.splitlines() if line.startswith(f"| {r['file']} |")]
+        assert bool(listed) == bool(len(free)), r["file"]
+        if len(free):  # the first move's rate-limit rows, free at step 0 only
+            assert r["step"] == "0"
+            ranges = [tuple(map(int, part.split("-"))) for part in listed[0].split("|")[2].split(",")]
+            assert [i for r0, *r1 in ranges for i in range(r0, (r1 or [r0])[0] + 1)] == free.tolist()
+            with np.load(out / r["solution"]) as sol:
+                assert np.all(sol["y"][free] == 0.0)  # as the README says: they constrain nothing
+        with np.load(out / r["file"]) as d:
+            u0, u1 = d["u_slice"]
+            assert 0 <= u0 < u1 <= qp["P"].shape[0] and d["s_slice"].shape == (2,)
+
+
+def test_longest_run_of_misses() -> None:
+    from solvers_bench.realtime import longest_run
+
+    assert longest_run(np.array([], dtype=bool)) == 0
+    assert longest_run(np.array([False, True, True, False, True, True, True])) == 3
+    assert longest_run(np.ones(4, dtype=bool)) == 4
+
+
+def test_realtime_quick_run_structure(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``realtime --quick``: pinned to one core, one BLAS thread, load recorded; numbers agree with the samples."""
+    import os
+
+    affinity = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    assert main(["realtime", "--quick", "--out", str(tmp_path)]) == 0
+    assert (os.sched_getaffinity(0) if affinity is not None else None) == affinity  # restored
+    data = json.loads((tmp_path / "realtime.json").read_text())
+    m = data["machine"]
+    if affinity is not None:
+        assert m["core"] in affinity and m["affinity_before"] == sorted(affinity)
+    assert len(m["load_before"]) == 3 and len(m["load_after"]) == 3 and set(m["blas_threads"]) == {1}
+    deadlines = data["grid"]["deadlines_ms"]
+    assert deadlines == [10.0, 5.0, 2.0]
+    assert {(r["backend"], r["horizon"]) for r in data["runs"]} == {("qr", 5), ("daqp", 5)}
+    for r in data["runs"]:
+        with np.load(tmp_path / "realtime_steps" / r["samples"]) as d:
+            t = d["total_ms"]
+        assert r["steps"] == len(t) > 0 and r["median_ms"] == pytest.approx(np.median(t))
+        assert r["median_ms"] <= r["p90_ms"] <= r["p99_ms"] <= r["p99.9_ms"] <= r["max_ms"]
+        for dl in deadlines:
+            late = [x > dl for x in t]
+            worst, run = 0, 0
+            for flag in late:  # the longest run of consecutive misses, counted step by step
+                run = run + 1 if flag else 0
+                worst = max(worst, run)
+            assert r["misses"][f"{dl:g}"] == sum(late) and r["worst_run"][f"{dl:g}"] == worst
+    md = (tmp_path / "realtime.md").read_text()
+    for needle in ("## Distribution (ms)", "## Deadline misses", "worst run at 2 ms", "Machine load", "pinned to core",
+                   "![step-time histogram](realtime_hist.png)", "![step-time CDF](realtime_cdf.png)"):
+        assert needle in md, needle
+    assert sum(line.startswith("| qr | 5 |") for line in md.splitlines()) == 2  # one row in each table
+    for png in ("realtime_hist.png", "realtime_cdf.png"):
+        assert (tmp_path / png).read_bytes().startswith(b"\x89PNG") and (tmp_path / png).stat().st_size > 5000
+    assert str(tmp_path / "realtime.md") in capsys.readouterr().out
