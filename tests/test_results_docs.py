@@ -15,7 +15,6 @@ ROOT = Path(__file__).resolve().parents[1]
 #: A typed timing ("13 ms", "0.4 µs", "60 us") or a typed count of steps or QPs ("246 of 265 steps").
 FIGURE = re.compile(r"\b\d+(\.\d+)?\s?(ms|µs|us)\b|\b\d+ of (the )?\d+\b")
 #: Directories the lead and another helper are still cleaning (their figures are listed, not failed).
-PENDING = ("mpcarm/control/", "mpcarm/solvers/")
 
 
 def test_micro_bench_writes_a_generated_results_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -63,15 +62,9 @@ def _typed_figures() -> list[tuple[str, int, str]]:
 
 
 def test_no_typed_figures_in_mpcarm() -> None:
-    hits = [h for h in _typed_figures() if not h[0].startswith(PENDING)]
+    hits = [h for h in _typed_figures()]
     assert not hits, "typed measured figures (state the fact, link docs/results/):\n" + "\n".join(
         f"{f}:{i}: {line}" for f, i, line in hits)
-
-
-@pytest.mark.xfail(strict=False, reason="mpcarm/control/ and mpcarm/solvers/ are being cleaned in other branches")
-def test_no_typed_figures_in_control_and_solvers() -> None:
-    hits = [h for h in _typed_figures() if h[0].startswith(PENDING)]
-    assert not hits, "typed measured figures:\n" + "\n".join(f"{f}:{i}: {line}" for f, i, line in hits)
 
 
 @pytest.mark.parametrize("path", sorted((ROOT / "docs" / "results").glob("*.md")), ids=lambda p: p.name)

@@ -29,8 +29,8 @@ violation. For the penalty to be exact, ``rho1`` must exceed the constraints' mu
 which scale with the output weights: with ``qy`` about 1 they stay below a few units (a
 tracking error of 0.1 rad over a 20-step horizon gives about 4); scale ``rho1`` with ``qy^2``.
 A much larger ``rho1`` is not safer: it makes the QP badly conditioned, and first-order
-solvers (OSQP) then converge slowly and inaccurately (measured: 1e3 cost OSQP 4x the
-iterations and 1e-1 errors in the first move on the fast-move QPs; 10 gives 2e-7).
+solvers (OSQP) then converge slowly and inaccurately on the fast-move QPs (CHANGELOG.md has
+the measurement that chose 10).
 """
 
 from __future__ import annotations

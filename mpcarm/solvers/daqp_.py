@@ -9,8 +9,8 @@ Cholesky factor ``H = R'R`` and ``y = R z``,
 This is the square-root idea of the paper's eq. (27) applied to the constrained criterion: R is
 the upper triangular factor the paper's QR method computes. DAQP forms ``A R^-1`` for every
 row, in plain loops, at every set-up, and factors its working set one row at a time: for the
-condensed MPC QP (115 variables, 715 rows) that is over 1 ms, while the optimum has only a few
-dozen active rows and, warm-started, DAQP needs about one iteration. This backend therefore
+condensed MPC QP (hundreds of rows) that dominates the step (docs/results/breakdown.md), while the
+optimum has only a few dozen active rows and, warm-started, DAQP needs about one iteration. This backend therefore
 
 1. factors ``H = R'R`` with LAPACK (``dpotrf``) and computes ``v`` (``dtrtrs``);
 2. **checks the previous active set first**: with the rows ``W`` that were active at the last
