@@ -141,18 +141,19 @@ def open_loop_table(rows: list[dict[str, str]], deadline_us: float
 def solver_options() -> list[str]:
     """Where mpcarm's options for a solver reached through qpsolvers differ from the solver's defaults."""
     from mpcarm.solvers import qpsolvers_
+    from mpcarm.solvers.profiles import PROFILES
 
-    out = [f"- `qpsolvers:{solver}`, both formulations: "
-           + ", ".join(f"`{k}={v!r}`" for k, v in opts.items()) + " (the solver's default differs; the reason is "
-           "in `mpcarm/solvers/qpsolvers_.py`, `SOLVER_DEFAULTS`)"
-           for solver, opts in qpsolvers_.SOLVER_DEFAULTS.items()]
+    out = [f"- `qpsolvers:{name}`, both formulations: "
+           + ", ".join(f"`{k}={v!r}`" for k, v in p.route("qpsolvers").fixed.items()) + " (the solver's default "
+           "differs; the reason is in its profile, `mpcarm/solvers/profiles.py`)"
+           for name, p in PROFILES.items() if p.route("qpsolvers").fixed]
     out += [f"- `qpsolvers:{solver}`, sparse formulation: the solver gets the augmented Hessian "
             f"`P + rho A_eq' A_eq` (and `q - rho A_eq' b`), rho = {qpsolvers_.AUGMENT_RHO:g}, because it needs a "
             "Hessian definite on the whole space (`DEFINITE_ONLY`); the optimum is the QP's" for solver in
             qpsolvers_.DEFINITE_ONLY]
     out.append("- The tolerances and iteration limits every backend gets from `SolverSettings.default` are mapped to "
-               "each solver's keywords (`TOLERANCE_KEYWORDS` in `mpcarm/solvers/qpsolvers_.py`; the native "
-               "backends in their modules).")
+               "each solver's keywords by the solver profiles (`mpcarm/solvers/profiles.py`, one keyword map per "
+               "route).")
     return out
 
 

@@ -147,7 +147,7 @@ def test_breakdown_times_each_call_of_a_step():
         str(Path(__file__).resolve().parents[1] / "problems" / "limits_fast_move.toml"), "daqp", "condensed", 5, 10,
         paths)}
     assert set(paths) <= {"active set check", "daqp"} and paths["active set check"] > 0
-    for label in ("QP builder: update", "daqp: update", "daqp: solve", "controller: KKT check", "step: total"):
+    for label in ("QP builder: update", "daqp: update", "daqp: solve", "controller: acceptance check", "step: total"):
         assert rows[label][0] > 0 and rows[label][1] >= rows[label][0]
     assert rows["step: total"][0] > rows["daqp: solve"][0]
     from mpcarm.solvers.daqp_ import DAQPBackend

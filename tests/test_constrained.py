@@ -14,6 +14,7 @@ from mpcarm.control.mpc import MPC
 from mpcarm.exceptions import FormulationWarning, ParameterError
 from mpcarm.problem import load_problem
 from mpcarm.qp import QP
+from mpcarm.qp import _kernel as qp_kernel
 from mpcarm.simulation import simulate
 from mpcarm.solvers import SolverSettings, available, get_backend
 
@@ -555,7 +556,7 @@ def test_kkt_check_matches_dense_numpy(captured):
         Ax = A @ x
         primal = np.max(np.maximum(qp.l - Ax, 0) + np.maximum(Ax - qp.u, 0))
         dual = np.max(np.abs(P @ x + qp.q + A.T @ s.y))
-        got = _kernel.kkt_check(qp.P.indptr, qp.P.indices, qp.P.data, qp.q, qp.A.indptr, qp.A.indices, qp.A.data,
+        got = qp_kernel.kkt_check(qp.P.indptr, qp.P.indices, qp.P.data, qp.q, qp.A.indptr, qp.A.indices, qp.A.data,
                                 qp.l, qp.u, x, s.y, True)
         assert got[0] == pytest.approx(primal, rel=1e-12, abs=1e-15)
         assert got[2] == pytest.approx(dual, rel=1e-12, abs=1e-15)
@@ -564,6 +565,6 @@ def test_kkt_check_matches_dense_numpy(captured):
         np.testing.assert_allclose(qp.hess_dot(x), P @ x, rtol=1e-13, atol=1e-15)
         np.testing.assert_allclose(qp.AT_dot(s.y), A.T @ s.y, rtol=1e-13, atol=1e-15)
         x[3] = np.nan
-        bad = _kernel.kkt_check(qp.P.indptr, qp.P.indices, qp.P.data, qp.q, qp.A.indptr, qp.A.indices, qp.A.data,
+        bad = qp_kernel.kkt_check(qp.P.indptr, qp.P.indices, qp.P.data, qp.q, qp.A.indptr, qp.A.indices, qp.A.data,
                                 qp.l, qp.u, x, s.y, True)
         assert bad[0] == np.inf and bad[2] == np.inf

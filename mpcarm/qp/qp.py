@@ -60,7 +60,7 @@ class QP:
         For the condensed form, the square-root form ``(A_ls, b_ls)`` of its cost without
         slacks, eq. (27), used by the "qr" backend.
     P_dense, A_dense : numpy.ndarray or None, shapes (n, n) and (m, n)
-        For the condensed form, when a backend asks for them (``QPBuilder.want_dense``): the
+        For the condensed form, when a backend asks for them (``Builder.want_dense``): the
         symmetric Hessian and A as dense arrays (C order), filled in the same pass as P and A.
         Dense BLAS products on them are 3-4x faster than sparse loops: A is 27 % full.
     """
