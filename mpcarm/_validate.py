@@ -1,10 +1,28 @@
-"""Validation of scalar inputs, shared by the modules that take numbers from users."""
+"""Validation of user inputs, shared by the modules that take numbers from users.
+
+Every check raises :class:`mpcarm.ParameterError` whose ``field`` names the input (and, for a
+per-joint vector, the entry: ``"limits.q_min[2]"``) and whose message says what was expected;
+the message of a vector names the joint too (``(joint 3)``). :mod:`mpcarm.problem` turns these
+into :class:`mpcarm.ProblemFileError` naming the dotted key and the file.
+
+Helpers: :func:`number` (a finite float), :func:`horizon` (an integer in 1..1000),
+:func:`seconds` (a finite duration in a range), :func:`joint_vector` (5 finite numbers, one
+per joint) and :func:`joint_order` (one joint vector below another).
+"""
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from mpcarm.exceptions import ParameterError
+
+NJ = 5
+"""Joints of the arm (the length of a joint vector)."""
+
+HORIZON_MAX = 1000
+"""Largest prediction horizon N accepted anywhere (steps)."""
 
 
 def number(field: str, value: object, *, lower: float | None = None, strict: bool = False) -> float:
@@ -18,8 +36,14 @@ def number(field: str, value: object, *, lower: float | None = None, strict: boo
         A real number; booleans and strings are refused (``float("3")`` would accept one).
     lower : float, optional
         Lower bound; ``strict`` makes it exclusive.
+    strict : bool
+        Make ``lower`` exclusive.
+
+    Returns
+    -------
+    float
     """
-    if isinstance(value, (bool, str, bytes)):
+    if isinstance(value, (bool, np.bool_, str, bytes)):
         raise ParameterError(field, f"must be a number, got {value!r}", value)
     try:
         v = float(value)  # type: ignore[arg-type]
@@ -30,3 +54,152 @@ def number(field: str, value: object, *, lower: float | None = None, strict: boo
     if lower is not None and (v <= lower if strict else v < lower):
         raise ParameterError(field, f"must be finite and {'>' if strict else '>='} {lower:g}, got {value!r}", value)
     return v
+
+
+def horizon(name: str, value: object) -> int:
+    """``value`` as a prediction horizon: an integer in ``[1, HORIZON_MAX]``.
+
+    Parameters
+    ----------
+    name : str
+        Name reported in the error (``"horizon"``, ``"mpc.horizon"``, ``"--horizon"``).
+    value : object
+        An integer (Python or numpy); booleans, floats and strings are refused.
+
+    Returns
+    -------
+    int
+
+    Raises
+    ------
+    ParameterError
+        Not an integer, or outside ``[1, HORIZON_MAX]``.
+    """
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) \
+            or not 1 <= value <= HORIZON_MAX:
+        raise ParameterError(name, f"must be an integer in [1, {HORIZON_MAX}], got {value!r}", value)
+    return int(value)
+
+
+def seconds(name: str, value: object, *, lo: float = 0.0, hi: float | None = None, lo_open: bool = False) -> float:
+    """``value`` as a finite duration in seconds within ``[lo, hi]``.
+
+    Parameters
+    ----------
+    name : str
+        Name reported in the error (``"Ts"``, ``"mpc.time_budget"``).
+    value : object
+        A real number of seconds; booleans and strings are refused.
+    lo : float
+        Lower bound (s), inclusive unless ``lo_open``.
+    hi : float, optional
+        Upper bound (s), inclusive; ``None`` for none.
+    lo_open : bool
+        Make ``lo`` exclusive (``> lo``).
+
+    Returns
+    -------
+    float
+
+    Raises
+    ------
+    ParameterError
+        Not a number, not finite, or out of range; the message gives the range in s.
+    """
+    if isinstance(value, (bool, np.bool_, str, bytes)):
+        raise ParameterError(name, f"must be a number of seconds, got {value!r}", value)
+    try:
+        v = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError) as exc:
+        raise ParameterError(name, f"must be a number of seconds, got {value!r}", value) from exc
+    below = v <= lo if lo_open else v < lo
+    if not math.isfinite(v) or below or (hi is not None and v > hi):
+        if hi is None:
+            want = f"a finite number of seconds {'>' if lo_open else '>='} {lo:g}"
+        else:
+            want = f"finite and lie in {'(' if lo_open else '['}{lo:g}, {hi:g}] s"
+        raise ParameterError(name, f"must be {want}, got {value!r}", value)
+    return v
+
+
+def _entry(name: str, j: int) -> str:
+    return f"{name}[{j}]"
+
+
+def joint_vector(
+    name: str, value: object, *, positive: bool = False, allow_zero: bool = False, scalar_ok: bool = True
+) -> np.ndarray:
+    """``value`` as a (5,) float array, one finite entry per joint.
+
+    Parameters
+    ----------
+    name : str
+        Name reported in the error (``"weights.qu"``, ``"limits.tau_max"``).
+    value : object
+        5 numbers, or (``scalar_ok``) one number used for every joint. Booleans and strings
+        are refused.
+    positive : bool
+        Every entry must be > 0 (>= 0 with ``allow_zero``).
+    allow_zero : bool
+        With ``positive``, accept 0.
+    scalar_ok : bool
+        Accept one number for all joints.
+
+    Returns
+    -------
+    numpy.ndarray, shape (5,)
+        A new array.
+
+    Raises
+    ------
+    ParameterError
+        Wrong shape or type (``field`` is ``name``), or a bad entry: then ``field`` is
+        ``"name[j]"`` and the message names the joint, e.g.
+        ``weights.qu[1]: (joint 2) must be > 0, got 0``.
+    """
+    want = f"{NJ} numbers" + (" or one number" if scalar_ok else "")
+    if isinstance(value, np.ndarray):
+        bad = value.dtype.kind not in "iufO"  # booleans, strings, complex
+    else:
+        entries = value if isinstance(value, (list, tuple)) else [value]
+        bad = any(isinstance(v, (bool, np.bool_, str, bytes)) for v in entries)
+    if bad:
+        raise ParameterError(name, f"must be {want}, got {value!r}", value)
+    try:
+        arr = np.asarray(value, dtype=float)
+        if arr.shape != (NJ,) and not (scalar_ok and arr.ndim == 0):
+            raise ValueError(arr.shape)
+        arr = np.broadcast_to(arr, (NJ,)).copy()
+    except (TypeError, ValueError) as exc:
+        raise ParameterError(name, f"must be {want}, got {value!r}", value) from exc
+    for j, v in enumerate(arr):
+        if not math.isfinite(v):
+            raise ParameterError(_entry(name, j), f"(joint {j + 1}) must be finite, got {v}", value)
+        if positive and (v < 0.0 or (v == 0.0 and not allow_zero)):
+            raise ParameterError(_entry(name, j), f"(joint {j + 1}) must be {'>=' if allow_zero else '>'} 0, got {v:g}",
+                                 value)
+    return arr
+
+
+def joint_order(lo_name: str, lo: np.ndarray, hi_name: str, hi: np.ndarray) -> None:
+    """Check ``lo[j] < hi[j]`` for every joint (a joint range ``q_min < q_max``).
+
+    Parameters
+    ----------
+    lo_name, hi_name : str
+        Names reported in the error (``"limits.q_min"``, ``"limits.q_max"``).
+    lo, hi : numpy.ndarray, shape (5,)
+        The two vectors (already checked by :func:`joint_vector`).
+
+    Raises
+    ------
+    ParameterError
+        The first joint whose ``lo`` is not below ``hi``: ``field`` is ``"lo_name[j]"`` and the
+        message names the joint and both values.
+    """
+    for j in range(len(lo)):
+        if not lo[j] < hi[j]:
+            raise ParameterError(
+                _entry(lo_name, j), f"(joint {j + 1}) must be below {_entry(hi_name, j)} = {hi[j]:g}, got {lo[j]:g}",
+                lo,
+            )

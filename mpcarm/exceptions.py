@@ -24,11 +24,14 @@ class ParameterError(MpcarmError, ValueError):
         Name of the offending field, e.g. ``"masses"`` or ``"inertias[2]"``.
     value : Any
         The value that was given (may be ``None`` when the field is missing).
+    message : str
+        What is wrong, without the field (the string of the error is ``"field: message"``).
     """
 
     def __init__(self, field: str, message: str, value: Any = None) -> None:
         self.field = field
         self.value = value
+        self.message = message
         super().__init__(f"{field}: {message}")
 
 
