@@ -181,7 +181,7 @@ def joint_vector(
     return arr
 
 
-def joint_order(lo_name: str, lo: np.ndarray, hi_name: str, hi: np.ndarray) -> None:
+def joint_order(lo_name: str, lo: np.ndarray, hi_name: str, hi: np.ndarray, *, blame: str = "lo") -> None:
     """Check ``lo[j] < hi[j]`` for every joint (a joint range ``q_min < q_max``).
 
     Parameters
@@ -190,16 +190,21 @@ def joint_order(lo_name: str, lo: np.ndarray, hi_name: str, hi: np.ndarray) -> N
         Names reported in the error (``"limits.q_min"``, ``"limits.q_max"``).
     lo, hi : numpy.ndarray, shape (5,)
         The two vectors (already checked by :func:`joint_vector`).
+    blame : {"lo", "hi"}
+        Which vector the error names as ``field`` (the one the user set).
 
     Raises
     ------
     ParameterError
-        The first joint whose ``lo`` is not below ``hi``: ``field`` is ``"lo_name[j]"`` and the
-        message names the joint and both values.
+        The first joint whose ``lo`` is not below ``hi``: ``field`` is ``"lo_name[j]"`` (or
+        ``"hi_name[j]"``) and the message names the joint and both values, e.g.
+        ``limits.q_min[2]: (joint 3) must be below limits.q_max[2] = 1, got 2``.
     """
     for j in range(len(lo)):
         if not lo[j] < hi[j]:
-            raise ParameterError(
-                _entry(lo_name, j), f"(joint {j + 1}) must be below {_entry(hi_name, j)} = {hi[j]:g}, got {lo[j]:g}",
-                lo,
-            )
+            if blame == "hi":
+                raise ParameterError(_entry(hi_name, j),
+                                     f"(joint {j + 1}) must be above {_entry(lo_name, j)} = {lo[j]:g}, got {hi[j]:g}",
+                                     hi)
+            raise ParameterError(_entry(lo_name, j),
+                                 f"(joint {j + 1}) must be below {_entry(hi_name, j)} = {hi[j]:g}, got {lo[j]:g}", lo)
