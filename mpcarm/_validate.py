@@ -153,8 +153,8 @@ def joint_vector(
     Raises
     ------
     ParameterError
-        Wrong shape or type (``field`` is ``name``), or a bad entry: then ``field`` is
-        ``"name[j]"`` and the message names the joint, e.g.
+        Wrong shape or type, or a bad single number (``field`` is ``name``), or a bad entry of
+        a vector: then ``field`` is ``"name[j]"`` and the message names the joint, e.g.
         ``weights.qu[1]: (joint 2) must be > 0, got 0``.
     """
     want = f"{NJ} numbers" + (" or one number" if scalar_ok else "")
@@ -169,15 +169,16 @@ def joint_vector(
         arr = np.asarray(value, dtype=float)
         if arr.shape != (NJ,) and not (scalar_ok and arr.ndim == 0):
             raise ValueError(arr.shape)
-        arr = np.broadcast_to(arr, (NJ,)).copy()
     except (TypeError, ValueError) as exc:
         raise ParameterError(name, f"must be {want}, got {value!r}", value) from exc
+    scalar = arr.ndim == 0
+    arr = np.broadcast_to(arr, (NJ,)).copy()
     for j, v in enumerate(arr):
+        field, joint = (name, "") if scalar else (_entry(name, j), f"(joint {j + 1}) ")
         if not math.isfinite(v):
-            raise ParameterError(_entry(name, j), f"(joint {j + 1}) must be finite, got {v}", value)
+            raise ParameterError(field, f"{joint}must be finite, got {v}", value)
         if positive and (v < 0.0 or (v == 0.0 and not allow_zero)):
-            raise ParameterError(_entry(name, j), f"(joint {j + 1}) must be {'>=' if allow_zero else '>'} 0, got {v:g}",
-                                 value)
+            raise ParameterError(field, f"{joint}must be {'>=' if allow_zero else '>'} 0, got {v:g}", value)
     return arr
 
 

@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any, NoReturn, TextIO
 
 from mpcarm import __version__
+from mpcarm._validate import HORIZON_MAX, horizon
 from mpcarm.exceptions import FormulationWarning, MpcarmError
 
 PROG = "mpcarm"
@@ -52,14 +53,11 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _horizon(text: str) -> int:
-    """``--horizon``: an integer >= 1 (the upper bound is the controller's)."""
+    """``--horizon``: an integer in 1..1000 (:func:`mpcarm._validate.horizon`, as ``mpc.horizon``)."""
     try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {value}")
-    return value
+        return horizon("--horizon", int(text))
+    except ValueError:  # not an integer, or ParameterError (a ValueError): out of range
+        raise argparse.ArgumentTypeError(f"must be an integer in [1, {HORIZON_MAX}], got {text!r}") from None
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -12,7 +12,36 @@ from typing import Any
 
 
 class MpcarmError(Exception):
-    """Base class of every error raised by mpcarm."""
+    """Base class of every error raised by mpcarm.
+
+    Attributes
+    ----------
+    problem_file : str or None
+        The problem file whose content caused the error (its path or its unknown solver), when
+        the error was raised by running one; ``str()`` then starts ``"<file>: <key>: "`` like a
+        :class:`ProblemFileError`. Set by :meth:`in_problem`.
+    problem_key : str or None
+        The dotted key of that file, e.g. ``"path.segments[1]"`` or ``"mpc.solver"``.
+    """
+
+    problem_file: str | None = None
+    problem_key: str | None = None
+
+    def in_problem(self, path: str | None, key: str) -> MpcarmError:
+        """Record that the error comes from ``key`` of the problem file ``path`` (no-op if ``None``).
+
+        Returns
+        -------
+        MpcarmError
+            ``self``, to be re-raised.
+        """
+        if path is not None:
+            self.problem_file, self.problem_key = path, key
+        return self
+
+    def __str__(self) -> str:
+        text = super().__str__()
+        return text if self.problem_file is None else f"{self.problem_file}: {self.problem_key}: {text}"
 
 
 class ParameterError(MpcarmError, ValueError):

@@ -14,7 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from mpcarm.arm.parameters import NJ, ArmParameters
+from mpcarm import _validate
+from mpcarm.arm.parameters import ArmParameters
 from mpcarm.control.constraints import GROUPS, LimitSettings
 from mpcarm.control.mpc import Weights
 from mpcarm.exceptions import MpcarmError, ParameterError, PathError, ProblemFileError
@@ -133,6 +134,23 @@ class _Table:
             raise self.error(name, f"must be <= {hi}, got {value}")
         return value
 
+    def checked(self, name: str, check: Any, default: Any = _MISSING, **kw: Any) -> Any:
+        """``check(dotted key, value, **kw)``, a :mod:`mpcarm._validate` helper.
+
+        Its ParameterError becomes a ProblemFileError naming the key (and the joint) and the file.
+        """
+        value = self.get(name, default)
+        try:
+            return check(self._k(name), value, **kw)
+        except ParameterError as exc:
+            raise ProblemFileError(exc.field, exc.message, self.src) from exc
+
+    def joints(self, name: str, default: Any = _MISSING, **kw: Any) -> np.ndarray | None:
+        """A per-joint vector (:func:`mpcarm._validate.joint_vector`), or ``None`` when absent by default."""
+        if self.get(name, default) is None:
+            return None
+        return self.checked(name, _validate.joint_vector, default, **kw)
+
     def integer(self, name: str, default: Any = _MISSING, lo: int | None = None, hi: int | None = None) -> int:
         value = self.get(name, default)
         if isinstance(value, bool) or not isinstance(value, int):
@@ -205,15 +223,15 @@ def _read_path(t: _Table) -> tuple[Path, PathLimits, float, float]:
         j_max=lim.number("j_max", lo=0.0, strict_lo=True),
     )
     lim.finish()
-    hold_start = t.number("hold_start", 0.2, lo=0.0, hi=60.0)
-    hold_end = t.number("hold_end", 0.5, lo=0.0, hi=60.0)
+    hold_start = t.checked("hold_start", _validate.seconds, 0.2, lo=0.0, hi=60.0)
+    hold_end = t.checked("hold_end", _validate.seconds, 0.5, lo=0.0, hi=60.0)
     t.finish()
     try:
         path = Path(start=start, segments=segments, point=point, s=s)
     except PathError as exc:  # a degenerate segment (an arc through collinear points, ...)
         raise t.error(f"segments[{exc.segment}]", str(exc)) from exc
     except ParameterError as exc:
-        raise t.error(exc.field, str(exc)) from exc
+        raise t.error(exc.field, exc.message) from exc
     return path, limits, hold_start, hold_end
 
 
@@ -234,53 +252,58 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
         try:
             arm = ArmParameters.load(arm_path)
         except MpcarmError as exc:
-            raise ProblemFileError("arm.file", str(exc), source) from exc
+            raise ProblemFileError("arm.file", str(exc), source) from exc  # names the arm file
 
     path, path_limits, hold_start, hold_end = _read_path(top.table("path", required=True))
 
     mpc = top.table("mpc", required=True)
-    Ts = mpc.number("Ts", 0.01, lo=1e-5, hi=1.0)
-    horizon = mpc.integer("horizon", 20, lo=1, hi=1000)
+    Ts = mpc.checked("Ts", _validate.seconds, 0.01, lo=1e-5, hi=1.0)
+    horizon = mpc.checked("horizon", _validate.horizon, 20)
     solver = mpc.string("solver", "qr")
     formulation = mpc.string("formulation", "auto", choices=("auto", "condensed", "sparse"))
     time_budget = mpc.get("time_budget", None)
     if time_budget is not None:
-        time_budget = mpc.number("time_budget", lo=0.0, strict_lo=True)
+        time_budget = mpc.checked("time_budget", _validate.seconds, lo=0.0, lo_open=True)
     wt = mpc.table("weights")
-    try:
-        weights = Weights(qy=wt.vector("qy", NJ, 1.0, scalar_ok=True), qu=wt.vector("qu", NJ, 0.01, scalar_ok=True))
-    except MpcarmError as exc:
-        raise ProblemFileError("mpc.weights", str(exc), source) from exc
+    qy = wt.joints("qy", 1.0, positive=True, allow_zero=True)
+    qu = wt.joints("qu", 0.01, positive=True)
     wt.finish()
+    weights = Weights(qy=qy, qu=qu)
     mpc.finish()
 
     lt = top.table("limits")
     soft_t = lt.table("soft")
     soft = {g: soft_t.boolean(g, LimitSettings().soft[g]) for g in GROUPS}
     soft_t.finish()
+    q_min = lt.joints("q_min", None, scalar_ok=False)
+    q_max = lt.joints("q_max", None, scalar_ok=False)
+    if q_min is not None or q_max is not None:  # the range against the other end (the arm's if not set)
+        try:
+            _validate.joint_order("limits.q_min" if q_min is not None else "the arm's q_min",
+                                  arm.q_min if q_min is None else q_min,
+                                  "limits.q_max" if q_max is not None else "the arm's q_max",
+                                  arm.q_max if q_max is None else q_max, blame="lo" if q_min is not None else "hi")
+        except ParameterError as exc:
+            raise ProblemFileError(exc.field, exc.message, source) from exc
     try:
         limits = LimitSettings(
             torque=lt.boolean("torque", True),
             velocity=lt.boolean("velocity", True),
             position=lt.boolean("position", True),
-            tau_max=lt.vector("tau_max", NJ, None, positive=True),
-            qd_max=lt.vector("qd_max", NJ, None, positive=True),
-            q_min=lt.vector("q_min", NJ, None),
-            q_max=lt.vector("q_max", NJ, None),
-            du_max=lt.vector("du_max", NJ, None, scalar_ok=True, positive=True),
+            tau_max=lt.joints("tau_max", None, scalar_ok=False, positive=True),
+            qd_max=lt.joints("qd_max", None, scalar_ok=False, positive=True),
+            q_min=q_min,
+            q_max=q_max,
+            du_max=lt.joints("du_max", None, positive=True),
             soft=soft,
             soft_l1=lt.number("soft_l1", 10.0, lo=0.0, strict_lo=True),
             soft_l2=lt.number("soft_l2", 0.1, lo=0.0, strict_lo=True),
             margin=lt.number("margin", 0.005, lo=0.0, hi=0.49),
         )
-        lim = limits.resolved(arm)
-    except ProblemFileError:
-        raise
-    except MpcarmError as exc:
-        raise ProblemFileError(getattr(exc, "field", "limits"), str(exc), source) from exc
+        limits.resolved(arm)
+    except ParameterError as exc:  # not expected after the checks above; named all the same
+        raise ProblemFileError(exc.field, exc.message, source) from exc
     lt.finish()
-    if np.any(lim.q_min >= lim.q_max):
-        raise ProblemFileError("limits.q_min", "every q_min must be below q_max", source)
 
     st = top.table("simulation")
     sim = SimulationSettings(

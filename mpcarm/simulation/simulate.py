@@ -16,7 +16,7 @@ from mpcarm.arm.arm import Arm
 from mpcarm.arm.parameters import NJ
 from mpcarm.control.constraints import LimitSettings
 from mpcarm.control.mpc import MPC
-from mpcarm.exceptions import ParameterError
+from mpcarm.exceptions import ParameterError, PathError, SolverNotFound
 from mpcarm.problem import Problem
 from mpcarm.references import JointReference, make_reference
 from mpcarm.simulation.plant import Plant
@@ -211,18 +211,28 @@ def simulate(
     """
     if not isinstance(problem, Problem):
         raise ParameterError("problem", f"must be a Problem, got {type(problem).__name__}", problem)
+    solver_of_file = solver is None
     solver = problem.solver if solver is None else solver
     horizon = problem.horizon if horizon is None else horizon
     sim = problem.simulation
     ctrl_arm = Arm(problem.controller_arm())
     plant = Plant(Arm(problem.plant_arm()), problem.Ts, sim.substeps)
-    ctrl = MPC(ctrl_arm, horizon=horizon, Ts=problem.Ts, weights=problem.weights, solver=solver,
-               formulation=problem.formulation if formulation is None else formulation, limits=problem.limits,
-               settings=settings, time_budget=problem.time_budget, strict=strict, warm_start=warm_start)
+    try:
+        ctrl = MPC(ctrl_arm, horizon=horizon, Ts=problem.Ts, weights=problem.weights, solver=solver,
+                   formulation=problem.formulation if formulation is None else formulation, limits=problem.limits,
+                   settings=settings, time_budget=problem.time_budget, strict=strict, warm_start=warm_start)
+    except SolverNotFound as exc:  # the problem file's solver: name the file, as its schema errors do
+        if solver_of_file:
+            exc.in_problem(problem.source, "mpc.solver")
+        raise
     qps: list = []
     if reference is None:
-        reference = make_reference(ctrl_arm, problem.path, problem.path_limits, Ts=problem.Ts,
-                                   hold_start=problem.hold_start, hold_end=problem.hold_end)
+        try:
+            reference = make_reference(ctrl_arm, problem.path, problem.path_limits, Ts=problem.Ts,
+                                       hold_start=problem.hold_start, hold_end=problem.hold_end)
+        except PathError as exc:  # the problem file's path
+            exc.in_problem(problem.source, f"path.segments[{exc.segment}]")
+            raise
     limits = problem.limits.resolved(problem.arm)
     rng = np.random.default_rng(sim.seed)
     noise = np.concatenate([np.full(NJ, sim.noise_q), np.full(NJ, sim.noise_qd)])
