@@ -159,15 +159,18 @@ class SolverNotFound(MpcarmError, LookupError):
         The name that was asked for.
     available : list of str
         The backends that are installed.
+    import_error : str
+        Why the backend of that name failed to load (``"ModuleNotFoundError: ..."``), when it is
+        installed (a plug-in, or a package that is present but broken); else ``""``.
     """
 
-    def __init__(self, solver: str, available: list[str], hint: str = "") -> None:
+    def __init__(self, solver: str, available: list[str], hint: str = "", import_error: str = "") -> None:
         self.solver = solver
         self.available = list(available)
+        self.import_error = import_error
         extra = f" {hint}" if hint else ""
-        super().__init__(
-            f"solver {solver!r} is not available; installed backends: {', '.join(self.available)}.{extra}"
-        )
+        what = f"failed to load ({import_error})" if import_error else "is not available"
+        super().__init__(f"solver {solver!r} {what}; installed backends: {', '.join(self.available)}.{extra}")
 
 
 class SolverError(MpcarmError, RuntimeError):
