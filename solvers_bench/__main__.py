@@ -17,9 +17,7 @@ import shlex  # noqa: E402
 import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-
-class UserError(Exception):
-    """A mistake in the command line (reported in one line, exit 2)."""
+from solvers_bench import BENCH_MODULES, UserError, require_bench  # noqa: E402
 
 
 class _Parser(argparse.ArgumentParser):
@@ -113,6 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     command = "python -m solvers_bench " + shlex.join(argv)
     try:
         args = _parser().parse_args(argv)
+        require_bench(BENCH_MODULES + (("distributed",) if getattr(args, "scheduler", None) else ()))
         if args.cmd == "run":
             return _run(args, command)
         if args.cmd == "report":

@@ -22,6 +22,11 @@ from collections.abc import Callable  # noqa: E402
 from importlib import metadata  # noqa: E402
 
 import numpy as np  # noqa: E402
+
+if __name__ == "__main__":  # run as a program: say so when the bench extra is missing
+    from solvers_bench import require_bench
+
+    require_bench(("threadpoolctl",))
 from threadpoolctl import threadpool_info, threadpool_limits  # noqa: E402
 
 

@@ -32,6 +32,8 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from solvers_bench import require_bench  # noqa: E402
+
 
 def _dense_parts(qp) -> tuple:  # noqa: ANN001
     """Fresh dense arrays of the QP in qpsolvers' form: P, q, G, h, A_eq, b."""
@@ -133,6 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--horizon", type=int, default=20)
     parser.add_argument("--every", type=int, default=5, help="capture every n-th step's QP")
     args = parser.parse_args(argv)
+    require_bench(("threadpoolctl",))
     if args.horizon < 1 or args.every < 1:
         parser.error("--horizon and --every must be positive integers")
     print(markdown(run(args.horizon, args.every)))

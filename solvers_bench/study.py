@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from solvers_bench import UserError
 from solvers_bench.grid import problem_name, problem_path, truncate
 from solvers_bench.markdown_html import to_html
 from solvers_bench.results import Table, atomic_save_npz, atomic_write_text, read_rows, write_machine
@@ -86,6 +87,15 @@ def run_study(out: Path, cases: list[dict], scheduler: str | None = None, worker
     """Run the cases not yet in ``study.csv``, in parallel; rows are appended as they finish."""
     from tqdm import tqdm
 
+    client = None
+    if scheduler:  # connect first: an unreachable scheduler is one line, before any output
+        from distributed import Client, as_completed
+
+        try:
+            client = Client(scheduler)
+        except (OSError, TimeoutError, ValueError) as exc:  # unreachable, refused, or not an address
+            raise UserError(f"cannot connect to the Dask scheduler at {scheduler!r}: {type(exc).__name__}: {exc}"
+                            ) from None
     table = Table(out / STUDY_CSV, FIELDS, KEY)
     todo = [c for c in cases if not table.done([c["case"]])]
     bar = tqdm(total=len(todo), desc="study", unit="run", disable=not progress)
@@ -96,10 +106,8 @@ def run_study(out: Path, cases: list[dict], scheduler: str | None = None, worker
         table.append(res["row"])
         bar.update()
 
-    if scheduler:
-        from distributed import Client, as_completed
-
-        with Client(scheduler) as client:
+    if client is not None:
+        with client:
             futures = client.map(run_case, todo, pure=False)
             for fut in as_completed(futures):
                 done(fut.result())
