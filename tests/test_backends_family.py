@@ -1,11 +1,12 @@
 """The qpsolvers and CVXPY backend families against Clarabel on real QPs of the arm MPC.
 
 Every ``"qpsolvers:<name>"`` and ``"cvxpy[:<SOLVER>]"`` name that :func:`available` lists is
-checked on the condensed and the sparse formulation of two QPs (the recipe of
-``/tmp/qp_check.py``): one with active torque limits, one with no active limit. The reference
-is Clarabel (``SolverSettings.tight()``) on the *condensed* QP of the same step: U and J do not
-depend on the formulation, and the condensed QP is the better conditioned of the two (on the
-sparse one every accurate solver still agrees with it to ~1e-7).
+checked on the condensed and the sparse formulation of two QPs, built below from the arm's
+dynamics at two fixed states (``_step``, ``_builder``, the fixture ``qps``): one with active
+torque limits, one with no active limit. The reference is Clarabel (``SolverSettings.tight()``)
+on the *condensed* QP of the same step: U and J do not depend on the formulation, and the
+condensed QP is the better conditioned of the two (on the sparse one every accurate solver
+still agrees with it to ~1e-7).
 
 Known, formulation-specific limitations are listed in ``LIMITATIONS`` with the reason; each
 is an explicit xfail. (quadprog, which needs a definite Hessian, gets the sparse formulation's
@@ -48,7 +49,7 @@ def _settings(name: str) -> SolverSettings:
     return SolverSettings.tight(name)
 
 
-# -- QPs of the arm MPC (the recipe of /tmp/qp_check.py) ------------------------------------
+# -- QPs of the arm MPC: one controller step at a fixed state, built as MPC.step builds it --
 NH = 10
 TS = 0.01
 
