@@ -112,8 +112,8 @@ def test_unknown_family_member_names_the_pip_hint():
     assert isinstance(err, SolverNotFound)
     assert "qpsolvers:notasolver" in str(err) and "qpsolvers:daqp" in str(err)
     assert "pip install 'mpcarm[solvers]'" in str(err)
-    with pytest.raises(SolverNotFound, match="pip install cvxpy"):
-        get_backend("cvxpy:NOTASOLVER")
+    with pytest.raises(SolverNotFound, match="CVXPY lists no installed QP solver 'NOTASOLVER'"):
+        get_backend("cvxpy:NOTASOLVER")  # cvxpy is installed: "pip install cvxpy" would not help
 
 
 def test_a_missing_known_sub_solver_names_its_extra(monkeypatch):
