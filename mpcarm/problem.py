@@ -251,8 +251,11 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
             arm_path = base_dir / arm_path
         try:
             arm = ArmParameters.load(arm_path)
+        except ParameterError as exc:  # name the arm file once, and the bad parameter in it
+            detail = exc.message if exc.field == "file" else f"{arm_path}: {exc}"
+            raise ProblemFileError("arm.file", detail, source) from exc
         except MpcarmError as exc:
-            raise ProblemFileError("arm.file", str(exc), source) from exc  # names the arm file
+            raise ProblemFileError("arm.file", f"{arm_path}: {exc}", source) from exc
 
     path, path_limits, hold_start, hold_end = _read_path(top.table("path", required=True))
 

@@ -442,3 +442,16 @@ def test_study_with_an_unreachable_scheduler_is_one_line(tmp_path: Path, capsys)
 def test_in_problem_is_a_no_op_without_a_file() -> None:
     e = MpcarmError("x")
     assert e.in_problem(None, "mpc.solver") is e and str(e) == "x"
+
+
+def test_arm_file_errors_name_the_arm_file_once(tmp_path: Path) -> None:
+    arm = _file(tmp_path, "mass = 1\n", "arm.toml")
+    p = _file(tmp_path, TINY.replace('name = "tiny"', 'name = "tiny"\n[arm]\nfile = "arm.toml"'))
+    with pytest.raises(ProblemFileError) as info:
+        load_problem(p)
+    assert info.value.key == "arm.file" and str(info.value).startswith(f"{p}: arm.file: {arm}: mass: ")
+    p.write_text(TINY.replace('name = "tiny"', 'name = "tiny"\n[arm]\nfile = "none.toml"'))
+    with pytest.raises(ProblemFileError) as info:
+        load_problem(p)
+    assert str(info.value).startswith(f"{p}: arm.file: no such arm file: ")
+    assert str(info.value).count(str(tmp_path / "none.toml")) == 1
