@@ -1,4 +1,14 @@
-"""Validation of scalar inputs, shared by the modules that take numbers from users."""
+"""Validation of user inputs, shared by the modules that take numbers from users.
+
+Every check raises :class:`mpcarm.ParameterError` whose ``field`` names the input (and, for a
+per-joint vector, the entry: ``"limits.q_min[2]"``) and whose message says what was expected;
+the message of a vector names the joint too (``(joint 3)``). :mod:`mpcarm.problem` turns these
+into :class:`mpcarm.ProblemFileError` naming the dotted key and the file.
+
+Helpers: :func:`number` (a finite float), :func:`horizon` (an integer in 1..1000),
+:func:`seconds` (a finite duration in a range), :func:`joint_vector` (5 finite numbers, one
+per joint) and :func:`joint_order` (one joint vector below another).
+"""
 
 from __future__ import annotations
 
@@ -9,6 +19,10 @@ import numpy as np
 from mpcarm.exceptions import ParameterError
 
 NJ = 5
+"""Joints of the arm (the length of a joint vector)."""
+
+HORIZON_MAX = 1000
+"""Largest prediction horizon N accepted anywhere (steps)."""
 
 
 def number(field: str, value: object, *, lower: float | None = None, strict: bool = False) -> float:
@@ -22,8 +36,14 @@ def number(field: str, value: object, *, lower: float | None = None, strict: boo
         A real number; booleans and strings are refused (``float("3")`` would accept one).
     lower : float, optional
         Lower bound; ``strict`` makes it exclusive.
+    strict : bool
+        Make ``lower`` exclusive.
+
+    Returns
+    -------
+    float
     """
-    if isinstance(value, (bool, str, bytes)):
+    if isinstance(value, (bool, np.bool_, str, bytes)):
         raise ParameterError(field, f"must be a number, got {value!r}", value)
     try:
         v = float(value)  # type: ignore[arg-type]
@@ -36,22 +56,162 @@ def number(field: str, value: object, *, lower: float | None = None, strict: boo
     return v
 
 
-# -- the optimal-control problem's arrays (mpcarm.qp) ---------------------------------------
-def horizon_steps(field: str, value: object, *, upper: int = 1000) -> int:
-    """``value`` as a horizon (an integer in ``[1, upper]``), or :class:`ParameterError` naming ``field``."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 1 <= value <= upper:
-        raise ParameterError(field, f"must be an integer in [1, {upper}], got {value!r}", value)
+def horizon(name: str, value: object) -> int:
+    """``value`` as a prediction horizon: an integer in ``[1, HORIZON_MAX]``.
+
+    Parameters
+    ----------
+    name : str
+        Name reported in the error (``"horizon"``, ``"mpc.horizon"``, ``"--horizon"``).
+    value : object
+        An integer (Python or numpy); booleans, floats and strings are refused.
+
+    Returns
+    -------
+    int
+
+    Raises
+    ------
+    ParameterError
+        Not an integer, or outside ``[1, HORIZON_MAX]``.
+    """
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) \
+            or not 1 <= value <= HORIZON_MAX:
+        raise ParameterError(name, f"must be an integer in [1, {HORIZON_MAX}], got {value!r}", value)
     return int(value)
 
 
-def period(field: str, value: object, *, lower: float = 1e-5, upper: float = 1.0) -> float:
-    """``value`` as a finite number of seconds in ``[lower, upper]``."""
-    v = number(field, value)
-    if not lower <= v <= upper:
-        raise ParameterError(field, f"must lie in [{lower:g}, {upper:g}] s, got {value!r}", value)
+def seconds(name: str, value: object, *, lo: float = 0.0, hi: float | None = None, lo_open: bool = False) -> float:
+    """``value`` as a finite duration in seconds within ``[lo, hi]``.
+
+    Parameters
+    ----------
+    name : str
+        Name reported in the error (``"Ts"``, ``"mpc.time_budget"``).
+    value : object
+        A real number of seconds; booleans and strings are refused.
+    lo : float
+        Lower bound (s), inclusive unless ``lo_open``.
+    hi : float, optional
+        Upper bound (s), inclusive; ``None`` for none.
+    lo_open : bool
+        Make ``lo`` exclusive (``> lo``).
+
+    Returns
+    -------
+    float
+
+    Raises
+    ------
+    ParameterError
+        Not a number, not finite, or out of range; the message gives the range in s.
+    """
+    if isinstance(value, (bool, np.bool_, str, bytes)):
+        raise ParameterError(name, f"must be a number of seconds, got {value!r}", value)
+    try:
+        v = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError) as exc:
+        raise ParameterError(name, f"must be a number of seconds, got {value!r}", value) from exc
+    below = v <= lo if lo_open else v < lo
+    if not math.isfinite(v) or below or (hi is not None and v > hi):
+        if hi is None:
+            want = f"a finite number of seconds {'>' if lo_open else '>='} {lo:g}"
+        else:
+            want = f"finite and lie in {'(' if lo_open else '['}{lo:g}, {hi:g}] s"
+        raise ParameterError(name, f"must be {want}, got {value!r}", value)
     return v
 
 
+def _entry(name: str, j: int) -> str:
+    return f"{name}[{j}]"
+
+
+def joint_vector(
+    name: str, value: object, *, positive: bool = False, allow_zero: bool = False, scalar_ok: bool = True
+) -> np.ndarray:
+    """``value`` as a (5,) float array, one finite entry per joint.
+
+    Parameters
+    ----------
+    name : str
+        Name reported in the error (``"weights.qu"``, ``"limits.tau_max"``).
+    value : object
+        5 numbers, or (``scalar_ok``) one number used for every joint. Booleans and strings
+        are refused.
+    positive : bool
+        Every entry must be > 0 (>= 0 with ``allow_zero``).
+    allow_zero : bool
+        With ``positive``, accept 0.
+    scalar_ok : bool
+        Accept one number for all joints.
+
+    Returns
+    -------
+    numpy.ndarray, shape (5,)
+        A new array.
+
+    Raises
+    ------
+    ParameterError
+        Wrong shape or type, or a bad single number (``field`` is ``name``), or a bad entry of
+        a vector: then ``field`` is ``"name[j]"`` and the message names the joint, e.g.
+        ``weights.qu[1]: (joint 2) must be > 0, got 0``.
+    """
+    want = f"{NJ} numbers" + (" or one number" if scalar_ok else "")
+    if isinstance(value, np.ndarray):
+        bad = value.dtype.kind not in "iufO"  # booleans, strings, complex
+    else:
+        entries = value if isinstance(value, (list, tuple)) else [value]
+        bad = any(isinstance(v, (bool, np.bool_, str, bytes)) for v in entries)
+    if bad:
+        raise ParameterError(name, f"must be {want}, got {value!r}", value)
+    try:
+        arr = np.asarray(value, dtype=float)
+        if arr.shape != (NJ,) and not (scalar_ok and arr.ndim == 0):
+            raise ValueError(arr.shape)
+    except (TypeError, ValueError) as exc:
+        raise ParameterError(name, f"must be {want}, got {value!r}", value) from exc
+    scalar = arr.ndim == 0
+    arr = np.broadcast_to(arr, (NJ,)).copy()
+    for j, v in enumerate(arr):
+        field, joint = (name, "") if scalar else (_entry(name, j), f"(joint {j + 1}) ")
+        if not math.isfinite(v):
+            raise ParameterError(field, f"{joint}must be finite, got {v}", value)
+        if positive and (v < 0.0 or (v == 0.0 and not allow_zero)):
+            raise ParameterError(field, f"{joint}must be {'>=' if allow_zero else '>'} 0, got {v:g}", value)
+    return arr
+
+
+def joint_order(lo_name: str, lo: np.ndarray, hi_name: str, hi: np.ndarray, *, blame: str = "lo") -> None:
+    """Check ``lo[j] < hi[j]`` for every joint (a joint range ``q_min < q_max``).
+
+    Parameters
+    ----------
+    lo_name, hi_name : str
+        Names reported in the error (``"limits.q_min"``, ``"limits.q_max"``).
+    lo, hi : numpy.ndarray, shape (5,)
+        The two vectors (already checked by :func:`joint_vector`).
+    blame : {"lo", "hi"}
+        Which vector the error names as ``field`` (the one the user set).
+
+    Raises
+    ------
+    ParameterError
+        The first joint whose ``lo`` is not below ``hi``: ``field`` is ``"lo_name[j]"`` (or
+        ``"hi_name[j]"``) and the message names the joint and both values, e.g.
+        ``limits.q_min[2]: (joint 3) must be below limits.q_max[2] = 1, got 2``.
+    """
+    for j in range(len(lo)):
+        if not lo[j] < hi[j]:
+            if blame == "hi":
+                raise ParameterError(_entry(hi_name, j),
+                                     f"(joint {j + 1}) must be above {_entry(lo_name, j)} = {lo[j]:g}, got {hi[j]:g}",
+                                     hi)
+            raise ParameterError(_entry(lo_name, j),
+                                 f"(joint {j + 1}) must be below {_entry(hi_name, j)} = {hi[j]:g}, got {lo[j]:g}", lo)
+
+
+# -- limit-group bounds (mpcarm.qp.limits): per joint, infinite sides admitted -------------
 def joint_bounds(field: str, value: object, *, finite: bool = True) -> np.ndarray:
     """``value`` broadcast to one number per joint, shape (5,); ``finite=False`` admits ``+-inf``."""
     try:
@@ -73,14 +233,3 @@ def ordered(field: str, lower: np.ndarray, upper: np.ndarray) -> None:
         j = int(bad[0])
         raise ParameterError(field, f"joint {j + 1}: lower bound {lower[j]} exceeds upper bound {upper[j]}",
                              (lower[j], upper[j]))
-
-
-def weights(field: str, value: object, *, positive: bool) -> np.ndarray:
-    """Five finite weights, ``> 0`` (``positive``) or ``>= 0``, from a number or 5 numbers."""
-    arr = joint_bounds(field, value)
-    bad = np.flatnonzero(arr <= 0 if positive else arr < 0)
-    if len(bad):
-        j = int(bad[0])
-        raise ParameterError(field, f"every weight must be {'> 0' if positive else '>= 0'}; joint {j + 1} has "
-                             f"{arr[j]}", value)
-    return arr

@@ -12,7 +12,36 @@ from typing import Any
 
 
 class MpcarmError(Exception):
-    """Base class of every error raised by mpcarm."""
+    """Base class of every error raised by mpcarm.
+
+    Attributes
+    ----------
+    problem_file : str or None
+        The problem file whose content caused the error (its path or its unknown solver), when
+        the error was raised by running one; ``str()`` then starts ``"<file>: <key>: "`` like a
+        :class:`ProblemFileError`. Set by :meth:`in_problem`.
+    problem_key : str or None
+        The dotted key of that file, e.g. ``"path.segments[1]"`` or ``"mpc.solver"``.
+    """
+
+    problem_file: str | None = None
+    problem_key: str | None = None
+
+    def in_problem(self, path: str | None, key: str) -> MpcarmError:
+        """Record that the error comes from ``key`` of the problem file ``path`` (no-op if ``None``).
+
+        Returns
+        -------
+        MpcarmError
+            ``self``, to be re-raised.
+        """
+        if path is not None:
+            self.problem_file, self.problem_key = path, key
+        return self
+
+    def __str__(self) -> str:
+        text = super().__str__()
+        return text if self.problem_file is None else f"{self.problem_file}: {self.problem_key}: {text}"
 
 
 class ParameterError(MpcarmError, ValueError):
@@ -24,11 +53,14 @@ class ParameterError(MpcarmError, ValueError):
         Name of the offending field, e.g. ``"masses"`` or ``"inertias[2]"``.
     value : Any
         The value that was given (may be ``None`` when the field is missing).
+    message : str
+        What is wrong, without the field (the string of the error is ``"field: message"``).
     """
 
     def __init__(self, field: str, message: str, value: Any = None) -> None:
         self.field = field
         self.value = value
+        self.message = message
         super().__init__(f"{field}: {message}")
 
 
@@ -127,15 +159,18 @@ class SolverNotFound(MpcarmError, LookupError):
         The name that was asked for.
     available : list of str
         The backends that are installed.
+    import_error : str
+        Why the backend of that name failed to load (``"ModuleNotFoundError: ..."``), when it is
+        installed (a plug-in, or a package that is present but broken); else ``""``.
     """
 
-    def __init__(self, solver: str, available: list[str], hint: str = "") -> None:
+    def __init__(self, solver: str, available: list[str], hint: str = "", import_error: str = "") -> None:
         self.solver = solver
         self.available = list(available)
+        self.import_error = import_error
         extra = f" {hint}" if hint else ""
-        super().__init__(
-            f"solver {solver!r} is not available; installed backends: {', '.join(self.available)}.{extra}"
-        )
+        what = f"failed to load ({import_error})" if import_error else "is not available"
+        super().__init__(f"solver {solver!r} {what}; installed backends: {', '.join(self.available)}.{extra}")
 
 
 class SolverError(MpcarmError, RuntimeError):

@@ -32,6 +32,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from solvers_bench import require_bench  # noqa: E402
 from solvers_bench.results_md import add_results_options, command_line, write_result  # noqa: E402
 
 
@@ -138,6 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--every", type=int, default=5, help="capture every n-th step's QP")
     add_results_options(parser, "rebuild")
     args = parser.parse_args(argv)
+    require_bench(("threadpoolctl",))
     if args.horizon < 1 or args.every < 1:
         parser.error("--horizon and --every must be positive integers")
     res = run(args.horizon, args.every)

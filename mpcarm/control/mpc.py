@@ -150,10 +150,10 @@ class MPC:
     ) -> None:
         if not isinstance(arm, Arm):
             raise ParameterError("arm", f"must be an Arm, got {type(arm).__name__}", arm)
-        horizon = _validate.horizon_steps("horizon", horizon)
-        Ts = _validate.period("Ts", Ts)
+        horizon = _validate.horizon("horizon", horizon)
+        Ts = _validate.seconds("Ts", Ts, lo=1e-5, hi=1.0)
         if time_budget is not None:
-            time_budget = _validate.number("time_budget", time_budget, lower=0.0, strict=True)
+            time_budget = _validate.seconds("time_budget", time_budget, lo=0.0, lo_open=True)
         if not isinstance(solver, str):
             raise ParameterError("solver", f"must be a backend name (str), got {solver!r}", solver)
         if limits is not None and not isinstance(limits, LimitSettings):

@@ -37,8 +37,8 @@ class Weights:
     qu: np.ndarray = field(default_factory=lambda: np.full(NJ, 0.01))
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "qy", _validate.weights("weights.qy", self.qy, positive=False))
-        object.__setattr__(self, "qu", _validate.weights("weights.qu", self.qu, positive=True))
+        object.__setattr__(self, "qy", _validate.joint_vector("weights.qy", self.qy, positive=True, allow_zero=True))
+        object.__setattr__(self, "qu", _validate.joint_vector("weights.qu", self.qu, positive=True))
 
 
 def _soft_default() -> dict[str, bool]:

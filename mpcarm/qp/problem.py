@@ -58,10 +58,10 @@ class Layout:
     groups: tuple[LimitGroup, ...] = ()
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "horizon", _validate.horizon_steps("horizon", self.horizon))
-        object.__setattr__(self, "Ts", _validate.period("Ts", self.Ts))
-        object.__setattr__(self, "qy", _validate.weights("weights.qy", self.qy, positive=False))
-        object.__setattr__(self, "qu", _validate.weights("weights.qu", self.qu, positive=True))
+        object.__setattr__(self, "horizon", _validate.horizon("horizon", self.horizon))
+        object.__setattr__(self, "Ts", _validate.seconds("Ts", self.Ts, lo=1e-5, hi=1.0))
+        object.__setattr__(self, "qy", _validate.joint_vector("weights.qy", self.qy, positive=True, allow_zero=True))
+        object.__setattr__(self, "qu", _validate.joint_vector("weights.qu", self.qu, positive=True))
         groups = tuple(self.groups)
         for g in groups:
             if not isinstance(g, LimitGroup):
