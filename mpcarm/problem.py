@@ -14,11 +14,22 @@ from typing import Any
 
 import numpy as np
 
+from mpcarm.arm.arm import Arm
 from mpcarm.arm.parameters import NJ, ArmParameters
 from mpcarm.control.constraints import GROUPS, LimitSettings
 from mpcarm.control.mpc import Weights
 from mpcarm.exceptions import MpcarmError, ParameterError, PathError, ProblemFileError
-from mpcarm.references import Arc, Line, Path, PathLimits
+from mpcarm.references import (
+    DEFAULT_FRACTION,
+    TIME_LAWS,
+    Arc,
+    JointLimits,
+    JointReference,
+    Line,
+    Path,
+    PathLimits,
+    make_reference,
+)
 
 _MISSING = object()
 
@@ -53,6 +64,28 @@ class SimulationSettings:
 
 
 @dataclass(frozen=True)
+class ReferenceSettings:
+    """How the reference is timed (the ``[reference]`` table).
+
+    Attributes
+    ----------
+    time_law : {"path", "limits"}
+        ``"path"``: the path-parameter limits only; ``"limits"``: also the run's joint
+        limits (``[limits]``: speeds, torques through the controller's model, accelerations
+        ``qdd_max``), see :mod:`mpcarm.references.limit_aware`. Default: ``"limits"`` when
+        the file has a ``[limits]`` table, else ``"path"``.
+    limit_fraction : float
+        Share of each joint limit the ``"limits"`` reference may use, in (0, 1].
+    qdd_max : numpy.ndarray or None, shape (5,)
+        Joint acceleration limits of the ``"limits"`` reference (rad/s^2); ``None``: none.
+    """
+
+    time_law: str = "path"
+    limit_fraction: float = DEFAULT_FRACTION
+    qdd_max: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
 class Problem:
     """A closed-loop run: arm, path, references, controller, limits and plant options."""
 
@@ -72,6 +105,7 @@ class Problem:
     hold_end: float = 0.5
     description: str = ""
     source: str | None = None
+    reference: ReferenceSettings = field(default_factory=ReferenceSettings)
 
     def plant_arm(self) -> ArmParameters:
         """Parameters of the simulated arm (payload and mass mismatch applied)."""
@@ -85,6 +119,33 @@ class Problem:
     def controller_arm(self) -> ArmParameters:
         """Parameters of the controller's model of the arm."""
         return self.arm.replace(payload=self.simulation.controller_payload)
+
+    def joint_limits(self) -> JointLimits:
+        """The joint limits the ``"limits"`` time law keeps: ``[limits]`` resolved, ``limit_fraction``."""
+        lim = self.limits.resolved(self.arm)
+        return JointLimits(qd_max=lim.qd_max, tau_max=lim.tau_max, qdd_max=self.reference.qdd_max,
+                           fraction=self.reference.limit_fraction)
+
+    def make_reference(self, arm: Arm | None = None, time_law: str | None = None) -> JointReference:
+        """Plan the run's reference with its time law, for the controller's model of the arm.
+
+        Parameters
+        ----------
+        arm : Arm, optional
+            The arm whose dynamics the ``"limits"`` law uses; default the controller's
+            model, ``Arm(self.controller_arm())``.
+        time_law : {"path", "limits"}, optional
+            Overrides ``self.reference.time_law``.
+
+        Returns
+        -------
+        JointReference
+        """
+        arm = Arm(self.controller_arm()) if arm is None else arm
+        law = self.reference.time_law if time_law is None else time_law
+        return make_reference(arm, self.path, self.path_limits, Ts=self.Ts, hold_start=self.hold_start,
+                              hold_end=self.hold_end, time_law=law,
+                              joint_limits=self.joint_limits() if law == "limits" else None)
 
 
 # -- reading ---------------------------------------------------------------------------
@@ -282,6 +343,15 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
     if np.any(lim.q_min >= lim.q_max):
         raise ProblemFileError("limits.q_min", "every q_min must be below q_max", source)
 
+    rt = top.table("reference")
+    qdd_max = rt.vector("qdd_max", NJ, None, scalar_ok=True, positive=True)
+    reference = ReferenceSettings(
+        time_law=rt.string("time_law", "limits" if "limits" in data else "path", choices=TIME_LAWS),
+        limit_fraction=rt.number("limit_fraction", DEFAULT_FRACTION, lo=0.0, hi=1.0, strict_lo=True),
+        qdd_max=qdd_max,
+    )
+    rt.finish()
+
     st = top.table("simulation")
     sim = SimulationSettings(
         payload=st.number("payload", 0.0, lo=0.0, hi=100.0),
@@ -311,6 +381,7 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
         hold_end=hold_end,
         description=description,
         source=source,
+        reference=reference,
     )
 
 

@@ -53,14 +53,11 @@ class _Problems:
 
     def get(self, name: str) -> tuple[Any, Any]:
         if name not in self._cache:
-            from mpcarm import Arm
             from mpcarm.problem import load_problem
-            from mpcarm.references import make_reference
 
             src = next((p for p in self.grid.problems if problem_name(p) == name), name)
             problem = load_problem(problem_path(src))
-            ref = make_reference(Arm(problem.controller_arm()), problem.path, problem.path_limits, Ts=problem.Ts,
-                                 hold_start=problem.hold_start, hold_end=problem.hold_end)
+            ref = problem.make_reference()
             self._cache[name] = (problem, truncate(ref, self.grid.max_steps))
         return self._cache[name]
 

@@ -50,9 +50,7 @@ def run_case(case: dict) -> dict[str, Any]:
     """Run one study case (in a worker); returns the CSV row and, for nominal cases, trajectories."""
     import dataclasses
 
-    from mpcarm import Arm
     from mpcarm.problem import load_problem
-    from mpcarm.references import make_reference
     from mpcarm.simulation import simulate
 
     row = {k: case[k] for k in FIELDS if k in case}
@@ -61,8 +59,7 @@ def run_case(case: dict) -> dict[str, Any]:
         p = dataclasses.replace(p, simulation=dataclasses.replace(
             p.simulation, payload=case["payload"], mass_scale=case["mass_scale"], seed=case["seed"],
             noise_q=case["noise_q"], noise_qd=10 * case["noise_q"]))
-        ref = make_reference(Arm(p.controller_arm()), p.path, p.path_limits, Ts=p.Ts, hold_start=p.hold_start,
-                             hold_end=p.hold_end)
+        ref = p.make_reference()
         r = simulate(p, solver=case["controller"], reference=truncate(ref, case.get("max_steps")))
     except Exception as exc:  # noqa: BLE001 - reported as a row
         return {"row": row | {"problem": problem_name(case["problem"]), "status": "error",

@@ -8,6 +8,9 @@
 * :mod:`mpcarm.references.joint_reference` -- validation of the whole path and the
   mapping to joint references by the analytic inverse kinematics
   (:func:`make_reference`, :class:`JointReference`).
+* :mod:`mpcarm.references.limit_aware` -- the limit-aware time law: TOPP-RA within the
+  joint speed, torque and acceleration limits, made jerk-limited by two moving averages
+  and verified (:class:`JointLimits`, ``time_law="limits"`` of :func:`make_reference`).
 
 Examples
 --------
@@ -27,6 +30,14 @@ from mpcarm.references.joint_reference import (
     check_path,
     make_reference,
 )
+from mpcarm.references.limit_aware import (
+    DEFAULT_FRACTION,
+    TIME_LAWS,
+    JointLimits,
+    LimitAwareProfile,
+    LimitUsage,
+    segment_usage,
+)
 from mpcarm.references.path import Arc, Line, Path, SegmentGeometry, paper_demo_path
 from mpcarm.references.timing import (
     PathLimits,
@@ -37,8 +48,13 @@ from mpcarm.references.timing import (
 )
 
 __all__ = [
+    "DEFAULT_FRACTION",
+    "TIME_LAWS",
     "Arc",
+    "JointLimits",
     "JointReference",
+    "LimitAwareProfile",
+    "LimitUsage",
     "Line",
     "Path",
     "PathLimits",
@@ -51,4 +67,5 @@ __all__ = [
     "paper_demo_limits",
     "paper_demo_path",
     "plan_segment",
+    "segment_usage",
 ]

@@ -43,6 +43,7 @@
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -50,6 +51,7 @@ import numpy as np
 from mpcarm._validate import number
 from mpcarm.arm.arm import Arm
 from mpcarm.exceptions import MpcarmError, ParameterError, PathError, UnreachableError
+from mpcarm.references.limit_aware import TIME_LAWS, JointLimits, LimitUsage, plan_limit_aware_segment
 from mpcarm.references.path import Path, SegmentGeometry
 from mpcarm.references.timing import (
     PathLimits,
@@ -257,6 +259,21 @@ class JointReference:
         Width ``T_f`` (s) of the moving average applied to each segment's Ruckig profile,
         a whole number of periods ``Ts``; 0 means none. Each segment lasts ``T_f`` longer
         than its Ruckig profile, and the snap of ``sigma`` is within ``2 j_max / T_f``.
+    time_law : {"path", "limits"}
+        ``"path"``: timed by the path-parameter limits only; ``"limits"``: also within
+        ``joint_limits`` (:mod:`mpcarm.references.limit_aware`).
+    path_limits_duration : float
+        Duration (s) of the motion, holds excluded, that the path-parameter limits alone
+        give (the ``"path"`` law); equals :attr:`planned_duration` for that law.
+    planning_time : float
+        Wall time (s) :func:`make_reference` took (validation, timing, sampling).
+    joint_limits : JointLimits or None
+        The joint limits of the ``"limits"`` law.
+    limit_usage : tuple of LimitUsage or None
+        Per segment, the verified share of each joint limit (``"limits"`` law).
+    segment_law : tuple of str
+        Per segment, ``"path"`` (the path law's Ruckig profile already kept every limit) or
+        ``"limits"`` (re-timed by TOPP-RA).
     """
 
     Ts: float
@@ -281,6 +298,12 @@ class JointReference:
     path: Path
     limits: PathLimits
     smoothing: float = 0.0
+    time_law: str = "path"
+    path_limits_duration: float = math.nan
+    planning_time: float = 0.0
+    joint_limits: JointLimits | None = None
+    limit_usage: tuple[LimitUsage, ...] | None = None
+    segment_law: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         for name in ("t", "y", "yd", "ydd", "yddd", "q", "qd", "qdd", "segment", "sigma",
@@ -294,6 +317,11 @@ class JointReference:
     def duration(self) -> float:
         """Time of the last sample (s)."""
         return float(self.t[-1])
+
+    @property
+    def planned_duration(self) -> float:
+        """Duration of the motion, from the start of the first segment to the end of the last (s)."""
+        return float(self.segment_times[-1, 1] - self.segment_times[0, 0])
 
     @property
     def x0(self) -> np.ndarray:
@@ -390,6 +418,8 @@ def make_reference(
     elbow: str = "up",
     ds: float = VALIDATION_STEP,
     smoothing: float | None = None,
+    time_law: str = "path",
+    joint_limits: JointLimits | None = None,
 ) -> JointReference:
     """Time a path with Ruckig and map it to joint references sampled at ``Ts``.
 
@@ -420,6 +450,15 @@ def make_reference(
         (:func:`~mpcarm.references.default_smoothing`; 0.1 s for the demo limits).
         ``0``: no smoothing, the jerk is Ruckig's piecewise-constant one. The value used
         is ``ref.smoothing``.
+    time_law : {"path", "limits"}
+        ``"path"`` (default): the path-parameter limits only (steps 1-5 above).
+        ``"limits"``: each segment is re-timed within the path-parameter limits *and*
+        ``joint_limits.fraction`` of ``joint_limits`` (speeds, torques by the inverse
+        dynamics of ``arm``, accelerations), by TOPP-RA and two moving averages, verified
+        on a grid twice as fine as ``Ts`` (:mod:`mpcarm.references.limit_aware`). A
+        segment whose path-law profile already keeps those limits keeps that profile.
+    joint_limits : JointLimits, optional
+        Required by ``time_law="limits"``.
 
     Returns
     -------
@@ -431,10 +470,18 @@ def make_reference(
         The path leaves the workspace or the joint ranges, crosses a singularity (see
         :func:`check_path`), or, with ``respect_joint_speed=False``, exceeds a joint speed
         limit (``reason == "joint speed"``; the message names the segment, the time and
-        the joint).
+        the joint). With ``time_law="limits"``: no timing keeps the joint limits (a joint
+        that must move has ``qd_max = 0``, a gravity torque above the usable torque, ...;
+        the message names the segment and the joint).
     ParameterError
         Malformed arguments.
     """
+    t_start = time.perf_counter()
+    if time_law not in TIME_LAWS:
+        raise ParameterError("time_law", f"must be one of {TIME_LAWS}, got {time_law!r}", time_law)
+    if time_law == "limits" and not isinstance(joint_limits, JointLimits):
+        raise ParameterError("joint_limits", "time_law='limits' needs JointLimits, got "
+                             f"{type(joint_limits).__name__}", joint_limits)
     if not isinstance(limits, PathLimits):
         raise ParameterError("limits", f"must be PathLimits, got {type(limits).__name__}", limits)
     Ts = number("Ts", Ts, lower=0.0, strict=True)
@@ -503,9 +550,36 @@ def make_reference(
         raise PathError(int(np.argmax(worst)), "could not bring the joint speeds within qd_max by lowering v_max",
                         reason="joint speed")
 
+    path_duration = float(sum(p.duration for p in profiles))
+    usage: tuple[LimitUsage, ...] | None = None
+    laws: tuple[str, ...] = ("path",) * len(path)
+    if time_law == "limits":
+        assert joint_limits is not None
+        timed = []
+        for i, geo in enumerate(path.geometry):
+            sens = np.max(np.abs(samples[i].dq_dsigma), axis=0)
+            with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+                cap = SPEED_MARGIN * joint_limits.fraction * float(np.nanmin(joint_limits.qd_max / sens))
+            v = min(v_seg[i], cap)
+            candidate = (plan_segment(geo.length, v, limits.a_max, limits.j_max, Ts, smoothing=T_f)
+                         if v > 0.0 else None)
+            timed.append(plan_limit_aware_segment(arm, path, geo, limits, joint_limits, Ts, T_f, elbow,
+                                                  candidate=candidate))
+        profiles = [p for p, _ in timed]
+        usage = tuple(u for _, u in timed)
+        laws = tuple("path" if isinstance(p, SegmentProfile) else "limits" for p in profiles)
+        v_seg = np.array([p.v_max for p in profiles])
+        data = _sample(path, profiles, Ts, n_start, n_end)
+        y = data["y"]
+        q = arm.ik(y, point=path.point, s=path.s, elbow=elbow)
+        J = arm.jacobian(q, point=path.point, s=path.s)
+        qd = np.linalg.solve(J, data["yd"][..., None])[..., 0]
+
     rhs = data["ydd"] - _jdot_qd(arm, q, qd, path.point, path.s)
     qdd = np.linalg.solve(J, rhs[..., None])[..., 0]
     return JointReference(
         Ts=Ts, q=q, qd=qd, qdd=qdd, segment_v_max=v_seg.copy(), point=path.point, s=path.s,
-        elbow=elbow, path=path, limits=limits, smoothing=T_f, **data,
+        elbow=elbow, path=path, limits=limits, smoothing=T_f, time_law=time_law,
+        path_limits_duration=path_duration, planning_time=time.perf_counter() - t_start,
+        joint_limits=joint_limits if time_law == "limits" else None, limit_usage=usage, segment_law=laws, **data,
     )

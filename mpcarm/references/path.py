@@ -253,6 +253,37 @@ class SegmentGeometry:
             g3[..., :3] = -tangent / r**2
         return g, g1, g2, g3
 
+    def distance(self, points: object) -> np.ndarray:
+        """Distance of positions from this segment's position curve (m), in closed form.
+
+        Parameters
+        ----------
+        points : array_like, shape (..., 3)
+            Positions (m).
+
+        Returns
+        -------
+        numpy.ndarray, shape (...)
+            Distance to the nearest point of the segment (the line piece between its ends,
+            or the arc between its ends; never the rest of the line or circle).
+        """
+        p = np.asarray(points, dtype=float)
+        p0 = self.start[:3]
+        if self.kind == "line":
+            d = p - p0
+            along = np.clip(d @ self._tangent, 0.0, self.length)
+            return np.linalg.norm(d - along[..., None] * self._tangent, axis=-1)
+        assert self.centre is not None and self.normal is not None
+        r = p - self.centre
+        h = r @ self.normal  # height above the arc's plane
+        cu, cw = r @ self._u, r @ self._w
+        rho = np.hypot(cu, cw)  # distance from the axis
+        phi = np.mod(np.arctan2(cw, cu), 2.0 * np.pi)  # angle from the start, as the arc turns
+        on_arc = np.hypot(h, rho - self.radius)
+        d_start = np.linalg.norm(p - p0, axis=-1)
+        d_end = np.linalg.norm(p - self.end[:3], axis=-1)
+        return np.where(phi <= self.angle, on_arc, np.minimum(d_start, d_end))
+
     def __repr__(self) -> str:
         extra = ""
         if self.kind == "arc":
@@ -338,6 +369,27 @@ class Path:
     def length(self) -> float:
         """Total length of the path (m)."""
         return float(self.lengths.sum())
+
+    def distance(self, points: object) -> np.ndarray:
+        """Distance of positions from the geometric path (m): the nearest segment's, in closed form.
+
+        The path-deviation metric of the closed loop (``path_deviation_max_mm`` and
+        ``path_deviation_rms_mm`` of :meth:`mpcarm.simulation.SimulationResult.summary`):
+        how far the operating point strays from the lines and arcs, whatever its timing.
+
+        Parameters
+        ----------
+        points : array_like, shape (..., 3)
+            Positions of the operating point (m).
+
+        Returns
+        -------
+        numpy.ndarray, shape (...)
+        """
+        p = np.asarray(points, dtype=float)
+        if p.shape[-1:] != (3,):
+            raise ParameterError("points", f"must have shape (..., 3), got {p.shape}", points)
+        return np.min([geo.distance(p) for geo in self.geometry], axis=0)
 
     @property
     def end(self) -> np.ndarray:

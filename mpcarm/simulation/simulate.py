@@ -18,7 +18,7 @@ from mpcarm.control.constraints import LimitSettings
 from mpcarm.control.mpc import MPC
 from mpcarm.exceptions import ParameterError
 from mpcarm.problem import Problem
-from mpcarm.references import JointReference, make_reference
+from mpcarm.references import JointReference
 from mpcarm.simulation.plant import Plant
 
 
@@ -95,9 +95,20 @@ class SimulationResult:
         """Distance of the operating point from its reference (m), shape (K + 1,)."""
         return np.linalg.norm(self.y[:, :3] - self.y_ref[:, :3], axis=1)
 
+    def path_deviation(self) -> np.ndarray:
+        """Distance of the operating point from the geometric path (m), shape (K + 1,).
+
+        The distance to the nearest point of the path's lines and arcs
+        (:meth:`mpcarm.references.Path.distance`), whatever the timing: a controller that
+        lags its reference but stays on the path has a small deviation.
+        """
+        return self.problem.path.distance(self.y[:, :3])
+
     def summary(self) -> dict[str, Any]:
         """The run in numbers; the keys are documented in ``docs/simulation.md``."""
         e_cart = self.cartesian_error()
+        e_path = self.path_deviation()
+        ref = self.reference
         e_joint = self.q - self.q_ref
         lim = self.limits
         step_ms = self.step_times[:, 3] * 1e3
@@ -121,6 +132,13 @@ class SimulationResult:
             "duration_s": float(self.t[-1]),
             "cartesian_rms_mm": float(np.sqrt(np.mean(e_cart**2)) * 1e3),
             "cartesian_max_mm": float(np.max(e_cart) * 1e3),
+            "path_deviation_max_mm": float(np.max(e_path) * 1e3),
+            "path_deviation_rms_mm": float(np.sqrt(np.mean(e_path**2)) * 1e3),
+            "end_error_mm": float(np.linalg.norm(self.y[-1, :3] - self.problem.path.end[:3]) * 1e3),
+            "time_law": ref.time_law,
+            "planned_duration_s": ref.planned_duration,
+            "path_limits_duration_s": float(ref.path_limits_duration),
+            "planning_s": float(ref.planning_time),
             "joint_rms_rad": float(np.sqrt(np.mean(e_joint**2))),
             "joint_max_rad": float(np.max(np.abs(e_joint))),
             "max_abs_tau": np.max(np.abs(self.tau_planned), axis=0).tolist(),
@@ -221,8 +239,7 @@ def simulate(
                settings=settings, time_budget=problem.time_budget, strict=strict, warm_start=warm_start)
     qps: list = []
     if reference is None:
-        reference = make_reference(ctrl_arm, problem.path, problem.path_limits, Ts=problem.Ts,
-                                   hold_start=problem.hold_start, hold_end=problem.hold_end)
+        reference = problem.make_reference(ctrl_arm)
     limits = problem.limits.resolved(problem.arm)
     rng = np.random.default_rng(sim.seed)
     noise = np.concatenate([np.full(NJ, sim.noise_q), np.full(NJ, sim.noise_qd)])
