@@ -178,8 +178,13 @@ def format_summary(summary: dict[str, Any], files: dict[str, Path] | None = None
     add("payload", "payload_kg", "controller_payload_kg",
         fmt=lambda p, c: f"{p:g} kg (controller model {c:g} kg)")
     add("steps", "steps", "duration_s", fmt=lambda k, d: f"{k} ({d:g} s simulated)")
+    add("reference timing", "time_law", "planned_duration_s", "path_limits_duration_s", "planning_s",
+        fmt=lambda law, d, d0, t: f"{law} law: {_g(d)} s (path limits alone: {_g(d0)} s; planned in {_g(t)} s)")
     add("Cartesian error RMS", "cartesian_rms_mm", fmt=lambda v: f"{_g(v)} mm")
     add("Cartesian error max", "cartesian_max_mm", fmt=lambda v: f"{_g(v)} mm")
+    add("path deviation", "path_deviation_max_mm", "path_deviation_rms_mm",
+        fmt=lambda m, r: f"max {_g(m)} mm, RMS {_g(r)} mm (from the geometric path)")
+    add("end error", "end_error_mm", fmt=lambda v: f"{_g(v)} mm (from the path's end)")
     add("joint error RMS", "joint_rms_rad", fmt=lambda v: f"{_g(v)} rad")
     add("joint error max", "joint_max_rad", fmt=lambda v: f"{_g(v)} rad")
     add("max |tau| per joint", "max_abs_tau",

@@ -99,6 +99,9 @@ class PathError(MpcarmError, ValueError):
         The operation-space sample ``[x, y, z, b_y, c_x]`` that failed.
     reason : str
         Short reason, e.g. ``"outside reach"`` or ``"joint range"``.
+    joint : int or None
+        The 1-based joint that makes the segment infeasible, where one does (the
+        limit-aware time law: ``reason`` ``"joint speed"``, ``"torque"`` or ``"limits"``).
     """
 
     def __init__(
@@ -109,11 +112,13 @@ class PathError(MpcarmError, ValueError):
         s: float | None = None,
         target: Any = None,
         reason: str = "",
+        joint: int | None = None,
     ) -> None:
         self.segment = segment
         self.s = s
         self.target = target
         self.reason = reason
+        self.joint = joint
         at = f" at s = {s:.6g} m" if s is not None else ""
         super().__init__(f"path segment {segment}{at}: {message}")
 

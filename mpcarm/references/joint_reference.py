@@ -266,7 +266,8 @@ class JointReference:
         Duration (s) of the motion, holds excluded, that the path-parameter limits alone
         give (the ``"path"`` law); equals :attr:`planned_duration` for that law.
     planning_time : float
-        Wall time (s) :func:`make_reference` took (validation, timing, sampling).
+        Wall time (s) :func:`make_reference` took (validation, timing, sampling), without
+        the one-off import of toppra and load of the dynamics kernels.
     joint_limits : JointLimits or None
         The joint limits of the ``"limits"`` law.
     limit_usage : tuple of LimitUsage or None
@@ -476,6 +477,11 @@ def make_reference(
     ParameterError
         Malformed arguments.
     """
+    if time_law == "limits":  # one-off costs, not planning: toppra's import, the dynamics kernels' load
+        import toppra  # noqa: F401
+
+        if isinstance(arm, Arm):
+            arm.inverse_dynamics(np.zeros(5), np.zeros(5), np.zeros(5))
     t_start = time.perf_counter()
     if time_law not in TIME_LAWS:
         raise ParameterError("time_law", f"must be one of {TIME_LAWS}, got {time_law!r}", time_law)

@@ -471,7 +471,7 @@ def plan_limit_aware_segment(
         k = int(np.argmax(np.abs(q1[:, j])))
         raise PathError(geo.index, f"joint {j + 1} must move (|dq/dsigma| up to {abs(q1[k, j]):.3g} rad/m) "
                                    "but its speed limit qd_max is 0: no speed can follow this segment",
-                        s=float(grid[k]), target=g[k].copy(), reason="joint speed")
+                        s=float(grid[k]), target=g[k].copy(), reason="joint speed", joint=j + 1)
     tau_lim = None if limits.tau_max is None else f * limits.tau_max
     if tau_lim is not None:
         grav = np.array([arm.inverse_dynamics(qk, np.zeros(NJ), np.zeros(NJ)) for qk in q])
@@ -483,7 +483,7 @@ def plan_limit_aware_segment(
                 f"the gravity torque of joint {j + 1}, {grav[k, j]:.6g} N m at q = {_fmt(q[k])}, exceeds "
                 f"{f:g} x tau_max = {tau_lim[j]:.6g} N m (tau_max = {limits.tau_max[j]:.6g} N m, limit fraction "
                 f"{f:g}): the arm cannot hold this pose at any speed", s=float(grid[k]), target=g[k].copy(),
-                reason="torque")
+                reason="torque", joint=int(j) + 1)
     qd_lim = np.where(moving, f * limits.qd_max, 1.0)
     qdd_lim = None if limits.qdd_max is None else f * limits.qdd_max
     v_cap = path_limits.v_max
@@ -502,7 +502,8 @@ def plan_limit_aware_segment(
             who = (f"the torque limit of joint {j + 1} ({f:g} x tau_max = {tau_lim[j]:.6g} N m)" if j is not None
                    else "the joint limits together")
             raise PathError(geo.index, f"{who} cannot be kept at any speed along this segment "
-                                       "(TOPP-RA finds no parameterization)", reason="limits")
+                                       "(TOPP-RA finds no parameterization)", reason="limits",
+                            joint=None if j is None else j + 1)
         if x[1:-1].size and np.min(x[1:-1]) <= 0.0:
             k = 1 + int(np.argmin(x[1:-1]))
             raise PathError(geo.index, "the joint limits allow no motion here (path speed 0): "
@@ -523,4 +524,4 @@ def plan_limit_aware_segment(
     sig, j = usage.at[key]
     raise PathError(geo.index, f"could not keep joint {j + 1}'s {key} within {f:g} of its limit (uses "
                                f"{float(getattr(usage, key).max()):.4g}) after {_RETRIES} re-plans",
-                    s=sig, reason="limits")
+                    s=sig, reason="limits", joint=j + 1)
