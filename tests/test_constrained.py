@@ -56,7 +56,10 @@ def _active(qp: QP, z: np.ndarray) -> bool:
 
 @pytest.fixture(scope="module")
 def fast_move():
-    return load_problem(PROBLEMS / "limits_fast_move.toml")
+    # The stress case: the path law's reference asks for more than the limits allow, so that the
+    # constraints bind (the file's default, the limit-aware law, keeps within them: test_limit_aware.py).
+    p = load_problem(PROBLEMS / "limits_fast_move.toml")
+    return replace(p, reference=replace(p.reference, time_law="path"))
 
 
 @pytest.fixture(scope="module")
