@@ -266,7 +266,8 @@ def test_problem_file_time_law_keys():
     p = problem_from_dict(_problem_dict(time_law="path", limit_fraction=0.8, qdd_max=5.0))
     assert p.reference.time_law == "path" and p.reference.limit_fraction == 0.8
     assert np.array_equal(p.joint_limits().qdd_max, np.full(5, 5.0))
-    for bad, key in (({"time_law": "fast"}, "reference.time_law"), ({"limit_fraction": 0.0}, "reference.limit_fraction"),
+    for bad, key in (({"time_law": "fast"}, "reference.time_law"),
+                     ({"limit_fraction": 0.0}, "reference.limit_fraction"),
                      ({"limit_fraction": 1.2}, "reference.limit_fraction"), ({"qdd_max": -1.0}, "reference.qdd_max"),
                      ({"speed": 1.0}, "reference.speed")):
         with pytest.raises(ProblemFileError, match=key.replace(".", r"\.")):
