@@ -80,7 +80,7 @@ def _derivatives(t: np.ndarray, y: np.ndarray) -> list[np.ndarray]:
 
 
 def _tracking(result: SimulationResult) -> dict[str, float]:
-    """RMS and maximum Cartesian (mm) and joint (rad) tracking errors."""
+    """RMS and maximum Cartesian (mm) and joint (rad) tracking errors, and the path deviation (mm)."""
     e_cart = np.linalg.norm(result.y[:, :3] - result.y_ref[:, :3], axis=1) * 1e3
     e_joint = np.abs(result.q - result.q_ref)
     return {
@@ -88,6 +88,8 @@ def _tracking(result: SimulationResult) -> dict[str, float]:
         "cart_max": float(np.max(e_cart)),
         "joint_rms": float(np.sqrt(np.mean(e_joint**2))),
         "joint_max": float(np.max(e_joint)),
+        "path_max": float(np.max(result.path_deviation()) * 1e3),
+        "path_rms": float(np.sqrt(np.mean(result.path_deviation() ** 2)) * 1e3),
     }
 
 
@@ -122,7 +124,8 @@ def figure6_caption(result: SimulationResult) -> str:
         f"Operating point {p.path.point}, {_payload_text(result)}.\n"
         f"Tracking of point {p.path.point}: Cartesian error RMS {err['cart_rms']:.3g} mm, "
         f"max {err['cart_max']:.3g} mm; joint error RMS {err['joint_rms']:.3g} rad, "
-        f"max {err['joint_max']:.3g} rad.  "
+        f"max {err['joint_max']:.3g} rad; deviation from the path max {err['path_max']:.3g} mm, "
+        f"RMS {err['path_rms']:.3g} mm.  "
         "Reference: solid lines; actual (simulated): dashed lines."
     )
 
