@@ -33,8 +33,9 @@ KEY = ("problem", "backend", "formulation", "horizon", "start", "repeat")
 FIELDS = (*KEY, "status", "error", "steps", "timed_steps", "Ts_ms",
           *(f"{p}_{s}_ms" for p in PARTS for s in ("median", "p99", "max")),
           "deadline_misses", "fallbacks", "iterations_median", "iterations_max", "statuses",
-          "cartesian_rms_mm", "cartesian_max_mm", "joint_rms_rad", "joint_max_rad",
-          "tau_limit_excess", "qd_limit_excess", "q_limit_excess", "max_abs_tau", "energy_tau2_Ts", "wall_s",
+          "cartesian_rms_mm", "cartesian_max_mm", "path_deviation_max_mm", "path_deviation_rms_mm",
+          "joint_rms_rad", "joint_max_rad", "tau_limit_excess", "qd_limit_excess", "q_limit_excess", "max_abs_tau",
+          "energy_tau2_Ts", "wall_s",
           "captured_qps")
 
 
@@ -90,7 +91,8 @@ def run_cell(cell: Cell, grid: Grid, problems: _Problems, out: Path, capture: bo
         iterations_median=float(np.median(its)) if its is not None and len(its) and np.all(its >= 0) else "",
         iterations_max=int(np.max(its)) if its is not None and len(its) and np.all(its >= 0) else "",
         statuses=s["statuses"],
-        **{k: s[k] for k in ("cartesian_rms_mm", "cartesian_max_mm", "joint_rms_rad", "joint_max_rad",
+        **{k: s[k] for k in ("cartesian_rms_mm", "cartesian_max_mm", "path_deviation_max_mm",
+                             "path_deviation_rms_mm", "joint_rms_rad", "joint_max_rad",
                              "tau_limit_excess", "qd_limit_excess", "q_limit_excess", "max_abs_tau",
                              "energy_tau2_Ts")},
         wall_s=time.perf_counter() - t0, captured_qps=len(res.qps),
