@@ -33,8 +33,9 @@ KEY = ("problem", "backend", "formulation", "horizon", "start", "repeat")
 FIELDS = (*KEY, "status", "error", "steps", "timed_steps", "Ts_ms",
           *(f"{p}_{s}_ms" for p in PARTS for s in ("median", "p99", "max")),
           "deadline_misses", "fallbacks", "inaccurate", "iterations_median", "iterations_max", "statuses",
-          "cartesian_rms_mm", "cartesian_max_mm", "joint_rms_rad", "joint_max_rad",
-          "tau_limit_excess", "qd_limit_excess", "q_limit_excess", "max_abs_tau", "energy_tau2_Ts", "wall_s",
+          "cartesian_rms_mm", "cartesian_max_mm", "path_deviation_max_mm", "path_deviation_rms_mm",
+          "joint_rms_rad", "joint_max_rad", "tau_limit_excess", "qd_limit_excess", "q_limit_excess", "max_abs_tau",
+          "energy_tau2_Ts", "wall_s",
           "captured_qps")
 
 
@@ -53,14 +54,11 @@ class _Problems:
 
     def get(self, name: str) -> tuple[Any, Any]:
         if name not in self._cache:
-            from mpcarm import Arm
             from mpcarm.problem import load_problem
-            from mpcarm.references import make_reference
 
             src = next((p for p in self.grid.problems if problem_name(p) == name), name)
             problem = load_problem(problem_path(src))
-            ref = make_reference(Arm(problem.controller_arm()), problem.path, problem.path_limits, Ts=problem.Ts,
-                                 hold_start=problem.hold_start, hold_end=problem.hold_end)
+            ref = problem.make_reference()
             self._cache[name] = (problem, truncate(ref, self.grid.max_steps))
         return self._cache[name]
 
@@ -93,7 +91,8 @@ def run_cell(cell: Cell, grid: Grid, problems: _Problems, out: Path, capture: bo
         iterations_median=float(np.median(its)) if its is not None and len(its) and np.all(its >= 0) else "",
         iterations_max=int(np.max(its)) if its is not None and len(its) and np.all(its >= 0) else "",
         statuses=s["statuses"],
-        **{k: s[k] for k in ("cartesian_rms_mm", "cartesian_max_mm", "joint_rms_rad", "joint_max_rad",
+        **{k: s[k] for k in ("cartesian_rms_mm", "cartesian_max_mm", "path_deviation_max_mm",
+                             "path_deviation_rms_mm", "joint_rms_rad", "joint_max_rad",
                              "tau_limit_excess", "qd_limit_excess", "q_limit_excess", "max_abs_tau",
                              "energy_tau2_Ts")},
         wall_s=time.perf_counter() - t0, captured_qps=len(res.qps),
