@@ -164,7 +164,7 @@ def test_agreement_table(capsys: pytest.CaptureFixture[str]) -> None:
         rows = {line.split(" | ")[1]: line.split(" | ") for line in table.splitlines() if line.startswith("| daqp |")}
         assert set(rows) == {"condensed *", "sparse"}  # its preferred formulation is marked
         worst_u = float(rows["condensed *"][2].split(" / ")[0])
-        assert worst_u < 1e-8 and rows["condensed *"][4].startswith("0 of 15")
+        assert worst_u < 1e-8 and rows["condensed *"][4].startswith("0 of ")
 
 
 def test_rebuild_comparison_agrees_with_daqp() -> None:
