@@ -70,10 +70,13 @@ def main(argv: list[str] | None = None) -> int:
             lines.append(f"| {law} | {solver} | {s['path_deviation_max_mm']:.3g} / {s['path_deviation_rms_mm']:.3g} | "
                          f"{s['cartesian_rms_mm']:.3g} / {s['cartesian_max_mm']:.3g} | {s['tau_limit_excess']:.3g} | "
                          f"{s['qd_limit_excess']:.3g} | {s['end_error_mm']:.3g} |")
+    from solvers_bench.micro import machine_info
+    from solvers_bench.results_md import write_result
+
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text("\n".join(lines) + "\n")
-    print(out)
+    path = write_result(out.stem, "Limit-aware references: measured", "python -m solvers_bench.reference_timing",
+                        "\n".join(lines[4:]) + "\n", machine_info(), out.parent)
+    print(path)
     return 0
 
 
