@@ -81,6 +81,15 @@ def horizon(name: str, value: object) -> int:
     return int(value)
 
 
+TS_MIN, TS_MAX = 1e-5, 1.0
+"""The sampling periods accepted anywhere (s)."""
+
+
+def sampling_period(name: str, value: object) -> float:
+    """``value`` as a sampling period: :func:`seconds` in ``[TS_MIN, TS_MAX]``."""
+    return seconds(name, value, lo=TS_MIN, hi=TS_MAX)
+
+
 def seconds(name: str, value: object, *, lo: float = 0.0, hi: float | None = None, lo_open: bool = False) -> float:
     """``value`` as a finite duration in seconds within ``[lo, hi]``.
 
@@ -127,9 +136,10 @@ def _entry(name: str, j: int) -> str:
 
 
 def joint_vector(
-    name: str, value: object, *, positive: bool = False, allow_zero: bool = False, scalar_ok: bool = True
+    name: str, value: object, *, positive: bool = False, allow_zero: bool = False, scalar_ok: bool = True,
+    finite: bool = True,
 ) -> np.ndarray:
-    """``value`` as a (5,) float array, one finite entry per joint.
+    """``value`` as a (5,) float array, one finite entry per joint (``+-inf`` too unless ``finite``).
 
     Parameters
     ----------
@@ -144,6 +154,8 @@ def joint_vector(
         With ``positive``, accept 0.
     scalar_ok : bool
         Accept one number for all joints.
+    finite : bool
+        Refuse ``+-inf`` (NaN is always refused); ``False`` for bounds with a free side.
 
     Returns
     -------
@@ -175,15 +187,16 @@ def joint_vector(
     arr = np.broadcast_to(arr, (NJ,)).copy()
     for j, v in enumerate(arr):
         field, joint = (name, "") if scalar else (_entry(name, j), f"(joint {j + 1}) ")
-        if not math.isfinite(v):
-            raise ParameterError(field, f"{joint}must be finite, got {v}", value)
+        if math.isnan(v) or (finite and not math.isfinite(v)):
+            raise ParameterError(field, f"{joint}must be {'finite' if finite else 'a number'}, got {v}", value)
         if positive and (v < 0.0 or (v == 0.0 and not allow_zero)):
             raise ParameterError(field, f"{joint}must be {'>=' if allow_zero else '>'} 0, got {v:g}", value)
     return arr
 
 
-def joint_order(lo_name: str, lo: np.ndarray, hi_name: str, hi: np.ndarray, *, blame: str = "lo") -> None:
-    """Check ``lo[j] < hi[j]`` for every joint (a joint range ``q_min < q_max``).
+def joint_order(lo_name: str, lo: np.ndarray, hi_name: str, hi: np.ndarray, *, blame: str = "lo",
+                strict: bool = True) -> None:
+    """Check ``lo[j] < hi[j]`` (``<=`` unless ``strict``) for every joint (a joint range ``q_min < q_max``).
 
     Parameters
     ----------
@@ -193,6 +206,8 @@ def joint_order(lo_name: str, lo: np.ndarray, hi_name: str, hi: np.ndarray, *, b
         The two vectors (already checked by :func:`joint_vector`).
     blame : {"lo", "hi"}
         Which vector the error names as ``field`` (the one the user set).
+    strict : bool
+        Refuse equal entries (a joint range); ``False`` admits them (an equality bound).
 
     Raises
     ------
@@ -201,35 +216,11 @@ def joint_order(lo_name: str, lo: np.ndarray, hi_name: str, hi: np.ndarray, *, b
         ``"hi_name[j]"``) and the message names the joint and both values, e.g.
         ``limits.q_min[2]: (joint 3) must be below limits.q_max[2] = 1, got 2``.
     """
+    above, below = ("above", "below") if strict else ("at least", "at most")
     for j in range(len(lo)):
-        if not lo[j] < hi[j]:
+        if not (lo[j] < hi[j] if strict else lo[j] <= hi[j]):
             if blame == "hi":
-                raise ParameterError(_entry(hi_name, j),
-                                     f"(joint {j + 1}) must be above {_entry(lo_name, j)} = {lo[j]:g}, got {hi[j]:g}",
-                                     hi)
-            raise ParameterError(_entry(lo_name, j),
-                                 f"(joint {j + 1}) must be below {_entry(hi_name, j)} = {hi[j]:g}, got {lo[j]:g}", lo)
-
-
-# -- limit-group bounds (mpcarm.qp.limits): per joint, infinite sides admitted -------------
-def joint_bounds(field: str, value: object, *, finite: bool = True) -> np.ndarray:
-    """``value`` broadcast to one number per joint, shape (5,); ``finite=False`` admits ``+-inf``."""
-    try:
-        arr = np.broadcast_to(np.asarray(value, dtype=float), (NJ,)).copy()
-    except (TypeError, ValueError) as exc:
-        raise ParameterError(field, f"must be a number or 5 numbers, got {value!r}", value) from exc
-    bad = np.flatnonzero(np.isnan(arr) | (~np.isfinite(arr) if finite else False))
-    if len(bad):
-        j = int(bad[0])
-        raise ParameterError(field, f"[{j}] (joint {j + 1}) must be {'finite' if finite else 'a number'}, "
-                             f"got {arr[j]}", value)
-    return arr
-
-
-def ordered(field: str, lower: np.ndarray, upper: np.ndarray) -> None:
-    """Raise :class:`ParameterError` naming the first joint whose ``lower`` exceeds its ``upper``."""
-    bad = np.flatnonzero(lower > upper)
-    if len(bad):
-        j = int(bad[0])
-        raise ParameterError(field, f"joint {j + 1}: lower bound {lower[j]} exceeds upper bound {upper[j]}",
-                             (lower[j], upper[j]))
+                raise ParameterError(_entry(hi_name, j), f"(joint {j + 1}) must be {above} {_entry(lo_name, j)} = "
+                                     f"{lo[j]:g}, got {hi[j]:g}", hi)
+            raise ParameterError(_entry(lo_name, j), f"(joint {j + 1}) must be {below} {_entry(hi_name, j)} = "
+                                 f"{hi[j]:g}, got {lo[j]:g}", lo)

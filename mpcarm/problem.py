@@ -320,7 +320,7 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
     path, path_limits, hold_start, hold_end = _read_path(top.table("path", required=True))
 
     mpc = top.table("mpc", required=True)
-    Ts = mpc.checked("Ts", _validate.seconds, 0.01, lo=1e-5, hi=1.0)
+    Ts = mpc.checked("Ts", _validate.sampling_period, 0.01)
     horizon = mpc.checked("horizon", _validate.horizon, 20)
     solver = mpc.string("solver", "qr")
     formulation = mpc.string("formulation", "auto", choices=("auto", "condensed", "sparse"))

@@ -163,17 +163,14 @@ def run_realtime(grid: RealtimeGrid, out: Path, command: str = "", progress: boo
     from threadpoolctl import threadpool_info, threadpool_limits
     from tqdm import tqdm
 
-    from mpcarm import Arm
     from mpcarm.problem import load_problem
-    from mpcarm.references import make_reference
     from mpcarm.simulation import simulate
     from mpcarm.solvers import available
     from solvers_bench.grid import problem_path, truncate
 
     out.mkdir(parents=True, exist_ok=True)
     problem = load_problem(problem_path(grid.problem))
-    ref = truncate(make_reference(Arm(problem.controller_arm()), problem.path, problem.path_limits, Ts=problem.Ts,
-                                  hold_start=problem.hold_start, hold_end=problem.hold_end), grid.max_steps)
+    ref = truncate(problem.make_reference(), grid.max_steps)  # the run's own time law, as simulate plans it
     avail = set(available())
     backends = [b for b in grid.backends if b in avail]
     skipped = [b for b in grid.backends if b not in avail]

@@ -19,7 +19,7 @@ from mpcarm.qp import QP, Builder, Layout, StageProblem, make_builder
 
 @dataclass
 class StepModel:
-    """A step's state, references and frozen model blocks (the builders read only x, w, M, g, E, phi1, phi2)."""
+    """A step's state, references, frozen model blocks, previous move and affine term."""
 
     x: np.ndarray
     w: np.ndarray
@@ -28,10 +28,6 @@ class StepModel:
     E: np.ndarray
     phi1: np.ndarray
     phi2: np.ndarray
-    W: np.ndarray | None = None
-    Hq: np.ndarray | None = None
-    Ek: np.ndarray | None = None
-    Hv: np.ndarray | None = None
     u_prev: np.ndarray | None = None
     c: np.ndarray | None = None
 

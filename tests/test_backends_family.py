@@ -71,8 +71,7 @@ def _step(x: np.ndarray, shift: float) -> StepModel:
     M, N, g = arm.dynamics(x[:5], x[5:])
     K = -np.linalg.solve(M, N)
     E, p1, p2 = _kernel.zoh_blocks(K, TS)
-    W, Hq, Ek, Hv = _kernel.markov(E, p1, p2, NH)
-    return StepModel(x, w, M, g, E, p1, p2, W, Hq, Ek, Hv, u_prev=np.zeros(5))
+    return StepModel(x, w, M, g, E, p1, p2, u_prev=np.zeros(5))
 
 
 X0 = np.concatenate([[0.1, -0.5, 1.2, 0.3, 0.0], [0.1] * 5])

@@ -158,8 +158,7 @@ def test_qr_backend_agrees_when_no_limit_is_active():
 def _step_model(arm, x, w, N, u_prev=None):
     M, Nm, g = arm.dynamics(x[:5], x[5:])
     E, p1, p2 = _kernel.zoh_blocks(-np.linalg.solve(M, Nm), 0.01)
-    W, Hq, Ek, Hv = _kernel.markov(E, p1, p2, N)
-    return StepModel(x=x, w=w, M=M, g=g, E=E, phi1=p1, phi2=p2, W=W, Hq=Hq, Ek=Ek, Hv=Hv, u_prev=u_prev)
+    return StepModel(x=x, w=w, M=M, g=g, E=E, phi1=p1, phi2=p2, u_prev=u_prev)
 
 
 @pytest.mark.parametrize("tight_limits", [False, True])

@@ -195,6 +195,7 @@ def test_structured_qr_equals_dense_qr(arm, N):
 @pytest.mark.parametrize("Ts", [1e-4, 0.01, 0.5])
 def test_compiled_zoh_and_markov_kernels_match_the_general_forms(arm, Ts):
     from mpcarm.control import _kernel
+    from mpcarm.qp import _kernel as qk
 
     for scale in (1.0, 300.0):  # the second one forces scaling and squaring
         x = random_state()
@@ -214,17 +215,17 @@ def test_compiled_zoh_and_markov_kernels_match_the_general_forms(arm, Ts):
     model = linear_like_model(*arm.dynamics(x[:5], x[5:]))
     A, B = discretize(model, Ts)
     E, phi1, phi2 = _kernel.zoh_blocks(model.K, Ts)
-    W, Hq, Ek, Hv = _kernel.markov(E, phi1, phi2, N)
+    W, Hq, Ek, Hv = qk.markov(E, phi1, phi2, N)
     F, G = prediction_matrices(A, B, model.C, N)
-    np.testing.assert_allclose(_kernel.toeplitz(Hq), G, rtol=1e-10, atol=1e-14)
-    np.testing.assert_allclose(_kernel.free_response(x, W), F @ x, rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(qk.toeplitz(Hq), G, rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(qk.free_response(x, W), F @ x, rtol=1e-10, atol=1e-14)
     Cv = np.hstack([np.zeros((5, 5)), np.eye(5)])
     Fv, Gv = prediction_matrices(A, B, Cv, N)
-    np.testing.assert_allclose(_kernel.toeplitz(Hv), Gv, rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(qk.toeplitz(Hv), Gv, rtol=1e-10, atol=1e-14)
     np.testing.assert_allclose(Ek.reshape(-1, 5), Fv[:, 5:], rtol=1e-10, atol=1e-14)
     U = RNG.uniform(-1, 1, 5 * N)
-    np.testing.assert_allclose(_kernel.forced_response(Hq, U), G @ U, rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(qk.forced_response(Hq, U), G @ U, rtol=1e-10, atol=1e-14)
     qyw = RNG.uniform(0.5, 2, 5 * N)
-    Brev = _kernel.reversed_scaled_toeplitz(Hq, qyw).T
+    Brev = qk.reversed_scaled_toeplitz(Hq, qyw).T
     assert Brev.flags.f_contiguous
     np.testing.assert_allclose(Brev, (qyw[:, None] * G)[::-1, ::-1], rtol=1e-12, atol=1e-16)

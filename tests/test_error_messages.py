@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from problem_texts import TINY
 
 from mpcarm import ArmParameters, MpcarmError, ParameterError, PathError, ProblemFileError, SolverNotFound
 from mpcarm import _validate as v
@@ -24,22 +25,7 @@ from mpcarm.simulation import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 ARM = ArmParameters.default()
-TINY = """\
-name = "tiny"
-[path]
-start = [0.45, -0.15, 0.45, -0.3, 0.0]
-hold_start = 0.02
-hold_end = 0.02
-[[path.segments]]
-type = "line"
-to = [0.45, -0.145, 0.45, -0.3, 0.0]
-[path.limits]
-v_max = 0.08
-a_max = 0.3
-j_max = 3.0
-[mpc]
-horizon = 3
-"""
+
 LINE_TO = "to = [0.45, -0.145, 0.45, -0.3, 0.0]"
 
 

@@ -15,6 +15,7 @@ from pathlib import Path as FsPath
 
 import numpy as np
 import pytest
+from problem_texts import TINY
 from qp_support import QPBuilder
 
 import mpcarm
@@ -383,22 +384,6 @@ def test_horizon_200_constrained() -> None:
 
 
 # -- 3. the command line ----------------------------------------------------------------
-TINY = """\
-name = "tiny"
-[path]
-start = [0.45, -0.15, 0.45, -0.3, 0.0]
-hold_start = 0.02
-hold_end = 0.02
-[[path.segments]]
-type = "line"
-to = [0.45, -0.145, 0.45, -0.3, 0.0]
-[path.limits]
-v_max = 0.08
-a_max = 0.3
-j_max = 3.0
-[mpc]
-horizon = 3
-"""
 
 
 @pytest.fixture

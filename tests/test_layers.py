@@ -6,6 +6,9 @@ Walks every module's imports with :mod:`ast` (module-level and function-local al
   ``mpcarm.solvers`` nor ``mpcarm.simulation``;
 * ``mpcarm.solvers`` imports neither ``mpcarm.control`` nor ``mpcarm.simulation``;
 * nothing outside ``mpcarm/arm/`` reads ``._rb``, ``._chain`` or imports ``mpcarm.arm._kernel``.
+
+(That the plant's RK4, moved to ``mpcarm/simulation/``, is RK4 of ``Plant.derivative``:
+``tests/test_simulation.py``.)
 """
 
 from __future__ import annotations
@@ -13,7 +16,6 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -24,8 +26,9 @@ FORBIDDEN = {
 }
 
 
-def _imports(path: Path) -> list[tuple[int, str]]:
-    tree = ast.parse(path.read_text(), filename=str(path))
+def _imports(path: Path, source: str | None = None) -> list[tuple[int, str]]:
+    """(line, module) of every import in ``path`` (or in ``source``, read as if it were ``path``)."""
+    tree = ast.parse(path.read_text() if source is None else source, filename=str(path))
     out = []
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
@@ -66,30 +69,8 @@ def test_nothing_outside_the_arm_touches_its_private_members():
     assert not bad, "\n".join(bad)
 
 
-def test_the_walker_sees_function_local_and_relative_imports(tmp_path):
+def test_the_walker_sees_function_local_and_relative_imports():
     # The check above is only as good as its walker: a deliberately bad module must be caught.
-    mod = ROOT / "mpcarm" / "qp" / "_layer_probe_tmp.py"
-    mod.write_text("def f():\n    from mpcarm.control import mpc\n    from ..solvers import base\n")
-    try:
-        names = [n for _, n in _imports(mod)]
-        assert "mpcarm.control" in names and "mpcarm.solvers" in names
-    finally:
-        mod.unlink()
-
-
-def test_the_plant_rk4_moved_to_simulation_is_the_plant_derivative():
-    # simulation/_kernel.rk4 (from the arm's public dynamics_data) = RK4 of Plant.derivative.
-    from mpcarm.arm import Arm
-    from mpcarm.simulation.plant import Plant
-
-    plant = Plant(Arm.default().with_payload(0.3), Ts=0.01, substeps=3)
-    x = np.array([0.1, -0.4, 1.1, 0.2, 0.3, 0.5, -0.2, 0.4, 0.1, -0.3])
-    tau = np.array([0.5, 10.0, 5.0, 1.0, 0.1])
-    h, z = plant.Ts / 3, x.copy()
-    for _ in range(3):
-        k1 = plant.derivative(z, tau)
-        k2 = plant.derivative(z + 0.5 * h * k1, tau)
-        k3 = plant.derivative(z + 0.5 * h * k2, tau)
-        k4 = plant.derivative(z + h * k3, tau)
-        z = z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    np.testing.assert_allclose(plant._rk4(x, tau, 3), z, rtol=1e-12, atol=1e-12)
+    source = "def f():\n    from mpcarm.control import mpc\n    from ..solvers import base\n"
+    names = [n for _, n in _imports(ROOT / "mpcarm" / "qp" / "probe.py", source)]
+    assert "mpcarm.control" in names and "mpcarm.solvers" in names

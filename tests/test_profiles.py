@@ -269,12 +269,17 @@ def test_keyword_maps_name_keywords_of_the_real_solver(name):
     assert np.max(np.abs(sol.x - X_STAR)) <= 1e-6, (name, sol.x)
 
 
-def test_daqp_native_keywords_are_those_of_the_daqp_backend():
-    if "daqp" not in available():
-        pytest.skip("daqp is not installed")
+def test_daqp_native_keywords_are_accepted_by_daqp_and_reach_the_backend():
+    # daqp.solve raises TypeError on an unknown keyword: each native keyword solves a small QP whose
+    # optimum is known (x = [0.5, 1]: the bound on x0 active), and the daqp backend uses this map.
+    daqp = pytest.importorskip("daqp")
+    H, f, A = np.eye(2), np.array([-1.0, -1.0]), np.eye(2)
+    upper, lower = np.array([0.5, 2.0]), np.array([-5.0, -20.0])
     for settings in (SolverSettings(), ALL_KEYWORDS, SolverSettings(options={"cycle_tol": 5})):
-        be = get_backend("daqp", settings)
-        assert be._daqp_kwargs() == profiles.profile("daqp").keywords_on("native", settings)
+        kw = profiles.profile("daqp").keywords_on("native", settings)
+        x, _, flag, _ = daqp.solve(H, f, A, upper, lower, **kw)
+        assert flag == 1 and np.allclose(x, [0.5, 1.0], atol=1e-9), (kw, x, flag)
+        assert get_backend("daqp", settings)._daqp_kwargs() == kw
 
 
 def _needs_iterations() -> QP:

@@ -1,8 +1,7 @@
 """Compiled kernel of the model step: the exact zero-order hold of eq. (16).
 
 With ``K = -M^-1 N`` the discrete model (16) has the blocks ``E = e^{K Ts}``, ``Phi1``, ``Phi2``
-(:func:`zoh_blocks`); the condensing kernels that use them live in :mod:`mpcarm.qp._kernel`
-and are re-exported here for the controller.
+(:func:`zoh_blocks`); the condensing kernels that use them live in :mod:`mpcarm.qp._kernel`.
 """
 
 from __future__ import annotations
@@ -10,25 +9,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from mpcarm.qp._kernel import (  # noqa: F401 - re-exported for the controller and its tests
-    forced_response,
-    free_response,
-    markov,
-    reversed_scaled_toeplitz,
-    toeplitz,
-)
-
-
-@njit(cache=True)
-def _matmul(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    n, m, p = A.shape[0], A.shape[1], B.shape[1]
-    out = np.zeros((n, p))
-    for i in range(n):
-        for k in range(m):
-            a = A[i, k]
-            for j in range(p):
-                out[i, j] += a * B[k, j]
-    return out
+from mpcarm.qp._kernel import _matmul
 
 
 @njit(cache=True)

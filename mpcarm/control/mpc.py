@@ -33,6 +33,7 @@ from mpcarm.control.safeguard import FALLBACK_CLIPPED, FALLBACK_SHIFTED, Rejecti
 from mpcarm.control.settings import LimitSettings, Weights
 from mpcarm.exceptions import FormulationWarning, ParameterError
 from mpcarm.qp import FORMULATIONS, QP, Layout, StageProblem, make_builder
+from mpcarm.qp import _kernel as qp_kernel
 from mpcarm.solvers import get_backend
 from mpcarm.solvers.base import Backend, SolverSettings
 from mpcarm.solvers.qr_ import QRBackend
@@ -151,7 +152,7 @@ class MPC:
         if not isinstance(arm, Arm):
             raise ParameterError("arm", f"must be an Arm, got {type(arm).__name__}", arm)
         horizon = _validate.horizon("horizon", horizon)
-        Ts = _validate.seconds("Ts", Ts, lo=1e-5, hi=1.0)
+        Ts = _validate.sampling_period("Ts", Ts)
         if time_budget is not None:
             time_budget = _validate.seconds("time_budget", time_budget, lo=0.0, lo_open=True)
         if not isinstance(solver, str):
@@ -263,7 +264,7 @@ class MPC:
         """Predicted outputs (N, 5) of the plan U (N 5,): ``F x + G U`` (eq. 23-24)."""
         _, Hq, _, _ = pb.markov()
         Fx, _ = pb.free_response(speeds=False)
-        return (Fx + _kernel.forced_response(Hq, U)).reshape(self.horizon, NJ)
+        return (Fx + qp_kernel.forced_response(Hq, U)).reshape(self.horizon, NJ)
 
     def _step_qr(self, pb: StageProblem, t0: float, t1: float) -> StepResult:
         pb.markov()  # eq. (23)-(24): the build
@@ -345,7 +346,7 @@ class MPC:
             tau=tau, u=u.copy(), U=U.reshape(self.horizon, NJ).copy(), Y=Y, cost=cost, c_z=None, timings=timings,
             status=status, solver_status=sol.status.value if sol is not None else "exception",
             iterations=sol.iterations if sol is not None else None,
-            fallback_reason="" if rejection is None else rejection.reason,
+            fallback_reason="" if rejection is None else rejection.detail,
         )
 
     def _fallback(self, pb: StageProblem) -> tuple[str, np.ndarray]:

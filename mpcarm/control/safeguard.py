@@ -43,12 +43,8 @@ class Rejection:
 
     kind: Kind
     detail: str
+    """One line for logs and ``StepResult.fallback_reason``."""
     solver_status: str = ""
-
-    @property
-    def reason(self) -> str:
-        """One line for logs and ``StepResult.fallback_reason``."""
-        return self.detail
 
 
 def check(qp: QP, sol: Solution, solve_wall: float, time_budget: float | None, check_kkt: bool) -> Rejection | None:

@@ -275,11 +275,10 @@ class Builder:
             if soft:  # copy 0: a z - s <= hi (no lower side); copy 1: a z + s >= lo (no upper side)
                 recipe["l"][0][row:row + nr], recipe["l"][2][row:row + nr] = -INF, 0.0
                 recipe["u"][0][row + nr:row + 2 * nr], recipe["u"][2][row + nr:row + 2 * nr] = INF, 0.0
-            if g.first_rows_free(False):
+            if g.free_without_previous_move:
                 first_free += [row + c * nr + np.arange(NJ) for c in range(2 if soft else 1)]
         self._bound_recipe = recipe
-        self._first_free = (np.concatenate(first_free) if first_free else np.zeros(0, dtype=np.int64),
-                            [g for g in self.groups if g.first_rows_free(False)])
+        self._first_free = np.concatenate(first_free) if first_free else np.zeros(0, dtype=np.int64)
         self._bound_vec = np.zeros(self._boff["end"])
 
     # -- values --------------------------------------------------------------------------
@@ -338,6 +337,6 @@ class Builder:
         for side, out in (("l", self.l), ("u", self.u)):
             const, src, coef = self._bound_recipe[side]
             _kernel.affine_gather(const, src, coef, vec, out)
-        rows, groups = self._first_free
+        rows = self._first_free
         if pb.u_prev is None and len(rows):  # the first move of a run has no rate limit
             self.l[rows], self.u[rows] = -INF, INF

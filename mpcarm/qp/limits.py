@@ -50,6 +50,8 @@ class LimitGroup:
     """
 
     name: ClassVar[str] = ""
+    free_without_previous_move: ClassVar[bool] = False
+    """The rows of the first move have no bound at the first step of a run (no ``u_prev``)."""
     lower: np.ndarray
     upper: np.ndarray
     soft: bool = False
@@ -57,9 +59,9 @@ class LimitGroup:
     l2: float = 0.1
 
     def __post_init__(self) -> None:
-        lo = _validate.joint_bounds(f"{self.name}.lower", self.lower, finite=False)
-        hi = _validate.joint_bounds(f"{self.name}.upper", self.upper, finite=False)
-        _validate.ordered(self.name, lo, hi)
+        lo = _validate.joint_vector(f"{self.name}.lower", self.lower, finite=False)
+        hi = _validate.joint_vector(f"{self.name}.upper", self.upper, finite=False)
+        _validate.joint_order(f"{self.name}.lower", lo, f"{self.name}.upper", hi, strict=False)
         object.__setattr__(self, "lower", lo)
         object.__setattr__(self, "upper", hi)
         object.__setattr__(self, "soft", bool(self.soft))
@@ -74,9 +76,6 @@ class LimitGroup:
         """Per-row ``(src, coef)`` of the step's offset: bounds are ``lower/upper + coef * vec[src]``."""
         return 0, 0.0
 
-    def first_rows_free(self, has_previous_move: bool) -> bool:
-        """True when the rows of the first move have no bound this step."""
-        return False
 
 
 class TorqueLimit(LimitGroup):
@@ -95,6 +94,7 @@ class RateLimit(LimitGroup):
     """``lower <= u_j - u_{j-1} <= upper``; ``u_{-1}`` is the previous move of the run."""
 
     name = "du"
+    free_without_previous_move = True
 
     def rows(self, f: Builder) -> tuple:
         return f.difference_rows()
@@ -103,8 +103,6 @@ class RateLimit(LimitGroup):
         first = np.arange(NJ * f.N) < NJ
         return np.where(first, f.bound_src("u_prev"), 0), np.where(first, 1.0, 0.0)
 
-    def first_rows_free(self, has_previous_move: bool) -> bool:
-        return not has_previous_move
 
 
 class VelocityLimit(LimitGroup):

@@ -59,7 +59,7 @@ class Layout:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "horizon", _validate.horizon("horizon", self.horizon))
-        object.__setattr__(self, "Ts", _validate.seconds("Ts", self.Ts, lo=1e-5, hi=1.0))
+        object.__setattr__(self, "Ts", _validate.sampling_period("Ts", self.Ts))
         object.__setattr__(self, "qy", _validate.joint_vector("weights.qy", self.qy, positive=True, allow_zero=True))
         object.__setattr__(self, "qu", _validate.joint_vector("weights.qu", self.qu, positive=True))
         groups = tuple(self.groups)
@@ -79,10 +79,6 @@ class Layout:
     def soft_groups(self) -> tuple[LimitGroup, ...]:
         """The soft groups, in QP order (each has one slack per joint)."""
         return tuple(g for g in self.groups if g.soft)
-
-    def group(self, name: str) -> LimitGroup | None:
-        """The enabled group called ``name`` (``"torque"``, ``"velocity"``, ``"position"``, ``"du"``)."""
-        return next((g for g in self.groups if g.name == name), None)
 
 
 @dataclass

@@ -62,7 +62,8 @@ class QP:
     P_dense, A_dense : numpy.ndarray or None, shapes (n, n) and (m, n)
         For the condensed form, when a backend asks for them (``Builder.want_dense``): the
         symmetric Hessian and A as dense arrays (C order), filled in the same pass as P and A.
-        Dense BLAS products on them are 3-4x faster than sparse loops: A is 27 % full.
+        A is a large fraction full in the condensed form, so dense BLAS products on them beat
+        sparse loops (history in CHANGELOG.md).
     """
 
     P: sp.csc_matrix

@@ -52,7 +52,7 @@ from mpcarm._validate import number
 from mpcarm.arm.arm import Arm
 from mpcarm.exceptions import MpcarmError, ParameterError, PathError, UnreachableError
 from mpcarm.references.limit_aware import TIME_LAWS, JointLimits, LimitUsage, plan_limit_aware_segment
-from mpcarm.references.path import Path, SegmentGeometry
+from mpcarm.references.path import Path, SegmentGeometry, _fmt
 from mpcarm.references.timing import (
     PathLimits,
     SegmentProfile,
@@ -75,10 +75,6 @@ SPEED_MARGIN = 0.98
 
 _JDOT_STEP = 1e-5  # rad, central-difference step of Jdot qd
 _REPLANS = 5
-
-
-def _fmt(v: np.ndarray) -> str:
-    return "[" + ", ".join(f"{x:.6g}" for x in np.ravel(v)) + "]"
 
 
 @dataclass(frozen=True, eq=False)

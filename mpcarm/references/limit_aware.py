@@ -59,11 +59,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.interpolate import PPoly
 
-from mpcarm._validate import number
+from mpcarm._validate import joint_vector, number
 from mpcarm.arm.arm import Arm
 from mpcarm.arm.parameters import NJ
 from mpcarm.exceptions import ParameterError, PathError
-from mpcarm.references.path import Path, SegmentGeometry
+from mpcarm.references.path import Path, SegmentGeometry, _fmt
 from mpcarm.references.timing import PathLimits, SegmentProfile, whole_samples
 
 TIME_LAWS = ("path", "limits")
@@ -81,10 +81,6 @@ FINE = 2
 
 _RETRIES = 12
 _TINY_SPEED = 1e-9  # rad/m: a joint whose dq/dsigma stays below this does not move
-
-
-def _fmt(v: np.ndarray) -> str:
-    return "[" + ", ".join(f"{x:.6g}" for x in np.ravel(v)) + "]"
 
 
 @dataclass(frozen=True, eq=False)
@@ -122,13 +118,7 @@ class JointLimits:
                 if name == "qd_max":
                     raise ParameterError(name, "joint speed limits are required", v)
                 continue
-            try:
-                arr = np.broadcast_to(np.asarray(v, dtype=float), (NJ,)).copy()
-            except (TypeError, ValueError) as exc:
-                raise ParameterError(name, f"must be a number or {NJ} numbers, got {v!r}", v) from exc
-            if not np.all(np.isfinite(arr)) or np.any(arr < 0.0) or (not lower_ok and np.any(arr == 0.0)):
-                raise ParameterError(name, f"every entry must be finite and {'>=' if lower_ok else '>'} 0, "
-                                           f"got {arr.tolist()}", v)
+            arr = joint_vector(name, v, positive=True, allow_zero=lower_ok)
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
         f = number("fraction", self.fraction, lower=0.0, strict=True)

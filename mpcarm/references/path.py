@@ -42,6 +42,11 @@ MIN_SINE = 1e-6
 """Three arc points whose angle at the start has a sine below this are collinear."""
 
 
+def _fmt(v: np.ndarray) -> str:
+    """A vector in messages: ``[a, b, ...]`` with 6 significant digits."""
+    return "[" + ", ".join(f"{x:.6g}" for x in np.ravel(v)) + "]"
+
+
 def _array(value: object, shape: tuple[int, ...], name: str) -> np.ndarray:
     """Return a read-only finite float array of the given shape, else raise ParameterError."""
     try:

@@ -9,34 +9,19 @@ from mpcarm.arm.dynamics import compiled_terms as terms
 
 
 @njit(cache=True)
-def rk4(
-    theta_gain: np.ndarray,
-    d: np.ndarray,
-    a: np.ndarray,
-    alpha_off: np.ndarray,
-    alpha_gain: np.ndarray,
-    h0: float,
-    masses: np.ndarray,
-    coms: np.ndarray,
-    inertias: np.ndarray,
-    gravity: float,
-    x: np.ndarray,
-    tau: np.ndarray,
-    Ts: float,
-    n: int,
-) -> np.ndarray:
+def rk4(data: tuple, x: np.ndarray, tau: np.ndarray, Ts: float, n: int) -> np.ndarray:
     """The state after ``Ts`` under the constant torque ``tau``: n classical RK4 steps.
 
-    Of eq. (12), ``dx/dt = [qd, M^-1 (tau - N qd - g)]``, with M, N and g from :func:`terms`;
-    the same arithmetic as ``Plant.derivative`` in one compiled call. The first ten
-    arguments are :attr:`mpcarm.arm.Arm.dynamics_data`.
+    Of eq. (12), ``dx/dt = [qd, M^-1 (tau - N qd - g)]``, with M, N and g from
+    :data:`mpcarm.arm.dynamics.compiled_terms` of ``data`` (:attr:`mpcarm.arm.Arm.dynamics_data`);
+    the same arithmetic as ``Plant.derivative`` in one compiled call.
     """
     h = Ts / n
     nj = len(tau)
 
     def f(z: np.ndarray) -> np.ndarray:
         q, qd = z[:nj].copy(), z[nj:].copy()
-        M, N, g = terms(theta_gain, d, a, alpha_off, alpha_gain, h0, masses, coms, inertias, gravity, q, qd)
+        M, N, g = terms(*data, q, qd)
         out = np.empty(2 * nj)
         out[:nj] = qd
         out[nj:] = np.linalg.solve(M, tau - N @ qd - g)

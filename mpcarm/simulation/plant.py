@@ -45,7 +45,7 @@ class Plant:
 
     def _rk4(self, x: np.ndarray, tau: np.ndarray, n: int) -> np.ndarray:
         """N RK4 substeps of :meth:`derivative` over one period, compiled (:func:`mpcarm.simulation._kernel.rk4`)."""
-        return _kernel.rk4(*self._data, np.asarray(x, dtype=float),
+        return _kernel.rk4(self._data, np.asarray(x, dtype=float),
                            np.asarray(tau, dtype=float), self.Ts, n)
 
     def step(self, x: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, float]:

@@ -53,6 +53,9 @@ from mpcarm.qp import _kernel
 from mpcarm.qp.qp import QP
 from mpcarm.solvers import _kernel as _ldp
 from mpcarm.solvers.base import Backend, Solution, Status
+from mpcarm.solvers.profiles import PROFILES
+
+_PROFILE = PROFILES["daqp"]
 
 _BIG = 1e30  # DAQP's "infinite" bound
 _ACTIVE, _LOWER = 1, 2  # DAQP's sense bits: in the working set; at the lower bound
@@ -78,17 +81,14 @@ class DAQPBackend(Backend):
     """
 
     name = "daqp"
-    preferred_formulation = "condensed"
+    preferred_formulation = _PROFILE.preferred_on("native")
+    poor_formulations = _PROFILE.poor_on("native")
     supports_warm_start = True
     uses_dense_form = True
 
     def _daqp_kwargs(self) -> dict:
-        s = self.settings
-        kw = {"primal_tol": s.eps_abs, "dual_tol": s.eps_abs, "iter_limit": int(s.max_iter)}
-        if s.time_limit is not None:
-            kw["time_limit"] = float(s.time_limit)
-        kw.update(s.options)
-        return kw
+        """Keywords of :func:`daqp.solve`: the profile's native map, then ``options``."""
+        return _PROFILE.keywords_on("native", self.settings)
 
     def setup(self, qp: QP) -> None:
         self._working: np.ndarray = np.zeros(0, dtype=np.int64)
