@@ -168,8 +168,7 @@ class StageProblem:
         """
         if self._markov is None:
             self._require_time_invariant("the condensed predictions of eq. (24)")
-            self._markov = _kernel.markov(np.ascontiguousarray(self.E[0]), np.ascontiguousarray(self.phi1[0]),
-                                          np.ascontiguousarray(self.phi2[0]), self.N)
+            self._markov = _kernel.markov(self.E[0], self.phi1[0], self.phi2[0], self.N)
         return self._markov
 
     def free_response(self, speeds: bool = True) -> tuple[np.ndarray, np.ndarray | None]:

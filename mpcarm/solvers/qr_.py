@@ -54,6 +54,9 @@ class QRBackend(Backend):
         self.qp, self.problem = qp, None
 
     def update(self, qp: QP | StageProblem) -> None:
+        if type(qp) is StageProblem and qp.layout is self._layout:  # the controller's every step
+            self.problem = qp
+            return
         self.setup(qp)
 
     def solve(self) -> Solution:
