@@ -11,11 +11,18 @@ thread control, Dask) on top of mpcarm's own dependencies; without it the comman
 in one line and exit with status 2 (:func:`require_bench`).
 """
 
-import importlib
-import sys
-import warnings
+import os
 
-from mpcarm.exceptions import FormulationWarning
+# One BLAS thread for every measurement of the harness (small dense matrices are fastest so, and
+# the figures stay comparable): set here, before any module of the package loads numpy.
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import importlib  # noqa: E402
+import sys  # noqa: E402
+import warnings  # noqa: E402
+
+from mpcarm.exceptions import FormulationWarning  # noqa: E402
 
 BENCH_MODULES = ("tqdm", "threadpoolctl")
 """Modules of the ``bench`` extra every harness command needs (Dask only for ``--scheduler``)."""

@@ -6,20 +6,16 @@ inherit the setting). User errors print one line ``error: ...`` and exit with st
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
+import json
 import os
+import shlex
+import sys
+from pathlib import Path
 
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ[_var] = "1"
-
-import argparse  # noqa: E402
-import dataclasses  # noqa: E402
-import json  # noqa: E402
-import shlex  # noqa: E402
-import sys  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-from solvers_bench import BENCH_MODULES, UserError, require_bench  # noqa: E402
-from solvers_bench.results_md import add_results_options  # noqa: E402
+from solvers_bench import BENCH_MODULES, UserError, require_bench
+from solvers_bench.results_md import add_results_options
 
 
 class _Parser(argparse.ArgumentParser):

@@ -9,21 +9,16 @@ first ``--warmup`` steps left out. The wrappers add about a microsecond per call
 
 from __future__ import annotations
 
-import os
+import argparse
+import time
+from collections import Counter, defaultdict
+from collections.abc import Callable
+from pathlib import Path
 
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ[_var] = "1"
+import numpy as np
+from threadpoolctl import threadpool_limits
 
-import argparse  # noqa: E402
-import time  # noqa: E402
-from collections import Counter, defaultdict  # noqa: E402
-from collections.abc import Callable  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
-from threadpoolctl import threadpool_limits  # noqa: E402
-
-from solvers_bench.results_md import add_results_options, command_line, write_result  # noqa: E402
+from solvers_bench.results_md import add_results_options, command_line, write_result
 
 
 def _timed(fn: Callable, sink: list[float], paths: Counter | None = None) -> Callable:

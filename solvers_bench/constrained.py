@@ -9,21 +9,16 @@ markdown table quoted in ``docs/constrained.md``.
 
 from __future__ import annotations
 
-import os
+import argparse
+import json
+import time
+from pathlib import Path
 
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ[_var] = "1"
+import numpy as np
+from threadpoolctl import threadpool_limits
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
-from threadpoolctl import threadpool_limits  # noqa: E402
-
-from solvers_bench.micro import machine_info  # noqa: E402
-from solvers_bench.results_md import add_results_options, command_line, write_result  # noqa: E402
+from solvers_bench.micro import machine_info
+from solvers_bench.results_md import add_results_options, command_line, write_result
 
 PARTS = ("model", "build", "solve", "total")
 # Pairs left out of the default run, with the reason (``--include-slow`` runs them).

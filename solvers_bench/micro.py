@@ -3,33 +3,30 @@
 Run ``python -m solvers_bench.micro`` (``make bench``). Timings are wall-clock
 ``time.perf_counter`` over many repetitions after a warm-up, with one BLAS thread (small
 dense matrices are fastest that way, and it keeps the numbers comparable): the thread
-count is set before numpy loads and checked with threadpoolctl. Reported: median, p99 and
-max in microseconds, and the machine's CPU, BLAS and versions.
+count is set before numpy loads (by the package, ``solvers_bench/__init__.py``) and checked
+with threadpoolctl. Reported: median, p99 and max in microseconds, and the machine's CPU, BLAS
+and versions.
 """
 
 from __future__ import annotations
 
+import argparse
+import json
 import os
+import platform
+import time
+from collections.abc import Callable
+from importlib import metadata
 
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ[_var] = "1"
-
-import argparse  # noqa: E402
-import json  # noqa: E402
-import platform  # noqa: E402
-import time  # noqa: E402
-from collections.abc import Callable  # noqa: E402
-from importlib import metadata  # noqa: E402
-
-import numpy as np  # noqa: E402
+import numpy as np
 
 if __name__ == "__main__":  # run as a program: say so when the bench extra is missing
     from solvers_bench import require_bench
 
     require_bench(("threadpoolctl",))
-from threadpoolctl import threadpool_info, threadpool_limits  # noqa: E402
+from threadpoolctl import threadpool_info, threadpool_limits
 
-from solvers_bench.results_md import add_results_options, command_line, write_result  # noqa: E402
+from solvers_bench.results_md import add_results_options, command_line, write_result
 
 
 def machine_info() -> dict[str, object]:

@@ -19,21 +19,16 @@ in a fraction of the solve's time (``docs/results/breakdown.md``), so their time
 
 from __future__ import annotations
 
-import os
+import argparse
+import time
+import warnings
+from collections.abc import Callable
+from pathlib import Path
 
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ[_var] = "1"
+import numpy as np
 
-import argparse  # noqa: E402
-import time  # noqa: E402
-import warnings  # noqa: E402
-from collections.abc import Callable  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
-
-from solvers_bench import require_bench  # noqa: E402
-from solvers_bench.results_md import add_results_options, command_line, write_result  # noqa: E402
+from solvers_bench import require_bench
+from solvers_bench.results_md import add_results_options, command_line, write_result
 
 
 def _dense_parts(qp) -> tuple:  # noqa: ANN001

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -256,3 +257,19 @@ def test_realtime_quick_run_structure(tmp_path: Path, capsys: pytest.CaptureFixt
     for png in ("realtime_hist.png", "realtime_cdf.png"):
         assert (tmp_path / png).read_bytes().startswith(b"\x89PNG") and (tmp_path / png).stat().st_size > 5000
     assert str(tmp_path / "realtime.md") in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("module", ["solvers_bench.micro", "solvers_bench.breakdown", "solvers_bench.rebuild",
+                                    "solvers_bench.constrained", "solvers_bench.realtime", "solvers_bench.__main__"])
+def test_every_harness_module_loads_numpy_with_one_blas_thread(module: str) -> None:
+    # The package sets the thread variables before numpy loads; a module that imported numpy (or
+    # mpcarm) first would leave BLAS at its default, and the machine block of a results file would say so.
+    import subprocess
+    import sys
+
+    code = (f"import {module}, threadpoolctl; "
+            "print(sorted({i['num_threads'] for i in threadpoolctl.threadpool_info() if i['user_api'] == 'blas'}))")
+    env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.stdout.strip() == "[1]", (module, out.stdout, out.stderr[-500:])
