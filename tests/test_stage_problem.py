@@ -128,3 +128,19 @@ def test_a_problem_of_another_layout_is_refused():
     b = make_builder("condensed", _layout(4))
     with pytest.raises(ParameterError, match="layout"):
         b.update(_frozen(4))  # same numbers, a different Layout object: its pattern is not the builder's
+
+
+def test_the_controller_refuses_a_constrained_backend_that_reads_the_problem(monkeypatch):
+    # A backend that keeps the limits but reads the StageProblem would get no QP for the acceptance
+    # check: the controller says so instead of dropping the limits as it may for "qr".
+    import mpcarm.solvers as solvers
+    from mpcarm.control import MPC
+    from mpcarm.solvers.qr_ import QRBackend
+
+    class ReadsAndLimits(QRBackend):
+        enforces_limits = True
+
+    monkeypatch.setitem(solvers._registry, "reads-and-limits-test", ReadsAndLimits)  # this test only
+    with pytest.raises(ParameterError, match="stage-wise problem"):
+        MPC(ARM, horizon=3, solver="reads-and-limits-test")
+    assert not MPC(ARM, horizon=3, solver="qr").constrained

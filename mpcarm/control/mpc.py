@@ -177,7 +177,11 @@ class MPC:
         self.check_kkt = bool(check_kkt)
         self.use_warm_start = bool(warm_start)
         self.backend: Backend = get_backend(solver, settings)
-        self.constrained = not self.backend.reads_problem
+        self.constrained = self.backend.enforces_limits
+        if self.constrained and self.backend.reads_problem:
+            raise ParameterError("solver", f"{solver} reads the stage-wise problem and keeps the limits; the "
+                                 "controller's acceptance check needs a QP, so it takes such a backend only "
+                                 "without limits (like 'qr')", solver)
         groups = limit_groups(self.limits) if self.constrained else ()
         self.layout = Layout(self.horizon, self.Ts, self.weights.qy, self.weights.qu, groups)
         self._qr = self.backend if isinstance(self.backend, QRBackend) else QRBackend()  # the fallback's solver

@@ -132,6 +132,8 @@ class Backend(ABC):
     supports_warm_start: ClassVar[bool] = False
     needs_square_root_form: ClassVar[bool] = False
     reads_problem: ClassVar[bool] = False
+    enforces_limits: ClassVar[bool] = True
+    """The backend keeps the limit rows (every QP solver); the "qr" baseline ignores them."""
     """The backend reads the stage-wise problem (:class:`mpcarm.qp.StageProblem`) instead of a QP."""
     uses_dense_form: ClassVar[bool] = False
     """The backend reads ``QP.P_dense`` and ``QP.A_dense`` (the builder then fills them, condensed form)."""

@@ -33,6 +33,7 @@ class QRBackend(Backend):
     preferred_formulation = "condensed"
     needs_square_root_form = True
     reads_problem = True
+    enforces_limits = False
 
     def __init__(self, settings: object | None = None) -> None:
         super().__init__(settings)  # type: ignore[arg-type]
