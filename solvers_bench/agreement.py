@@ -22,9 +22,9 @@ import numpy as np
 
 def main(argv: list[str] | None = None) -> int:
     """Command line entry point."""
-    from mpcarm.problem import load_problem
     from mpcarm.simulation import simulate
     from mpcarm.solvers import SolverSettings, available, get_backend
+    from solvers_bench.grid import bench_problem
     from solvers_bench.results_md import add_results_options, command_line, write_result
 
     parser = argparse.ArgumentParser(prog="python -m solvers_bench.agreement", description=__doc__.splitlines()[0])
@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     root = Path(__file__).resolve().parents[1] / "problems"
     qps = []
     for name in ("limits_fast_move", "paper_demo"):
-        problem = load_problem(root / f"{name}.toml")
+        problem = bench_problem(root / f"{name}.toml")
         for form in ("condensed", "sparse"):
             r = simulate(problem, solver="qpsolvers:daqp", formulation=form, horizon=10, capture_every=60)
             qps += [(form, qp) for _, qp in r.qps]

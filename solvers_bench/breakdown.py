@@ -40,10 +40,10 @@ def run(problem_path: str, backend: str, formulation: str, horizon: int, warmup:
     "active set check" or "daqp"; "-" for backends that do not say).
     """
     from mpcarm.control import safeguard
-    from mpcarm.problem import load_problem
     from mpcarm.qp import Builder
     from mpcarm.simulation import simulate
     from mpcarm.solvers import get_backend
+    from solvers_bench.grid import bench_problem
 
     times: dict[str, list[float]] = defaultdict(list)
     cls = type(get_backend(backend))
@@ -54,7 +54,7 @@ def run(problem_path: str, backend: str, formulation: str, horizon: int, warmup:
     try:
         for owner, name, label in patched:
             setattr(owner, name, _timed(getattr(owner, name), times[label], paths if name == "solve" else None))
-        result = simulate(load_problem(problem_path), solver=backend, formulation=formulation, horizon=horizon)
+        result = simulate(bench_problem(problem_path), solver=backend, formulation=formulation, horizon=horizon)
     finally:
         for owner, name, fn in originals:
             setattr(owner, name, fn)

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from solvers_bench.grid import Cell, Grid, closed_loop_cells, problem_name, problem_path, supports_warm_start, truncate
+from solvers_bench.grid import Cell, Grid, bench_problem, closed_loop_cells, problem_name, supports_warm_start, truncate
 from solvers_bench.results import (
     CLOSED_CSV,
     QP_DIR,
@@ -54,10 +54,8 @@ class _Problems:
 
     def get(self, name: str) -> tuple[Any, Any]:
         if name not in self._cache:
-            from mpcarm.problem import load_problem
-
             src = next((p for p in self.grid.problems if problem_name(p) == name), name)
-            problem = load_problem(problem_path(src))
+            problem = bench_problem(src)
             ref = problem.make_reference()
             self._cache[name] = (problem, truncate(ref, self.grid.max_steps))
         return self._cache[name]

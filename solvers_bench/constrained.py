@@ -41,11 +41,11 @@ def run(problem_path: str, horizon: int, warmup: int, backends: list[str] | None
     (the machine is shared: medians of sub-millisecond steps varied by up to 2x between runs);
     its row is the round with the lowest median total, and ``rounds_ms`` lists every round's.
     """
-    from mpcarm.problem import load_problem
     from mpcarm.simulation import simulate
     from mpcarm.solvers import available
+    from solvers_bench.grid import bench_problem
 
-    problem = load_problem(problem_path)
+    problem = bench_problem(problem_path)
     qr = simulate(problem, solver="qr", horizon=horizon)
     reference = qr.reference
     s = qr.summary()

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 PROBLEMS_DIR = ROOT / "problems"
@@ -108,6 +109,23 @@ def problem_path(name: str) -> Path:
     if p.suffix == ".toml":
         return p
     return PROBLEMS_DIR / f"{name}.toml"
+
+
+BENCH_TIME_LAW = "path"
+"""The time law the solver benchmarks give a problem's reference: the path-parameter law. On the
+fast move its reference asks for more than the joint limits allow, so that the limits bind and the
+QPs are the solvers' stress case; the limit-aware law (the problems' default when they have
+``[limits]``) keeps the reference within the limits and leaves them mostly inactive."""
+
+
+def bench_problem(name: str | Path) -> Any:
+    """The problem of ``name`` (a name or a path) with the solver benchmarks' time law, :data:`BENCH_TIME_LAW`."""
+    from dataclasses import replace
+
+    from mpcarm.problem import load_problem
+
+    problem = load_problem(problem_path(str(name)))
+    return replace(problem, reference=replace(problem.reference, time_law=BENCH_TIME_LAW))
 
 
 def problem_name(name: str) -> str:

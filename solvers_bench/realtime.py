@@ -163,14 +163,13 @@ def run_realtime(grid: RealtimeGrid, out: Path, command: str = "", progress: boo
     from threadpoolctl import threadpool_info, threadpool_limits
     from tqdm import tqdm
 
-    from mpcarm.problem import load_problem
     from mpcarm.simulation import simulate
     from mpcarm.solvers import available
-    from solvers_bench.grid import problem_path, truncate
+    from solvers_bench.grid import bench_problem, truncate
 
     out.mkdir(parents=True, exist_ok=True)
-    problem = load_problem(problem_path(grid.problem))
-    ref = truncate(problem.make_reference(), grid.max_steps)  # the run's own time law, as simulate plans it
+    problem = bench_problem(grid.problem)
+    ref = truncate(problem.make_reference(), grid.max_steps)  # the benchmarks' time law (grid.BENCH_TIME_LAW)
     avail = set(available())
     backends = [b for b in grid.backends if b in avail]
     skipped = [b for b in grid.backends if b not in avail]

@@ -23,7 +23,6 @@ import argparse
 import time
 import warnings
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 
@@ -82,10 +81,10 @@ def run(horizon: int, every: int) -> dict:
     """Median and p99 (ms) per QP of each variant, and its largest difference from DAQP's U."""
     from threadpoolctl import threadpool_limits
 
-    from mpcarm.problem import load_problem
     from mpcarm.simulation import simulate
+    from solvers_bench.grid import bench_problem
 
-    problem = load_problem(Path(__file__).resolve().parents[1] / "problems" / "limits_fast_move.toml")
+    problem = bench_problem("limits_fast_move")
     with threadpool_limits(1):
         r = simulate(problem, solver="daqp", formulation="condensed", horizon=horizon, capture_every=every)
         qps = [qp for _, qp in r.qps]

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from solvers_bench import UserError
-from solvers_bench.grid import problem_name, problem_path, truncate
+from solvers_bench.grid import bench_problem, problem_name, truncate
 from solvers_bench.markdown_html import to_html
 from solvers_bench.results import Table, atomic_save_npz, atomic_write_text, read_rows, write_machine
 
@@ -52,12 +52,13 @@ def run_case(case: dict) -> dict[str, Any]:
     """Run one study case (in a worker); returns the CSV row and, for nominal cases, trajectories."""
     import dataclasses
 
-    from mpcarm.problem import load_problem
     from mpcarm.simulation import simulate
 
     row = {k: case[k] for k in FIELDS if k in case}
     try:
-        p = load_problem(problem_path(case["problem"]))
+        # the path-parameter time law (grid.BENCH_TIME_LAW), under which the fast move's limits bind;
+        # the comparison with the limit-aware law is a case of its own still to come (issue #14)
+        p = bench_problem(case["problem"])
         p = dataclasses.replace(p, simulation=dataclasses.replace(
             p.simulation, payload=case["payload"], mass_scale=case["mass_scale"], seed=case["seed"],
             noise_q=case["noise_q"], noise_qd=10 * case["noise_q"]))

@@ -273,3 +273,17 @@ def test_every_harness_module_loads_numpy_with_one_blas_thread(module: str) -> N
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True,
                          cwd=Path(__file__).resolve().parents[1])
     assert out.stdout.strip() == "[1]", (module, out.stdout, out.stderr[-500:])
+
+
+def test_the_solver_benchmarks_keep_the_fast_move_a_stress_case() -> None:
+    # solvers_bench gives every problem the path-parameter law (BENCH_TIME_LAW): on the fast move its
+    # reference asks for more joint speed than the limits allow, so that the benchmarks' QPs have
+    # binding limits; the problem's own default law (limit-aware) stays within them.
+    from mpcarm.problem import load_problem
+    from solvers_bench.grid import bench_problem, problem_path
+
+    bench, own = bench_problem("limits_fast_move"), load_problem(problem_path("limits_fast_move"))
+    assert bench.reference.time_law == "path" and own.reference.time_law == "limits"
+    qd_max = bench.limits.qd_max
+    assert np.any(np.max(np.abs(bench.make_reference().qd), axis=0) > qd_max)
+    assert np.all(np.max(np.abs(own.make_reference().qd), axis=0) <= qd_max)
