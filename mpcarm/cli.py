@@ -16,6 +16,9 @@ Exit codes
     A user error: a bad command line, a missing or invalid problem file, an unknown
     solver, an unreachable path, an output folder that is not empty (without
     ``--force``); any :class:`mpcarm.MpcarmError`. One line ``error: <message>``.
+3
+    The run diverged and stopped (:mod:`mpcarm.simulation.divergence`): its files are written
+    and one line ``warning: the run diverged ...`` says when and why.
 130
     Interrupted (Ctrl-C).
 
@@ -25,6 +28,7 @@ Errors never print a traceback unless ``--debug`` is given, which re-raises them
 from __future__ import annotations
 
 import argparse
+import json
 import re
 import sys
 import warnings
@@ -159,6 +163,11 @@ def _limit(excess: Any, unit: str, what: str) -> str:
     return f"within (margin {_g(-excess)} {unit})"
 
 
+def divergence_text(diverged: dict[str, Any]) -> str:
+    """One line for ``summary()["diverged"]``: when the run stopped, and why."""
+    return f"at step {diverged['step']} (t = {diverged['t_s']:g} s), stopped there: {diverged['reason']}"
+
+
 def format_summary(summary: dict[str, Any], files: dict[str, Path] | None = None) -> str:
     """A readable, aligned table of the key numbers of a run.
 
@@ -190,6 +199,8 @@ def format_summary(summary: dict[str, Any], files: dict[str, Path] | None = None
     add("payload", "payload_kg", "controller_payload_kg",
         fmt=lambda p, c: f"{p:g} kg (controller model {c:g} kg)")
     add("steps", "steps", "duration_s", fmt=lambda k, d: f"{k} ({d:g} s simulated)")
+    if s.get("diverged"):
+        rows.append(("diverged", divergence_text(s["diverged"])))
     add("reference timing", "time_law", "planned_duration_s", "path_limits_duration_s", "planning_s",
         fmt=lambda law, d, d0, t: f"{law} law: {_g(d)} s (path limits alone: {_g(d0)} s; planned in {_g(t)} s)")
     add("Cartesian error RMS", "cartesian_rms_mm", fmt=lambda v: f"{_g(v)} mm")
@@ -325,7 +336,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     Returns
     -------
     int
-        Exit code: 0 success, 1 failed run, 2 user error, 130 interrupted.
+        Exit code: 0 finished run, 1 failed run, 2 user error, 3 run stopped because it diverged
+        (its files are written), 130 interrupted.
     """
     args_list = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in args_list
@@ -339,8 +351,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise UsageError(f"missing command, e.g. '{PROG} run PROBLEM' (see '{PROG} --help')")
         with warnings.catch_warnings():
             warnings.showwarning = _one_line_warnings(warnings.showwarning)
-            run_command(args.problem, solver=args.solver, horizon=args.horizon, formulation=args.formulation,
-                        out=args.out, force=args.force, formats=args.formats)
+            files = run_command(args.problem, solver=args.solver, horizon=args.horizon,
+                                formulation=args.formulation, out=args.out, force=args.force, formats=args.formats)
+        diverged = json.loads(files["summary.json"].read_text()).get("diverged")
+        if diverged:
+            print(f"warning: the run diverged {divergence_text(diverged)}", file=sys.stderr)
+            return 3
         return 0
     except KeyboardInterrupt:
         if debug:

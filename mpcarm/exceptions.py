@@ -200,6 +200,15 @@ class SolverError(MpcarmError, RuntimeError):
         super().__init__(f"solver {solver!r} failed{at}: {status}" + (f" ({detail})" if detail else ""))
 
 
+class SimulationError(MpcarmError, FloatingPointError):
+    """A closed-loop run diverged before it produced a single usable step.
+
+    A run that diverges later stops cleanly instead and reports ``summary()["diverged"]``
+    (:mod:`mpcarm.simulation.divergence`); only a divergence at the very first step, with nothing
+    to keep, raises this.
+    """
+
+
 class InfeasibleError(SolverError, ValueError):
     """The QP of a step (or a problem) is infeasible, and strict mode was asked for.
 

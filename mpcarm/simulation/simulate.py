@@ -16,9 +16,10 @@ from mpcarm.arm.arm import Arm
 from mpcarm.arm.parameters import NJ
 from mpcarm.control.mpc import MPC
 from mpcarm.control.settings import LimitSettings
-from mpcarm.exceptions import ParameterError, PathError, SolverNotFound
+from mpcarm.exceptions import ParameterError, PathError, SimulationError, SolverNotFound
 from mpcarm.problem import Problem
 from mpcarm.references import JointReference
+from mpcarm.simulation import divergence
 from mpcarm.simulation.plant import Plant
 from mpcarm.solvers import Status
 
@@ -88,6 +89,7 @@ class SimulationResult:
     formulation: str = "condensed"
     qps: list = field(default_factory=list)
     extra: dict[str, Any] = field(default_factory=dict)
+    diverged: dict[str, Any] | None = None
 
     TIMING_PARTS = ("model", "build", "solve", "total")
 
@@ -160,6 +162,7 @@ class SimulationResult:
                            if self.iterations is not None and len(self.iterations) and np.all(self.iterations >= 0)
                            else None),
             "statuses": {str(s): int(c) for s, c in zip(statuses, counts, strict=True)},
+            "diverged": None if self.diverged is None else dict(self.diverged),
             "integration_error_max": float(np.max(self.integration_error)) if len(self.integration_error) else 0.0,
             "energy_tau2_Ts": float(np.sum(self.tau_applied**2) * self.problem.Ts),
             "payload_kg": self.problem.simulation.payload,
@@ -271,6 +274,7 @@ def simulate(
     status = np.empty(K, dtype="U32")
     iterations = np.full(K, -1, dtype=np.int64)
     t_wall = time.perf_counter()
+    diverged = None
     for k in range(K):
         x_meas = X[k] + noise * rng.standard_normal(2 * NJ) if sim.noise_q or sim.noise_qd else X[k]
         res = ctrl.step(x_meas, reference.window(k, horizon))
@@ -278,11 +282,25 @@ def simulate(
             qps.append((k, ctrl.last_qp.copy()))
         tau_planned[k] = res.tau
         tau_applied[k] = np.clip(res.tau, -limits.tau_max, limits.tau_max)  # actuator saturation
-        X[k + 1], err[k] = plant.step(X[k], tau_applied[k])
+        try:
+            X[k + 1], err[k] = plant.step(X[k], tau_applied[k])
+            why = divergence.check(tau_planned[k], X[k + 1], err[k], limits)
+        except (np.linalg.LinAlgError, FloatingPointError) as exc:  # non-finite numbers inside the integrator
+            X[k + 1], err[k] = np.nan, np.inf
+            why = f"the plant's integration failed ({type(exc).__name__}: {exc})"
         step_times[k] = [res.timings[p] for p in SimulationResult.TIMING_PARTS]
         cost[k] = res.cost
         status[k] = res.status
         iterations[k] = -1 if res.iterations is None else res.iterations
+        if why:  # stop cleanly (docs/simulation.md): keep the step if its state is finite, else the ones before
+            diverged = {"step": k, "t_s": float(reference.t[k]), "reason": why}
+            K = k + 1 if np.all(np.isfinite(X[k + 1])) and np.isfinite(err[k]) else k
+            if K == 0:
+                raise SimulationError(f"the run diverged at its first step: {why}")
+            X, tau_planned, tau_applied = X[: K + 1], tau_planned[:K], tau_applied[:K]
+            step_times, cost, status, iterations, err = (step_times[:K], cost[:K], status[:K], iterations[:K],
+                                                         err[:K])
+            break
     wall = time.perf_counter() - t_wall
 
     q = X[:, :NJ]
@@ -293,5 +311,5 @@ def simulate(
         y=y, y_ref=reference.y[: K + 1].copy(), tau_planned=tau_planned, tau_applied=tau_applied,
         step_times=step_times, status=status, cost=cost, integration_error=err, reference=reference,
         limits=limits, wall_time=wall, fallbacks=int(np.sum(np.char.startswith(status, "fallback"))),
-        iterations=iterations, formulation=ctrl.formulation, qps=qps,
+        iterations=iterations, formulation=ctrl.formulation, qps=qps, diverged=diverged,
     )
