@@ -7,7 +7,9 @@ into :class:`mpcarm.ProblemFileError` naming the dotted key and the file.
 
 Helpers: :func:`number` (a finite float), :func:`horizon` (an integer in 1..1000),
 :func:`seconds` (a finite duration in a range), :func:`joint_vector` (5 finite numbers, one
-per joint) and :func:`joint_order` (one joint vector below another).
+per joint) and :func:`joint_order` (one joint vector below another). :func:`all_finite` is the
+compiled finiteness test of the controller's every step (``np.all(np.isfinite(a))`` costs about
+2 us a call in NumPy's dispatch alone).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 
 from mpcarm.exceptions import ParameterError
 
@@ -23,6 +26,22 @@ NJ = 5
 
 HORIZON_MAX = 1000
 """Largest prediction horizon N accepted anywhere (steps)."""
+
+
+@njit(cache=True)
+def _finite(a: np.ndarray) -> bool:
+    for v in a.flat:
+        if not math.isfinite(v):
+            return False
+    return True
+
+
+def all_finite(*arrays: np.ndarray) -> bool:
+    """True when every entry of every float64 array is finite (neither NaN nor infinite)."""
+    for a in arrays:
+        if not _finite(a):
+            return False
+    return True
 
 
 def number(field: str, value: object, *, lower: float | None = None, strict: bool = False) -> float:

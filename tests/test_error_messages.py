@@ -116,6 +116,20 @@ def test_joint_order_names_the_joint_and_the_vector_set() -> None:
     v.joint_order("a", lo, "b", lo + 1)  # in order: nothing raised
 
 
+def test_all_finite_agrees_with_numpy() -> None:
+    rng = np.random.default_rng(3)
+    for shape in [(5,), (10,), (20, 5), (1, 5, 5), (4, 3)]:
+        for bad in (None, np.nan, np.inf, -np.inf):
+            a = rng.normal(size=shape)
+            if bad is not None:
+                a.flat[rng.integers(a.size)] = bad
+            for arr in (a, a.T, a[..., ::2]):  # contiguous, transposed and strided views
+                assert v.all_finite(arr) == bool(np.all(np.isfinite(arr)))
+                assert v.all_finite(np.ones(3), arr) == bool(np.all(np.isfinite(arr)))
+    assert v.all_finite(np.full(3, 1e308))  # large but finite
+    assert v.all_finite()
+
+
 # -- problem files: the key once, the joint, the file once -----------------------------------
 def test_q_min_error_names_key_once_and_the_joint(tmp_path: Path) -> None:
     q_min = ARM.q_min.copy()

@@ -216,13 +216,13 @@ class MPC:
             x = np.asarray(x, dtype=float)
         except (TypeError, ValueError) as exc:
             raise ParameterError("x", f"state must be 10 finite numbers [q, qd], got {x!r}", x) from exc
-        if x.shape != (NX,) or not np.all(np.isfinite(x)):
+        if x.shape != (NX,) or not _validate.all_finite(x):
             raise ParameterError("x", f"state must be 10 finite numbers [q, qd], got shape {x.shape}", x)
         try:
             w = np.asarray(w, dtype=float)
         except (TypeError, ValueError) as exc:
             raise ParameterError("w", f"reference window must be numbers of shape ({self.horizon}, 5)", w) from exc
-        if w.shape != (self.horizon, NJ) or not np.all(np.isfinite(w)):
+        if w.shape != (self.horizon, NJ) or not _validate.all_finite(w):
             raise ParameterError(
                 "w", f"reference window must be finite with shape ({self.horizon}, 5), got {w.shape}", w
             )
@@ -232,7 +232,7 @@ class MPC:
     def problem(self, x: np.ndarray, w: np.ndarray) -> StageProblem:
         """The stage-wise problem of a step at state x (10,) with references w (N, 5): eq. (11), (13)-(16)."""
         M, N, g = self.arm.terms(x[:NJ], x[NJ:])
-        if not (np.all(np.isfinite(M)) and np.all(np.isfinite(N)) and np.all(np.isfinite(g))):
+        if not _validate.all_finite(M, N, g):
             raise ParameterError("x", "the dynamics at this state overflow (joint speeds far too large?); "
                                  "check the measured state", x)
         _, K, info = lapack.dposv(M, N)
@@ -257,7 +257,7 @@ class MPC:
         self.last_problem = pb
         t1 = time.perf_counter()
         res = self._step_qp(pb, t0, t1) if self.constrained else self._step_qr(pb, t0, t1)
-        if not (np.all(np.isfinite(res.tau)) and np.all(np.isfinite(res.U)) and np.all(np.isfinite(res.Y))):
+        if not _validate.all_finite(res.tau, res.U, res.Y):
             raise ParameterError("x", "the step gives non-finite torques or predictions at this state (joint "
                                  "speeds far too large?); check the measured state and its units (rad, rad/s)", x)
         self._u_prev = res.u.copy()
