@@ -8,8 +8,8 @@ into :class:`mpcarm.ProblemFileError` naming the dotted key and the file.
 Helpers: :func:`number` (a finite float), :func:`horizon` (an integer in 1..1000),
 :func:`seconds` (a finite duration in a range), :func:`joint_vector` (5 finite numbers, one
 per joint) and :func:`joint_order` (one joint vector below another). :func:`all_finite` is the
-compiled finiteness test of the controller's every step (``np.all(np.isfinite(a))`` costs about
-2 us a call in NumPy's dispatch alone).
+compiled finiteness test of the controller's every step (``np.all(np.isfinite(a))`` spends more
+in NumPy's dispatch than in the test; CHANGELOG.md has the measurement).
 """
 
 from __future__ import annotations

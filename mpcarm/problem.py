@@ -17,7 +17,9 @@ import numpy as np
 from mpcarm import _validate
 from mpcarm.arm.arm import Arm
 from mpcarm.arm.parameters import NJ, ArmParameters
+from mpcarm.control.estimation import DISTURBANCES, EstimatorSettings
 from mpcarm.control.settings import GROUPS, LimitSettings, Weights
+from mpcarm.control.terminal import TERMINALS
 from mpcarm.exceptions import MpcarmError, ParameterError, PathError, ProblemFileError
 from mpcarm.references import (
     DEFAULT_FRACTION,
@@ -99,6 +101,8 @@ class Problem:
     solver: str = "qr"
     formulation: str = "auto"
     time_budget: float | None = None
+    terminal: str = "auto"
+    estimator: EstimatorSettings | None = None
     limits: LimitSettings = field(default_factory=LimitSettings)
     simulation: SimulationSettings = field(default_factory=SimulationSettings)
     hold_start: float = 0.2
@@ -327,6 +331,7 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
     time_budget = mpc.get("time_budget", None)
     if time_budget is not None:
         time_budget = mpc.checked("time_budget", _validate.seconds, lo=0.0, lo_open=True)
+    terminal = mpc.string("terminal", "auto", choices=TERMINALS)
     wt = mpc.table("weights")
     qy = wt.joints("qy", 1.0, positive=True, allow_zero=True)
     qu = wt.joints("qu", 0.01, positive=True)
@@ -377,6 +382,22 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
     )
     rt.finish()
 
+    et = top.table("estimator")
+    estimator = None
+    if "estimator" in data:
+        try:
+            estimator = EstimatorSettings(
+                disturbance=et.string("disturbance", "input", choices=DISTURBANCES),
+                noise_q=et.number("noise_q", EstimatorSettings.noise_q, lo=0.0, strict_lo=True),
+                noise_qd=et.number("noise_qd", EstimatorSettings.noise_qd, lo=0.0, strict_lo=True),
+                process_x=et.number("process_x", EstimatorSettings.process_x, lo=0.0, strict_lo=True),
+                process_d=et.number("process_d", EstimatorSettings.process_d, lo=0.0, strict_lo=True),
+                process_dy=et.number("process_dy", EstimatorSettings.process_dy, lo=0.0, strict_lo=True),
+            )
+        except ParameterError as exc:
+            raise ProblemFileError(f"estimator.{exc.field}", exc.message, source) from exc
+    et.finish()
+
     st = top.table("simulation")
     sim = SimulationSettings(
         payload=st.number("payload", 0.0, lo=0.0, hi=100.0),
@@ -400,6 +421,8 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
         solver=solver,
         formulation=formulation,
         time_budget=time_budget,
+        terminal=terminal,
+        estimator=estimator,
         limits=limits,
         simulation=sim,
         hold_start=hold_start,

@@ -28,9 +28,11 @@ from mpcarm.arm.arm import Arm
 from mpcarm.arm.parameters import NJ
 from mpcarm.control import _kernel, safeguard
 from mpcarm.control.constraints import limit_groups
+from mpcarm.control.estimation import EstimatorSettings, KalmanEstimator
 from mpcarm.control.linear_like import NX
 from mpcarm.control.safeguard import FALLBACK_CLIPPED, FALLBACK_SHIFTED, Rejection
 from mpcarm.control.settings import LimitSettings, Weights
+from mpcarm.control.terminal import check_terminal, rate_terminal_weight, rate_weight, terminal_weight
 from mpcarm.exceptions import FormulationWarning, ParameterError
 from mpcarm.qp import FORMULATIONS, QP, Layout, StageProblem, make_builder
 from mpcarm.qp import _kernel as qp_kernel
@@ -123,6 +125,17 @@ class MPC:
         treat a "solved" answer that fails the check as a failure.
     warm_start : bool
         Start each solve from the previous solution shifted by one step (backends that can).
+    terminal : {"auto", "none", "dare"}
+        Terminal cost: "dare" adds the cost-to-go of the frozen model beyond the horizon
+        (:mod:`mpcarm.control.terminal`; rate-aware when a constrained backend has a ``du_max``
+        rate limit); "none" is the paper's criterion; "auto" (default) is "none" for now
+        (docs/mpc.md says why the default is not switched yet).
+    estimator : EstimatorSettings, optional
+        Estimate the state and a disturbance from the measurements with a steady-state Kalman
+        filter (:mod:`mpcarm.control.estimation`) and plan from the estimate, offset-free: an
+        input disturbance ``d`` enters every stage as ``c = B d`` with the input target
+        ``u_ref = -d``; an output offset ``d_y`` shifts the references by ``-d_y``. None (default):
+        the measured state, as in the paper.
 
     Notes
     -----
@@ -148,6 +161,8 @@ class MPC:
         strict: bool = False,
         check_kkt: bool = True,
         warm_start: bool = True,
+        terminal: str = "auto",
+        estimator: EstimatorSettings | None = None,
     ) -> None:
         if not isinstance(arm, Arm):
             raise ParameterError("arm", f"must be an Arm, got {type(arm).__name__}", arm)
@@ -183,7 +198,17 @@ class MPC:
                                  "controller's acceptance check needs a QP, so it takes such a backend only "
                                  "without limits (like 'qr')", solver)
         groups = limit_groups(self.limits) if self.constrained else ()
-        self.layout = Layout(self.horizon, self.Ts, self.weights.qy, self.weights.qu, groups)
+        if estimator is not None and not isinstance(estimator, EstimatorSettings):
+            raise ParameterError("estimator", f"must be an EstimatorSettings or None, got {type(estimator).__name__}",
+                                 estimator)
+        self.estimator_settings = estimator
+        terminal = check_terminal(terminal)
+        if terminal == "auto":  # the paper's criterion until the default is switched (docs/mpc.md)
+            terminal = "none"
+        self.terminal = terminal
+        self._r_du = rate_weight(self.weights, self.limits) if terminal == "dare" and self.constrained else None
+        self.layout = Layout(self.horizon, self.Ts, self.weights.qy, self.weights.qu, groups,
+                             terminal_cost=terminal == "dare", terminal_size=NX if self._r_du is None else NX + NJ)
         self._qr = self.backend if isinstance(self.backend, QRBackend) else QRBackend()  # the fallback's solver
         self.builder = None
         self.formulation = "condensed"  # of the qr path
@@ -209,6 +234,10 @@ class MPC:
         self.k = 0
         self.last_qp: QP | None = None
         self.last_problem: StageProblem | None = None
+        self.estimator = (None if self.estimator_settings is None
+                          else KalmanEstimator(self.Ts, self.estimator_settings))
+        self.d_hat: np.ndarray | None = None
+        self._AB: tuple[np.ndarray, np.ndarray] | None = None
 
     def check_inputs(self, x: object, w: object) -> tuple[np.ndarray, np.ndarray]:
         """Validate a state (10,) and a reference window (N, 5)."""
@@ -239,7 +268,28 @@ class MPC:
         if info != 0:
             raise np.linalg.LinAlgError(f"mass matrix is not positive definite (dposv info={info})")
         E, phi1, phi2 = _kernel.zoh_blocks(-K, self.Ts)
-        return StageProblem.frozen(self.layout, x, w, E, phi1, phi2, M, g, u_prev=self._u_prev)
+        c = u_ref = None
+        if self.estimator is not None:  # plan from the estimate (the model at the measured state)
+            A = np.zeros((NX, NX))
+            A[:NJ, :NJ] = np.eye(NJ)
+            A[:NJ, NJ:], A[NJ:, NJ:] = phi1, E
+            B = np.concatenate([phi2, phi1])
+            x, d = self.estimator.correct(x, A, B)
+            self._AB, self.d_hat = (A, B), d.copy()
+            if self.estimator_settings.disturbance == "input":
+                c, u_ref = B @ d, -d
+            elif self.estimator_settings.disturbance == "output":
+                w = w - d  # the model's angles plus the offset follow w
+        P_N = None
+        if self.layout.terminal_cost:
+            qy, qu = self.weights.qy, self.weights.qu
+            P_N = (terminal_weight(E, phi1, phi2, qy, qu) if self._r_du is None
+                   else rate_terminal_weight(E, phi1, phi2, qy, qu, self._r_du))
+        x_N_ref = None
+        if P_N is not None and self.horizon > 1:  # the reference's own speed at the horizon's end
+            x_N_ref = np.concatenate([w[-1], (w[-1] - w[-2]) / self.Ts])
+        return StageProblem.frozen(self.layout, x, w, E, phi1, phi2, M, g, c=c, u_prev=self._u_prev, u_ref=u_ref,
+                                   P_N=P_N, x_N_ref=x_N_ref)
 
     def step(self, x: object, w: object) -> StepResult:
         """One control step.
@@ -261,6 +311,8 @@ class MPC:
             raise ParameterError("x", "the step gives non-finite torques or predictions at this state (joint "
                                  "speeds far too large?); check the measured state and its units (rad, rad/s)", x)
         self._u_prev = res.u.copy()
+        if self.estimator is not None:  # the time update with the move applied
+            self.estimator.predict(res.u, *self._AB)
         self.k += 1
         return res
 
@@ -342,8 +394,7 @@ class MPC:
         tau = pb.M[0] @ u + pb.g[0]
         Y = self._predict(pb, U)
         if rejection is not None:
-            r = np.tile(self.weights.qy, self.horizon) * (Y.ravel() - pb.w.ravel())
-            cost = float(r @ r + np.sum((np.tile(self.weights.qu, self.horizon) * U) ** 2))
+            cost = pb.cost(U)
         t4 = time.perf_counter()
         timings = {"model": t1 - t0, "build": t2 - t1, "solve": t3 - t2, "total": t4 - t0}
         return StepResult(

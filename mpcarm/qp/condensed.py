@@ -9,6 +9,10 @@ and the state limits become dense lower block-triangular rows ``G_v U``, ``G U``
 response ``F x`` moved into the bounds. The objective is divided by the largest diagonal entry of
 P (``QP.scale``). For the "qr" backend the builder also returns the square-root form of the same
 cost, eq. (27): ``QP.ls = (A_ls, b_ls)`` with ``J = |A_ls U - b_ls|^2``.
+
+An input target adds ``-2 Q_U' Q_U U_ref`` to q; a terminal cost ``(x_N - x_N_ref)' P_N (.)``, with
+``x_N = T U + f`` (T the last block rows of G and G_v), adds ``2 T' P_N T`` to P and ``2 T' P_N f``
+to q.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import numpy as np
 from mpcarm.qp import _kernel
 from mpcarm.qp._builder import Builder, Pattern
 from mpcarm.qp.problem import NJ, StageProblem
+from mpcarm.qp.square_root import psd_root
 
 
 class CondensedBuilder(Builder):
@@ -57,14 +62,35 @@ class CondensedBuilder(Builder):
         return nU * nU
 
     def _cost(self, pb: StageProblem) -> tuple[float, float]:
-        _, Hq, _, _ = pb.markov()
+        _, Hq, _, Hv = pb.markov()
         Fx, Fv = pb.free_response()
         self._free = (Fx, Fv)
         w = pb.w.ravel()
         qyw2 = self._qyw2
         self._H, h_max = _kernel.condensed_hessian(Hq, self.qy2, self._qu2N)
-        self.q[self.u_off:self.s_off] = 2.0 * _kernel.toeplitz_tmatvec(Hq, qyw2 * (Fx - w))
-        return float(np.sum(qyw2 * (Fx - w) ** 2)), h_max
+        qU = self.q[self.u_off:self.s_off]
+        qU[:] = 2.0 * _kernel.toeplitz_tmatvec(Hq, qyw2 * (Fx - w))
+        constant = float(np.sum(qyw2 * (Fx - w) ** 2))
+        u_ref = pb.input_target()
+        if u_ref is not None:  # |qu (u - u_ref)|^2
+            r = u_ref.ravel()
+            qU -= 2.0 * self._qu2N * r
+            constant += float(np.sum(self._qu2N * r * r))
+        pb.check_terminal()
+        if pb.P_N is not None:  # (T U + f)' P_N (T U + f), x_N = T U + free response
+            T, f = self._terminal_map(pb, Hq, Hv, Fx, Fv)
+            PT = pb.P_N @ T
+            self._H += 2.0 * (T.T @ PT)
+            qU += 2.0 * (f @ PT)
+            constant += float(f @ pb.P_N @ f)
+            h_max = float(np.max(np.diag(self._H)))
+        return constant, h_max
+
+    def _terminal_map(self, pb: StageProblem, Hq: np.ndarray, Hv: np.ndarray, Fx: np.ndarray,
+                      Fv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """What P_N weighs as ``T U + f`` (:func:`terminal_map`)."""
+        return terminal_map(pb, Hq, Hv, Fx, Fv)
+
 
     def _fill_head(self, scale: float, dense: bool) -> None:
         nU = self.s_off - self.u_off
@@ -80,9 +106,35 @@ class CondensedBuilder(Builder):
     def _finish(self, pb: StageProblem) -> tuple | None:
         if not self.want_ls:
             return None
-        _, Hq, _, _ = pb.markov()
+        _, Hq, _, Hv = pb.markov()
         G = _kernel.toeplitz(Hq)
         qyw = np.sqrt(self._qyw2)
-        A_ls = np.vstack([qyw[:, None] * G, np.diag(np.sqrt(self._qu2N))])
-        b_ls = np.concatenate([qyw * (pb.w.ravel() - self._free[0]), np.zeros(NJ * self.N)])
-        return A_ls, b_ls
+        qu = np.sqrt(self._qu2N)
+        u_ref = pb.input_target()
+        rows = [qyw[:, None] * G, np.diag(qu)]
+        rhs = [qyw * (pb.w.ravel() - self._free[0]), np.zeros(NJ * self.N) if u_ref is None else qu * u_ref.ravel()]
+        if pb.P_N is not None:
+            T, f = self._terminal_map(pb, Hq, Hv, *self._free)
+            R = psd_root(pb.P_N)
+            rows.append(R @ T)
+            rhs.append(-(R @ f))
+        return np.vstack(rows), np.concatenate(rhs)
+
+
+def terminal_map(pb: StageProblem, Hq: np.ndarray, Hv: np.ndarray, Fx: np.ndarray,
+                 Fv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``x_N - x_N_ref = T U + f`` (T (10, 5N) the last block rows of G and G_v, f (10,)).
+
+    With ``layout.terminal_size`` 15 the last move follows: T (15, 5N), f (15,).
+    """
+    N = pb.N
+    nt = pb.layout.terminal_size
+    T = np.zeros((nt, NJ * N))
+    T[:NJ] = np.transpose(Hq[::-1], (1, 0, 2)).reshape(NJ, NJ * N)
+    T[NJ:2 * NJ] = np.transpose(Hv[::-1], (1, 0, 2)).reshape(NJ, NJ * N)
+    f = np.concatenate([Fx[-NJ:], Fv[-NJ:]]) - pb.terminal_target()
+    if nt > 2 * NJ:
+        T[2 * NJ:, NJ * (N - 1):] = np.eye(NJ)
+        ur = pb.input_target()
+        f = np.concatenate([f, np.zeros(NJ) if ur is None else -ur[-1]])
+    return T, f

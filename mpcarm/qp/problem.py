@@ -7,14 +7,17 @@ same split (``AcadosOcp`` is data, the solver reads it).
 
 The problem, over stages i = 0..N-1 with ``x_0`` the measured state::
 
-    minimise   sum_i  |qy (q_{i+1} - w_i)|^2 + |qu u_i|^2                          (eq. 18)
+    minimise   sum_i  |qy (q_{i+1} - w_i)|^2 + |qu (u_i - u_ref_i)|^2              (eq. 18)
+               + (x_N - x_N_ref)' P_N (x_N - x_N_ref)                             (terminal cost)
     subject to x_{i+1} = A_i x_i + B_i u_i + c_i                                   (eq. 16)
                every limit group's rows (mpcarm.qp.limits), hard or soft
 
 with the linear-like model's blocks ``A_i = [[I, Phi1_i], [0, E_i]]``, ``B_i = [[Phi2_i], [Phi1_i]]``
-(eq. 13-16) and ``c_i`` an affine term (zero in the paper's model). :class:`Layout` is the part that
-fixes the QP's sparsity pattern (set once per controller); :class:`StageProblem` adds the numbers
-of one step.
+(eq. 13-16) and ``c_i`` an affine term (zero in the paper's model). The input target ``u_ref``
+(zero in the paper) and the terminal cost (none in the paper) are the offset-free and the
+stability ingredients of :mod:`mpcarm.control.terminal` and :mod:`mpcarm.control.estimation`.
+:class:`Layout` is the part that fixes the QP's sparsity pattern (set once per
+controller); :class:`StageProblem` adds the numbers of one step.
 """
 
 from __future__ import annotations
@@ -49,6 +52,11 @@ class Layout:
         ``qu > 0``.
     groups : tuple of LimitGroup
         The enabled limit groups, in :data:`mpcarm.qp.limits.GROUP_ORDER` (sorted on creation).
+    terminal_cost : bool
+        The problems carry a terminal weight ``P_N`` (it adds a dense block to the sparse
+        form's Hessian, so it is part of the structure).
+    terminal_size : int
+        10: ``P_N`` weighs the terminal state; 15: the terminal state and the last move.
     """
 
     horizon: int
@@ -56,6 +64,8 @@ class Layout:
     qy: np.ndarray
     qu: np.ndarray
     groups: tuple[LimitGroup, ...] = ()
+    terminal_cost: bool = False
+    terminal_size: int = NX
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "horizon", _validate.horizon("horizon", self.horizon))
@@ -74,6 +84,12 @@ class Layout:
         if unknown:
             raise ParameterError("groups", f"unknown limit group {unknown[0]!r}", unknown)
         object.__setattr__(self, "groups", tuple(sorted(groups, key=lambda g: order[type(g)])))
+        if not isinstance(self.terminal_cost, (bool, np.bool_)):
+            raise ParameterError("terminal_cost", f"must be true or false, got {self.terminal_cost!r}",
+                                 self.terminal_cost)
+        object.__setattr__(self, "terminal_cost", bool(self.terminal_cost))
+        if self.terminal_size not in (NX, NX + NJ):
+            raise ParameterError("terminal_size", f"must be 10 or 15, got {self.terminal_size!r}", self.terminal_size)
 
     @property
     def soft_groups(self) -> tuple[LimitGroup, ...]:
@@ -108,6 +124,14 @@ class StageProblem:
         The previous move (rad/s^2), for the rate rows; None at the first step of a run.
     time_invariant : bool
         Every stage has the same E, phi1, phi2, M, g (stage arrays of length 1).
+    u_ref : numpy.ndarray or None, shape (N or 1, 5)
+        Input target of the cost ``|qu (u_i - u_ref_i)|^2`` (rad/s^2); None for zero (the paper).
+    P_N : numpy.ndarray or None, shape (10, 10) or (15, 15)
+        Terminal weight, symmetric positive semidefinite, on ``x_N - x_N_ref`` or (15, 15) on
+        ``[x_N - x_N_ref; u_{N-1} - u_ref_{N-1}]``; given exactly when ``layout.terminal_cost``
+        (its size is fixed by ``layout.terminal_size``).
+    x_N_ref : numpy.ndarray or None, shape (10,)
+        Target of the terminal state; None for ``[w_{N-1}; 0]`` (the last reference, at rest).
     """
 
     layout: Layout
@@ -121,21 +145,70 @@ class StageProblem:
     c: np.ndarray | None = None
     u_prev: np.ndarray | None = None
     time_invariant: bool = True
+    u_ref: np.ndarray | None = None
+    P_N: np.ndarray | None = None
+    x_N_ref: np.ndarray | None = None
     _markov: tuple[np.ndarray, ...] | None = field(default=None, repr=False)
     _free: tuple[np.ndarray, np.ndarray | None] | None = field(default=None, repr=False)
 
     @classmethod
     def frozen(cls, layout: Layout, x0: np.ndarray, w: np.ndarray, E: np.ndarray, phi1: np.ndarray,
                phi2: np.ndarray, M: np.ndarray, g: np.ndarray, c: np.ndarray | None = None,
-               u_prev: np.ndarray | None = None) -> StageProblem:
+               u_prev: np.ndarray | None = None, u_ref: np.ndarray | None = None, P_N: np.ndarray | None = None,
+               x_N_ref: np.ndarray | None = None) -> StageProblem:
         """The paper's problem: one model (5x5 blocks, M, g of x_k) for every stage, no copies."""
         return cls(layout=layout, x0=x0, w=w, E=E[None], phi1=phi1[None], phi2=phi2[None], M=M[None], g=g[None],
-                   c=None if c is None else np.reshape(c, (-1, NX)), u_prev=u_prev, time_invariant=True)
+                   c=None if c is None else np.reshape(c, (-1, NX)), u_prev=u_prev, time_invariant=True,
+                   u_ref=None if u_ref is None else np.reshape(u_ref, (-1, NJ)), P_N=P_N, x_N_ref=x_N_ref)
+
+    def check_terminal(self) -> None:
+        """ParameterError unless ``P_N`` is given exactly when the layout has a terminal cost."""
+        if self.layout.terminal_cost and self.P_N is None:
+            raise ParameterError("P_N", "the layout has a terminal cost; the problem must give P_N (10, 10)", None)
+        if not self.layout.terminal_cost and self.P_N is not None:
+            raise ParameterError("P_N", "the layout has no terminal cost (Layout(terminal_cost=True) for one)",
+                                 self.P_N)
+        n = self.layout.terminal_size
+        if self.P_N is not None and np.shape(self.P_N) != (n, n):
+            raise ParameterError("P_N", f"must have shape ({n}, {n}) (layout.terminal_size), got "
+                                 f"{np.shape(self.P_N)}", self.P_N)
+
+    def terminal_error(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """What ``P_N`` weighs: ``x_N - x_N_ref`` (and ``u_{N-1} - u_ref_{N-1}``), from states X (N, 10)."""
+        e = X[-1] - self.terminal_target()
+        if self.layout.terminal_size == NX:
+            return e
+        ur = self.input_target()
+        return np.concatenate([e, U[-1] - (0.0 if ur is None else ur[-1])])
 
     @property
     def N(self) -> int:
         """The horizon."""
         return self.layout.horizon
+
+    def terminal_target(self) -> np.ndarray:
+        """``x_N_ref``, shape (10,): the given one, or the last reference at rest."""
+        if self.x_N_ref is not None:
+            return np.asarray(self.x_N_ref, dtype=float)
+        out = np.zeros(NX)
+        out[:NJ] = self.w[-1]
+        return out
+
+    def input_target(self) -> np.ndarray | None:
+        """``u_ref`` with its leading axis of length N, shape (N, 5), or None for zero."""
+        return None if self.u_ref is None else self.stages(np.reshape(self.u_ref, (-1, NJ)))
+
+    def cost(self, U: np.ndarray) -> float:
+        """The criterion at inputs U (N 5,) without the limits' slack penalties, from :meth:`simulate`."""
+        U = np.asarray(U, dtype=float).reshape(self.N, NJ)
+        X = self.simulate(U)
+        lay = self.layout
+        du = U if self.u_ref is None else U - self.input_target()
+        J = float(np.sum((lay.qy * (X[:, :NJ] - self.w)) ** 2) + np.sum((lay.qu * du) ** 2))
+        if self.P_N is not None:
+            e = self.terminal_error(X, U)
+            J += float(e @ self.P_N @ e)
+        return J
 
     def stage(self, arr: np.ndarray, i: int) -> np.ndarray:
         """Stage i's entry of a stage array (length N, or 1 for every stage)."""

@@ -9,8 +9,10 @@
 (the last form since ``A_i [w; 0] = [w; 0]`` for the linear-like model), and the state limits
 are simple rows. In these coordinates the cost ``qy^2 |e_q|^2 + qu^2 |u|^2`` has no linear term
 and no constant: the objective is of the size of J, not of ``|w|^2``, which an interior point
-method's relative gap needs. The inputs are scaled by Ts so that their columns are of the size
-of the states'. Stages may differ (``time_varying=True``): every block is read per stage.
+method's relative gap needs (an input target or a terminal cost adds a linear term and a
+constant; the terminal weight adds a dense 10x10 block on ``e_N``). The inputs are scaled by Ts
+so that their columns are of the size of the states'. Stages may
+differ (``time_varying=True``): every block is read per stage.
 """
 
 from __future__ import annotations
@@ -64,7 +66,19 @@ class SparseBuilder(Builder):
 
     def _hessian_pattern(self, P: Pattern) -> int:
         P.add(np.arange(self.s_off), np.arange(self.s_off), np.arange(self.s_off))
-        return self.s_off
+        if not self.layout.terminal_cost:
+            return self.s_off
+        cols = self._terminal_cols()
+        r, c = np.triu_indices(len(cols), 1)  # the terminal weight's off-diagonal entries
+        P.add(cols[r], cols[c], self.s_off + np.arange(len(r)))
+        return self.s_off + len(r)
+
+    def _terminal_cols(self) -> np.ndarray:
+        """Columns of what P_N weighs: e_N, and u_{N-1} when ``terminal_size`` is 15 (ascending)."""
+        cols = NX * (self.N - 1) + np.arange(NX)
+        if self.layout.terminal_size > NX:
+            cols = np.concatenate([cols, self._ucol(self.N - 1, np.arange(NJ))])
+        return cols
 
     def _cost(self, pb: StageProblem) -> tuple[float, float]:
         N = self.N
@@ -73,8 +87,31 @@ class SparseBuilder(Builder):
         xdiag[:, :NJ] = 2.0 * self.qy2
         diag[: NX * N] = xdiag.ravel()
         diag[self.u_off:] = 2.0 * self._qu2N * self.u_scale**2
-        self._head = diag
         self.q[: self.s_off] = 0.0
+        constant = 0.0
+        u_ref = pb.input_target()
+        if u_ref is not None:  # |qu (u - u_ref)|^2 with u = u_scale z
+            r = u_ref.ravel()
+            self.q[self.u_off:self.s_off] = -2.0 * self._qu2N * self.u_scale * r
+            constant += float(np.sum(self._qu2N * r * r))
+        pb.check_terminal()
+        head = diag
+        if pb.P_N is not None:  # xi' P_N xi, xi = sc * z[cols] + off: [e_N - d; u_{N-1} - u_ref]
+            P_N = 0.5 * (pb.P_N + pb.P_N.T)
+            cols = self._terminal_cols()
+            d = pb.terminal_target().copy()
+            d[:NJ] -= pb.w[-1]
+            off, sc = -d, np.ones(NX)
+            if len(cols) > NX:
+                off = np.concatenate([off, -(u_ref[-1] if u_ref is not None else np.zeros(NJ))])
+                sc = np.concatenate([sc, np.full(NJ, self.u_scale)])
+            Ps = sc[:, None] * P_N * sc[None, :]
+            diag[cols] += 2.0 * np.diag(Ps)
+            r_, c_ = np.triu_indices(len(cols), 1)
+            head = np.concatenate([diag, 2.0 * Ps[r_, c_]])
+            self.q[cols] += 2.0 * sc * (P_N @ off)
+            constant += float(off @ P_N @ off)
+        self._head = head
         # e_1 - B u_0 = A x_k + c_0 - [w_1; 0];  e_i - A e_{i-1} - B u_{i-1} = [w_{i-1} - w_i; 0] + c_{i-1}
         rhs = np.zeros((N, NX))
         rhs[0] = pb.A(0) @ pb.x0
@@ -83,7 +120,7 @@ class SparseBuilder(Builder):
         if pb.c is not None:
             rhs += pb.stages(pb.c)
         self._dynamics_rhs = rhs.ravel()
-        return 0.0, float(np.max(np.abs(diag)))
+        return constant, float(np.max(np.abs(diag)))
 
     def _fill_head(self, scale: float, dense: bool) -> None:
         np.multiply(self._head, 1.0 / scale, out=self._P_buffer[: self._n_head])

@@ -128,29 +128,38 @@ def solve_mpc_square_root(
 
 
 def solve_reversed(
-    B: np.ndarray, qu_rev: np.ndarray, rhs_rev: np.ndarray, nu: int, block: int = 8
+    B: np.ndarray, qu_rev: np.ndarray, rhs_rev: np.ndarray, nu: int, block: int = 8,
+    top_rhs: np.ndarray | None = None, dense_rows: int = 0,
 ) -> SquareRootSolution:
     """The core of :func:`solve_mpc_square_root` on already reversed data.
 
     Parameters
     ----------
     B : numpy.ndarray, shape (m, n), Fortran order
-        ``Q_YW G`` with rows and columns reversed; overwritten.
+        ``Q_YW G`` with rows and columns reversed; overwritten. Its first ``dense_rows`` rows
+        may be extra dense rows (a terminal cost's ``R T``, columns reversed).
     qu_rev : numpy.ndarray, shape (n,)
         Diagonal of ``Q_U``, reversed.
     rhs_rev : numpy.ndarray, shape (m,)
-        ``Q_YW (W - F x)``, reversed.
+        ``Q_YW (W - F x)``, reversed (after the dense rows' right-hand side).
     nu : int
         Inputs per step (the pentagonal part starts ``nu - 1`` rows down).
+    top_rhs : numpy.ndarray, optional, shape (n,)
+        Right-hand side of the ``Q_U`` rows, reversed: ``Q_U U_ref`` for an input target (zero
+        when None, the paper's criterion).
+    dense_rows : int
+        Rows at the top of B that are dense (before the reversed G).
     """
     m, n = B.shape
     top = np.zeros((n, n), order="F")
     top[np.arange(n), np.arange(n)] = qu_rev
-    n_trap = m - (nu - 1)  # rows of the upper-trapezoidal part of the reversed G
+    n_trap = m - dense_rows - (nu - 1)  # rows of the upper-trapezoidal part of the reversed G
     R, V, T, info = lapack.dtpqrt(n_trap, min(block, n), top, B, overwrite_a=1, overwrite_b=1)
     if info != 0:
         raise np.linalg.LinAlgError(f"dtpqrt failed with info={info}")
     rhs_top = np.zeros((n, 1), order="F")
+    if top_rhs is not None:
+        rhs_top[:, 0] = top_rhs
     rhs_bot = np.asfortranarray(rhs_rev[:, None])
     c1, cz, info = lapack.dtpmqrt(n_trap, V, T, rhs_top, rhs_bot, side="L", trans="T", overwrite_a=1, overwrite_b=1)
     if info != 0:
@@ -159,3 +168,15 @@ def solve_reversed(
     if info != 0:
         raise np.linalg.LinAlgError(f"singular triangular factor (dtrtrs info={info})")
     return SquareRootSolution(U=U[::-1].copy(), c_z=cz[:, 0], R1=R)
+
+
+def psd_root(P: np.ndarray) -> np.ndarray:
+    """R (n, n) with ``R' R = P`` for a symmetric positive semidefinite P (Cholesky, else eigenvalues).
+
+    A terminal cost ``e' P e`` becomes the rows ``|R e|^2`` of the stacked system (27).
+    """
+    c, info = lapack.dpotrf(np.asarray(P, dtype=float), lower=0, clean=1)
+    if info == 0:
+        return c
+    lam, V = np.linalg.eigh(0.5 * (P + P.T))
+    return np.sqrt(np.clip(lam, 0.0, None))[:, None] * V.T

@@ -20,9 +20,10 @@ import numpy as np
 
 from mpcarm.exceptions import ParameterError
 from mpcarm.qp import _kernel
+from mpcarm.qp.condensed import terminal_map
 from mpcarm.qp.problem import NJ, Layout, StageProblem
 from mpcarm.qp.qp import QP
-from mpcarm.qp.square_root import solve_reversed, solve_square_root
+from mpcarm.qp.square_root import psd_root, solve_reversed, solve_square_root
 from mpcarm.solvers.base import Backend, Solution, Status
 
 
@@ -75,11 +76,25 @@ class QRBackend(Backend):
                         solve_time=solve_time, raw=sol)
 
     def _solve_problem(self, pb: StageProblem, t0: float) -> Solution:
-        """Eq. (27)-(28) on the Markov blocks: ``Q_YW G`` reversed for LAPACK's ``tpqrt``."""
-        _, Hq, _, _ = pb.markov()
-        Fx, _ = pb.free_response(speeds=False)
+        """Eq. (27)-(28) on the Markov blocks: ``Q_YW G`` reversed for LAPACK's ``tpqrt``.
+
+        An input target fills the right-hand side of the ``Q_U`` rows; a terminal cost adds the
+        dense rows ``R T`` (``R' R = P_N``, ``x_N - x_N_ref = T U + f``) on top of the reversed G.
+        """
+        pb.check_terminal()
+        _, Hq, _, Hv = pb.markov()
+        Fx, Fv = pb.free_response(speeds=pb.P_N is not None)
         B = _kernel.reversed_scaled_toeplitz(Hq, self._qyw).T
         rhs = (self._qyw * (pb.w.ravel() - Fx))[::-1]
-        sol = solve_reversed(B, self._qu_rev, rhs, NJ)
+        u_ref = pb.input_target()
+        top_rhs = None if u_ref is None else self._qu_rev * u_ref.ravel()[::-1]
+        dense = 0
+        if pb.P_N is not None:
+            T, f = terminal_map(pb, Hq, Hv, Fx, Fv)
+            R = psd_root(pb.P_N)
+            B = np.asfortranarray(np.vstack([(R @ T)[:, ::-1], B]))
+            rhs = np.concatenate([-(R @ f), rhs])
+            dense = len(f)
+        sol = solve_reversed(B, self._qu_rev, rhs, NJ, top_rhs=top_rhs, dense_rows=dense)
         return Solution(status=Status.SOLVED, x=sol.U, y=None, obj=sol.cost, iterations=1, setup_time=0.0,
                         solve_time=time.perf_counter() - t0, raw=sol)

@@ -1,0 +1,552 @@
+"""State and disturbance estimation: a steady-state Kalman filter on the linear-like model.
+
+The controller of :mod:`mpcarm.control.mpc` plans on the linear-like model (13)-(16) of the
+nominal arm. A payload it does not know about, a mass mismatch or a friction torque make the
+real arm accelerate differently from ``u``, and the plan then leaves a steady offset. The
+remedy of offset-free MPC (Pannocchia & Rawlings, "Disturbance models for offset-free
+model-predictive control", AIChE J. 49, 2003; Maeder, Borrelli & Morari, "Linear offset-free
+model predictive control", Automatica 45, 2009) is to estimate a constant disturbance with the
+state and let the plan compensate it. :class:`KalmanEstimator` estimates, from the measurement
+``y = [q, qd] + noise`` (rad, rad/s), the state ``x = [q, qd]`` (10,) and one of
+
+* ``disturbance="input"`` (default): a constant input disturbance ``d`` (5,) in rad/s^2 that
+  **adds to u**, ``x+ = A x + B (u + d)``, ``d+ = d``, ``y = x``. A torque the model misses,
+  ``tau_dist``, is the disturbance ``d = M^-1 tau_dist``; the unknown payload's gravity gives
+  ``d = M^-1 (g_model - g_true)`` at rest (``tau = M u + g``, ``M qdd + N qd + g = tau``).
+* ``disturbance="output"``: a constant offset ``d_y`` (5,) in rad of the measured joint angles,
+  ``y = [q + d_y, qd]``, ``d_y+ = d_y``, ``x+ = A x + B u``.
+* ``disturbance="none"``: the state alone (``d_hat`` is zero).
+
+``A = [[I, Phi1], [0, E]]`` and ``B = [[Phi2], [Phi1]]`` are the step's exact zero-order-hold
+model (16) at ``Ts`` (:func:`step_model`), the model noise is white (``process_x`` on every state,
+``process_d`` on the random walk of ``d``, ``process_dy`` on that of ``d_y``, all per step) and so
+is the measurement noise (``noise_q``, ``noise_qd``).
+
+**Detectability.** The input-disturbance model is detectable: with the state measured, ``d`` is
+seen through ``qd+ = E qd + Phi1 (u + d)`` and ``Phi1 ~ Ts I`` is invertible (the rank test of
+Pannocchia & Rawlings, ``rank [[I - A, -B], [C, 0]] = 15``, holds). The output-disturbance model
+is **not**: in the linear-like model the joint angles feed nothing (gravity is compensated by
+``tau = M u + g``, the angle column of ``A`` is ``[I; 0]``), so ``q`` is a pure integrator of
+``qd`` and only the sum ``q + d_y`` can be seen. Integrating ``qd`` gives ``q`` up to a
+constant, and that constant is exactly ``d_y``: the direction ``(q, qd, d_y) = (c, 0, -c)`` is
+unobservable with eigenvalue 1 (the known failure of output disturbances on integrating plants,
+Pannocchia & Rawlings 2003). No stabilising steady-state gain exists for that model (the
+covariance along that direction grows without bound), so the output variant solves the
+Riccati equation of its detectable part, the model of ``[s, qd]`` with ``s = q + d_y`` (the
+same ``A``, process noise ``process_x^2 + process_dy^2`` on ``s``), and fixes the split by the
+convention of DMC: the model's ``q`` is never corrected by the angle measurement (it is the
+model's integral of the corrected speed), and every correction of ``s`` goes to ``d_y``. So
+``d_y`` is the offset of the measured angles from the model's integral of the estimated
+speeds, and its value is defined relative to the angles given to :meth:`KalmanEstimator.reset`.
+The error of ``q_hat + d_y`` converges; the split keeps whatever the integrated speed error
+left (eigenvalue 1). So under an input disturbance (a payload), which biases the speed estimate
+of the "output" and "none" variants (nothing in their model accounts for the missing
+acceleration), ``q_hat`` and ``d_y`` of the "output" variant ramp in opposite directions
+without bound while their sum stays right: use the sum, not ``q_hat``, for the angle limits.
+:func:`detectable` is the rank (PBH) test of these claims; the gain computation itself checks
+that the error dynamics of its solution are stable.
+
+**Steady state, and when the gain is re-solved.** A time-varying Kalman filter would propagate
+a 15 x 15 covariance every step; the steady-state gain ``L`` of the filter Riccati equation
+(``scipy.linalg.solve_discrete_are``) makes a step two small products (:meth:`correct`,
+:meth:`predict`). The model changes every step, but slowly and little: ``A`` differs from the
+double integrator's by ``K Ts`` with ``K = M^-1 N`` proportional to the joint speeds, and the
+gain's relative change is about six times the largest change of ``A`` (measured on the paper's
+demo path). The gain is solved at the first :meth:`correct` after construction or
+:meth:`reset` and again only when the step's model has moved from the one the gain was solved
+for by more than ``gain_tol`` (relative, largest entry):
+``max(||A - A_g||_max / ||A_g||_max, ||B - B_g||_max / ||B_g||_max) > gain_tol``. On the shipped
+runs the model moves by a few tenths of a per cent over a whole run, and the default
+``gain_tol = 1e-3`` (the gain within a fraction of a per cent of the model's own) solves the gain
+at a few per cent of the steps; :attr:`KalmanEstimator.solves` counts the solves and the summary
+of a run reports them. A solve costs far more than a step of the filter, so a run that cannot
+afford one inside a period should raise ``gain_tol``.
+
+**Use in the controller.** At step k, with the model ``(A, B)`` evaluated at the measured state:
+
+1. ``x_hat, d_hat = est.correct(y_k, A, B)``;
+2. plan from ``x0 = x_hat`` with, in every stage of the prediction, the affine term
+   ``c = B d_hat`` (``x_{i+1} = A x_i + B u_i + c``; input variant) and the input target
+   ``u_ref = -d_hat`` in the input penalty, ``|Q_u (u_i - u_ref)|^2``, so that the penalty on u
+   does not fight the compensation (the plan's ``u + d_hat`` is what accelerates the model arm,
+   and the plan tracks without offset); the torque is still ``tau = M u + g``. For the output
+   variant the predicted outputs are ``q_i + d_y``: shift the reference by ``-d_y``;
+3. ``est.predict(u_k, A, B)`` with the applied move ``u_k``.
+
+:meth:`predict` takes the controller's planned move; when the actuators saturate the torque,
+the move that was really applied is ``M^-1 (tau_applied - g)``; passing the planned one
+instead makes the estimator see the saturation as a transient disturbance. A step without a
+measurement is a :meth:`predict` without a :meth:`correct`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+from numba import njit
+from scipy.linalg import lapack
+
+from mpcarm import _validate
+from mpcarm.arm.parameters import NJ
+from mpcarm.control import _kernel
+from mpcarm.control.linear_like import NX
+from mpcarm.exceptions import ParameterError
+
+DISTURBANCES = ("input", "output", "none")
+"""``EstimatorSettings.disturbance`` values."""
+
+NY = NX
+"""Measurements: ``y = [q, qd]`` (rad, rad/s)."""
+
+
+@dataclass(frozen=True)
+class EstimatorSettings:
+    """Model and noise of :class:`KalmanEstimator`.
+
+    Attributes
+    ----------
+    disturbance : {"input", "output", "none"}
+        The disturbance estimated with the state: ``d`` (rad/s^2) adding to u, an offset ``d_y``
+        (rad) of the measured joint angles, or none (module docstring).
+    noise_q : float
+        Standard deviation of the angle measurement noise the filter assumes (rad), > 0.
+    noise_qd : float
+        Standard deviation of the speed measurement noise (rad/s), > 0.
+    process_x : float
+        Standard deviation of the model noise of every state per step (rad for ``q``, rad/s for
+        ``qd``), > 0: how far the filter lets the state wander from the model's prediction.
+    process_d : float
+        Standard deviation of the random walk of the input disturbance per step (rad/s^2), > 0
+        (``disturbance="input"``). It sets the estimate's bandwidth against its noise: the
+        disturbance is seen through the speeds, about ``noise_qd / Ts = 1e-2`` rad/s^2 per step
+        at the defaults, and the default 1e-3 (a tenth of that) gives error dynamics of
+        spectral radius 0.87 at Ts = 0.01 s (a time constant of about 7 steps).
+    process_dy : float
+        Standard deviation of the random walk of the angle offset per step (rad), > 0
+        (``disturbance="output"``). The default equals ``noise_q``.
+    gain_tol : float
+        Relative change of the step's model (largest entry, module docstring) beyond which the
+        gain is solved again, >= 0 (0: whenever the model changes at all).
+    """
+
+    disturbance: str = "input"
+    noise_q: float = 1e-5
+    noise_qd: float = 1e-4
+    process_x: float = 1e-6
+    process_d: float = 1e-3
+    process_dy: float = 1e-5
+    gain_tol: float = 1e-3
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.disturbance, str) or self.disturbance not in DISTURBANCES:
+            raise ParameterError("disturbance", f"must be 'input', 'output' or 'none', got {self.disturbance!r}",
+                                 self.disturbance)
+        for name in ("noise_q", "noise_qd", "process_x", "process_d", "process_dy"):
+            object.__setattr__(self, name, _validate.number(name, getattr(self, name), lower=0.0, strict=True))
+        object.__setattr__(self, "gain_tol", _validate.number("gain_tol", self.gain_tol, lower=0.0))
+
+
+def step_model(M: np.ndarray, N: np.ndarray, Ts: float) -> tuple[np.ndarray, np.ndarray]:
+    """The discrete linear-like model (16) of one state: ``A`` (10, 10) and ``B`` (10, 5).
+
+    Parameters
+    ----------
+    M : numpy.ndarray, shape (5, 5)
+        Mass matrix (kg m^2), symmetric positive definite.
+    N : numpy.ndarray, shape (5, 5)
+        Coriolis matrix (kg m^2/s) of :meth:`mpcarm.Arm.terms`.
+    Ts : float
+        Sampling period (s).
+
+    Returns
+    -------
+    A : numpy.ndarray, shape (10, 10)
+        ``[[I, Phi1], [0, E]]`` with ``E = e^{-K Ts}``, ``K = M^-1 N`` (the controller's model).
+    B : numpy.ndarray, shape (10, 5)
+        ``[[Phi2], [Phi1]]`` (s^2, s).
+    """
+    _, K, info = lapack.dposv(M, N)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"mass matrix is not positive definite (dposv info={info})")
+    E, phi1, phi2 = _kernel.zoh_blocks(-K, float(Ts))
+    A = np.zeros((NX, NX))
+    A[:NJ, :NJ] = np.eye(NJ)
+    A[:NJ, NJ:] = phi1
+    A[NJ:, NJ:] = E
+    return A, np.concatenate([phi2, phi1])
+
+
+def detectable(A: np.ndarray, C: np.ndarray, tol: float = 1e-9) -> bool:
+    """True when ``(A, C)`` is detectable: the PBH rank test on every eigenvalue with ``|lambda| >= 1``.
+
+    Parameters
+    ----------
+    A : numpy.ndarray, shape (n, n)
+    C : numpy.ndarray, shape (m, n)
+    tol : float
+        Relative tolerance of the rank (of the smallest singular value of ``[lambda I - A; C]``
+        against the largest of ``[A; C]``).
+    """
+    n = A.shape[0]
+    scale = max(float(np.linalg.norm(np.vstack([A, C]), 2)), 1.0)
+    for lam in np.linalg.eigvals(A):
+        if abs(lam) < 1.0 - 1e-12:
+            continue
+        s = np.linalg.svd(np.vstack([lam * np.eye(n) - A, C.astype(complex)]), compute_uv=False)
+        if s[-1] <= tol * scale:
+            return False
+    return True
+
+
+@njit(cache=True)
+def _model_change(A: np.ndarray, B: np.ndarray, Ag: np.ndarray, Bg: np.ndarray) -> float:
+    """``max(||A - Ag||_max / ||Ag||_max, ||B - Bg||_max / ||Bg||_max)``; inf when A or B is not finite."""
+    da = 0.0
+    na = 0.0
+    for i in range(A.shape[0]):
+        for j in range(A.shape[1]):
+            a = A[i, j]
+            if not math.isfinite(a):
+                return math.inf
+            da = max(da, abs(a - Ag[i, j]))
+            na = max(na, abs(Ag[i, j]))
+    db = 0.0
+    nb = 0.0
+    for i in range(B.shape[0]):
+        for j in range(B.shape[1]):
+            b = B[i, j]
+            if not math.isfinite(b):
+                return math.inf
+            db = max(db, abs(b - Bg[i, j]))
+            nb = max(nb, abs(Bg[i, j]))
+    return max(da / max(na, 1e-300), db / max(nb, 1e-300))
+
+
+@njit(cache=True)
+def _correct(z_pred: np.ndarray, y: np.ndarray, L: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """``z_pred + L (y - C z_pred)``; NaN in the first entry when y is not finite."""
+    m, n = C.shape
+    e = np.empty(m)
+    for i in range(m):
+        v = y[i]
+        if not math.isfinite(v):
+            out = np.empty(n)
+            out[0] = math.nan
+            return out
+        for j in range(n):
+            v -= C[i, j] * z_pred[j]
+        e[i] = v
+    z = z_pred.copy()
+    for i in range(n):
+        v = 0.0
+        for j in range(m):
+            v += L[i, j] * e[j]
+        z[i] += v
+    return z
+
+
+@njit(cache=True)
+def _predict(z: np.ndarray, u: np.ndarray, A: np.ndarray, B: np.ndarray, input_disturbance: bool) -> np.ndarray:
+    """``x+ = A x + B (u [+ d])``, ``d+ = d``; NaN in the first entry when u, A or B is not finite."""
+    nx, nu = B.shape
+    out = z.copy()
+    v = np.empty(nu)
+    for j in range(nu):
+        v[j] = u[j] + z[nx + j] if input_disturbance else u[j]
+        if not math.isfinite(u[j]):
+            out[0] = math.nan
+            return out
+    for i in range(nx):
+        s = 0.0
+        for j in range(nx):
+            s += A[i, j] * z[j]
+        for j in range(nu):
+            s += B[i, j] * v[j]
+        out[i] = s
+    for i in range(nx):
+        if not math.isfinite(out[i]):
+            out[0] = math.nan
+    return out
+
+
+class KalmanEstimator:
+    """Steady-state Kalman filter of the state and a constant disturbance (module docstring).
+
+    Parameters
+    ----------
+    Ts : float
+        Sampling period (s) of the models given to :meth:`correct` and :meth:`predict`
+        (:meth:`model` builds them).
+    settings : EstimatorSettings, optional
+        Disturbance model and noise levels; defaults to ``EstimatorSettings()``.
+
+    Attributes
+    ----------
+    nd : int
+        Disturbance states: 5 (input, output) or 0 (none).
+    solves : int
+        Riccati solves since construction (the gain re-solves, module docstring).
+
+    Notes
+    -----
+    The estimate is ``z = [x, d]`` (15,) (``[x]`` for "none"). A step is :meth:`correct` with the
+    new measurement, which returns ``(x_hat, d_hat)``, then :meth:`predict` with the applied
+    move. The filter is the current-estimator form: with ``z_pred`` the prediction of the
+    previous step, ``z = z_pred + L (y - C z_pred)``, ``L = P C' (C P C' + R)^-1``, ``P`` the
+    (a priori) stabilising solution of ``P = A_a P A_a' - A_a P C' (C P C' + R)^-1 C P A_a' + Q``,
+    and ``z_pred+ = A_a z + B_a u``. The a priori estimation error evolves by
+    ``A_a (I - L C)`` (:attr:`error_dynamics`).
+    """
+
+    def __init__(self, Ts: float, settings: EstimatorSettings | None = None) -> None:
+        self.Ts = _validate.sampling_period("Ts", Ts)
+        if settings is None:
+            settings = EstimatorSettings()
+        if not isinstance(settings, EstimatorSettings):
+            raise ParameterError("settings", f"must be an EstimatorSettings, got {type(settings).__name__}", settings)
+        self.settings = settings
+        self.disturbance = settings.disturbance
+        self.nd = 0 if self.disturbance == "none" else NJ
+        self.nz = NX + self.nd
+        self._input = self.disturbance == "input"
+        s = settings
+        self._R = np.diag(np.concatenate([np.full(NJ, s.noise_q**2), np.full(NJ, s.noise_qd**2)]))
+        C = np.zeros((NY, self.nz))
+        C[:, :NX] = np.eye(NX)
+        if self.disturbance == "output":
+            C[:NJ, NX:] = np.eye(NJ)  # y_q = q + d_y
+        self._C = C
+        self._zero_d = np.zeros(NJ)
+        self._zero_d.flags.writeable = False
+        self.solves = 0
+        self._L: np.ndarray | None = None
+        self._P: np.ndarray | None = None
+        self._Ag: np.ndarray | None = None
+        self._Bg: np.ndarray | None = None
+        self._z_pred: np.ndarray | None = None
+        self._z: np.ndarray | None = None
+
+    # -- models -------------------------------------------------------------------------------
+    def model(self, M: np.ndarray, N: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The step's model ``(A, B)`` at this estimator's Ts, from ``M`` and ``N`` (:func:`step_model`)."""
+        return step_model(M, N, self.Ts)
+
+    def augmented(self, A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The estimator's model ``(A_a, B_a, C)`` of the step model ``(A, B)``.
+
+        Returns
+        -------
+        A_a : numpy.ndarray, shape (nz, nz)
+            ``[[A, B], [0, I]]`` (input), ``[[A, 0], [0, I]]`` (output) or ``A`` (none).
+        B_a : numpy.ndarray, shape (nz, 5)
+            ``[[B], [0]]``.
+        C : numpy.ndarray, shape (10, nz)
+            ``[I, 0]`` (input, none) or ``[[I, 0, I], [0, I, 0]]`` (output).
+        """
+        Aa = np.eye(self.nz)
+        Aa[:NX, :NX] = A
+        if self._input:
+            Aa[:NX, NX:] = B
+        Ba = np.zeros((self.nz, NJ))
+        Ba[:NX] = B
+        return Aa, Ba, self._C.copy()
+
+    # -- the gain -----------------------------------------------------------------------------
+    @property
+    def gain(self) -> np.ndarray | None:
+        """The steady-state gain ``L`` (nz, 10), or ``None`` before the first :meth:`correct`.
+
+        Units: the rows of ``q`` (and ``d_y``) are per rad or rad/s of innovation as the columns
+        are ``[q, qd]``. For "output" the ``q`` rows are zero (module docstring).
+        """
+        return None if self._L is None else self._L.copy()
+
+    @property
+    def covariance(self) -> np.ndarray | None:
+        """The a priori steady-state error covariance ``P`` of the DARE, or ``None`` before the first solve.
+
+        Shape (15, 15) for "input" (``[q, qd, d]``: rad^2, (rad/s)^2, (rad/s^2)^2), (10, 10) for
+        "none", and (10, 10) of ``[q + d_y, qd]`` for "output" (the split of the sum has no
+        steady-state covariance). The a posteriori covariance is ``(I - L C) P``.
+        """
+        return None if self._P is None else self._P.copy()
+
+    @property
+    def error_dynamics(self) -> np.ndarray | None:
+        """``A_a (I - L C)`` (nz, nz) of the model the gain was solved for, or ``None`` before it."""
+        if self._L is None:
+            return None
+        Aa, _, C = self.augmented(self._Ag, self._Bg)
+        return Aa @ (np.eye(self.nz) - self._L @ C)
+
+    def _solve_gain(self, A: np.ndarray, B: np.ndarray) -> None:
+        """Solve the filter DARE for the model (A, B) and keep the gain (module docstring)."""
+        if not _validate.all_finite(A):
+            raise ParameterError("A", "the step model must be finite", A)
+        if not _validate.all_finite(B):
+            raise ParameterError("B", "the step model must be finite", B)
+        s = self.settings
+        if self.disturbance == "output":  # the detectable part: [s, qd], s = q + d_y
+            Am, Cm = A, np.eye(NX)
+            Q = np.diag(np.concatenate([np.full(NJ, s.process_x**2 + s.process_dy**2), np.full(NJ, s.process_x**2)]))
+        else:
+            Am, _, Cm = self.augmented(A, B)
+            Q = np.diag(np.concatenate([np.full(NX, s.process_x**2), np.full(self.nd, s.process_d**2)]))
+        try:
+            P = scipy.linalg.solve_discrete_are(Am.T, Cm.T, Q, self._R)
+            P = 0.5 * (P + P.T)
+            L = scipy.linalg.solve(Cm @ P @ Cm.T + self._R, Cm @ P, assume_a="pos").T  # P C' (C P C' + R)^-1
+            rho = float(np.max(np.abs(np.linalg.eigvals(Am - Am @ L @ Cm))))
+        except (np.linalg.LinAlgError, ValueError) as exc:
+            rho, why = math.inf, f" ({exc})"
+        else:
+            why = f" (spectral radius of the error dynamics {rho:.6g})"
+        if not rho < 1.0:  # (Am, Cm) not detectable: no stabilising gain
+            raise ParameterError("A", f"the {self.disturbance}-disturbance model of this step has no stabilising "
+                                 f"steady-state gain from y = [q, qd]{why}", A)
+        if self.disturbance == "output":  # every correction of s goes to d_y, none to q
+            Lr = L
+            L = np.zeros((self.nz, NY))
+            L[NJ:NX] = Lr[NJ:]
+            L[NX:] = Lr[:NJ]
+        self._P = P
+        self._L = np.ascontiguousarray(L)
+        self._Ag = np.array(A, dtype=float, order="C")
+        self._Bg = np.array(B, dtype=float, order="C")
+        self.solves += 1
+
+    # -- the steps ----------------------------------------------------------------------------
+    def reset(self, x0: np.ndarray) -> None:
+        """Start from the state ``x0 = [q, qd]`` (10,) (rad, rad/s) and a zero disturbance.
+
+        The gain is solved again at the next :meth:`correct`.
+
+        Raises
+        ------
+        ParameterError
+            ``x0`` is not 10 finite numbers (``field`` ``"x0"``).
+        """
+        x0 = _vector("x0", x0, NX)
+        z = np.zeros(self.nz)
+        z[:NX] = x0
+        self._z_pred = z
+        self._z = None
+        self._L = None
+
+    def correct(self, y: np.ndarray, A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Measurement update with the new measurement.
+
+        Parameters
+        ----------
+        y : numpy.ndarray, shape (10,)
+            Measured ``[q, qd]`` (rad, rad/s).
+        A : numpy.ndarray, shape (10, 10)
+            The current step's discrete model (:func:`step_model`); used for the gain only (it
+            is solved again when the model has moved by more than ``gain_tol``).
+        B : numpy.ndarray, shape (10, 5)
+            Its input matrix (s^2, s).
+
+        Returns
+        -------
+        x_hat : numpy.ndarray, shape (10,)
+            Estimated ``[q, qd]`` (rad, rad/s), read-only.
+        d_hat : numpy.ndarray, shape (5,)
+            Estimated disturbance, read-only: ``d`` (rad/s^2, adds to u) for "input", ``d_y``
+            (rad, adds to the measured angles) for "output", zeros for "none".
+
+        Raises
+        ------
+        ParameterError
+            ``y``, ``A`` or ``B`` of the wrong shape or not finite (``field`` names it), or a
+            model without a stabilising gain.
+
+        Notes
+        -----
+        Before any :meth:`reset`, the first call starts from ``x = y`` and a zero disturbance.
+        A second call without a :meth:`predict` in between corrects the same prediction again
+        (the previous measurement of the step is forgotten).
+        """
+        if not isinstance(y, np.ndarray) or y.dtype != np.float64:
+            y = _vector("y", y, NY)
+        elif y.shape != (NY,):
+            raise ParameterError("y", f"must be {NY} finite numbers [q, qd], got shape {y.shape}", y)
+        _check_shape("A", A, (NX, NX))
+        _check_shape("B", B, (NX, NJ))
+        if self._z_pred is None:
+            if not _validate.all_finite(y):
+                raise ParameterError("y", "must be 10 finite numbers [q, qd]", y)
+            self.reset(y)
+        if self._L is None or not _model_change(A, B, self._Ag, self._Bg) <= self.settings.gain_tol:
+            self._solve_gain(A, B)
+        z = _correct(self._z_pred, y, self._L, self._C)
+        if math.isnan(z[0]):
+            raise ParameterError("y", "must be 10 finite numbers [q, qd]", y)
+        z.flags.writeable = False
+        self._z = z
+        return z[:NX], (z[NX:] if self.nd else self._zero_d)
+
+    def predict(self, u: np.ndarray, A: np.ndarray, B: np.ndarray) -> None:
+        """Time update to the next step with the applied move.
+
+        Parameters
+        ----------
+        u : numpy.ndarray, shape (5,)
+            The move applied over the step (rad/s^2): the controller's ``u`` (module docstring
+            on saturation). The input disturbance adds to it.
+        A : numpy.ndarray, shape (10, 10)
+            The step's discrete model (the one the move was planned on).
+        B : numpy.ndarray, shape (10, 5)
+
+        Raises
+        ------
+        ParameterError
+            ``u``, ``A`` or ``B`` of the wrong shape or not finite, or no state yet (``"x0"``:
+            call :meth:`reset` or :meth:`correct` first).
+
+        Notes
+        -----
+        Without a :meth:`correct` since the last prediction (a missed measurement) it predicts
+        from the last prediction.
+        """
+        if not isinstance(u, np.ndarray) or u.dtype != np.float64:
+            u = _vector("u", u, NJ)
+        elif u.shape != (NJ,):
+            raise ParameterError("u", f"must be {NJ} finite numbers (rad/s^2), got shape {u.shape}", u)
+        _check_shape("A", A, (NX, NX))
+        _check_shape("B", B, (NX, NJ))
+        z = self._z if self._z is not None else self._z_pred
+        if z is None:
+            raise ParameterError("x0", "the estimator has no state yet: call reset(x0) or correct(y) first")
+        z_pred = _predict(z, u, A, B, self._input)
+        if math.isnan(z_pred[0]):
+            for name, a in (("u", u), ("A", A), ("B", B)):
+                if not _validate.all_finite(a):
+                    raise ParameterError(name, "must be finite", a)
+            raise ParameterError("x0", "the prediction overflowed (the state or disturbance estimate diverged)")
+        self._z_pred = z_pred
+        self._z = None
+
+    @property
+    def state(self) -> np.ndarray | None:
+        """The latest estimate ``z = [x, d]`` (nz,): the corrected one, else the prediction; ``None`` before any."""
+        z = self._z if self._z is not None else self._z_pred
+        return None if z is None else z.copy()
+
+
+def _vector(name: str, value: object, n: int) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ParameterError(name, f"must be {n} finite numbers, got {value!r}", value) from exc
+    if arr.shape != (n,) or not _validate.all_finite(arr):
+        raise ParameterError(name, f"must be {n} finite numbers, got shape {arr.shape}", value)
+    return arr
+
+
+def _check_shape(name: str, a: object, shape: tuple[int, int]) -> None:
+    if not isinstance(a, np.ndarray) or a.shape != shape or a.dtype != np.float64:
+        got = a.shape if isinstance(a, np.ndarray) else type(a).__name__
+        raise ParameterError(name, f"must be a float array of shape {shape}, got {got}", a)

@@ -1,0 +1,221 @@
+"""Terminal ingredients: the terminal cost of the step's model (DARE) and its target.
+
+The paper's criterion (18) stops at the horizon. Over a finite horizon nothing makes the plan care
+what happens after it, which is why tight rate limits can drive the closed loop unstable
+(docs/mpc.md, "Terminal cost"). The standard remedy (Rawlings, Mayne & Diehl, *Model Predictive
+Control*, 2017, ch. 2) adds the cost-to-go of the unconstrained infinite-horizon problem: for the
+frozen model ``x+ = A x + B u`` and the stage cost ``|qy q+|^2 + |qu u|^2`` the cost-to-go from
+``x_N`` is ``x_N' P_N x_N`` with
+
+    P_N = P - C' Q_y C,     P = DARE(A, B, C' Q_y C, Q_u),
+
+``P`` the stabilising solution of the discrete algebraic Riccati equation. (The stage cost weighs
+the *next* output, so the first term of the standard LQ cost, ``x_N' C'Q_y C x_N``, already is the
+last stage's and is taken off.) With it, the MPC's value function equals the infinite-horizon
+one wherever no limit binds after the horizon, which is the classical stability argument for the
+frozen model: the optimal cost decreases along the model's trajectories.
+
+:func:`dare` solves the equation by the structure-preserving doubling algorithm (Chu, Fan, Lin &
+Wang, "Structure-preserving algorithms for periodic discrete-time algebraic Riccati equations",
+Int. J. Control 77, 2004; SDA), compiled, because the model changes every step and
+``scipy.linalg.solve_discrete_are`` (a generalised Schur method, the tests' reference) costs more
+than a whole qr step at these sizes.
+
+With a rate limit on u the unconstrained cost-to-go is not enough (docs/mpc.md):
+:func:`rate_terminal_weight` is the cost-to-go of a continuation that moves the input at a
+quadratic rate penalty, on ``[x_N; u_{N-1}]``, with the penalty of :func:`rate_weight`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from mpcarm.exceptions import ParameterError
+
+TERMINALS = ("auto", "none", "dare")
+"""``terminal`` settings. "auto" is "none" (the paper's criterion) until the default switch of
+docs/mpc.md is done; "dare" is the terminal cost of this module."""
+
+Q_REGULARISATION = 1e-9
+"""Added to the state weight (relative to its largest entry) so that a joint with ``qy = 0`` is
+still detectable; it changes P by a relative 1e-9."""
+
+
+@njit(cache=True)
+def _solve(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``A^-1 B`` by Gaussian elimination with partial pivoting (A square, small)."""
+    n = A.shape[0]
+    m = B.shape[1]
+    a = A.copy()
+    b = B.copy()
+    for k in range(n):
+        p = k
+        big = abs(a[k, k])
+        for i in range(k + 1, n):
+            if abs(a[i, k]) > big:
+                big = abs(a[i, k])
+                p = i
+        if big == 0.0:
+            raise np.linalg.LinAlgError("singular matrix in the doubling algorithm")
+        if p != k:
+            for j in range(n):
+                a[k, j], a[p, j] = a[p, j], a[k, j]
+            for j in range(m):
+                b[k, j], b[p, j] = b[p, j], b[k, j]
+        piv = a[k, k]
+        for i in range(k + 1, n):
+            f = a[i, k] / piv
+            if f != 0.0:
+                for j in range(k, n):
+                    a[i, j] -= f * a[k, j]
+                for j in range(m):
+                    b[i, j] -= f * b[k, j]
+    for k in range(n - 1, -1, -1):
+        for j in range(m):
+            s = b[k, j]
+            for i in range(k + 1, n):
+                s -= a[k, i] * b[i, j]
+            b[k, j] = s / a[k, k]
+    return b
+
+
+@njit(cache=True)
+def _sda(A: np.ndarray, G: np.ndarray, H: np.ndarray, tol: float, max_iter: int) -> tuple[np.ndarray, int]:
+    """The doubling iteration: returns (P, iterations); iterations = -1 when it did not converge."""
+    n = A.shape[0]
+    Ak = A.copy()
+    Gk = G.copy()
+    Hk = H.copy()
+    eye = np.eye(n)
+    for it in range(max_iter):
+        W = eye + Gk @ Hk
+        WA = _solve(W, Ak)  # W^-1 A
+        WG = _solve(W, Gk)  # W^-1 G
+        Gn = Gk + Ak @ WG @ Ak.T
+        Hn = Hk + Ak.T @ Hk @ WA
+        An = Ak @ WA
+        diff = 0.0
+        size = 0.0
+        for i in range(n):
+            for j in range(n):
+                diff = max(diff, abs(Hn[i, j] - Hk[i, j]))
+                size = max(size, abs(Hn[i, j]))
+        Ak = An
+        Gk = 0.5 * (Gn + Gn.T)
+        Hk = 0.5 * (Hn + Hn.T)
+        if diff <= tol * max(size, 1.0):
+            return Hk, it + 1
+        if not np.isfinite(diff):
+            return Hk, -1
+    return Hk, -1
+
+
+def dare(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, tol: float = 1e-12,
+         max_iter: int = 60) -> np.ndarray:
+    """The stabilising solution P of ``P = A'PA - A'PB (R + B'PB)^-1 B'PA + Q``.
+
+    Parameters
+    ----------
+    A : numpy.ndarray, shape (n, n)
+    B : numpy.ndarray, shape (n, m)
+    Q : numpy.ndarray, shape (n, n)
+        Symmetric positive semidefinite; (A, Q) detectable.
+    R : numpy.ndarray, shape (m, m)
+        Symmetric positive definite.
+    tol : float
+        Relative change of P at which the doubling stops (it converges quadratically).
+    max_iter : int
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        No stabilising solution found (the doubling diverged or did not converge).
+    """
+    A = np.ascontiguousarray(A, dtype=float)
+    G = np.ascontiguousarray(B @ np.linalg.solve(R, B.T), dtype=float)
+    P, it = _sda(A, 0.5 * (G + G.T), np.ascontiguousarray(0.5 * (Q + Q.T), dtype=float), tol, max_iter)
+    if it < 0 or not np.all(np.isfinite(P)):
+        raise np.linalg.LinAlgError("the Riccati equation of the terminal cost has no stabilising solution "
+                                    "(doubling did not converge)")
+    return P
+
+
+def terminal_weight(E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray, qy: np.ndarray, qu: np.ndarray) -> np.ndarray:
+    """``P_N`` (10, 10) of the frozen linear-like model (module docstring).
+
+    Parameters
+    ----------
+    E, phi1, phi2 : numpy.ndarray, shape (5, 5)
+        Blocks of the model (16): ``A = [[I, Phi1], [0, E]]``, ``B = [[Phi2], [Phi1]]``.
+    qy, qu : numpy.ndarray, shape (5,)
+        Square-root weights of the criterion (18).
+    """
+    nj = len(qy)
+    A = np.zeros((2 * nj, 2 * nj))
+    A[:nj, :nj] = np.eye(nj)
+    A[:nj, nj:] = phi1
+    A[nj:, nj:] = E
+    B = np.concatenate([phi2, phi1])
+    Qy = np.zeros((2 * nj, 2 * nj))
+    Qy[:nj, :nj] = np.diag(qy**2)
+    Q = Qy.copy()
+    Q[np.diag_indices(2 * nj)] += Q_REGULARISATION * max(float(np.max(qy**2)), 1.0)
+    P = dare(A, B, Q, np.diag(qu**2))
+    return P - Qy
+
+
+def rate_terminal_weight(E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray, qy: np.ndarray, qu: np.ndarray,
+                         r_du: np.ndarray) -> np.ndarray:
+    """``P_N`` (15, 15) on ``[x_N; u_{N-1}]``: the cost-to-go of a rate-penalised continuation.
+
+    Beyond the horizon the input moves by ``du`` per step, ``u_i = u_{i-1} + du_i``, at the stage
+    cost ``|qy q_{i+1}|^2 + |qu u_i|^2 + |r_du du_i|^2``. In the state ``xi = [x; u_prev]`` the
+    stage cost weighs the next state only (plus ``du``), so the cost-to-go from ``xi_N`` is
+    ``xi_N' (P - Q_a) xi_N`` with ``P = DARE(A_a, B_a, Q_a, diag(r_du^2))``,
+    ``A_a = [[A, B], [0, I]]``, ``B_a = [[B], [I]]``, ``Q_a = blkdiag(C' Q_y C, Q_u)``.
+
+    Parameters
+    ----------
+    E, phi1, phi2 : numpy.ndarray, shape (5, 5)
+    qy, qu : numpy.ndarray, shape (5,)
+    r_du : numpy.ndarray, shape (5,)
+        Square-root weight of the input's rate beyond the horizon (s^2/rad per step).
+    """
+    nj = len(qy)
+    nx = 2 * nj
+    A = np.zeros((nx + nj, nx + nj))
+    A[:nj, :nj] = np.eye(nj)
+    A[:nj, nj:nx] = phi1
+    A[nj:nx, nj:nx] = E
+    B = np.concatenate([phi2, phi1, np.eye(nj)])
+    A[:nx, nx:] = B[:nx]
+    A[nx:, nx:] = np.eye(nj)
+    Qa = np.zeros((nx + nj, nx + nj))
+    Qa[:nj, :nj] = np.diag(qy**2)
+    Qa[nx:, nx:] = np.diag(qu**2)
+    Q = Qa.copy()
+    Q[np.diag_indices(nx + nj)] += Q_REGULARISATION * max(float(np.max(qy**2)), 1.0)
+    P = dare(A, B, Q, np.diag(np.asarray(r_du, dtype=float) ** 2))
+    return P - Qa
+
+
+RATE_WEIGHT = 0.1
+"""Factor of the rate-aware terminal cost's penalty, ``r_du = RATE_WEIGHT max(qy) / du_max``: the
+value of the measured grid of docs/mpc.md (larger tracks worse, much smaller fails to stabilise
+the tightest limits)."""
+
+
+def rate_weight(weights: object, limits: object) -> np.ndarray | None:
+    """``r_du`` (5,) of the rate-aware terminal cost, or None without a rate limit (``du_max``)."""
+    du_max = getattr(limits, "du_max", None)
+    if du_max is None:
+        return None
+    return RATE_WEIGHT * float(np.max(weights.qy)) / np.asarray(du_max, dtype=float)
+
+
+def check_terminal(value: object) -> str:
+    """The ``terminal`` setting, or :class:`mpcarm.ParameterError`."""
+    if not isinstance(value, str) or value not in TERMINALS:
+        raise ParameterError("terminal", f"must be one of {', '.join(TERMINALS)}, got {value!r}", value)
+    return value

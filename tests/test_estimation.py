@@ -1,0 +1,277 @@
+"""Steady-state Kalman filter of the state and a constant disturbance (mpcarm.control.estimation)."""
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from mpcarm import Arm, ParameterError
+from mpcarm.arm.parameters import ArmParameters
+from mpcarm.control.estimation import EstimatorSettings, KalmanEstimator, detectable, step_model
+from mpcarm.control.linear_like import discretize, linear_like_model
+from mpcarm.simulation.plant import Plant
+
+TS = 0.01
+Q0 = np.array([0.2, 0.6, -0.8, 0.4, 0.1])
+QD0 = np.array([0.3, -0.2, 0.4, 0.1, -0.3])
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return Arm.default()
+
+
+@pytest.fixture(scope="module")
+def model(arm):
+    """The step model (A, B) of the arm at a moving state (K = M^-1 N != 0)."""
+    M, N, _ = arm.terms(Q0, QD0)
+    return step_model(M, N, TS)
+
+
+def riccati_residual(est, A, B):
+    """Relative residual of the filter DARE solved for (A, B), on the model it was solved for."""
+    if est.disturbance == "output":  # the detectable part [q + d_y, qd] (module docstring)
+        Am, Cm = A, np.eye(10)
+        s = est.settings
+        Q = np.diag([s.process_x**2 + s.process_dy**2] * 5 + [s.process_x**2] * 5)
+    else:
+        Am, _, Cm = est.augmented(A, B)
+        s = est.settings
+        Q = np.diag([s.process_x**2] * 10 + [s.process_d**2] * est.nd)
+    R = np.diag([s.noise_q**2] * 5 + [s.noise_qd**2] * 5)
+    P = est.covariance
+    S = Cm @ P @ Cm.T + R
+    res = Am @ P @ Am.T - Am @ P @ Cm.T @ np.linalg.solve(S, Cm @ P @ Am.T) + Q - P
+    return np.abs(res).max() / np.abs(P).max()
+
+
+def test_step_model_is_the_controllers_model(arm):
+    M, N, g = arm.terms(Q0, QD0)
+    A, B = step_model(M, N, TS)
+    Ad, Bd = discretize(linear_like_model(M, N, g), TS)
+    np.testing.assert_allclose(A, Ad, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(B, Bd, rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("disturbance", ["input", "none", "output"])
+def test_gain_solves_the_riccati_equation_and_is_stabilising(model, disturbance):
+    A, B = model
+    est = KalmanEstimator(TS, EstimatorSettings(disturbance=disturbance))
+    est.correct(np.concatenate([Q0, QD0]), A, B)
+    assert est.solves == 1
+    assert riccati_residual(est, A, B) < 1e-9
+    P = est.covariance
+    np.testing.assert_allclose(P, P.T, atol=0)
+    assert np.min(np.linalg.eigvalsh(P)) > 0
+    rho = np.sort(np.abs(np.linalg.eigvals(est.error_dynamics)))
+    if disturbance == "output":
+        # q + d_y and qd converge; the split of the sum is unobservable (5 eigenvalues at 1)
+        np.testing.assert_allclose(rho[-5:], 1.0, atol=1e-9)
+        assert rho[-6] < 1.0
+        assert np.all(est.gain[:5] == 0.0)  # the model's q is never corrected by the measurement
+    else:
+        assert rho[-1] < 1.0
+
+
+def test_detectability_of_the_disturbance_models(model):
+    A, B = model
+    Aa, _, C = KalmanEstimator(TS, EstimatorSettings(disturbance="input")).augmented(A, B)
+    assert detectable(Aa, C)
+    # the rank condition of Pannocchia & Rawlings (2003)
+    assert np.linalg.matrix_rank(np.block([[np.eye(10) - A, -B], [np.eye(10), np.zeros((10, 5))]])) == 15
+    # output offsets of the integrated angles: (c, 0, -c) is unobservable with eigenvalue 1
+    Aa, _, C = KalmanEstimator(TS, EstimatorSettings(disturbance="output")).augmented(A, B)
+    assert not detectable(Aa, C)
+    v = np.concatenate([np.ones(5), np.zeros(5), -np.ones(5)])
+    np.testing.assert_allclose(Aa @ v, v, atol=1e-15)
+    np.testing.assert_allclose(C @ v, 0.0, atol=0)
+    assert detectable(A, np.eye(10))
+
+
+def test_input_disturbance_converges_without_noise(model):
+    A, B = model
+    rng = np.random.default_rng(1)
+    d = rng.choice([-1.0, 1.0], 5) * 0.5
+    x = np.concatenate([Q0, QD0])
+    est = KalmanEstimator(TS)
+    est.reset(x + np.concatenate([np.full(5, 0.01), np.full(5, -0.05)]))  # a wrong start
+    for k in range(800):
+        x_hat, d_hat = est.correct(x, A, B)
+        x_seen = x
+        u = 0.5 * np.sin(0.03 * k + np.arange(5))
+        est.predict(u, A, B)
+        x = A @ x + B @ (u + d)
+    np.testing.assert_allclose(d_hat, d, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(x_hat, x_seen, rtol=0, atol=1e-9)
+    assert est.solves == 1  # one model: the gain is solved once
+
+
+def test_the_filter_filters_noise(model):
+    A, B = model
+    rng = np.random.default_rng(2)
+    s = EstimatorSettings()
+    d = np.array([0.5, -0.5, 0.3, -0.2, 0.4])
+    x = np.concatenate([Q0, QD0])
+    est = KalmanEstimator(TS, s)
+    est.reset(x)
+    sigma = np.concatenate([np.full(5, s.noise_q), np.full(5, s.noise_qd)])
+    n, burn = 3000, 300
+    err = np.empty((n, 10))
+    meas = np.empty((n, 10))
+    dh = np.empty((n, 5))
+    for k in range(n):
+        y = x + sigma * rng.standard_normal(10)
+        x_hat, d_hat = est.correct(y, A, B)
+        err[k], meas[k], dh[k] = x_hat - x, y - x, d_hat
+        u = 0.5 * np.sin(0.03 * k + np.arange(5))
+        est.predict(u, A, B)
+        x = A @ x + B @ (u + d)
+    rms = lambda e: np.sqrt(np.mean(e[burn:] ** 2, axis=0))  # noqa: E731
+    assert np.all(rms(err) < 0.7 * rms(meas))  # below the raw measurement noise, angles and speeds
+    # the errors are as large as the gain predicts: with a constant d (no process noise in the
+    # truth) the a posteriori error obeys e = F e_prev - L v, F = (I - L C) A_a, of covariance
+    # S = F S F' + L R L'
+    Aa, _, C = est.augmented(A, B)
+    L = est.gain
+    F = (np.eye(15) - L @ C) @ Aa
+    S = scipy.linalg.solve_discrete_lyapunov(F, L @ np.diag(sigma**2) @ L.T)
+    sd = np.sqrt(np.diag(S))
+    np.testing.assert_allclose(rms(err), sd[:10], rtol=0.15)
+    # the disturbance estimate: unbiased, with the predicted spread
+    np.testing.assert_allclose(np.std(dh[burn:], axis=0), sd[10:], rtol=0.15)
+    assert np.all(np.abs(dh[burn:].mean(axis=0) - d) < 0.3 * sd[10:])
+
+
+def test_payload_is_estimated_as_the_acceleration_it_costs(arm):
+    # The plant carries 0.25 kg the model does not know; a PD law that subtracts d_hat (the
+    # offset-free use) holds it at Q0, and d_hat converges to the acceleration the payload's
+    # gravity costs: with tau = M u + g_model and M qdd + N qd + g_true = tau, at rest
+    # M (u + d) = 0 gives d = M^-1 (g_model - g_true).
+    plant = Plant(Arm(ArmParameters.default().replace(payload=0.25)), TS)
+    est = KalmanEstimator(TS)
+    x = np.concatenate([Q0, np.zeros(5)])
+    est.reset(x)
+    for _ in range(600):
+        M, N, g = arm.terms(x[:5].copy(), x[5:].copy())
+        A, B = step_model(M, N, TS)
+        x_hat, d_hat = est.correct(x, A, B)
+        u = -100.0 * (x_hat[:5] - Q0) - 20.0 * x_hat[5:] - d_hat
+        est.predict(u, A, B)
+        x, _ = plant.step(x, M @ u + g)
+    M, _, g_model = arm.dynamics(Q0, np.zeros(5))
+    _, _, g_true = plant.arm.dynamics(Q0, np.zeros(5))
+    truth = np.linalg.solve(M, g_model - g_true)
+    assert np.abs(truth).max() > 1.0  # a real disturbance (rad/s^2)
+    np.testing.assert_allclose(d_hat, truth, rtol=1e-8, atol=1e-9)
+    np.testing.assert_allclose(x[:5], Q0, atol=1e-10)  # offset-free
+    assert 1 <= est.solves < 10  # re-solved only while the arm moved
+
+
+def test_output_offset_is_estimated(model):
+    A, B = model
+    offset = np.array([0.01, -0.02, 0.005, 0.0, 0.03])
+    x = np.concatenate([Q0, QD0])
+    est = KalmanEstimator(TS, EstimatorSettings(disturbance="output"))
+    est.reset(x)  # d_y is relative to the angles the estimator starts from
+    for k in range(800):
+        y = x.copy()
+        y[:5] += offset
+        x_hat, d_hat = est.correct(y, A, B)
+        u = 0.5 * np.sin(0.03 * k + np.arange(5))
+        est.predict(u, A, B)
+        x = A @ x + B @ u
+    np.testing.assert_allclose(x_hat[:5] + d_hat, y[:5], atol=1e-9)  # the observed sum
+    np.testing.assert_allclose(x_hat[5:], y[5:], atol=1e-9)
+    # the split keeps the integral of the speed error of the transient: about 1% of the offset
+    np.testing.assert_allclose(d_hat, offset, rtol=0, atol=0.02 * np.abs(offset).max())
+
+
+def test_none_estimates_the_state_only(model):
+    A, B = model
+    x = np.concatenate([Q0, QD0])
+    est = KalmanEstimator(TS, EstimatorSettings(disturbance="none"))
+    x_hat, d_hat = est.correct(x, A, B)  # no reset: starts from the measurement
+    np.testing.assert_array_equal(x_hat, x)
+    np.testing.assert_array_equal(d_hat, 0.0)
+    assert est.gain.shape == (10, 10) and est.covariance.shape == (10, 10)
+
+
+def test_gain_is_resolved_only_when_the_model_moves(arm, model):
+    A, B = model
+    est = KalmanEstimator(TS, EstimatorSettings(gain_tol=1e-3))
+    y = np.concatenate([Q0, QD0])
+    est.correct(y, A, B)
+    L = est.gain
+    A2 = A.copy()
+    A2[5:, 5:] += 5e-4  # below the tolerance
+    est.predict(np.zeros(5), A, B)
+    est.correct(y, A2, B)
+    assert est.solves == 1
+    np.testing.assert_array_equal(est.gain, L)
+    A2[5:, 5:] += 1e-3  # beyond it
+    est.predict(np.zeros(5), A2, B)
+    est.correct(y, A2, B)
+    assert est.solves == 2
+    assert not np.array_equal(est.gain, L)
+    est.reset(y)
+    assert est.gain is None
+    est.correct(y, A2, B)
+    assert est.solves == 3
+
+
+def test_estimates_are_read_only_and_missed_measurements_predict(model):
+    A, B = model
+    est = KalmanEstimator(TS)
+    x = np.concatenate([Q0, QD0])
+    x_hat, d_hat = est.correct(x, A, B)
+    with pytest.raises(ValueError):
+        x_hat[0] = 1.0
+    with pytest.raises(ValueError):
+        d_hat[0] = 1.0
+    u = np.ones(5)
+    est.predict(u, A, B)
+    est.predict(u, A, B)  # no measurement at this step
+    np.testing.assert_allclose(est.state[:10], A @ (A @ x + B @ u) + B @ u, rtol=1e-14)
+
+
+def test_bad_inputs_name_the_argument(model):
+    A, B = model
+    y = np.concatenate([Q0, QD0])
+    est = KalmanEstimator(TS)
+
+    def field(call, *args):
+        with pytest.raises(ParameterError) as info:
+            call(*args)
+        return info.value.field
+
+    assert field(est.predict, np.zeros(5), A, B) == "x0"  # no state yet
+    assert field(est.correct, y[:9], A, B) == "y"
+    assert field(est.correct, np.array([np.nan] + list(y[1:])), A, B) == "y"
+    assert field(est.correct, "y", A, B) == "y"
+    assert field(est.correct, y, A[:9], B) == "A"
+    assert field(est.correct, y, A, B.T) == "B"
+    assert field(est.correct, y, [[0.0]], B) == "A"
+    bad = A.copy()
+    bad[0, 1] = np.inf
+    assert field(est.correct, y, bad, B) == "A"
+    est.correct(y, A, B)
+    assert field(est.correct, y, bad, B) == "A"  # also once a gain exists
+    badB = B.copy()
+    badB[3, 2] = np.nan
+    assert field(est.correct, y, A, badB) == "B"
+    y_nan = y.copy()
+    y_nan[7] = np.nan
+    assert field(est.correct, y_nan, A, B) == "y"
+    assert field(est.predict, np.array([1.0, np.nan, 0, 0, 0]), A, B) == "u"
+    assert field(est.predict, np.zeros(4), A, B) == "u"
+    assert field(est.predict, np.zeros(5), bad, B) == "A"
+    assert field(est.predict, np.zeros(5), A, badB) == "B"
+    assert field(est.reset, y[:5]) == "x0"
+    assert field(KalmanEstimator, 0.0) == "Ts"
+    assert field(KalmanEstimator, TS, {"disturbance": "input"}) == "settings"
+    for name, value in [("disturbance", "state"), ("disturbance", None), ("noise_q", 0.0), ("noise_qd", -1.0),
+                        ("process_x", np.nan), ("process_d", "1e-3"), ("process_dy", np.inf), ("gain_tol", -1e-3),
+                        ("noise_q", True)]:
+        with pytest.raises(ParameterError) as info:
+            EstimatorSettings(**{name: value})
+        assert info.value.field == name
+    assert issubclass(ParameterError, ValueError)

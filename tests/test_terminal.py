@@ -1,0 +1,210 @@
+"""Terminal ingredients (issue #13): the DARE, the terminal weight, the input target, and what they
+do to the closed loop under rate limits the reference cannot follow.
+
+Truth: scipy's DARE (a generalised Schur method) for the doubling algorithm; a long horizon
+without terminal cost for the cost-to-go (the infinite-horizon LQ problem); the stage-wise
+problem's own :meth:`StageProblem.cost` (a simulation of the model) for every formulation.
+"""
+
+from __future__ import annotations
+
+import dataclasses as dc
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.linalg as sl
+
+from mpcarm import Arm, ParameterError, ProblemFileError
+from mpcarm.control import MPC, Weights
+from mpcarm.control import _kernel as ck
+from mpcarm.control.terminal import dare, rate_terminal_weight, terminal_weight
+from mpcarm.problem import load_problem
+from mpcarm.qp import Layout, StageProblem, make_builder
+from mpcarm.simulation import simulate
+from mpcarm.solvers.qr_ import QRBackend
+
+ROOT = Path(__file__).resolve().parents[1]
+ARM = Arm.default()
+
+
+def _model(x: np.ndarray, Ts: float = 0.01) -> tuple[np.ndarray, ...]:
+    M, N, g = ARM.terms(x[:5], x[5:])
+    E, p1, p2 = ck.zoh_blocks(-np.linalg.solve(M, N), Ts)
+    A = np.block([[np.eye(5), p1], [np.zeros((5, 5)), E]])
+    return E, p1, p2, A, np.vstack([p2, p1]), M, g
+
+
+@pytest.mark.parametrize("qu", [1e-3, 1e-2, 0.3])
+def test_dare_equals_scipy(qu: float) -> None:
+    rng = np.random.default_rng(int(qu * 1e4))
+    for _ in range(4):
+        x = rng.uniform(-1, 1, 10)
+        E, p1, p2, A, B, _, _ = _model(x)
+        Q = np.diag(np.r_[rng.uniform(0.5, 2, 5), np.zeros(5)])
+        R = np.diag(np.full(5, qu**2))
+        P = dare(A, B, Q, R)
+        assert np.allclose(P, sl.solve_discrete_are(A, B, Q, R), rtol=1e-8, atol=1e-10 * np.abs(P).max())
+        # the Riccati equation itself, and a stable closed loop
+        BP = B.T @ P
+        Kf = np.linalg.solve(R + BP @ B, BP @ A)
+        res = A.T @ P @ A - A.T @ P @ B @ Kf + Q - P
+        assert np.abs(res).max() <= 1e-8 * np.abs(P).max()
+        assert np.max(np.abs(np.linalg.eigvals(A - B @ Kf))) < 1.0
+
+
+def test_rate_terminal_weight_equals_scipy_on_the_augmented_model() -> None:
+    E, p1, p2, A, B, _, _ = _model(np.r_[0.1, -0.5, 1.2, 0.3, 0.0, 0.2, -0.1, 0.0, 0.3, 0.1])
+    qy, qu, r = np.ones(5), np.full(5, 1e-3), np.full(5, 5.0)
+    Aa = np.block([[A, B], [np.zeros((5, 10)), np.eye(5)]])
+    Ba = np.vstack([B, np.eye(5)])
+    Qa = np.diag(np.r_[qy**2, np.zeros(5), qu**2])
+    P = sl.solve_discrete_are(Aa, Ba, Qa, np.diag(r**2))
+    assert np.allclose(rate_terminal_weight(E, p1, p2, qy, qu, r), P - Qa, rtol=1e-7, atol=1e-9 * np.abs(P).max())
+    Pn = terminal_weight(E, p1, p2, qy, qu)
+    assert np.min(np.linalg.eigvalsh(Pn)) > -1e-9 * np.abs(Pn).max()  # P - C'QC is PSD
+
+
+def test_dare_without_a_stabilising_solution_raises() -> None:
+    A = np.diag([1.5, 0.5])
+    B = np.array([[0.0], [1.0]])  # the unstable mode is not controllable
+    with pytest.raises(np.linalg.LinAlgError):
+        dare(A, B, np.eye(2), np.eye(1))
+
+
+def test_terminal_cost_is_the_infinite_horizon_cost_to_go() -> None:
+    """Short horizon + DARE terminal cost == very long horizon without one (unconstrained, frozen)."""
+    x = np.r_[0.1, -0.5, 1.2, 0.3, 0.0, 0.4, -0.2, 0.1, 0.3, -0.5]
+    target = x[:5] + np.array([0.02, -0.01, 0.03, 0.0, 0.01])
+    wts = Weights(qy=1.0, qu=0.01)
+    short = MPC(ARM, horizon=5, Ts=0.01, weights=wts, solver="qr", terminal="dare")
+    long_ = MPC(ARM, horizon=600, Ts=0.01, weights=wts, solver="qr", terminal="none")
+    r5 = short.step(x, np.tile(target, (5, 1)))
+    r600 = long_.step(x, np.tile(target, (600, 1)))
+    assert np.allclose(r5.U, r600.U[:5], rtol=1e-6, atol=1e-8 * np.abs(r600.U).max())
+    assert r5.cost == pytest.approx(r600.cost, rel=1e-6)
+
+
+@pytest.mark.parametrize("size", [10, 15])
+def test_formulations_agree_with_terminal_cost_and_input_target(size: int) -> None:
+    rng = np.random.default_rng(size)
+    N = 7
+    lay = Layout(N, 0.01, rng.uniform(0.5, 2, 5), np.full(5, 0.03), (), terminal_cost=True, terminal_size=size)
+    E, p1, p2, _, _, M, g = _model(rng.uniform(-1, 1, 10))
+    P = (terminal_weight(E, p1, p2, lay.qy, lay.qu) if size == 10
+         else rate_terminal_weight(E, p1, p2, lay.qy, lay.qu, np.full(5, 2.0)))
+    pb = StageProblem.frozen(lay, rng.normal(size=10), rng.normal(size=(N, 5)), E, p1, p2, M, g,
+                             u_ref=rng.normal(size=5), P_N=P, x_N_ref=rng.normal(size=10))
+    qr = QRBackend()
+    qr.setup(pb)
+    sol = qr.solve()
+    assert sol.obj == pytest.approx(pb.cost(sol.x), rel=1e-10)
+    for form in ("condensed", "sparse"):
+        qp = make_builder(form, lay).update(pb)
+        Pd = qp.P.toarray()
+        Pd = Pd + np.triu(Pd, 1).T
+        if form == "sparse":  # the dynamics rows are equalities: solve the KKT system
+            Aeq = qp.A.toarray()
+            m = Aeq.shape[0]
+            z = np.linalg.solve(np.block([[Pd, Aeq.T], [Aeq, np.zeros((m, m))]]), np.r_[-qp.q, qp.l])[: qp.n]
+        else:
+            z = np.linalg.solve(Pd, -qp.q)
+        U = qp.inputs(z)
+        assert np.allclose(U, sol.x, rtol=1e-8, atol=1e-9 * np.abs(sol.x).max()), form
+        assert qp.objective(z) == pytest.approx(pb.cost(U), rel=1e-9), form
+        assert pb.cost(U) == pytest.approx(sol.obj, rel=1e-9), form
+
+
+def test_terminal_weight_must_match_the_layout() -> None:
+    lay = Layout(3, 0.01, np.ones(5), np.full(5, 0.01), (), terminal_cost=True)
+    E, p1, p2, _, _, M, g = _model(np.zeros(10))
+    pb = StageProblem.frozen(lay, np.zeros(10), np.zeros((3, 5)), E, p1, p2, M, g)
+    with pytest.raises(ParameterError, match="P_N"):
+        make_builder("condensed", lay).update(pb)
+    pb = StageProblem.frozen(lay, np.zeros(10), np.zeros((3, 5)), E, p1, p2, M, g, P_N=np.eye(15))
+    with pytest.raises(ParameterError, match=r"\(10, 10\)"):
+        make_builder("sparse", lay).update(pb)
+    with pytest.raises(ParameterError, match="terminal_size"):
+        Layout(3, 0.01, np.ones(5), np.full(5, 0.01), (), terminal_size=12)
+    with pytest.raises(ParameterError, match="terminal"):
+        MPC(ARM, solver="qr", terminal="lqr")
+
+
+def test_problem_file_key(tmp_path: Path) -> None:
+    text = (ROOT / "problems" / "paper_demo.toml").read_text().replace("arms/default.toml", "default")
+    f = tmp_path / "p.toml"
+    f.write_text(text.replace('solver = "qr"', 'solver = "qr"\nterminal = "dare"'))
+    assert load_problem(f).terminal == "dare"
+    f.write_text(text.replace('solver = "qr"', 'solver = "qr"\nterminal = "yes"'))
+    with pytest.raises(ProblemFileError, match="mpc.terminal"):
+        load_problem(f)
+
+
+def _rate_limited(du: float, terminal: str, hold_end: float = 0.5):  # noqa: ANN202
+    p0 = load_problem(ROOT / "problems" / "paper_demo.toml")
+    lim = dc.replace(p0.limits, du_max=np.full(5, du), soft={**p0.limits.soft, "du": False})
+    return dc.replace(p0, limits=lim, reference=dc.replace(p0.reference, time_law="path"), terminal=terminal,
+                      hold_end=hold_end)
+
+
+def test_qr_baseline_is_not_made_worse_by_the_terminal_cost() -> None:
+    p = load_problem(ROOT / "problems" / "paper_demo.toml")
+    plain = simulate(p).summary()
+    with_cost = simulate(dc.replace(p, terminal="dare")).summary()
+    assert with_cost["cartesian_max_mm"] <= plain["cartesian_max_mm"] * 1.05 + 1e-3
+    assert with_cost["cartesian_rms_mm"] <= plain["cartesian_rms_mm"] * 1.05 + 1e-3
+
+
+def test_a_rate_limit_the_reference_cannot_follow_diverges_without_and_stays_bounded_with() -> None:
+    """du_max 0.02 rad/s^2 per step, a few times below what the demo's reference needs, N = 20."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        off = simulate(_rate_limited(0.02, "none"), solver="daqp").summary()
+        on = simulate(_rate_limited(0.02, "dare"), solver="daqp").summary()
+    assert off["cartesian_max_mm"] > 100.0 and off["qd_limit_excess"] > 0.1  # the paper's criterion swings
+    assert on["cartesian_max_mm"] < 20.0 and on["qd_limit_excess"] <= 0.0 and on["q_limit_excess"] <= 0.0
+    assert on["end_error_mm"] < 0.1
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("du", [0.05, 0.02, 0.01, 0.005])
+@pytest.mark.parametrize("N", [5, 10, 20, 40])
+def test_rate_limit_grid_is_stable_with_the_terminal_cost(du: float, N: int) -> None:
+    """The grid of docs/mpc.md: bounded, every limit kept, soft excesses nil, settled after the motion."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = simulate(_rate_limited(du, "dare", hold_end=2.5), solver="daqp", horizon=N)
+    s = r.summary()
+    assert s["diverged"] is None and s["fallbacks"] == 0
+    assert s["cartesian_max_mm"] < 60.0
+    assert s["tau_limit_excess"] <= 0.01 and s["qd_limit_excess"] <= 1e-3 and s["q_limit_excess"] <= 0.0
+    u = np.empty_like(r.tau_planned)  # the applied moves, from tau = M u + g at the measured state
+    for k in range(len(u)):
+        M, _, g = ARM.terms(r.q[k], r.qd[k])
+        u[k] = np.linalg.solve(M, r.tau_planned[k] - g)
+    assert np.abs(np.diff(u, axis=0)).max() <= du + 1e-6  # the hard rate limit, to the acceptance tolerance
+    e = r.cartesian_error() * 1e3  # settling after the motion: small against the swing, and still falling
+    assert e[-1] < 0.25 * e.max() and e[-1] <= e[-101] + 1e-3
+    if du >= 0.01 and N >= 10:  # the measured boundary of docs/mpc.md: these settle within 2 s
+        assert e[-50:].max() < 1.0
+
+
+# -- offset-free tracking (issue #13, point 2): the estimator in the loop -------------------------
+@pytest.mark.parametrize("solver", ["qr", "daqp"])
+@pytest.mark.parametrize("mass_scale", [1.0, 1.1])
+def test_input_disturbance_estimator_removes_the_payload_offset(solver: str, mass_scale: float) -> None:
+    """paper_demo_payload as shipped (0.25 kg unknown), with and without 10 % mass mismatch."""
+    from mpcarm.control.estimation import EstimatorSettings
+
+    p0 = load_problem(ROOT / "problems" / "paper_demo_payload.toml")
+    p0 = dc.replace(p0, simulation=dc.replace(p0.simulation, mass_scale=mass_scale))
+    runs = {}
+    for name, est in (("raw", None), ("kalman", EstimatorSettings(disturbance="input"))):
+        r = simulate(dc.replace(p0, estimator=est), solver=solver)
+        e, t = r.cartesian_error() * 1e3, r.t
+        end_motion = r.reference.t[-1] - p0.hold_end
+        runs[name] = (e[(t >= p0.hold_start) & (t <= end_motion)].max(), e[t >= end_motion + 0.3].max())
+    assert runs["raw"][1] > 1.0  # the paper's controller keeps an offset
+    assert runs["kalman"][1] <= 0.05  # offset-free: 0.3 s after the motion
+    assert runs["kalman"][0] <= (1.0 if mass_scale == 1.0 else 1.5)  # during the motion
