@@ -17,7 +17,7 @@ import numpy as np
 from mpcarm import _validate
 from mpcarm.arm.arm import Arm
 from mpcarm.arm.parameters import NJ, ArmParameters
-from mpcarm.control.estimation import DISTURBANCES, EstimatorSettings
+from mpcarm.control.estimation import DISTURBANCES, NOISE_MAX, EstimatorSettings
 from mpcarm.control.settings import GROUPS, LimitSettings, Weights
 from mpcarm.control.terminal import TERMINALS
 from mpcarm.exceptions import MpcarmError, ParameterError, PathError, ProblemFileError
@@ -102,7 +102,7 @@ class Problem:
     formulation: str = "auto"
     time_budget: float | None = None
     terminal: str = "auto"
-    estimator: EstimatorSettings | None = None
+    estimator: EstimatorSettings | None = field(default_factory=EstimatorSettings)
     limits: LimitSettings = field(default_factory=LimitSettings)
     simulation: SimulationSettings = field(default_factory=SimulationSettings)
     hold_start: float = 0.2
@@ -383,19 +383,10 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
     rt.finish()
 
     et = top.table("estimator")
-    estimator = None
-    if "estimator" in data:
-        try:
-            estimator = EstimatorSettings(
-                disturbance=et.string("disturbance", "input", choices=DISTURBANCES),
-                noise_q=et.number("noise_q", EstimatorSettings.noise_q, lo=0.0, strict_lo=True),
-                noise_qd=et.number("noise_qd", EstimatorSettings.noise_qd, lo=0.0, strict_lo=True),
-                process_x=et.number("process_x", EstimatorSettings.process_x, lo=0.0, strict_lo=True),
-                process_d=et.number("process_d", EstimatorSettings.process_d, lo=0.0, strict_lo=True),
-                process_dy=et.number("process_dy", EstimatorSettings.process_dy, lo=0.0, strict_lo=True),
-            )
-        except ParameterError as exc:
-            raise ProblemFileError(f"estimator.{exc.field}", exc.message, source) from exc
+    disturbance = et.string("disturbance", "input", choices=DISTURBANCES + ("off",))
+    est_kw = {name: et.number(name, lo=0.0, strict_lo=True)
+              for name in ("noise_q", "noise_qd", "process_x", "process_d", "process_dy")
+              if et.get(name, None) is not None}
     et.finish()
 
     st = top.table("simulation")
@@ -409,6 +400,15 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
         substeps=st.integer("substeps", 4, lo=1, hi=1000),
     )
     st.finish()
+    estimator = None
+    if disturbance != "off":  # on by default; the filter assumes the simulation's noise unless told
+        for noise in ("noise_q", "noise_qd"):
+            if noise not in est_kw and 0 < getattr(sim, noise) <= NOISE_MAX:
+                est_kw[noise] = getattr(sim, noise)
+        try:
+            estimator = EstimatorSettings(disturbance=disturbance, **est_kw)
+        except ParameterError as exc:
+            raise ProblemFileError(f"estimator.{exc.field}", exc.message, source) from exc
     top.finish()
     return Problem(
         name=name,

@@ -85,13 +85,18 @@ def bench_dynamics(repeats: int) -> dict[str, object]:
     return time_call(call, repeats)
 
 
-def bench_qr_step(horizon: int, repeats: int) -> dict[str, object]:
-    """``MPC.step`` with solver "qr": model, discretisation, build, QR, torque; split by part."""
+def bench_qr_step(horizon: int, repeats: int, estimator: bool = False) -> dict[str, object]:
+    """``MPC.step`` with solver "qr": model, discretisation, build, QR, torque; split by part.
+
+    ``estimator``: with the problem files' default disturbance estimator (``[estimator]``).
+    """
     from mpcarm import Arm
     from mpcarm.control import MPC, Weights
+    from mpcarm.control.estimation import EstimatorSettings
 
     arm = Arm.default()
-    ctrl = MPC(arm, horizon=horizon, Ts=0.01, weights=Weights(qy=1.0, qu=0.001))
+    ctrl = MPC(arm, horizon=horizon, Ts=0.01, weights=Weights(qy=1.0, qu=0.001),
+               estimator=EstimatorSettings() if estimator else None)
     rng = np.random.default_rng(1)
     q = np.array([0.1, -0.5, 1.2, 0.3, 0.0])
     xs = [np.concatenate([q + rng.uniform(-0.1, 0.1, 5), rng.uniform(-0.3, 0.3, 5)]) for _ in range(64)]
@@ -136,13 +141,19 @@ def main(argv: list[str] | None = None) -> int:
                 str(n): best(lambda n=n: bench_qr_step(n, args.repeats // 2), lambda r: r["total"]["median_us"])
                 for n in (10, 20)
             },
+            "qr_step_estimator": {
+                str(n): best(lambda n=n: bench_qr_step(n, args.repeats // 2, estimator=True),
+                             lambda r: r["total"]["median_us"])
+                for n in (10, 20)
+            },
         }
     d = results["dynamics"]
     print(f"Arm.dynamics (M, N, g): median {d['median_us']:.1f} us, p99 {d['p99_us']:.1f} us, max {d['max_us']:.1f} us")
-    for n, r in results["qr_step"].items():
-        parts = ("model", "build", "solve", "total")
-        row = ", ".join(f"{k} {r[k]['median_us']:.1f}/{r[k]['p99_us']:.1f}" for k in parts)
-        print(f"qr step N={n} (median/p99 us): {row}")
+    for label, key in (("qr step", "qr_step"), ("qr step + estimator", "qr_step_estimator")):
+        for n, r in results[key].items():
+            parts = ("model", "build", "solve", "total")
+            row = ", ".join(f"{k} {r[k]['median_us']:.1f}/{r[k]['p99_us']:.1f}" for k in parts)
+            print(f"{label} N={n} (median/p99 us): {row}")
     print(f"machine: {results['machine']['cpu']}, {results['machine']['cores']} cores, "
           f"BLAS {[(b['internal_api'], b['num_threads']) for b in results['machine']['blas']]}")
     print()
@@ -168,18 +179,22 @@ def markdown(results: dict) -> str:
         f"Each row is the best of {results['rounds']} rounds (lowest median); the medians of all rounds were "
         f"{results['dynamics']['round_medians_us']} µs (dynamics), "
         + ", ".join(f"{r['round_medians_us']} µs (qr step total, N = {n})" for n, r in results["qr_step"].items())
-        + ".",
+        + ", " + ", ".join(f"{r['round_medians_us']} µs (with the estimator, N = {n})"
+                           for n, r in results.get("qr_step_estimator", {}).items())
+        + ". *With the estimator*: the problem files' default `[estimator]` (a steady-state Kalman filter "
+        "with an input disturbance, docs/mpc.md); the plain rows are the paper's controller.",
         "",
         "| call | part | median (µs) | p99 (µs) | max (µs) |",
         "|---|---|---|---|---|",
     ]
     d = results["dynamics"]
     lines.append(f"| `Arm.dynamics(q, qd)` | M, N, g | {d['median_us']:.1f} | {d['p99_us']:.1f} | {d['max_us']:.1f} |")
-    for n, r in results["qr_step"].items():
-        for part in ("model", "build", "solve", "total"):
-            p = r[part]
-            lines.append(f"| qr `MPC.step`, N = {n} | {part} | {p['median_us']:.1f} | {p['p99_us']:.1f} "
-                         f"| {p['max_us']:.1f} |")
+    for label, key in (("qr `MPC.step`", "qr_step"), ("qr `MPC.step` + estimator", "qr_step_estimator")):
+        for n, r in results.get(key, {}).items():
+            for part in ("model", "build", "solve", "total"):
+                p = r[part]
+                lines.append(f"| {label}, N = {n} | {part} | {p['median_us']:.1f} | {p['p99_us']:.1f} "
+                             f"| {p['max_us']:.1f} |")
     return "\n".join(lines)
 
 

@@ -2,7 +2,10 @@
 
 The same problems are run with the unconstrained "qr" baseline and with constrained backends,
 with and without the 0.25 kg payload (the nominal part), and over random payloads, noise seeds
-and model errors (``mass_scale``; the Monte-Carlo part). Studies do not measure time, so the runs
+and model errors (``mass_scale``; the Monte-Carlo part). Two more parts answer "what estimation
+buys" (each controller with the disturbance estimator off and on, under the unknown payload and
+under measurement noise: the after-motion offset and the torque chatter) and "what the time law
+costs" (the path-parameter law against the limit-aware one of ``[reference]``). Studies do not measure time, so the runs
 go in parallel: a process pool (two workers) by default, or a Dask cluster with ``--scheduler``.
 """
 
@@ -26,7 +29,10 @@ KEY = ("case",)
 FIELDS = ("case", "part", "problem", "controller", "payload", "mass_scale", "seed", "noise_q", "status", "error",
           "steps", "cartesian_rms_mm", "cartesian_max_mm", "joint_rms_rad", "tau_limit_excess", "qd_limit_excess",
           "q_limit_excess", "max_abs_tau", "energy_tau2_Ts", "near_tau", "near_qd", "fallbacks",
-          "inaccurate")
+          "inaccurate", "estimator", "time_law", "after_motion_mm", "chatter_Nm", "path_deviation_max_mm",
+          "planned_duration_s")
+NOISE_Q = 1e-4
+"""Measurement noise of the noise cases (rad; 10x that in rad/s on the speeds)."""
 
 
 def make_cases(problems: list[str], constrained: list[str], mc_samples: int, max_steps: int | None) -> list[dict]:
@@ -44,7 +50,17 @@ def make_cases(problems: list[str], constrained: list[str], mc_samples: int, max
             for ctrl in ["qr", *constrained]:
                 cases.append({"case": f"mc__{problem_name(prob)}__{ctrl}__s{i}", "part": "monte-carlo",
                               "problem": prob, "controller": ctrl, "payload": round(payload, 4),
-                              "mass_scale": round(mass, 4), "seed": seed, "noise_q": 1e-4, "max_steps": max_steps})
+                              "mass_scale": round(mass, 4), "seed": seed, "noise_q": NOISE_Q, "max_steps": max_steps})
+        for ctrl in ["qr", *constrained]:
+            for est in ("off", "input"):  # what estimation buys: the unknown payload, then noise
+                for what, payload, noise in (("payload", 0.25, 0.0), ("noise", 0.0, NOISE_Q)):
+                    cases.append({"case": f"est__{problem_name(prob)}__{ctrl}__{what}__{est}", "part": "estimation",
+                                  "problem": prob, "controller": ctrl, "payload": payload, "mass_scale": 1.0,
+                                  "seed": 1, "noise_q": noise, "estimator": est, "max_steps": max_steps})
+            for law in ("path", "limits"):  # what the time law costs
+                cases.append({"case": f"law__{problem_name(prob)}__{ctrl}__{law}", "part": "time law",
+                              "problem": prob, "controller": ctrl, "payload": 0.0, "mass_scale": 1.0, "seed": 0,
+                              "noise_q": 0.0, "time_law": law, "max_steps": max_steps})
     return cases
 
 
@@ -62,6 +78,13 @@ def run_case(case: dict) -> dict[str, Any]:
         p = dataclasses.replace(p, simulation=dataclasses.replace(
             p.simulation, payload=case["payload"], mass_scale=case["mass_scale"], seed=case["seed"],
             noise_q=case["noise_q"], noise_qd=10 * case["noise_q"]))
+        if case.get("estimator") == "off":  # the paper's controller: the raw measurement
+            p = dataclasses.replace(p, estimator=None)
+        elif case.get("estimator") and p.estimator is not None and case["noise_q"]:  # the filter knows the noise
+            p = dataclasses.replace(p, estimator=dataclasses.replace(
+                p.estimator, disturbance=case["estimator"], noise_q=case["noise_q"], noise_qd=10 * case["noise_q"]))
+        if case.get("time_law"):
+            p = dataclasses.replace(p, reference=dataclasses.replace(p.reference, time_law=case["time_law"]))
         ref = p.make_reference()
         r = simulate(p, solver=case["controller"], reference=truncate(ref, case.get("max_steps")))
     except Exception as exc:  # noqa: BLE001 - reported as a row
@@ -69,6 +92,12 @@ def run_case(case: dict) -> dict[str, Any]:
                               "error": f"{type(exc).__name__}: {exc}"[:300]}}
     s = r.summary()
     lim = r.limits
+    end_motion = r.reference.t[-1] - p.hold_end
+    after = r.cartesian_error()[r.t >= end_motion + 0.3]
+    row |= {"estimator": "off" if p.estimator is None else p.estimator.disturbance, "time_law": s["time_law"],
+            "after_motion_mm": float(np.max(after) * 1e3) if len(after) else float("nan"),
+            "chatter_Nm": float(np.sqrt(np.mean(np.sum(np.diff(r.tau_applied, axis=0) ** 2, axis=1)))),
+            "path_deviation_max_mm": s["path_deviation_max_mm"], "planned_duration_s": s["planned_duration_s"]}
     row |= {"problem": p.name, "status": "ok", "error": "", "steps": s["steps"],
             **{k: s[k] for k in ("cartesian_rms_mm", "cartesian_max_mm", "joint_rms_rad", "tau_limit_excess",
                                  "qd_limit_excess", "q_limit_excess", "max_abs_tau", "energy_tau2_Ts", "fallbacks",
@@ -221,6 +250,35 @@ def write_study_report(out: Path) -> Path:
         vq = sum(float(r["qd_limit_excess"]) > 1e-6 for r in rs)
         md.append(f"| {prob} | {ctrl} | {len(rs)} | {ms('cartesian_rms_mm')} | {ms('tau_limit_excess')} | "
                   f"{ms('qd_limit_excess')} | {vt}/{len(rs)} | {vq}/{len(rs)} | {ms('energy_tau2_Ts')} |")
+    est = [r for r in rows if r["part"] == "estimation"]
+    if est:
+        md += ["", "## What estimation buys", "",
+               "Each controller with the disturbance estimator off (the paper's: the raw measurement) and on "
+               "(`[estimator] disturbance = \"input\"`, the default: a steady-state Kalman filter with an input "
+               f"disturbance, docs/mpc.md). *payload*: 0.25 kg unknown to the controller; *noise*: {NOISE_Q:g} rad "
+               f"and {10 * NOISE_Q:g} rad/s of measurement noise, which the filter is told. After-motion error: the "
+               "largest Cartesian error from 0.3 s after the motion to the end of the run. Chatter: RMS over the "
+               "steps of |Δτ| (N m per step, the applied torque).", "",
+               "| problem | controller | case | estimator | Cartesian RMS / max (mm) | after motion (mm) "
+               "| chatter (N m) |", "|---|---|---|---|---|---|---|"]
+        for r in sorted(est, key=lambda r: (r["problem"], r["controller"] != "qr", r["controller"], r["case"])):
+            what = r["case"].split("__")[3]
+            md.append(f"| {r['problem']} | {r['controller']} | {what} | {r['estimator']} | "
+                      f"{float(r['cartesian_rms_mm']):.3f} / {float(r['cartesian_max_mm']):.3f} | "
+                      f"{float(r['after_motion_mm']):.4f} | {float(r['chatter_Nm']):.4g} |")
+    law = [r for r in rows if r["part"] == "time law"]
+    if law:
+        md += ["", "## What the time law costs", "",
+               "The path-parameter time law (`[path.limits]` only) against the limit-aware one (`[reference] "
+               "time_law = \"limits\"`: TOPP-RA within the run's joint limits, docs/references.md), no payload.", "",
+               "| problem | controller | time law | planned duration (s) | Cartesian RMS / max (mm) "
+               "| path deviation max (mm) | tau excess (N m) | qd excess (rad/s) |", "|" + "---|" * 8]
+        for r in sorted(law, key=lambda r: (r["problem"], r["controller"] != "qr", r["controller"], r["time_law"])):
+            md.append(f"| {r['problem']} | {r['controller']} | {r['time_law']} | "
+                      f"{float(r['planned_duration_s']):.3f} | "
+                      f"{float(r['cartesian_rms_mm']):.3f} / {float(r['cartesian_max_mm']):.3f} | "
+                      f"{float(r['path_deviation_max_mm']):.3f} | {float(r['tau_limit_excess']):.3g} | "
+                      f"{float(r['qd_limit_excess']):.3g} |")
     md += ["", "## Trajectories", ""]
     ctrls = sorted({r["controller"] for r in nom}, key=lambda c: c != "qr")
     for prob in sorted({r["problem"] for r in nom}):

@@ -121,9 +121,14 @@ STUDY = ["study", "constrained-vs-unconstrained", "--quick", "--problems", "limi
 def test_study_process_pool(tmp_path: Path) -> None:
     assert main([*STUDY, "--mc-samples", "1", "--out", str(tmp_path)]) == 0
     rows = read_rows(tmp_path / "study.csv")
-    assert len(rows) == 6 and all(r["status"] == "ok" for r in rows)
+    # 2 controllers x (2 nominal + 1 Monte-Carlo + 4 estimation + 2 time-law cases)
+    assert len(rows) == 18 and all(r["status"] == "ok" for r in rows)
     md = (tmp_path / "study.md").read_text()
     assert "What the limits cost" in md and "Monte Carlo" in md
+    assert "What estimation buys" in md and "What the time law costs" in md
+    est = {(r["controller"], r["case"].split("__")[3], r["estimator"]): r for r in rows if r["part"] == "estimation"}
+    assert set(est) == {(c, w, e) for c in ("qr", "clarabel") for w in ("payload", "noise") for e in ("off", "input")}
+    assert {r["time_law"] for r in rows if r["part"] == "time law"} == {"path", "limits"}
     assert "path-parameter limits" in md and "| inaccurate |" in md  # why the fast move lags; honest statuses
     assert (tmp_path / "overlay_limits_fast_move_p0.25.png").exists()
     assert len(json.loads(rows[0]["near_tau"])) == 5
@@ -134,7 +139,7 @@ def test_study_dask_local_cluster(tmp_path: Path) -> None:
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cl:
         assert main([*STUDY, "--mc-samples", "0", "--scheduler", cl.scheduler_address, "--out", str(tmp_path)]) == 0
     rows = read_rows(tmp_path / "study.csv")
-    assert len(rows) == 4 and {r["controller"] for r in rows} == {"qr", "clarabel"}
+    assert len(rows) == 16 and {r["controller"] for r in rows} == {"qr", "clarabel"}
     assert (tmp_path / "study.html").exists()
 
 

@@ -64,16 +64,34 @@ def fast_move():
     return replace(p, reference=replace(p.reference, time_law="path"))
 
 
-@pytest.fixture(scope="module")
-def captured(fast_move):
-    """QPs of closed-loop runs: the fast move (limits active) and the paper demo (inactive)."""
+def _capture(fast_move, terminal: str, paper: bool) -> list:  # noqa: ANN001
     demo = load_problem(PROBLEMS / "paper_demo.toml")
     qps = []
     for problem in (fast_move, demo):
+        if paper:  # the measured state, no disturbance estimate
+            problem = replace(problem, estimator=None)
         for form in ("condensed", "sparse"):
-            r = simulate(problem, solver="qpsolvers:daqp", formulation=form, horizon=10, capture_every=60)
+            r = simulate(replace(problem, terminal=terminal), solver="qpsolvers:daqp", formulation=form, horizon=10,
+                         capture_every=60)
             qps += [(problem.name, form, k, qp) for k, qp in r.qps]
     return qps
+
+
+@pytest.fixture(scope="module")
+def captured(fast_move):
+    """QPs of closed-loop runs: the fast move (limits active) and the paper demo (inactive).
+
+    The paper's controller (``terminal="none"``, no estimator): the QPs these agreement figures
+    were measured on; those of the defaults since issue #13 (terminal cost, disturbance
+    estimate) have a test of their own below.
+    """
+    return _capture(fast_move, "none", paper=True)
+
+
+@pytest.fixture(scope="module")
+def captured_terminal(fast_move):
+    """The same runs with the defaults: the terminal cost (rate-aware DARE weight) and the estimator."""
+    return _capture(fast_move, "dare", paper=False)
 
 
 def reference_solution(qp: QP) -> np.ndarray:
@@ -124,6 +142,48 @@ def test_backends_agree_and_satisfy_kkt(captured, backend, form):
     allowed = KNOWN_FAILURES.get((backend, form), (0, ""))[0]
     assert allowed == 0 or form != get_backend(backend).preferred_formulation
     assert failures <= allowed, f"{backend} failed {failures} captured QPs"
+
+
+# With the terminal cost the condensed QP is harder for the first-order and proximal solvers on
+# the fast move (measured by this test; docs/constrained.md): failures allowed and accuracy
+# reached per pair, on top of the paper-criterion figures above.
+TERMINAL_KNOWN_FAILURES: dict[tuple[str, str], tuple[int, str]] = {
+    ("osqp", "condensed"): (3, "first order: 200 000 iterations are not enough for 1e-8 on 3 of the 5 fast-move QPs"),
+    ("cvxpy:OSQP", "condensed"): (4, "as osqp condensed"),
+    ("cvxpy:PROXQP", "condensed"): (2, "ProxQP's infeasibility test, not adjustable through CVXPY"),
+}
+TERMINAL_ACCURACY: dict[tuple[str, str], tuple[float, str]] = {
+    ("qpsolvers:proxqp", "sparse"): (5e-5, "ProxQP stops at 2e-5 of DAQP's inputs on a fast-move QP"),
+    ("qpsolvers:highs", "condensed"): (5e-5, "HiGHS stops at 2e-5 of DAQP's inputs on a fast-move QP"),
+}
+
+
+@pytest.mark.parametrize("form", ["condensed", "sparse"])
+@pytest.mark.parametrize("backend", CROSS)
+def test_backends_agree_on_the_terminal_cost_qps(captured_terminal, backend, form):
+    if (backend, form) in UNSUPPORTED:
+        pytest.skip(UNSUPPORTED[(backend, form)])
+    tol = TERMINAL_ACCURACY.get((backend, form), ACCURACY.get((backend, form), (1e-5, "")))[0]
+    failures = 0
+    for name, f, k, qp in captured_terminal:
+        if f != form:
+            continue
+        z_ref = reference_solution(qp)
+        be = get_backend(backend, _tight(backend))
+        be.setup(qp)
+        sol = be.solve()
+        if not sol.status.ok:
+            failures += 1
+            continue
+        U, U_ref = qp.inputs(sol.x), qp.inputs(z_ref)
+        err = np.linalg.norm(U - U_ref) / max(np.linalg.norm(U_ref), 1.0)
+        assert err <= tol, (backend, name, form, k, err)
+        assert qp.objective(sol.x) == pytest.approx(qp.objective(z_ref), rel=10 * tol, abs=1e-8)
+        res = qp.residuals(sol.x, sol.y if sol.y is not None else np.zeros(qp.m))
+        assert res["primal"] <= 1e-6 * (1 + np.max(np.abs(qp.A @ sol.x)))
+    allowed = TERMINAL_KNOWN_FAILURES.get((backend, form), (0, ""))[0]
+    assert allowed == 0 or form != get_backend(backend).preferred_formulation
+    assert failures <= allowed, f"{backend} failed {failures} captured terminal-cost QPs"
 
 
 def test_reference_solution_satisfies_kkt(captured):

@@ -114,7 +114,9 @@ def _outcome(exc: BaseException | None) -> str:
     """The event label of an outcome; an mpcarm exception must also be the matching built-in."""
     if exc is None:
         return "ok"
-    assert isinstance(exc, (ValueError, LookupError, RuntimeError)), f"{type(exc).__name__} has no built-in base"
+    # (ArithmeticError: SimulationError is a FloatingPointError, docs/errors.md)
+    assert isinstance(exc, (ValueError, LookupError, RuntimeError, ArithmeticError)), \
+        f"{type(exc).__name__} has no built-in base"
     return type(exc).__name__
 
 

@@ -144,3 +144,18 @@ def test_the_controller_refuses_a_constrained_backend_that_reads_the_problem(mon
     with pytest.raises(ParameterError, match="stage-wise problem"):
         MPC(ARM, horizon=3, solver="reads-and-limits-test")
     assert not MPC(ARM, horizon=3, solver="qr").constrained
+
+
+def test_one_affine_term_for_every_stage_equals_the_general_response():
+    # the O(N) recursion for a constant c against the N-stage form and a simulation of the model
+    N = 9
+    c1 = np.random.default_rng(5).normal(size=(1, 10)) * 0.01
+    one = _frozen(N, c=c1)
+    full = _frozen(N, c=np.tile(c1, (N, 1)), layout=one.layout)
+    Fx1, Fv1 = one.free_response()
+    Fx, Fv = full.free_response()
+    np.testing.assert_allclose(Fx1, Fx, rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(Fv1, Fv, rtol=1e-13, atol=1e-15)
+    X = one.simulate(np.zeros((N, 5)))
+    np.testing.assert_allclose(Fx1, X[:, :5].ravel(), rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(Fv1, X[:, 5:].ravel(), rtol=1e-12, atol=1e-14)

@@ -55,3 +55,19 @@ def zoh_blocks(K: np.ndarray, Ts: float) -> tuple[np.ndarray, np.ndarray, np.nda
         E = _matmul(E, E)
         h *= 2.0
     return E, F1, F2
+
+
+@njit(cache=True)
+def model_matrices(E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``A = [[I, Phi1], [0, E]]`` (10, 10) and ``B = [[Phi2], [Phi1]]`` (10, 5) of eq. (16)."""
+    n = E.shape[0]
+    A = np.zeros((2 * n, 2 * n))
+    B = np.empty((2 * n, n))
+    for a in range(n):
+        A[a, a] = 1.0
+        for b in range(n):
+            A[a, n + b] = phi1[a, b]
+            A[n + a, n + b] = E[a, b]
+            B[a, b] = phi2[a, b]
+            B[n + a, b] = phi1[a, b]
+    return A, B

@@ -102,6 +102,10 @@ NY = NX
 """Measurements: ``y = [q, qd]`` (rad, rad/s)."""
 
 
+NOISE_MAX = 1e6
+"""Largest standard deviation the settings accept (its square must stay a finite float)."""
+
+
 @dataclass(frozen=True)
 class EstimatorSettings:
     """Model and noise of :class:`KalmanEstimator`.
@@ -145,7 +149,11 @@ class EstimatorSettings:
             raise ParameterError("disturbance", f"must be 'input', 'output' or 'none', got {self.disturbance!r}",
                                  self.disturbance)
         for name in ("noise_q", "noise_qd", "process_x", "process_d", "process_dy"):
-            object.__setattr__(self, name, _validate.number(name, getattr(self, name), lower=0.0, strict=True))
+            v = _validate.number(name, getattr(self, name), lower=0.0, strict=True)
+            if v > NOISE_MAX:
+                raise ParameterError(name, f"must be at most {NOISE_MAX:g} (a standard deviation in rad, rad/s or "
+                                     f"rad/s^2 per step), got {v:g}", v)
+            object.__setattr__(self, name, v)
         object.__setattr__(self, "gain_tol", _validate.number("gain_tol", self.gain_tol, lower=0.0))
 
 

@@ -32,7 +32,7 @@ from mpcarm.control.estimation import EstimatorSettings, KalmanEstimator
 from mpcarm.control.linear_like import NX
 from mpcarm.control.safeguard import FALLBACK_CLIPPED, FALLBACK_SHIFTED, Rejection
 from mpcarm.control.settings import LimitSettings, Weights
-from mpcarm.control.terminal import check_terminal, rate_terminal_weight, rate_weight, terminal_weight
+from mpcarm.control.terminal import TerminalWeight, check_terminal, rate_weight
 from mpcarm.exceptions import FormulationWarning, ParameterError
 from mpcarm.qp import FORMULATIONS, QP, Layout, StageProblem, make_builder
 from mpcarm.qp import _kernel as qp_kernel
@@ -128,8 +128,12 @@ class MPC:
     terminal : {"auto", "none", "dare"}
         Terminal cost: "dare" adds the cost-to-go of the frozen model beyond the horizon
         (:mod:`mpcarm.control.terminal`; rate-aware when a constrained backend has a ``du_max``
-        rate limit); "none" is the paper's criterion; "auto" (default) is "none" for now
-        (docs/mpc.md says why the default is not switched yet).
+        rate limit); "none" is the paper's criterion; "auto" (default) is "dare" for the
+        constrained backends and "none" for "qr".
+    terminal_tol : float
+        The terminal weight is solved again when the step's model has moved by more than this
+        (relative) from the one it was solved for (:class:`~mpcarm.control.terminal.TerminalWeight`);
+        0 solves the step's own DARE at every step.
     estimator : EstimatorSettings, optional
         Estimate the state and a disturbance from the measurements with a steady-state Kalman
         filter (:mod:`mpcarm.control.estimation`) and plan from the estimate, offset-free: an
@@ -163,6 +167,7 @@ class MPC:
         warm_start: bool = True,
         terminal: str = "auto",
         estimator: EstimatorSettings | None = None,
+        terminal_tol: float = 1e-3,
     ) -> None:
         if not isinstance(arm, Arm):
             raise ParameterError("arm", f"must be an Arm, got {type(arm).__name__}", arm)
@@ -203,12 +208,14 @@ class MPC:
                                  estimator)
         self.estimator_settings = estimator
         terminal = check_terminal(terminal)
-        if terminal == "auto":  # the paper's criterion until the default is switched (docs/mpc.md)
-            terminal = "none"
+        if terminal == "auto":
+            terminal = "dare" if self.constrained else "none"
         self.terminal = terminal
         self._r_du = rate_weight(self.weights, self.limits) if terminal == "dare" and self.constrained else None
         self.layout = Layout(self.horizon, self.Ts, self.weights.qy, self.weights.qu, groups,
                              terminal_cost=terminal == "dare", terminal_size=NX if self._r_du is None else NX + NJ)
+        self._terminal_tol = _validate.number("terminal_tol", terminal_tol, lower=0.0)
+        self._terminal: TerminalWeight | None = None
         self._qr = self.backend if isinstance(self.backend, QRBackend) else QRBackend()  # the fallback's solver
         self.builder = None
         self.formulation = "condensed"  # of the qr path
@@ -237,6 +244,8 @@ class MPC:
         self.estimator = (None if self.estimator_settings is None
                           else KalmanEstimator(self.Ts, self.estimator_settings))
         self.d_hat: np.ndarray | None = None
+        if self.layout.terminal_cost:
+            self._terminal = TerminalWeight(self.weights.qy, self.weights.qu, self._r_du, self._terminal_tol)
         self._AB: tuple[np.ndarray, np.ndarray] | None = None
 
     def check_inputs(self, x: object, w: object) -> tuple[np.ndarray, np.ndarray]:
@@ -270,21 +279,14 @@ class MPC:
         E, phi1, phi2 = _kernel.zoh_blocks(-K, self.Ts)
         c = u_ref = None
         if self.estimator is not None:  # plan from the estimate (the model at the measured state)
-            A = np.zeros((NX, NX))
-            A[:NJ, :NJ] = np.eye(NJ)
-            A[:NJ, NJ:], A[NJ:, NJ:] = phi1, E
-            B = np.concatenate([phi2, phi1])
+            A, B = _kernel.model_matrices(E, phi1, phi2)
             x, d = self.estimator.correct(x, A, B)
             self._AB, self.d_hat = (A, B), d.copy()
             if self.estimator_settings.disturbance == "input":
                 c, u_ref = B @ d, -d
             elif self.estimator_settings.disturbance == "output":
                 w = w - d  # the model's angles plus the offset follow w
-        P_N = None
-        if self.layout.terminal_cost:
-            qy, qu = self.weights.qy, self.weights.qu
-            P_N = (terminal_weight(E, phi1, phi2, qy, qu) if self._r_du is None
-                   else rate_terminal_weight(E, phi1, phi2, qy, qu, self._r_du))
+        P_N = self._terminal(E, phi1, phi2) if self._terminal is not None else None
         x_N_ref = None
         if P_N is not None and self.horizon > 1:  # the reference's own speed at the horizon's end
             x_N_ref = np.concatenate([w[-1], (w[-1] - w[-2]) / self.Ts])
@@ -311,8 +313,13 @@ class MPC:
             raise ParameterError("x", "the step gives non-finite torques or predictions at this state (joint "
                                  "speeds far too large?); check the measured state and its units (rad, rad/s)", x)
         self._u_prev = res.u.copy()
-        if self.estimator is not None:  # the time update with the move applied
-            self.estimator.predict(res.u, *self._AB)
+        if self.estimator is not None:  # the time update with the move the saturated actuators apply
+            M, g = self.last_problem.M[0], self.last_problem.g[0]
+            tau_max = self.limits.tau_max
+            u = res.u
+            if np.any(np.abs(res.tau) > tau_max):  # (anti-windup: else saturation looks like a disturbance)
+                u = np.linalg.solve(M, np.clip(res.tau, -tau_max, tau_max) - g)
+            self.estimator.predict(u, *self._AB)
         self.k += 1
         return res
 

@@ -34,8 +34,8 @@ from numba import njit
 from mpcarm.exceptions import ParameterError
 
 TERMINALS = ("auto", "none", "dare")
-"""``terminal`` settings. "auto" is "none" (the paper's criterion) until the default switch of
-docs/mpc.md is done; "dare" is the terminal cost of this module."""
+"""``terminal`` settings: "auto" is "dare" (this module's terminal cost) for the constrained
+backends and "none" (the paper's criterion) for "qr"."""
 
 Q_REGULARISATION = 1e-9
 """Added to the state weight (relative to its largest entry) so that a joint with ``qy = 0`` is
@@ -134,6 +134,8 @@ def dare(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, tol: float 
     """
     A = np.ascontiguousarray(A, dtype=float)
     G = np.ascontiguousarray(B @ np.linalg.solve(R, B.T), dtype=float)
+    if not (np.all(np.isfinite(A)) and np.all(np.isfinite(G)) and np.all(np.isfinite(Q))):
+        raise np.linalg.LinAlgError("the Riccati equation's data are not finite")
     P, it = _sda(A, 0.5 * (G + G.T), np.ascontiguousarray(0.5 * (Q + Q.T), dtype=float), tol, max_iter)
     if it < 0 or not np.all(np.isfinite(P)):
         raise np.linalg.LinAlgError("the Riccati equation of the terminal cost has no stabilising solution "
@@ -212,6 +214,74 @@ def rate_weight(weights: object, limits: object) -> np.ndarray | None:
     if du_max is None:
         return None
     return RATE_WEIGHT * float(np.max(weights.qy)) / np.asarray(du_max, dtype=float)
+
+
+@njit(cache=True)
+def _relative_change(a: np.ndarray, b: np.ndarray) -> float:
+    """``||a - b||_max / ||b||_max`` (inf when b is zero and a is not)."""
+    num = 0.0
+    den = 0.0
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            num = max(num, abs(a[i, j] - b[i, j]))
+            den = max(den, abs(b[i, j]))
+    if num == 0.0:
+        return 0.0
+    return num / den if den > 0.0 else np.inf
+
+
+class TerminalWeight:
+    """``P_N`` of each step, solved again only when the model has moved by more than ``tol``.
+
+    The model changes every step, slowly. The weight is the exact DARE solution (of
+    :func:`terminal_weight`, or :func:`rate_terminal_weight` with ``r_du``) of the model it was
+    last solved for, and that model differs from the step's by at most ``tol`` relative to the
+    largest entry of each of its blocks ``E``, ``Phi1``, ``Phi2``; ``tol = 0`` solves it at every
+    step (the step's own DARE). :attr:`solves` counts the solutions. When the equation has no
+    stabilising solution at a step, the last weight is kept (:attr:`failures` counts those steps);
+    at the first step of a run that is a :class:`mpcarm.ParameterError`.
+
+    Parameters
+    ----------
+    qy, qu : numpy.ndarray, shape (5,)
+        Square-root weights of the criterion (18).
+    r_du : numpy.ndarray or None, shape (5,)
+        Rate weight of the rate-aware cost; None for the plain one.
+    tol : float
+        Relative change of the model that triggers a new solution, >= 0.
+    """
+
+    def __init__(self, qy: np.ndarray, qu: np.ndarray, r_du: np.ndarray | None = None, tol: float = 1e-3) -> None:
+        self.qy, self.qu, self.r_du = qy, qu, r_du
+        if not (isinstance(tol, (int, float)) and not isinstance(tol, bool) and np.isfinite(tol) and tol >= 0):
+            raise ParameterError("terminal_tol", f"must be a finite number >= 0, got {tol!r}", tol)
+        self.tol = float(tol)
+        self.solves = 0
+        self.failures = 0
+        self._model: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._P: np.ndarray | None = None
+
+    def __call__(self, E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray) -> np.ndarray:
+        """``P_N`` for the step's blocks (10x10, or 15x15 with ``r_du``)."""
+        m = self._model
+        if (m is None or self._P is None or _relative_change(E, m[0]) > self.tol
+                or _relative_change(phi1, m[1]) > self.tol or _relative_change(phi2, m[2]) > self.tol):
+            try:
+                P = (terminal_weight(E, phi1, phi2, self.qy, self.qu) if self.r_du is None
+                     else rate_terminal_weight(E, phi1, phi2, self.qy, self.qu, self.r_du))
+                if not np.all(np.isfinite(P)):
+                    raise np.linalg.LinAlgError("non-finite solution")
+            except np.linalg.LinAlgError as exc:
+                if self._P is not None:  # keep the weight of the last model that had one
+                    self.failures += 1
+                    return self._P
+                raise ParameterError("terminal", "the terminal cost's Riccati equation has no stabilising "
+                                     f"solution at this state with these weights and Ts ({exc}); use "
+                                     "terminal='none' or less extreme weights", "dare") from exc
+            self._P = P
+            self._model = (E.copy(), phi1.copy(), phi2.copy())
+            self.solves += 1
+        return self._P
 
 
 def check_terminal(value: object) -> str:

@@ -350,3 +350,33 @@ def affine_response(W: np.ndarray, Ek: np.ndarray, c: np.ndarray) -> tuple[np.nd
                 oq[(i - 1) * n + a] += accq
                 ov[(i - 1) * n + a] += accv
     return oq, ov
+
+
+@njit(cache=True)
+def constant_affine_response(phi1: np.ndarray, E: np.ndarray, c: np.ndarray, N: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`affine_response` for one affine term c (2n,) in every stage, in O(N).
+
+    The recursion ``x_i = A x_{i-1} + c`` from ``x_0 = 0`` (``A x = [q + Phi1 v; E v]``); each (N n,).
+    """
+    n = E.shape[0]
+    oq = np.zeros(N * n)
+    ov = np.zeros(N * n)
+    q = np.zeros(n)
+    v = np.zeros(n)
+    for i in range(N):
+        qn = np.empty(n)
+        vn = np.empty(n)
+        for a in range(n):
+            accq = q[a] + c[a]
+            accv = c[n + a]
+            for b in range(n):
+                accq += phi1[a, b] * v[b]
+                accv += E[a, b] * v[b]
+            qn[a] = accq
+            vn[a] = accv
+        q = qn
+        v = vn
+        for a in range(n):
+            oq[i * n + a] = q[a]
+            ov[i * n + a] = v[a]
+    return oq, ov

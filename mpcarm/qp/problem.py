@@ -231,8 +231,12 @@ class StageProblem:
         return np.zeros(NX) if self.c is None else np.asarray(self.stage(self.c, i), dtype=float)
 
     def stages(self, arr: np.ndarray) -> np.ndarray:
-        """A stage array with its leading axis of length N (a broadcast view if it has length 1)."""
-        return np.broadcast_to(arr, (self.N,) + arr.shape[1:])
+        """A stage array with its leading axis of length N (a copy repeated N times if it has length 1)."""
+        if len(arr) == self.N:
+            return arr
+        out = np.empty((self.N,) + arr.shape[1:])
+        out[:] = arr  # (cheaper than np.broadcast_to's dispatch for these small arrays)
+        return out
 
     def markov(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The prediction blocks ``W, Hq, Ek, Hv`` of eq. (24) (:func:`mpcarm.qp._kernel.markov`).
@@ -253,7 +257,12 @@ class StageProblem:
             W, _, Ek, _ = self.markov()
             Fx = _kernel.free_response(self.x0, W)
             Fv = (Ek @ self.x0[NJ:]).ravel() if speeds else None
-            if self.c is not None:
+            if self.c is not None and len(self.c) == 1:  # one c for every stage: an O(N) recursion
+                aq, av = _kernel.constant_affine_response(self.phi1[0], self.E[0], np.asarray(self.c[0], dtype=float),
+                                                          self.N)
+                Fx = Fx + aq
+                Fv = Fv + av if speeds else None
+            elif self.c is not None:
                 aq, av = _kernel.affine_response(W, Ek, np.ascontiguousarray(self.stages(self.c), dtype=float))
                 Fx = Fx + aq
                 Fv = Fv + av if speeds else None
