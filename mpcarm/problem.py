@@ -18,6 +18,7 @@ from mpcarm import _validate
 from mpcarm.arm.arm import Arm
 from mpcarm.arm.parameters import NJ, ArmParameters
 from mpcarm.control.estimation import DISTURBANCES, EstimatorSettings
+from mpcarm.control.ltv import PREDICTIONS
 from mpcarm.control.settings import GROUPS, LimitSettings, Weights
 from mpcarm.control.terminal import TERMINALS
 from mpcarm.exceptions import MpcarmError, ParameterError, PathError, ProblemFileError
@@ -102,6 +103,7 @@ class Problem:
     formulation: str = "auto"
     time_budget: float | None = None
     terminal: str = "auto"
+    prediction: str = "frozen"
     estimator: EstimatorSettings | None = None
     limits: LimitSettings = field(default_factory=LimitSettings)
     simulation: SimulationSettings = field(default_factory=SimulationSettings)
@@ -332,6 +334,7 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
     if time_budget is not None:
         time_budget = mpc.checked("time_budget", _validate.seconds, lo=0.0, lo_open=True)
     terminal = mpc.string("terminal", "auto", choices=TERMINALS)
+    prediction = mpc.string("prediction", "frozen", choices=PREDICTIONS)
     wt = mpc.table("weights")
     qy = wt.joints("qy", 1.0, positive=True, allow_zero=True)
     qu = wt.joints("qu", 0.01, positive=True)
@@ -422,6 +425,7 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
         formulation=formulation,
         time_budget=time_budget,
         terminal=terminal,
+        prediction=prediction,
         estimator=estimator,
         limits=limits,
         simulation=sim,

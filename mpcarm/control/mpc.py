@@ -30,6 +30,7 @@ from mpcarm.control import _kernel, safeguard
 from mpcarm.control.constraints import limit_groups
 from mpcarm.control.estimation import EstimatorSettings, KalmanEstimator
 from mpcarm.control.linear_like import NX
+from mpcarm.control.ltv import check_prediction, stage_models
 from mpcarm.control.safeguard import FALLBACK_CLIPPED, FALLBACK_SHIFTED, Rejection
 from mpcarm.control.settings import LimitSettings, Weights
 from mpcarm.control.terminal import check_terminal, rate_terminal_weight, rate_weight, terminal_weight
@@ -136,6 +137,12 @@ class MPC:
         input disturbance ``d`` enters every stage as ``c = B d`` with the input target
         ``u_ref = -d``; an output offset ``d_y`` shifts the references by ``-d_y``. None (default):
         the measured state, as in the paper.
+    prediction : {"frozen", "ltv"}
+        "frozen" (default): the model of the measured state for every stage, as in the paper
+        (eq. 17). "ltv": one model per stage, evaluated at the states the previous step's plan
+        predicted (:mod:`mpcarm.control.ltv`; the frozen model at the first step and after a
+        fallback). It needs stages that differ: a constrained backend on the sparse formulation
+        ("auto" then takes the sparse one; "condensed" and the "qr" solver raise a ParameterError).
 
     Notes
     -----
@@ -163,6 +170,7 @@ class MPC:
         warm_start: bool = True,
         terminal: str = "auto",
         estimator: EstimatorSettings | None = None,
+        prediction: str = "frozen",
     ) -> None:
         if not isinstance(arm, Arm):
             raise ParameterError("arm", f"must be an Arm, got {type(arm).__name__}", arm)
@@ -206,6 +214,16 @@ class MPC:
         if terminal == "auto":  # the paper's criterion until the default is switched (docs/mpc.md)
             terminal = "none"
         self.terminal = terminal
+        self.prediction = prediction = check_prediction(prediction)
+        self._dynamics_data = arm.dynamics_data
+        ltv = prediction == "ltv"
+        if ltv and not self.constrained:
+            raise ParameterError("prediction", f"'ltv' needs stages that differ, which {solver} does not take (it "
+                                 "reads one model for every stage); use a constrained backend on the sparse "
+                                 "formulation, e.g. solver='clarabel'", prediction)
+        if ltv and formulation == "condensed":
+            raise ParameterError("prediction", "'ltv' needs stages that differ, which the condensed formulation "
+                                 "does not take; use formulation='sparse' (or 'auto')", prediction)
         self._r_du = rate_weight(self.weights, self.limits) if terminal == "dare" and self.constrained else None
         self.layout = Layout(self.horizon, self.Ts, self.weights.qy, self.weights.qu, groups,
                              terminal_cost=terminal == "dare", terminal_size=NX if self._r_du is None else NX + NJ)
@@ -213,13 +231,17 @@ class MPC:
         self.builder = None
         self.formulation = "condensed"  # of the qr path
         if self.constrained:
-            self.formulation = self.backend.preferred_formulation if formulation == "auto" else formulation
+            if ltv:  # the only formulation that takes stages that differ
+                self.formulation = "sparse"
+            else:
+                self.formulation = self.backend.preferred_formulation if formulation == "auto" else formulation
             poor = self.backend.poor_formulations.get(self.formulation)
             if poor:
-                warnings.warn(f"{solver} on the {self.formulation} formulation: {poor}; formulation='auto' "
-                              f"gives it the {self.backend.preferred_formulation} one",
+                hint = ("prediction='ltv' needs it" if ltv else
+                        f"formulation='auto' gives it the {self.backend.preferred_formulation} one")
+                warnings.warn(f"{solver} on the {self.formulation} formulation: {poor}; {hint}",
                               FormulationWarning, stacklevel=2)
-            self.builder = make_builder(self.formulation, self.layout)
+            self.builder = make_builder(self.formulation, self.layout, time_varying=ltv)
             self.builder.want_ls = self.backend.needs_square_root_form
             self.builder.want_dense = self.backend.uses_dense_form
         self.reset()
@@ -238,6 +260,7 @@ class MPC:
                           else KalmanEstimator(self.Ts, self.estimator_settings))
         self.d_hat: np.ndarray | None = None
         self._AB: tuple[np.ndarray, np.ndarray] | None = None
+        self._x_lin: np.ndarray | None = None  # "ltv": the states x_{k+1..k+N-1} the last plan predicted
 
     def check_inputs(self, x: object, w: object) -> tuple[np.ndarray, np.ndarray]:
         """Validate a state (10,) and a reference window (N, 5)."""
@@ -268,7 +291,7 @@ class MPC:
         if info != 0:
             raise np.linalg.LinAlgError(f"mass matrix is not positive definite (dposv info={info})")
         E, phi1, phi2 = _kernel.zoh_blocks(-K, self.Ts)
-        c = u_ref = None
+        c = u_ref = d_in = None
         if self.estimator is not None:  # plan from the estimate (the model at the measured state)
             A = np.zeros((NX, NX))
             A[:NJ, :NJ] = np.eye(NJ)
@@ -277,9 +300,11 @@ class MPC:
             x, d = self.estimator.correct(x, A, B)
             self._AB, self.d_hat = (A, B), d.copy()
             if self.estimator_settings.disturbance == "input":
-                c, u_ref = B @ d, -d
+                c, u_ref, d_in = B @ d, -d, d
             elif self.estimator_settings.disturbance == "output":
                 w = w - d  # the model's angles plus the offset follow w
+        if self._x_lin is not None:  # "ltv" with a previous plan
+            return self._ltv_problem(x, w, E, phi1, phi2, M, g, d_in, u_ref)
         P_N = None
         if self.layout.terminal_cost:
             qy, qu = self.weights.qy, self.weights.qu
@@ -290,6 +315,29 @@ class MPC:
             x_N_ref = np.concatenate([w[-1], (w[-1] - w[-2]) / self.Ts])
         return StageProblem.frozen(self.layout, x, w, E, phi1, phi2, M, g, c=c, u_prev=self._u_prev, u_ref=u_ref,
                                    P_N=P_N, x_N_ref=x_N_ref)
+
+    def _ltv_problem(self, x: np.ndarray, w: np.ndarray, E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray,
+                     M: np.ndarray, g: np.ndarray, d: np.ndarray | None, u_ref: np.ndarray | None) -> StageProblem:
+        """The "ltv" problem: stage 0 at x (the frozen model's blocks), stage i at the last plan's x_{k+i}."""
+        n = self.horizon
+        Es, F1, F2, Ms = (np.empty((n, NJ, NJ)) for _ in range(4))
+        gs = np.empty((n, NJ))
+        Es[0], F1[0], F2[0], Ms[0], gs[0] = E, phi1, phi2, M, g
+        stage_models(self._dynamics_data, self._x_lin, self.Ts, (Es[1:], F1[1:], F2[1:], Ms[1:], gs[1:]))
+        c = None
+        if d is not None:  # the input disturbance through each stage's B_i
+            c = np.concatenate([F2 @ d, F1 @ d], axis=1)
+        P_N = None
+        if self.layout.terminal_cost:  # the cost-to-go of the last stage's model
+            qy, qu = self.weights.qy, self.weights.qu
+            P_N = (terminal_weight(Es[-1], F1[-1], F2[-1], qy, qu) if self._r_du is None
+                   else rate_terminal_weight(Es[-1], F1[-1], F2[-1], qy, qu, self._r_du))
+        x_N_ref = None
+        if P_N is not None and n > 1:
+            x_N_ref = np.concatenate([w[-1], (w[-1] - w[-2]) / self.Ts])
+        return StageProblem(layout=self.layout, x0=x, w=w, E=Es, phi1=F1, phi2=F2, M=Ms, g=gs, c=c,
+                            u_prev=self._u_prev, time_invariant=False,
+                            u_ref=None if u_ref is None else np.reshape(u_ref, (-1, NJ)), P_N=P_N, x_N_ref=x_N_ref)
 
     def step(self, x: object, w: object) -> StepResult:
         """One control step.
@@ -318,6 +366,8 @@ class MPC:
 
     def _predict(self, pb: StageProblem, U: np.ndarray) -> np.ndarray:
         """Predicted outputs (N, 5) of the plan U (N 5,): ``F x + G U`` (eq. 23-24)."""
+        if not pb.time_invariant:
+            return pb.simulate(U)[:, :NJ]
         _, Hq, _, _ = pb.markov()
         Fx, _ = pb.free_response(speeds=False)
         return (Fx + qp_kernel.forced_response(Hq, U)).reshape(self.horizon, NJ)
@@ -387,12 +437,19 @@ class MPC:
             self._plan = U.reshape(self.horizon, NJ)
             status = sol.status.value
             cost = qp.objective(z)
+            if self.prediction == "ltv":  # the plan's states x_{k+1..k+N} (sparse: e_i + [w_i; 0])
+                X = z[self.builder.x_off:self.builder.u_off].reshape(self.horizon, NX).copy()
+                X[:, :NJ] += pb.w
+                self._x_lin = X[1:]
+                Y = X[:, :NJ]
         else:
             status, U = self._fallback(pb)
             self._z, self._y = None, None
+            self._x_lin = None  # the frozen model at the next step
         u = U[:NJ]
         tau = pb.M[0] @ u + pb.g[0]
-        Y = self._predict(pb, U)
+        if self.prediction != "ltv" or rejection is not None:
+            Y = self._predict(pb, U)
         if rejection is not None:
             cost = pb.cost(U)
         t4 = time.perf_counter()
@@ -410,7 +467,7 @@ class MPC:
         if shifted is not None:
             U, self._plan = shifted
             return FALLBACK_SHIFTED, U
-        self._qr.update(pb)
+        self._qr.update(pb if pb.time_invariant else pb.first_stage_frozen())
         U = self._qr.solve().x.reshape(self.horizon, NJ)
         U = safeguard.clip_first_move(U, pb.M[0], pb.g[0], self.limits.tau_max)
         self._plan = None

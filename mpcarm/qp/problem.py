@@ -161,6 +161,13 @@ class StageProblem:
                    c=None if c is None else np.reshape(c, (-1, NX)), u_prev=u_prev, time_invariant=True,
                    u_ref=None if u_ref is None else np.reshape(u_ref, (-1, NJ)), P_N=P_N, x_N_ref=x_N_ref)
 
+    def first_stage_frozen(self) -> StageProblem:
+        """The problem with stage 0's model (E, phi1, phi2, M, g, c) for every stage; the cost unchanged."""
+        return StageProblem(layout=self.layout, x0=self.x0, w=self.w, E=self.E[:1], phi1=self.phi1[:1],
+                            phi2=self.phi2[:1], M=self.M[:1], g=self.g[:1],
+                            c=None if self.c is None else self.c[:1], u_prev=self.u_prev, time_invariant=True,
+                            u_ref=self.u_ref, P_N=self.P_N, x_N_ref=self.x_N_ref)
+
     def check_terminal(self) -> None:
         """ParameterError unless ``P_N`` is given exactly when the layout has a terminal cost."""
         if self.layout.terminal_cost and self.P_N is None:

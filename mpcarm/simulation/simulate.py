@@ -244,7 +244,7 @@ def simulate(
         ctrl = MPC(ctrl_arm, horizon=horizon, Ts=problem.Ts, weights=problem.weights, solver=solver,
                    formulation=problem.formulation if formulation is None else formulation, limits=problem.limits,
                    settings=settings, time_budget=problem.time_budget, strict=strict, warm_start=warm_start,
-                   terminal=problem.terminal, estimator=problem.estimator)
+                   terminal=problem.terminal, estimator=problem.estimator, prediction=problem.prediction)
     except SolverNotFound as exc:  # the problem file's solver: name the file, as its schema errors do
         if solver_of_file:
             exc.in_problem(problem.source, "mpc.solver")
