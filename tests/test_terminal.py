@@ -23,6 +23,7 @@ from mpcarm.control.terminal import dare, rate_terminal_weight, terminal_weight
 from mpcarm.problem import load_problem
 from mpcarm.qp import Layout, StageProblem, make_builder
 from mpcarm.simulation import simulate
+from mpcarm.solvers import available
 from mpcarm.solvers.qr_ import QRBackend
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -208,3 +209,24 @@ def test_input_disturbance_estimator_removes_the_payload_offset(solver: str, mas
     assert runs["raw"][1] > 1.0  # the paper's controller keeps an offset
     assert runs["kalman"][1] <= 0.05  # offset-free: 0.3 s after the motion
     assert runs["kalman"][0] <= (1.0 if mass_scale == 1.0 else 1.5)  # during the motion
+
+
+def _payload_targets(p, solver: str) -> tuple[float, float]:  # noqa: ANN001
+    r = simulate(p, solver=solver)
+    e, t = r.cartesian_error() * 1e3, r.t
+    end_motion = r.reference.t[-1] - p.hold_end
+    return e[(t >= p.hold_start) & (t <= end_motion)].max(), e[t >= end_motion + 0.3].max()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", [b for b in available() if b != "qr" and not b.startswith("cvxpy")])
+def test_payload_targets_every_constrained_backend(backend: str) -> None:
+    """paper_demo_payload as shipped, the defaults (estimator, terminal cost): <= 1 mm during the
+    motion, <= 0.05 mm 0.3 s after it. (The CVXPY routes solve the same QPs with the same solvers
+    and take minutes each here; they met the targets when this test was written, CHANGELOG.md. The
+    10 % mass mismatch: qr and daqp, in the fast test above.)"""
+    p = load_problem(ROOT / "problems" / "paper_demo_payload.toml")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        during, after = _payload_targets(p, backend)
+    assert during <= 1.0 and after <= 0.05, (during, after)
