@@ -85,10 +85,27 @@ def bench_dynamics(repeats: int) -> dict[str, object]:
     return time_call(call, repeats)
 
 
-def bench_qr_step(horizon: int, repeats: int, estimator: bool = False) -> dict[str, object]:
+def _run_trajectory(horizon: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """States and reference windows of a closed-loop run of the paper demo (qr, raw state), in order."""
+    from dataclasses import replace
+
+    from mpcarm.problem import load_problem
+    from mpcarm.simulation import simulate
+    from solvers_bench.grid import problem_path
+
+    p = replace(load_problem(problem_path("paper_demo")), estimator=None)
+    r = simulate(p, horizon=horizon)
+    xs = [np.concatenate([q, qd]) for q, qd in zip(r.q[:-1], r.qd[:-1], strict=True)]
+    return xs, [r.reference.window(k, horizon) for k in range(len(xs))]
+
+
+def bench_qr_step(horizon: int, repeats: int, estimator: bool = False, trajectory: bool = False) -> dict[str, object]:
     """``MPC.step`` with solver "qr": model, discretisation, build, QR, torque; split by part.
 
-    ``estimator``: with the problem files' default disturbance estimator (``[estimator]``).
+    By default at random states near a pose (the historical rows). ``trajectory``: along the states
+    of a closed-loop run of the paper demo, in order (restarting the controller, untimed, at the
+    run's end), which is what a disturbance estimator needs: at random states its gain would be
+    solved at every step. ``estimator``: with the problem files' default ``[estimator]``.
     """
     from mpcarm import Arm
     from mpcarm.control import MPC, Weights
@@ -97,15 +114,23 @@ def bench_qr_step(horizon: int, repeats: int, estimator: bool = False) -> dict[s
     arm = Arm.default()
     ctrl = MPC(arm, horizon=horizon, Ts=0.01, weights=Weights(qy=1.0, qu=0.001),
                estimator=EstimatorSettings() if estimator else None)
-    rng = np.random.default_rng(1)
-    q = np.array([0.1, -0.5, 1.2, 0.3, 0.0])
-    xs = [np.concatenate([q + rng.uniform(-0.1, 0.1, 5), rng.uniform(-0.3, 0.3, 5)]) for _ in range(64)]
-    ws = [np.tile(x[:5] + 0.01, (horizon, 1)) for x in xs]
+    if trajectory:
+        xs, ws = _run_trajectory(horizon)
+    else:
+        rng = np.random.default_rng(1)
+        q = np.array([0.1, -0.5, 1.2, 0.3, 0.0])
+        xs = [np.concatenate([q + rng.uniform(-0.1, 0.1, 5), rng.uniform(-0.3, 0.3, 5)]) for _ in range(64)]
+        ws = [np.tile(x[:5] + 0.01, (horizon, 1)) for x in xs]
+    n = len(xs)
     for i in range(200):
-        ctrl.step(xs[i % 64], ws[i % 64])
+        if trajectory and i % n == 0:
+            ctrl.reset()
+        ctrl.step(xs[i % n], ws[i % n])
     parts: dict[str, list[float]] = {"model": [], "build": [], "solve": [], "total": []}
     for i in range(repeats):
-        res = ctrl.step(xs[i % 64], ws[i % 64])
+        if trajectory and i % n == 0:
+            ctrl.reset()
+        res = ctrl.step(xs[i % n], ws[i % n])
         for k in parts:
             parts[k].append(res.timings[k] * 1e6)
     return {
@@ -141,15 +166,21 @@ def main(argv: list[str] | None = None) -> int:
                 str(n): best(lambda n=n: bench_qr_step(n, args.repeats // 2), lambda r: r["total"]["median_us"])
                 for n in (10, 20)
             },
+            "qr_step_trajectory": {
+                str(n): best(lambda n=n: bench_qr_step(n, args.repeats // 2, trajectory=True),
+                             lambda r: r["total"]["median_us"])
+                for n in (10, 20)
+            },
             "qr_step_estimator": {
-                str(n): best(lambda n=n: bench_qr_step(n, args.repeats // 2, estimator=True),
+                str(n): best(lambda n=n: bench_qr_step(n, args.repeats // 2, estimator=True, trajectory=True),
                              lambda r: r["total"]["median_us"])
                 for n in (10, 20)
             },
         }
     d = results["dynamics"]
     print(f"Arm.dynamics (M, N, g): median {d['median_us']:.1f} us, p99 {d['p99_us']:.1f} us, max {d['max_us']:.1f} us")
-    for label, key in (("qr step", "qr_step"), ("qr step + estimator", "qr_step_estimator")):
+    for label, key in (("qr step", "qr_step"), ("qr step on a run", "qr_step_trajectory"),
+                       ("qr step + estimator on a run", "qr_step_estimator")):
         for n, r in results[key].items():
             parts = ("model", "build", "solve", "total")
             row = ", ".join(f"{k} {r[k]['median_us']:.1f}/{r[k]['p99_us']:.1f}" for k in parts)
@@ -179,17 +210,23 @@ def markdown(results: dict) -> str:
         f"Each row is the best of {results['rounds']} rounds (lowest median); the medians of all rounds were "
         f"{results['dynamics']['round_medians_us']} µs (dynamics), "
         + ", ".join(f"{r['round_medians_us']} µs (qr step total, N = {n})" for n, r in results["qr_step"].items())
-        + ", " + ", ".join(f"{r['round_medians_us']} µs (with the estimator, N = {n})"
+        + ", " + ", ".join(f"{r['round_medians_us']} µs (on a run, N = {n})"
+                           for n, r in results.get("qr_step_trajectory", {}).items())
+        + ", " + ", ".join(f"{r['round_medians_us']} µs (with the estimator on a run, N = {n})"
                            for n, r in results.get("qr_step_estimator", {}).items())
-        + ". *With the estimator*: the problem files' default `[estimator]` (a steady-state Kalman filter "
-        "with an input disturbance, docs/mpc.md); the plain rows are the paper's controller.",
+        + ". *On a run*: along the states of a closed-loop run of the paper demo, in order (the plain rows: "
+        "random states near a pose). *With the estimator*: the problem files' default `[estimator]` (a "
+        "steady-state Kalman filter with an input disturbance, docs/mpc.md), whose gain is solved again "
+        "when the model has moved (at random states it would be solved at every step); compare it with "
+        "the row on the same run.",
         "",
         "| call | part | median (µs) | p99 (µs) | max (µs) |",
         "|---|---|---|---|---|",
     ]
     d = results["dynamics"]
     lines.append(f"| `Arm.dynamics(q, qd)` | M, N, g | {d['median_us']:.1f} | {d['p99_us']:.1f} | {d['max_us']:.1f} |")
-    for label, key in (("qr `MPC.step`", "qr_step"), ("qr `MPC.step` + estimator", "qr_step_estimator")):
+    for label, key in (("qr `MPC.step`", "qr_step"), ("qr `MPC.step` on a run", "qr_step_trajectory"),
+                       ("qr `MPC.step` + estimator, on a run", "qr_step_estimator")):
         for n, r in results.get(key, {}).items():
             for part in ("model", "build", "solve", "total"):
                 p = r[part]

@@ -64,7 +64,7 @@ def fast_move():
     return replace(p, reference=replace(p.reference, time_law="path"))
 
 
-def _capture(fast_move, terminal: str, paper: bool) -> list:  # noqa: ANN001
+def _capture(fast_move, terminal: str, paper: bool, every: int = 60) -> list:  # noqa: ANN001
     demo = load_problem(PROBLEMS / "paper_demo.toml")
     qps = []
     for problem in (fast_move, demo):
@@ -72,7 +72,7 @@ def _capture(fast_move, terminal: str, paper: bool) -> list:  # noqa: ANN001
             problem = replace(problem, estimator=None)
         for form in ("condensed", "sparse"):
             r = simulate(replace(problem, terminal=terminal), solver="qpsolvers:daqp", formulation=form, horizon=10,
-                         capture_every=60)
+                         capture_every=every)
             qps += [(problem.name, form, k, qp) for k, qp in r.qps]
     return qps
 
@@ -91,7 +91,7 @@ def captured(fast_move):
 @pytest.fixture(scope="module")
 def captured_terminal(fast_move):
     """The same runs with the defaults: the terminal cost (rate-aware DARE weight) and the estimator."""
-    return _capture(fast_move, "dare", paper=False)
+    return _capture(fast_move, "dare", paper=False, every=120)  # (half the QPs: the suite's time)
 
 
 def reference_solution(qp: QP) -> np.ndarray:

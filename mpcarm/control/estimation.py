@@ -48,7 +48,8 @@ that the error dynamics of its solution are stable.
 
 **Steady state, and when the gain is re-solved.** A time-varying Kalman filter would propagate
 a 15 x 15 covariance every step; the steady-state gain ``L`` of the filter Riccati equation
-(``scipy.linalg.solve_discrete_are``) makes a step two small products (:meth:`correct`,
+(:func:`mpcarm.control.terminal.dare`, the compiled doubling algorithm) makes a step two small
+products (:meth:`correct`,
 :meth:`predict`). The model changes every step, but slowly and little: ``A`` differs from the
 double integrator's by ``K Ts`` with ``K = M^-1 N`` proportional to the joint speeds, and the
 gain's relative change is about six times the largest change of ``A`` (measured on the paper's
@@ -93,6 +94,7 @@ from mpcarm import _validate
 from mpcarm.arm.parameters import NJ
 from mpcarm.control import _kernel
 from mpcarm.control.linear_like import NX
+from mpcarm.control.terminal import dare
 from mpcarm.exceptions import ParameterError
 
 DISTURBANCES = ("input", "output", "none")
@@ -404,7 +406,7 @@ class KalmanEstimator:
             Am, _, Cm = self.augmented(A, B)
             Q = np.diag(np.concatenate([np.full(NX, s.process_x**2), np.full(self.nd, s.process_d**2)]))
         try:
-            P = scipy.linalg.solve_discrete_are(Am.T, Cm.T, Q, self._R)
+            P = dare(Am.T, Cm.T, Q, self._R)  # the compiled doubling algorithm (tested against SciPy's)
             P = 0.5 * (P + P.T)
             L = scipy.linalg.solve(Cm @ P @ Cm.T + self._R, Cm @ P, assume_a="pos").T  # P C' (C P C' + R)^-1
             rho = float(np.max(np.abs(np.linalg.eigvals(Am - Am @ L @ Cm))))
@@ -444,7 +446,8 @@ class KalmanEstimator:
         self._z = None
         self._L = None
 
-    def correct(self, y: np.ndarray, A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def correct(self, y: np.ndarray, A: np.ndarray, B: np.ndarray,
+                trusted: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Measurement update with the new measurement.
 
         Parameters
@@ -456,6 +459,9 @@ class KalmanEstimator:
             is solved again when the model has moved by more than ``gain_tol``).
         B : numpy.ndarray, shape (10, 5)
             Its input matrix (s^2, s).
+        trusted : bool
+            Skip the type and shape checks (the controller's own float64 arrays of the right
+            shapes); finiteness is still checked.
 
         Returns
         -------
@@ -477,12 +483,13 @@ class KalmanEstimator:
         A second call without a :meth:`predict` in between corrects the same prediction again
         (the previous measurement of the step is forgotten).
         """
-        if not isinstance(y, np.ndarray) or y.dtype != np.float64:
-            y = _vector("y", y, NY)
-        elif y.shape != (NY,):
-            raise ParameterError("y", f"must be {NY} finite numbers [q, qd], got shape {y.shape}", y)
-        _check_shape("A", A, (NX, NX))
-        _check_shape("B", B, (NX, NJ))
+        if not trusted:
+            if not isinstance(y, np.ndarray) or y.dtype != np.float64:
+                y = _vector("y", y, NY)
+            elif y.shape != (NY,):
+                raise ParameterError("y", f"must be {NY} finite numbers [q, qd], got shape {y.shape}", y)
+            _check_shape("A", A, (NX, NX))
+            _check_shape("B", B, (NX, NJ))
         if self._z_pred is None:
             if not _validate.all_finite(y):
                 raise ParameterError("y", "must be 10 finite numbers [q, qd]", y)
@@ -496,7 +503,7 @@ class KalmanEstimator:
         self._z = z
         return z[:NX], (z[NX:] if self.nd else self._zero_d)
 
-    def predict(self, u: np.ndarray, A: np.ndarray, B: np.ndarray) -> None:
+    def predict(self, u: np.ndarray, A: np.ndarray, B: np.ndarray, trusted: bool = False) -> None:
         """Time update to the next step with the applied move.
 
         Parameters
@@ -507,6 +514,8 @@ class KalmanEstimator:
         A : numpy.ndarray, shape (10, 10)
             The step's discrete model (the one the move was planned on).
         B : numpy.ndarray, shape (10, 5)
+        trusted : bool
+            Skip the type and shape checks (as in :meth:`correct`).
 
         Raises
         ------
@@ -519,12 +528,13 @@ class KalmanEstimator:
         Without a :meth:`correct` since the last prediction (a missed measurement) it predicts
         from the last prediction.
         """
-        if not isinstance(u, np.ndarray) or u.dtype != np.float64:
-            u = _vector("u", u, NJ)
-        elif u.shape != (NJ,):
-            raise ParameterError("u", f"must be {NJ} finite numbers (rad/s^2), got shape {u.shape}", u)
-        _check_shape("A", A, (NX, NX))
-        _check_shape("B", B, (NX, NJ))
+        if not trusted:
+            if not isinstance(u, np.ndarray) or u.dtype != np.float64:
+                u = _vector("u", u, NJ)
+            elif u.shape != (NJ,):
+                raise ParameterError("u", f"must be {NJ} finite numbers (rad/s^2), got shape {u.shape}", u)
+            _check_shape("A", A, (NX, NX))
+            _check_shape("B", B, (NX, NJ))
         z = self._z if self._z is not None else self._z_pred
         if z is None:
             raise ParameterError("x0", "the estimator has no state yet: call reset(x0) or correct(y) first")

@@ -303,7 +303,7 @@ class MPC:
         c = u_ref = d_in = None
         if self.estimator is not None:  # plan from the estimate (the model at the measured state)
             A, B = _kernel.model_matrices(E, phi1, phi2)
-            x, d = self.estimator.correct(x, A, B)
+            x, d = self.estimator.correct(x, A, B, trusted=True)
             self._AB, self.d_hat = (A, B), d.copy()
             if self.estimator_settings.disturbance == "input":
                 c, u_ref, d_in = B @ d, -d, d
@@ -364,7 +364,7 @@ class MPC:
             u = res.u
             if np.any(np.abs(res.tau) > tau_max):  # (anti-windup: else saturation looks like a disturbance)
                 u = np.linalg.solve(M, np.clip(res.tau, -tau_max, tau_max) - g)
-            self.estimator.predict(u, *self._AB)
+            self.estimator.predict(u, *self._AB, trusted=True)
         self.k += 1
         return res
 

@@ -104,7 +104,7 @@ def _sda(A: np.ndarray, G: np.ndarray, H: np.ndarray, tol: float, max_iter: int)
         Ak = An
         Gk = 0.5 * (Gn + Gn.T)
         Hk = 0.5 * (Hn + Hn.T)
-        if diff <= tol * max(size, 1.0):
+        if diff <= tol * size:  # relative: the filter's P is of the size of the noise variances
             return Hk, it + 1
         if not np.isfinite(diff):
             return Hk, -1

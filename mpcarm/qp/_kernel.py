@@ -353,19 +353,20 @@ def affine_response(W: np.ndarray, Ek: np.ndarray, c: np.ndarray) -> tuple[np.nd
 
 
 @njit(cache=True)
-def constant_affine_response(phi1: np.ndarray, E: np.ndarray, c: np.ndarray, N: int) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`affine_response` for one affine term c (2n,) in every stage, in O(N).
+def add_constant_affine_response(phi1: np.ndarray, E: np.ndarray, c: np.ndarray, oq: np.ndarray,
+                                 ov: np.ndarray | None) -> None:
+    """Add the angles and speeds one affine term c (2n,) in every stage adds, in place, in O(N).
 
-    The recursion ``x_i = A x_{i-1} + c`` from ``x_0 = 0`` (``A x = [q + Phi1 v; E v]``); each (N n,).
+    :func:`affine_response` for ``c_j = c``, by the recursion ``x_i = A x_{i-1} + c`` from ``x_0 = 0``
+    (``A x = [q + Phi1 v; E v]``), added to ``oq`` (N n,) and, unless None, ``ov`` (N n,).
     """
     n = E.shape[0]
-    oq = np.zeros(N * n)
-    ov = np.zeros(N * n)
+    N = oq.shape[0] // n
     q = np.zeros(n)
     v = np.zeros(n)
+    qn = np.empty(n)
+    vn = np.empty(n)
     for i in range(N):
-        qn = np.empty(n)
-        vn = np.empty(n)
         for a in range(n):
             accq = q[a] + c[a]
             accv = c[n + a]
@@ -374,9 +375,9 @@ def constant_affine_response(phi1: np.ndarray, E: np.ndarray, c: np.ndarray, N: 
                 accv += E[a, b] * v[b]
             qn[a] = accq
             vn[a] = accv
-        q = qn
-        v = vn
         for a in range(n):
-            oq[i * n + a] = q[a]
-            ov[i * n + a] = v[a]
-    return oq, ov
+            q[a] = qn[a]
+            v[a] = vn[a]
+            oq[i * n + a] += q[a]
+            if ov is not None:
+                ov[i * n + a] += v[a]

@@ -264,11 +264,8 @@ class StageProblem:
             W, _, Ek, _ = self.markov()
             Fx = _kernel.free_response(self.x0, W)
             Fv = (Ek @ self.x0[NJ:]).ravel() if speeds else None
-            if self.c is not None and len(self.c) == 1:  # one c for every stage: an O(N) recursion
-                aq, av = _kernel.constant_affine_response(self.phi1[0], self.E[0], np.asarray(self.c[0], dtype=float),
-                                                          self.N)
-                Fx = Fx + aq
-                Fv = Fv + av if speeds else None
+            if self.c is not None and len(self.c) == 1:  # one c for every stage: an O(N) recursion, in place
+                _kernel.add_constant_affine_response(self.phi1[0], self.E[0], self.c[0], Fx, Fv)
             elif self.c is not None:
                 aq, av = _kernel.affine_response(W, Ek, np.ascontiguousarray(self.stages(self.c), dtype=float))
                 Fx = Fx + aq

@@ -86,8 +86,15 @@ class QRBackend(Backend):
         Fx, Fv = pb.free_response(speeds=pb.P_N is not None)
         B = _kernel.reversed_scaled_toeplitz(Hq, self._qyw).T
         rhs = (self._qyw * (pb.w.ravel() - Fx))[::-1]
-        u_ref = pb.input_target()
-        top_rhs = None if u_ref is None else self._qu_rev * u_ref.ravel()[::-1]
+        top_rhs = None
+        if pb.u_ref is not None:  # Q_U U_ref, reversed (one target for every stage: tiled)
+            ur = pb.u_ref.reshape(-1, NJ)
+            if len(ur) == 1:
+                top_rhs = np.empty(NJ * pb.N)
+                top_rhs.reshape(pb.N, NJ)[:] = ur[0, ::-1]
+                top_rhs *= self._qu_rev
+            else:
+                top_rhs = self._qu_rev * ur.ravel()[::-1]
         dense = 0
         if pb.P_N is not None:
             T, f = terminal_map(pb, Hq, Hv, Fx, Fv)
