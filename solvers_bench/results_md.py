@@ -148,7 +148,7 @@ def _jobs(quick: bool) -> list[tuple[str, list[str]]]:
             ("solvers_bench.breakdown", ["--horizon", "10"]),
             ("solvers_bench.rebuild", ["--horizon", "10", "--every", "40"]),
             ("solvers_bench.ltv", ["--repeats", "1", "--problems", "paper_demo", "--backends", "clarabel"]),
-            ("solvers_bench", ["study", "constrained-vs-unconstrained", "--quick", "--max-steps", "40",
+            ("solvers_bench", ["study", "constrained-vs-unconstrained", "--quick",
                                "--mc-samples", "1", "--out", "study_results_quick"]),
             ("solvers_bench", ["run", "--quick", "--max-steps", "40", "--horizons", "5,10",
                                "--out", "bench_results_quick"]),

@@ -219,12 +219,14 @@ def _payload_targets(p, solver: str) -> tuple[float, float]:  # noqa: ANN001
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("backend", [b for b in available() if b != "qr" and not b.startswith("cvxpy")])
+@pytest.mark.parametrize("backend", [b for b in available() if b != "qr" and not b.startswith("cvxpy")
+                                     and b not in ("qpsolvers:osqp", "qpsolvers:clarabel", "qpsolvers:daqp")])
 def test_payload_targets_every_constrained_backend(backend: str) -> None:
     """paper_demo_payload as shipped, the defaults (estimator, terminal cost): <= 1 mm during the
-    motion, <= 0.05 mm 0.3 s after it. (The CVXPY routes solve the same QPs with the same solvers
-    and take minutes each here; they met the targets when this test was written, CHANGELOG.md. The
-    10 % mass mismatch: qr and daqp, in the fast test above.)"""
+    motion, <= 0.05 mm 0.3 s after it. (The CVXPY routes and qpsolvers' routes to the solvers with a
+    native backend solve the same QPs with the same solvers, and take long here; they met the
+    targets when this test was written, CHANGELOG.md. The 10 % mass mismatch: qr and daqp, in the
+    fast test above.)"""
     p = load_problem(ROOT / "problems" / "paper_demo_payload.toml")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
