@@ -111,14 +111,12 @@ def test_captured_qps_cover_active_and_inactive_limits(captured):
     assert not all(flags[("paper_demo", "condensed")])
 
 
-@pytest.mark.parametrize("form", ["condensed", "sparse"])
-@pytest.mark.parametrize("backend", CROSS)
-def test_backends_agree_and_satisfy_kkt(captured, backend, form):
-    if (backend, form) in UNSUPPORTED:
-        pytest.skip(UNSUPPORTED[(backend, form)])
-    tol = ACCURACY.get((backend, form), (1e-5, ""))[0]
+def _agreement_failures(qps: list, backend: str, form: str, tol: float, duals: bool) -> int:
+    """Solve the captured QPs of one formulation: assert agreement with DAQP (inputs to ``tol``, the
+    objective) and primal feasibility (and, with ``duals``, the KKT conditions of the multipliers);
+    return the number of failed solves (the closed loop would fall back)."""
     failures = 0
-    for name, f, k, qp in captured:
+    for name, f, k, qp in qps:
         if f != form:
             continue
         z_ref = reference_solution(qp)
@@ -126,7 +124,7 @@ def test_backends_agree_and_satisfy_kkt(captured, backend, form):
         be.setup(qp)
         sol = be.solve()
         if not sol.status.ok:
-            failures += 1  # recorded; the closed loop would fall back
+            failures += 1
             continue
         U, U_ref = qp.inputs(sol.x), qp.inputs(z_ref)
         err = np.linalg.norm(U - U_ref) / max(np.linalg.norm(U_ref), 1.0)  # relative, floor 1 rad/s^2
@@ -134,21 +132,31 @@ def test_backends_agree_and_satisfy_kkt(captured, backend, form):
         assert qp.objective(sol.x) == pytest.approx(qp.objective(z_ref), rel=10 * tol, abs=1e-8)
         res = qp.residuals(sol.x, sol.y if sol.y is not None else np.zeros(qp.m))
         assert res["primal"] <= 1e-6 * (1 + np.max(np.abs(qp.A @ sol.x)))
-        if sol.y is not None:
+        if duals and sol.y is not None:
             scale = 1 + np.max(np.abs(qp.q))
             assert res["dual"] <= 1e-4 * scale, (backend, name, form, k, res)
             assert res["complementarity"] <= 1e-4 * scale, (backend, name, form, k, res)
             assert res["dual_sign"] <= 1e-6 * scale
+    return failures
+
+
+@pytest.mark.parametrize("form", ["condensed", "sparse"])
+@pytest.mark.parametrize("backend", CROSS)
+def test_backends_agree_and_satisfy_kkt(captured, backend, form):
+    if (backend, form) in UNSUPPORTED:
+        pytest.skip(UNSUPPORTED[(backend, form)])
+    tol = ACCURACY.get((backend, form), (1e-5, ""))[0]
+    failures = _agreement_failures(captured, backend, form, tol, duals=True)
     allowed = KNOWN_FAILURES.get((backend, form), (0, ""))[0]
     assert allowed == 0 or form != get_backend(backend).preferred_formulation
     assert failures <= allowed, f"{backend} failed {failures} captured QPs"
 
 
 # With the terminal cost the condensed QP is harder for the first-order and proximal solvers on
-# the fast move (measured by this test; docs/constrained.md): failures allowed and accuracy
+# the fast move (measured by this test; docs/mpc.md, "Terminal cost"): failures allowed and accuracy
 # reached per pair, on top of the paper-criterion figures above.
 TERMINAL_KNOWN_FAILURES: dict[tuple[str, str], tuple[int, str]] = {
-    ("osqp", "condensed"): (3, "first order: 200 000 iterations are not enough for 1e-8 on 3 of the 5 fast-move QPs"),
+    ("osqp", "condensed"): (3, "first order: 200 000 iterations are not enough for 1e-8 on most fast-move QPs"),
     ("cvxpy:OSQP", "condensed"): (4, "as osqp condensed"),
     ("cvxpy:PROXQP", "condensed"): (2, "ProxQP's infeasibility test, not adjustable through CVXPY"),
 }
@@ -164,23 +172,7 @@ def test_backends_agree_on_the_terminal_cost_qps(captured_terminal, backend, for
     if (backend, form) in UNSUPPORTED:
         pytest.skip(UNSUPPORTED[(backend, form)])
     tol = TERMINAL_ACCURACY.get((backend, form), ACCURACY.get((backend, form), (1e-5, "")))[0]
-    failures = 0
-    for name, f, k, qp in captured_terminal:
-        if f != form:
-            continue
-        z_ref = reference_solution(qp)
-        be = get_backend(backend, _tight(backend))
-        be.setup(qp)
-        sol = be.solve()
-        if not sol.status.ok:
-            failures += 1
-            continue
-        U, U_ref = qp.inputs(sol.x), qp.inputs(z_ref)
-        err = np.linalg.norm(U - U_ref) / max(np.linalg.norm(U_ref), 1.0)
-        assert err <= tol, (backend, name, form, k, err)
-        assert qp.objective(sol.x) == pytest.approx(qp.objective(z_ref), rel=10 * tol, abs=1e-8)
-        res = qp.residuals(sol.x, sol.y if sol.y is not None else np.zeros(qp.m))
-        assert res["primal"] <= 1e-6 * (1 + np.max(np.abs(qp.A @ sol.x)))
+    failures = _agreement_failures(captured_terminal, backend, form, tol, duals=False)
     allowed = TERMINAL_KNOWN_FAILURES.get((backend, form), (0, ""))[0]
     assert allowed == 0 or form != get_backend(backend).preferred_formulation
     assert failures <= allowed, f"{backend} failed {failures} captured terminal-cost QPs"

@@ -67,6 +67,23 @@ def test_rate_terminal_weight_equals_scipy_on_the_augmented_model() -> None:
     assert np.min(np.linalg.eigvalsh(Pn)) > -1e-9 * np.abs(Pn).max()  # P - C'QC is PSD
 
 
+def test_terminal_weight_is_solved_again_only_when_the_model_moves() -> None:
+    from mpcarm.control._kernel import relative_change
+    from mpcarm.control.terminal import TerminalWeight
+
+    rng = np.random.default_rng(7)
+    a, b = rng.normal(size=(5, 5)), rng.normal(size=(5, 5))
+    assert relative_change(a, b) == pytest.approx(np.abs(a - b).max() / np.abs(b).max(), rel=1e-15)
+    a[2, 3] = np.nan
+    assert relative_change(a, b) == np.inf
+    E, p1, p2, _, _, _, _ = _model(np.r_[0.1, -0.5, 1.2, 0.3, 0.0, 0.2, -0.1, 0.0, 0.3, 0.1])
+    tw = TerminalWeight(np.ones(5), np.full(5, 1e-3), tol=1e-3)
+    P0 = tw(E, p1, p2)
+    assert tw(E * (1 + 5e-4), p1, p2) is P0 and tw.solves == 1  # within tol: the cached weight
+    P1 = tw(E * (1 + 5e-3), p1, p2)
+    assert tw.solves == 2 and np.allclose(P1, terminal_weight(E * (1 + 5e-3), p1, p2, np.ones(5), np.full(5, 1e-3)))
+
+
 def test_dare_without_a_stabilising_solution_raises() -> None:
     A = np.diag([1.5, 0.5])
     B = np.array([[0.0], [1.0]])  # the unstable mode is not controllable

@@ -6,6 +6,8 @@ With ``K = -M^-1 N`` the discrete model (16) has the blocks ``E = e^{K Ts}``, ``
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
@@ -71,3 +73,22 @@ def model_matrices(E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray) -> tuple[n
             B[a, b] = phi2[a, b]
             B[n + a, b] = phi1[a, b]
     return A, B
+
+
+@njit(cache=True)
+def relative_change(a: np.ndarray, b: np.ndarray) -> float:
+    """``||a - b||_max / ||b||_max`` of two matrices of one shape; inf when a is not finite.
+
+    How far a step's model has moved from the one a cached Riccati solution (the Kalman gain, the
+    terminal weight) was solved for.
+    """
+    num = 0.0
+    den = 0.0
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            v = a[i, j]
+            if not math.isfinite(v):
+                return math.inf
+            num = max(num, abs(v - b[i, j]))
+            den = max(den, abs(b[i, j]))
+    return num / max(den, 1e-300)

@@ -211,28 +211,9 @@ def detectable(A: np.ndarray, C: np.ndarray, tol: float = 1e-9) -> bool:
     return True
 
 
-@njit(cache=True)
 def _model_change(A: np.ndarray, B: np.ndarray, Ag: np.ndarray, Bg: np.ndarray) -> float:
     """``max(||A - Ag||_max / ||Ag||_max, ||B - Bg||_max / ||Bg||_max)``; inf when A or B is not finite."""
-    da = 0.0
-    na = 0.0
-    for i in range(A.shape[0]):
-        for j in range(A.shape[1]):
-            a = A[i, j]
-            if not math.isfinite(a):
-                return math.inf
-            da = max(da, abs(a - Ag[i, j]))
-            na = max(na, abs(Ag[i, j]))
-    db = 0.0
-    nb = 0.0
-    for i in range(B.shape[0]):
-        for j in range(B.shape[1]):
-            b = B[i, j]
-            if not math.isfinite(b):
-                return math.inf
-            db = max(db, abs(b - Bg[i, j]))
-            nb = max(nb, abs(Bg[i, j]))
-    return max(da / max(na, 1e-300), db / max(nb, 1e-300))
+    return max(_kernel.relative_change(A, Ag), _kernel.relative_change(B, Bg))
 
 
 @njit(cache=True)

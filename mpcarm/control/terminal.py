@@ -31,6 +31,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from mpcarm.control._kernel import model_matrices, relative_change
 from mpcarm.exceptions import ParameterError
 
 TERMINALS = ("auto", "none", "dare")
@@ -154,11 +155,7 @@ def terminal_weight(E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray, qy: np.nd
         Square-root weights of the criterion (18).
     """
     nj = len(qy)
-    A = np.zeros((2 * nj, 2 * nj))
-    A[:nj, :nj] = np.eye(nj)
-    A[:nj, nj:] = phi1
-    A[nj:, nj:] = E
-    B = np.concatenate([phi2, phi1])
+    A, B = model_matrices(E, phi1, phi2)
     Qy = np.zeros((2 * nj, 2 * nj))
     Qy[:nj, :nj] = np.diag(qy**2)
     Q = Qy.copy()
@@ -186,13 +183,10 @@ def rate_terminal_weight(E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray, qy: 
     """
     nj = len(qy)
     nx = 2 * nj
-    A = np.zeros((nx + nj, nx + nj))
-    A[:nj, :nj] = np.eye(nj)
-    A[:nj, nj:nx] = phi1
-    A[nj:nx, nj:nx] = E
-    B = np.concatenate([phi2, phi1, np.eye(nj)])
-    A[:nx, nx:] = B[:nx]
-    A[nx:, nx:] = np.eye(nj)
+    Am, Bm = model_matrices(E, phi1, phi2)
+    A = np.zeros((nx + nj, nx + nj))  # [[A, B], [0, I]]
+    A[:nx, :nx], A[:nx, nx:], A[nx:, nx:] = Am, Bm, np.eye(nj)
+    B = np.concatenate([Bm, np.eye(nj)])
     Qa = np.zeros((nx + nj, nx + nj))
     Qa[:nj, :nj] = np.diag(qy**2)
     Qa[nx:, nx:] = np.diag(qu**2)
@@ -214,20 +208,6 @@ def rate_weight(weights: object, limits: object) -> np.ndarray | None:
     if du_max is None:
         return None
     return RATE_WEIGHT * float(np.max(weights.qy)) / np.asarray(du_max, dtype=float)
-
-
-@njit(cache=True)
-def _relative_change(a: np.ndarray, b: np.ndarray) -> float:
-    """``||a - b||_max / ||b||_max`` (inf when b is zero and a is not)."""
-    num = 0.0
-    den = 0.0
-    for i in range(a.shape[0]):
-        for j in range(a.shape[1]):
-            num = max(num, abs(a[i, j] - b[i, j]))
-            den = max(den, abs(b[i, j]))
-    if num == 0.0:
-        return 0.0
-    return num / den if den > 0.0 else np.inf
 
 
 class TerminalWeight:
@@ -264,8 +244,8 @@ class TerminalWeight:
     def __call__(self, E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray) -> np.ndarray:
         """``P_N`` for the step's blocks (10x10, or 15x15 with ``r_du``)."""
         m = self._model
-        if (m is None or self._P is None or _relative_change(E, m[0]) > self.tol
-                or _relative_change(phi1, m[1]) > self.tol or _relative_change(phi2, m[2]) > self.tol):
+        if (m is None or self._P is None or not max(relative_change(E, m[0]), relative_change(phi1, m[1]),
+                                                      relative_change(phi2, m[2])) <= self.tol):
             try:
                 P = (terminal_weight(E, phi1, phi2, self.qy, self.qu) if self.r_du is None
                      else rate_terminal_weight(E, phi1, phi2, self.qy, self.qu, self.r_du))
