@@ -406,3 +406,12 @@ def test_non_numeric_target_raises_parameter_error(y):
 def test_docstring_example():
     q = ARM.ik([0.5, 0.1, 0.4, -0.3, 0.0], point="T")
     assert_coordinates_close(ARM.operation_coordinates(q, point="T"), [0.5, 0.1, 0.4, -0.3, 0.0])
+
+
+def test_targets_so_large_they_overflow_are_unreachable_not_nan():
+    # found by tests/test_fuzz.py::test_arm_api: the squares overflow, inf - inf is NaN, and NaN
+    # passed the reach and range comparisons
+    from mpcarm import Arm, UnreachableError
+
+    with pytest.raises(UnreachableError):
+        Arm.default().ik([0.0, 1.3407807929942597e154, 0.0, 0.0, 0.0], point="U", s=1.3407807929942597e154)

@@ -118,7 +118,7 @@ def inverse_kinematics(
     z_e = zp - (p.l4 + reach) * sb - p.h0 - p.l1
     e = np.hypot(r_e, z_e)
     lo, hi = abs(p.l2 - p.l3), p.l2 + p.l3
-    bad = (e > hi + _REACH_TOL) | (e < lo - _REACH_TOL)
+    bad = ~((e <= hi + _REACH_TOL) & (e >= lo - _REACH_TOL))  # NaN too: a target so far out that it overflows
     if np.any(bad):
         _fail(y, bad, "outside reach",
               f"shoulder-wrist distance e must lie in [{lo:.6g}, {hi:.6g}] m (eq. 4), "
@@ -141,9 +141,7 @@ def inverse_kinematics(
     q = np.stack([q1, q2, q3, q4, q5], axis=-1)
 
     if check_limits:
-        low = q < p.q_min - 1e-12
-        high = q > p.q_max + 1e-12
-        bad_any = low | high
+        bad_any = ~((q >= p.q_min - 1e-12) & (q <= p.q_max + 1e-12))  # NaN (an overflow) too
         if np.any(bad_any):
             idx = tuple(int(i) for i in np.argwhere(bad_any)[0])
             joint = idx[-1]
