@@ -60,9 +60,10 @@ class _Recorder:
 
         def step(ctrl, x, w):  # noqa: ANN001, ANN202
             res = rec._orig(ctrl, x, w)
-            pb = ctrl.last_problem
+            pb = ctrl.last_problem  # (in the plan's variables V = U + d: tau = M V + g of pb)
+            V = res.U if ctrl.input_shift is None else res.U + ctrl.input_shift
             rec.steps.append((np.array(x, dtype=float), pb.stages(pb.M).copy(), pb.stages(pb.g).copy(),
-                              res.U.copy(), res.Y.copy()))
+                              V.copy(), res.Y.copy()))
             return res
 
         MPC.step = step

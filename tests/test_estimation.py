@@ -275,3 +275,88 @@ def test_bad_inputs_name_the_argument(model):
             EstimatorSettings(**{name: value})
         assert info.value.field == name
     assert issubclass(ParameterError, ValueError)
+
+
+@pytest.mark.parametrize("solver, formulation", [("qr", "auto"), ("daqp", "condensed"), ("daqp", "sparse")])
+def test_the_plan_in_u_plus_d_equals_the_affine_form(solver, formulation):
+    # The controller solves the input-disturbance problem in v = u + d (MPC Notes). Truth: the same
+    # step posed with the affine term c = B d, the input target u_ref = -d and the torque rows and
+    # rate rows of u, solved independently (a fresh builder and backend, or the qr backend).
+    from mpcarm.control import MPC
+    from mpcarm.control.settings import LimitSettings
+    from mpcarm.qp import StageProblem, make_builder
+    from mpcarm.solvers import SolverSettings, get_backend
+    from mpcarm.solvers.qr_ import QRBackend
+
+    arm = Arm.default()
+    N = 10
+    limits = LimitSettings(du_max=np.full(5, 0.02))
+    ctrl = MPC(arm, horizon=N, Ts=TS, solver=solver, formulation=formulation, limits=limits, terminal="dare",
+               estimator=EstimatorSettings(), settings=None if solver == "qr" else SolverSettings.tight(solver))
+    q0 = np.array([0.1, -0.3, 0.4, 0.2, 0.0])
+    x = np.concatenate([q0, np.zeros(5)])
+    r = None
+    for k in range(4):
+        w = q0 + 0.003 * np.arange(k + 1, k + N + 1)[:, None]
+        u_prev, x_meas = None if r is None else r.u, x
+        r = ctrl.step(x, w)
+        x = ctrl.last_problem.simulate(r.U + ctrl.input_shift)[0] + np.r_[np.zeros(5), 0.01 * np.ones(5)]
+    pb, d = ctrl.last_problem, ctrl.input_shift
+    assert np.max(np.abs(d)) > 1e-3 and pb.c is None and pb.u_ref is None
+    M, _, g = arm.terms(x_meas[:5], x_meas[5:])  # the step's model at the measured state
+    B = pb.B(0)
+    old = StageProblem.frozen(pb.layout, pb.x0, pb.w, pb.E[0], pb.phi1[0], pb.phi2[0], M, g, c=B @ d,
+                              u_prev=u_prev, u_ref=-d, P_N=pb.P_N, x_N_ref=pb.x_N_ref)
+    if solver != "qr":  # the rate limit binds (the first move's too), so u_prev's shift matters
+        du = np.diff(np.vstack([u_prev, r.U]), axis=0)
+        assert np.max(np.abs(du[0])) > 0.02 * (1 - 1e-6) and np.sum(np.abs(du) > 0.02 * (1 - 1e-6)) >= 5
+    if solver == "qr":
+        qr = QRBackend()
+        qr.setup(old)
+        U_old = qr.solve().x
+    else:
+        qp = make_builder(ctrl.formulation, pb.layout).update(old)
+        backend = get_backend(solver, SolverSettings.tight(solver))
+        backend.setup(qp)
+        sol = backend.solve()
+        assert sol.status.ok
+        U_old = qp.inputs(sol.x)
+    np.testing.assert_allclose(r.U.ravel(), U_old, rtol=0, atol=1e-8 * (1 + np.max(np.abs(U_old))))
+    np.testing.assert_allclose(pb.cost(r.U.ravel() + np.tile(d, N)), old.cost(r.U), rtol=1e-10)
+    np.testing.assert_allclose(r.tau, old.M[0] @ r.u + old.g[0], rtol=1e-12, atol=1e-10)
+
+
+def test_the_controllers_fused_calls_equal_correct_and_predict():
+    # correct_blocks / predict_applied (one compiled call each) against correct / predict with the
+    # model and the applied move computed here in numpy.
+    from mpcarm.control import _kernel
+
+    arm = Arm.default()
+    rng = np.random.default_rng(7)
+    q, qd = rng.uniform(-1, 1, 5), rng.uniform(-0.5, 0.5, 5)
+    M, Nm, g = arm.terms(q, qd)
+    E, p1, p2 = _kernel.zoh_blocks(-np.linalg.solve(M, Nm), TS)
+    A, B = step_model(M, Nm, TS)
+    a, b = KalmanEstimator(TS), KalmanEstimator(TS)
+    shift = rng.normal(size=5)
+    tau_max = np.full(5, 5.0)
+    for k in range(6):
+        y = np.concatenate([q, qd]) + 1e-3 * rng.normal(size=10)
+        xa, da = a.correct(y, A, B)
+        xb, db, Ab, Bb = b.correct_blocks(y, E, p1, p2)
+        np.testing.assert_allclose(Ab, A, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(Bb, B, rtol=1e-12, atol=1e-18)
+        np.testing.assert_allclose(xb, xa, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(db, da, rtol=1e-10, atol=1e-12)
+        u = rng.normal(size=5)
+        tau = M @ (u + shift) + g * (0.1 if k % 2 else 1.0)  # odd steps within the limits, even ones not
+        applied = u
+        if np.any(np.abs(tau) > tau_max):
+            applied = np.linalg.solve(M, np.clip(tau, -tau_max, tau_max) - g) - shift
+        a.predict(applied, A, B)
+        b.predict_applied(u, tau, M, g, tau_max, shift, A, B)
+        np.testing.assert_allclose(b.state, a.state, rtol=1e-10, atol=1e-12)
+    assert a.solves == b.solves == 1
+    with pytest.raises(ParameterError) as info:
+        b.predict_applied(u, np.full(5, np.nan), M, g, tau_max, shift, A, B)
+    assert info.value.field == "tau"

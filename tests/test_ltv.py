@@ -103,20 +103,32 @@ def test_compiled_stage_models_match_the_arm(two_steps):
         np.testing.assert_allclose(g[i], gi, rtol=1e-13, atol=1e-12)
 
 
-def test_with_estimator_and_terminal_cost_every_stage_gets_its_own_b_d():
+def test_with_estimator_and_terminal_cost_every_stage_plans_in_u_plus_d():
+    # The input disturbance d as a change of variables v = u + d (MPC Notes): no affine term and no
+    # input target; each stage's torque rows carry g_i - M_i d, with M_i, g_i the arm's own terms at
+    # the stage's state (stage 0: the measured state; stage i: the previous plan's x_{k+i}).
     N = 8
     ctrl = MPC(ARM, horizon=N, Ts=TS, solver="clarabel", prediction="ltv", terminal="dare",
                estimator=EstimatorSettings())
     x = np.concatenate([[0.1, -0.3, 0.4, 0.2, 0.0], np.zeros(5)])
     for k in range(3):
+        x_lin = None if ctrl._x_lin is None else ctrl._x_lin.copy()
+        x_meas = x
         r = ctrl.step(x, _window(k, N))
-        x = ctrl.last_problem.simulate(r.U)[0] + 1e-4  # a small unmodelled push
+        x = ctrl.last_problem.simulate(r.U + ctrl.input_shift)[0] + 1e-4  # a small unmodelled push
     pb = ctrl.last_problem
     assert not pb.time_invariant and pb.P_N is not None
-    d = ctrl.d_hat
-    for i in range(N):
-        np.testing.assert_allclose(pb.affine(i), pb.B(i) @ d, rtol=1e-14, atol=1e-18)
-    np.testing.assert_allclose(pb.u_ref[0], -d)
+    assert pb.c is None and pb.u_ref is None
+    d = ctrl.input_shift
+    np.testing.assert_array_equal(d, ctrl.d_hat)
+    assert np.max(np.abs(d)) > 1e-6  # the pushes gave a disturbance estimate to shift by
+    M0, _, g0 = ARM.terms(x_meas[:5], x_meas[5:])
+    np.testing.assert_allclose(pb.g[0], g0 - M0 @ d, rtol=1e-12, atol=1e-12)
+    _, _, _, Ms, gs = stage_models(ARM.dynamics_data, x_lin, TS)
+    for i in range(1, N):
+        np.testing.assert_allclose(pb.g[i], gs[i - 1] - Ms[i - 1] @ d, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(r.tau, pb.M[0] @ (r.u + d) + pb.g[0], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(r.tau, M0 @ r.u + g0, rtol=1e-10, atol=1e-10)  # tau = M u + g
 
 
 def test_a_fallback_makes_the_next_step_frozen(monkeypatch):

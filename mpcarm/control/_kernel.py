@@ -20,7 +20,7 @@ def zoh_blocks(K: np.ndarray, Ts: float) -> tuple[np.ndarray, np.ndarray, np.nda
 
     These are the blocks of ``expm([[K, I, 0], [0, 0, I], [0, 0, 0]] Ts)``. The series is
     summed to round-off on ``h = Ts / 2^s`` with ``||K h||_1 <= 1/2`` (degree 18: the
-    truncation error is below 1e-20 relative), then doubled ``s`` times with the exact
+    truncation error is below 1e-20 relative; in place, no allocation per term), then doubled ``s`` times with the exact
     relations of the block exponential ``E(2h) = E^2``, ``Phi1(2h) = E Phi1 + Phi1``,
     ``Phi2(2h) = E Phi2 + h Phi1 + Phi2``.
     """
@@ -38,18 +38,30 @@ def zoh_blocks(K: np.ndarray, Ts: float) -> tuple[np.ndarray, np.ndarray, np.nda
         s += 1
     h = Ts / 2.0**s
     P = K * h
-    # sum_n P^n / n!,  h sum_n P^n / (n+1)!,  h^2 sum_n P^n / (n+2)!
+    # sum_n P^n / n!,  h sum_n P^n / (n+1)!,  h^2 sum_n P^n / (n+2)!  (in place: no allocation per term)
     E = np.eye(n)
     F1 = np.eye(n) * h
     F2 = np.eye(n) * (0.5 * h * h)
     term = np.eye(n)
+    nxt = np.empty((n, n))
     fact = 1.0
     for k in range(1, 19):
-        term = _matmul(term, P)
+        for i in range(n):
+            for j in range(n):
+                v = 0.0
+                for m in range(n):
+                    v += term[i, m] * P[m, j]
+                nxt[i, j] = v
+        term, nxt = nxt, term
         fact *= k
-        E += term / fact
-        F1 += term * (h / (fact * (k + 1)))
-        F2 += term * (h * h / (fact * (k + 1) * (k + 2)))
+        c1 = h / (fact * (k + 1))
+        c2 = h * h / (fact * (k + 1) * (k + 2))
+        for i in range(n):
+            for j in range(n):
+                v = term[i, j]
+                E[i, j] += v / fact
+                F1[i, j] += v * c1
+                F2[i, j] += v * c2
     for _ in range(s):
         # [[E, F1, F2], [0, I, hI], [0, 0, I]]^2
         F2 = _matmul(E, F2) + F1 * h + F2
@@ -92,3 +104,40 @@ def relative_change(a: np.ndarray, b: np.ndarray) -> float:
             num = max(num, abs(v - b[i, j]))
             den = max(den, abs(b[i, j]))
     return num / max(den, 1e-300)
+
+
+@njit(cache=True)
+def applied_move(u: np.ndarray, tau: np.ndarray, M: np.ndarray, g: np.ndarray, tau_max: np.ndarray,
+                 shift: np.ndarray) -> np.ndarray:
+    """The move the actuators apply when they saturate the planned torque ``tau = M v + g``.
+
+    ``u`` itself when every ``|tau_j| <= tau_max_j``; else ``M^-1 (clip(tau, +-tau_max) - g) - shift``
+    (``shift`` the input shift of the plan's variables, ``v = u + shift``; zeros for none). NaN
+    when tau is not finite.
+    """
+    n = tau.shape[0]
+    saturated = False
+    for j in range(n):
+        if not math.isfinite(tau[j]):
+            return np.full(n, math.nan)
+        if abs(tau[j]) > tau_max[j]:
+            saturated = True
+    if not saturated:
+        return u
+    t = np.empty(n)
+    for j in range(n):
+        t[j] = min(max(tau[j], -tau_max[j]), tau_max[j]) - g[j]
+    return np.linalg.solve(M, t) - shift
+
+
+@njit(cache=True)
+def shifted_gravity(M: np.ndarray, g: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """``g - M d`` (5,): the torque rows' offset in the variables ``v = u + d``."""
+    n = g.shape[0]
+    out = np.empty(n)
+    for i in range(n):
+        s = g[i]
+        for j in range(n):
+            s -= M[i, j] * d[j]
+        out[i] = s
+    return out

@@ -70,7 +70,9 @@ afford one inside a period should raise ``gain_tol``.
    ``c = B d_hat`` (``x_{i+1} = A x_i + B u_i + c``; input variant) and the input target
    ``u_ref = -d_hat`` in the input penalty, ``|Q_u (u_i - u_ref)|^2``, so that the penalty on u
    does not fight the compensation (the plan's ``u + d_hat`` is what accelerates the model arm,
-   and the plan tracks without offset); the torque is still ``tau = M u + g``. For the output
+   and the plan tracks without offset); the torque is still ``tau = M u + g``. (The controller
+   solves this problem in ``v = u + d``, where it is the paper's problem without ``c`` and
+   ``u_ref``: :class:`mpcarm.control.MPC`, Notes.) For the output
    variant the predicted outputs are ``q_i + d_y``: shift the reference by ``-d_y``;
 3. ``est.predict(u_k, A, B)`` with the applied move ``u_k``.
 
@@ -240,6 +242,22 @@ def _correct(z_pred: np.ndarray, y: np.ndarray, L: np.ndarray, C: np.ndarray) ->
 
 
 @njit(cache=True)
+def _measurement_update(E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray, y: np.ndarray, z_pred: np.ndarray,
+                        L: np.ndarray, C: np.ndarray, Ag: np.ndarray, Bg: np.ndarray,
+                        tol: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+    """``(A, B, z, done)`` in one call: the model of eq. (16), and :func:`_correct` when the gain fits.
+
+    ``done`` is False (and ``z`` is ``z_pred``) when the model has moved from ``(Ag, Bg)`` by more
+    than ``tol`` (or is not finite): the gain must be solved again first.
+    """
+    A, B = _kernel.model_matrices(E, phi1, phi2)
+    change = max(_kernel.relative_change(A, Ag), _kernel.relative_change(B, Bg))
+    if not change <= tol:
+        return A, B, z_pred, False
+    return A, B, _correct(z_pred, y, L, C), True
+
+
+@njit(cache=True)
 def _predict(z: np.ndarray, u: np.ndarray, A: np.ndarray, B: np.ndarray, input_disturbance: bool) -> np.ndarray:
     """``x+ = A x + B (u [+ d])``, ``d+ = d``; NaN in the first entry when u, A or B is not finite."""
     nx, nu = B.shape
@@ -261,6 +279,14 @@ def _predict(z: np.ndarray, u: np.ndarray, A: np.ndarray, B: np.ndarray, input_d
         if not math.isfinite(out[i]):
             out[0] = math.nan
     return out
+
+
+@njit(cache=True)
+def _predict_applied(z: np.ndarray, u: np.ndarray, tau: np.ndarray, M: np.ndarray, g: np.ndarray,
+                     tau_max: np.ndarray, shift: np.ndarray, A: np.ndarray, B: np.ndarray,
+                     input_disturbance: bool) -> np.ndarray:
+    """:func:`_predict` with the move the actuators apply (:func:`mpcarm.control._kernel.applied_move`)."""
+    return _predict(z, _kernel.applied_move(u, tau, M, g, tau_max, shift), A, B, input_disturbance)
 
 
 class KalmanEstimator:
@@ -484,6 +510,39 @@ class KalmanEstimator:
         self._z = z
         return z[:NX], (z[NX:] if self.nd else self._zero_d)
 
+    def correct_blocks(self, y: np.ndarray, E: np.ndarray, phi1: np.ndarray,
+                       phi2: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`correct` with the model given by its blocks of eq. (16), in one compiled call.
+
+        The controller's path (trusted arrays: float64 of the right shapes; finiteness is still
+        checked). ``A = [[I, Phi1], [0, E]]``, ``B = [[Phi2], [Phi1]]`` (5x5 blocks).
+
+        Returns
+        -------
+        x_hat, d_hat : numpy.ndarray, shapes (10,) and (5,)
+            As :meth:`correct`.
+        A, B : numpy.ndarray, shapes (10, 10) and (10, 5)
+            The step's model, for :meth:`predict`.
+        """
+        if self._z_pred is None:
+            if not _validate.all_finite(y):
+                raise ParameterError("y", "must be 10 finite numbers [q, qd]", y)
+            self.reset(y)
+        if self._L is None:
+            A, B = _kernel.model_matrices(E, phi1, phi2)
+            done = False
+        else:
+            A, B, z, done = _measurement_update(E, phi1, phi2, y, self._z_pred, self._L, self._C, self._Ag,
+                                                self._Bg, self.settings.gain_tol)
+        if not done:
+            self._solve_gain(A, B)
+            z = _correct(self._z_pred, y, self._L, self._C)
+        if math.isnan(z[0]):
+            raise ParameterError("y", "must be 10 finite numbers [q, qd]", y)
+        z.flags.writeable = False
+        self._z = z
+        return z[:NX], (z[NX:] if self.nd else self._zero_d), A, B
+
     def predict(self, u: np.ndarray, A: np.ndarray, B: np.ndarray, trusted: bool = False) -> None:
         """Time update to the next step with the applied move.
 
@@ -522,6 +581,28 @@ class KalmanEstimator:
         z_pred = _predict(z, u, A, B, self._input)
         if math.isnan(z_pred[0]):
             for name, a in (("u", u), ("A", A), ("B", B)):
+                if not _validate.all_finite(a):
+                    raise ParameterError(name, "must be finite", a)
+            raise ParameterError("x0", "the prediction overflowed (the state or disturbance estimate diverged)")
+        self._z_pred = z_pred
+        self._z = None
+
+    def predict_applied(self, u: np.ndarray, tau: np.ndarray, M: np.ndarray, g: np.ndarray, tau_max: np.ndarray,
+                        shift: np.ndarray, A: np.ndarray, B: np.ndarray) -> None:
+        """:meth:`predict` with the move the actuators apply when they saturate the planned torque.
+
+        The controller's path (trusted float64 arrays). The planned torque is ``tau = M v + g``
+        with ``v = u + shift``; when some ``|tau_j| > tau_max_j`` the move is
+        ``M^-1 (clip(tau, +-tau_max) - g) - shift`` instead of ``u`` (anti-windup: with the
+        planned move the saturation looks like a disturbance). Shapes (5,), (5, 5) and as in
+        :meth:`predict`.
+        """
+        z = self._z if self._z is not None else self._z_pred
+        if z is None:
+            raise ParameterError("x0", "the estimator has no state yet: call reset(x0) or correct(y) first")
+        z_pred = _predict_applied(z, u, tau, M, g, tau_max, shift, A, B, self._input)
+        if math.isnan(z_pred[0]):
+            for name, a in (("u", u), ("tau", tau), ("M", M), ("g", g), ("A", A), ("B", B)):
                 if not _validate.all_finite(a):
                     raise ParameterError(name, "must be finite", a)
             raise ParameterError("x0", "the prediction overflowed (the state or disturbance estimate diverged)")

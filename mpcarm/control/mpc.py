@@ -63,8 +63,9 @@ class StepResult:
     c_z : numpy.ndarray
         Square-root residual, ``cost = c_z' c_z`` (eq. 28).
     timings : dict
-        Seconds spent in ``model`` (dynamics, eq. 13-16), ``build`` (eq. 23-27),
-        ``solve`` (eq. 28), ``total`` (including the torque of eq. 15).
+        Seconds spent in ``model`` (dynamics, eq. 13-16, and the estimator's measurement
+        update), ``build`` (eq. 23-27), ``solve`` (eq. 28), ``total`` (including the torque of
+        eq. 15 and the estimator's time update).
     status : str
         ``"solved"`` (or another backend status) when the plan was used;
         ``"fallback_shifted"`` or ``"fallback_clipped"`` when the solve failed and the step
@@ -140,7 +141,8 @@ class MPC:
         filter (:mod:`mpcarm.control.estimation`) and plan from the estimate, offset-free: an
         input disturbance ``d`` enters every stage as ``c = B d`` with the input target
         ``u_ref = -d``; an output offset ``d_y`` shifts the references by ``-d_y``. None (default):
-        the measured state, as in the paper.
+        the measured state, as in the paper. The input variant is solved in the variables
+        ``v = u + d`` (Notes).
     prediction : {"frozen", "ltv"}
         "frozen" (default): the model of the measured state for every stage, as in the paper
         (eq. 17). "ltv": one model per stage, evaluated at the states the previous step's plan
@@ -156,6 +158,14 @@ class MPC:
     one is left; (2) the unconstrained square-root solution with its torque clipped to the
     limits (``"fallback_clipped"``). The step's ``status`` records which; a simulation
     counts them in ``fallbacks``.
+
+    **The input disturbance as a change of variables.** With ``c = B d`` and ``u_ref = -d`` the
+    problem in ``v = u + d`` is the paper's problem without an affine term or an input target:
+    ``x_{i+1} = A_i x_i + B_i v_i``, ``|Q_u v_i|^2``, the terminal cost on ``v_{N-1}``, torque
+    rows ``M_i v_i + (g_i - M_i d)``, rate rows with ``u_prev + d`` as the previous move. The
+    controller describes and solves that problem (``last_problem``, ``last_qp`` are in v; the
+    shift is ``input_shift``) and returns the moves ``U = V - d``: the same minimiser, without
+    the cost of the affine term in every formulation.
     """
 
     def __init__(
@@ -266,6 +276,8 @@ class MPC:
         self.estimator = (None if self.estimator_settings is None
                           else KalmanEstimator(self.Ts, self.estimator_settings))
         self.d_hat: np.ndarray | None = None
+        self.input_shift: np.ndarray | None = None
+        self._zero_shift = np.zeros(NJ)
         if self.layout.terminal_cost:
             self._terminal = TerminalWeight(self.weights.qy, self.weights.qu, self._r_du, self._terminal_tol)
         self._AB: tuple[np.ndarray, np.ndarray] | None = None
@@ -300,43 +312,43 @@ class MPC:
         if info != 0:
             raise np.linalg.LinAlgError(f"mass matrix is not positive definite (dposv info={info})")
         E, phi1, phi2 = _kernel.zoh_blocks(-K, self.Ts)
-        c = u_ref = d_in = None
+        shift = None
         if self.estimator is not None:  # plan from the estimate (the model at the measured state)
-            A, B = _kernel.model_matrices(E, phi1, phi2)
-            x, d = self.estimator.correct(x, A, B, trusted=True)
+            x, d, A, B = self.estimator.correct_blocks(x, E, phi1, phi2)
             self._AB, self.d_hat = (A, B), d.copy()
             if self.estimator_settings.disturbance == "input":
-                c, u_ref, d_in = B @ d, -d, d
+                shift = self.d_hat  # plan in v = u + d (the class docstring)
             elif self.estimator_settings.disturbance == "output":
                 w = w - d  # the model's angles plus the offset follow w
+        self.input_shift = shift
+        u_prev = self._u_prev if shift is None or self._u_prev is None else self._u_prev + shift
         if self._x_lin is not None:  # "ltv" with a previous plan
-            return self._ltv_problem(x, w, E, phi1, phi2, M, g, d_in, u_ref)
+            return self._ltv_problem(x, w, E, phi1, phi2, M, g, u_prev)
+        if shift is not None:  # tau = M u + g = M v + (g - M d)
+            g = _kernel.shifted_gravity(M, g, shift)
         P_N = self._terminal(E, phi1, phi2) if self._terminal is not None else None
         x_N_ref = None
         if P_N is not None and self.horizon > 1:  # the reference's own speed at the horizon's end
             x_N_ref = np.concatenate([w[-1], (w[-1] - w[-2]) / self.Ts])
-        return StageProblem.frozen(self.layout, x, w, E, phi1, phi2, M, g, c=c, u_prev=self._u_prev, u_ref=u_ref,
-                                   P_N=P_N, x_N_ref=x_N_ref)
+        return StageProblem.frozen(self.layout, x, w, E, phi1, phi2, M, g, u_prev=u_prev, P_N=P_N, x_N_ref=x_N_ref)
 
     def _ltv_problem(self, x: np.ndarray, w: np.ndarray, E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray,
-                     M: np.ndarray, g: np.ndarray, d: np.ndarray | None, u_ref: np.ndarray | None) -> StageProblem:
+                     M: np.ndarray, g: np.ndarray, u_prev: np.ndarray | None) -> StageProblem:
         """The "ltv" problem: stage 0 at x (the frozen model's blocks), stage i at the last plan's x_{k+i}."""
         n = self.horizon
         Es, F1, F2, Ms = (np.empty((n, NJ, NJ)) for _ in range(4))
         gs = np.empty((n, NJ))
         Es[0], F1[0], F2[0], Ms[0], gs[0] = E, phi1, phi2, M, g
         stage_models(self._dynamics_data, self._x_lin, self.Ts, (Es[1:], F1[1:], F2[1:], Ms[1:], gs[1:]))
-        c = None
-        if d is not None:  # the input disturbance through each stage's B_i
-            c = np.concatenate([F2 @ d, F1 @ d], axis=1)
+        if self.input_shift is not None:  # every stage's torque rows in v = u + d
+            gs -= Ms @ self.input_shift
         # the cost-to-go of the last stage's model
         P_N = self._terminal(Es[-1], F1[-1], F2[-1]) if self._terminal is not None else None
         x_N_ref = None
         if P_N is not None and n > 1:
             x_N_ref = np.concatenate([w[-1], (w[-1] - w[-2]) / self.Ts])
-        return StageProblem(layout=self.layout, x0=x, w=w, E=Es, phi1=F1, phi2=F2, M=Ms, g=gs, c=c,
-                            u_prev=self._u_prev, time_invariant=False,
-                            u_ref=None if u_ref is None else np.reshape(u_ref, (-1, NJ)), P_N=P_N, x_N_ref=x_N_ref)
+        return StageProblem(layout=self.layout, x0=x, w=w, E=Es, phi1=F1, phi2=F2, M=Ms, g=gs, u_prev=u_prev,
+                            time_invariant=False, P_N=P_N, x_N_ref=x_N_ref)
 
     def step(self, x: object, w: object) -> StepResult:
         """One control step.
@@ -359,14 +371,25 @@ class MPC:
                                  "speeds far too large?); check the measured state and its units (rad, rad/s)", x)
         self._u_prev = res.u.copy()
         if self.estimator is not None:  # the time update with the move the saturated actuators apply
-            M, g = self.last_problem.M[0], self.last_problem.g[0]
-            tau_max = self.limits.tau_max
-            u = res.u
-            if np.any(np.abs(res.tau) > tau_max):  # (anti-windup: else saturation looks like a disturbance)
-                u = np.linalg.solve(M, np.clip(res.tau, -tau_max, tau_max) - g)
-            self.estimator.predict(u, *self._AB, trusted=True)
+            pb = self.last_problem  # (anti-windup: else saturation looks like a disturbance)
+            self.estimator.predict_applied(res.u, res.tau, pb.M[0], pb.g[0], self.limits.tau_max,
+                                           self._zero_shift if self.input_shift is None else self.input_shift,
+                                           *self._AB)
+        res.timings["total"] = time.perf_counter() - t0  # the whole step (checks, time update)
         self.k += 1
         return res
+
+    def _moves(self, V: np.ndarray) -> np.ndarray:
+        """The moves U (N 5,) of a plan V in the problem's variables: ``U = V - d`` (input disturbance)."""
+        if self.input_shift is None:
+            return V
+        return (V.reshape(self.horizon, NJ) - self.input_shift).ravel()
+
+    def _plan_variables(self, U: np.ndarray) -> np.ndarray:
+        """The plan V (N 5,) in the problem's variables of moves U (N 5,): ``V = U + d``."""
+        if self.input_shift is None:
+            return U
+        return (U.reshape(self.horizon, NJ) + self.input_shift).ravel()
 
     def _predict(self, pb: StageProblem, U: np.ndarray) -> np.ndarray:
         """Predicted outputs (N, 5) of the plan U (N 5,): ``F x + G U`` (eq. 23-24)."""
@@ -383,10 +406,11 @@ class MPC:
         self._qr.update(pb)
         sol = self._qr.solve()  # eq. (27)-(28)
         t3 = time.perf_counter()
-        U = sol.x
+        V = sol.x
+        tau = pb.M[0] @ V[:NJ] + pb.g[0]  # eq. (15)
+        Y = self._predict(pb, V)
+        U = self._moves(V)
         u = U[:NJ]
-        tau = pb.M[0] @ u + pb.g[0]  # eq. (15)
-        Y = self._predict(pb, U)
         t4 = time.perf_counter()
         timings = {"model": t1 - t0, "build": t2 - t1, "solve": t3 - t2, "total": t4 - t0}
         self._plan = U.reshape(self.horizon, NJ)
@@ -436,9 +460,8 @@ class MPC:
             safeguard.raise_for(rejection, self.solver, self.k)
         if rejection is None:
             z = sol.x
-            U = qp.inputs(z)
+            V = qp.inputs(z)
             self._z, self._y = z, sol.y
-            self._plan = U.reshape(self.horizon, NJ)
             status = sol.status.value
             cost = qp.objective(z)
             if self.prediction == "ltv":  # the plan's states x_{k+1..k+N} (sparse: e_i + [w_i; 0])
@@ -447,15 +470,18 @@ class MPC:
                 self._x_lin = X[1:]
                 Y = X[:, :NJ]
         else:
-            status, U = self._fallback(pb)
+            status, V = self._fallback(pb)
             self._z, self._y = None, None
             self._x_lin = None  # the frozen model at the next step
-        u = U[:NJ]
-        tau = pb.M[0] @ u + pb.g[0]
+        tau = pb.M[0] @ V[:NJ] + pb.g[0]
         if self.prediction != "ltv" or rejection is not None:
-            Y = self._predict(pb, U)
+            Y = self._predict(pb, V)
         if rejection is not None:
-            cost = pb.cost(U)
+            cost = pb.cost(V)
+        U = self._moves(V)
+        if rejection is None:
+            self._plan = U.reshape(self.horizon, NJ)
+        u = U[:NJ]
         t4 = time.perf_counter()
         timings = {"model": t1 - t0, "build": t2 - t1, "solve": t3 - t2, "total": t4 - t0}
         return StepResult(
@@ -466,11 +492,14 @@ class MPC:
         )
 
     def _fallback(self, pb: StageProblem) -> tuple[str, np.ndarray]:
-        """The documented fallback order: shifted previous plan, then clipped unconstrained."""
+        """The documented fallback order: shifted previous plan, then clipped unconstrained.
+
+        Returns the plan in the problem's variables (:meth:`_plan_variables`).
+        """
         shifted = safeguard.shifted_plan(self._plan, self.horizon)
         if shifted is not None:
             U, self._plan = shifted
-            return FALLBACK_SHIFTED, U
+            return FALLBACK_SHIFTED, self._plan_variables(U)
         self._qr.update(pb if pb.time_invariant else pb.first_stage_frozen())
         U = self._qr.solve().x.reshape(self.horizon, NJ)
         U = safeguard.clip_first_move(U, pb.M[0], pb.g[0], self.limits.tau_max)

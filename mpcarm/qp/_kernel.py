@@ -47,19 +47,26 @@ def markov(
     Hq = np.empty((N, n, n))
     Ek = np.empty((N, n, n))
     Hv = np.empty((N, n, n))
-    Wk = phi1.copy()  # W_1 = Phi1
-    Epow = E.copy()  # E^1
-    prev_pow = np.eye(n)  # E^0
-    Wprev = np.zeros((n, n))  # W_0
-    for k in range(N):
-        W[k] = Wk
-        Ek[k] = Epow
-        Hq[k] = phi2 + _matmul(Wprev, phi1)
-        Hv[k] = _matmul(prev_pow, phi1)
-        Wprev = Wk
-        Wk = phi1 + _matmul(Wk, E)
-        prev_pow = Epow
-        Epow = _matmul(Epow, E)
+    W[0] = phi1  # W_1 = Phi1
+    Ek[0] = E  # E^1
+    Hq[0] = phi2  # Phi2 + W_0 Phi1, W_0 = 0
+    Hv[0] = phi1  # E^0 Phi1
+    for k in range(1, N):  # in place, from block k-1: W_k = Phi1 + W_{k-1} E, E^k = E^{k-1} E, ...
+        for i in range(n):  # (each product summed first, in the order of _matmul: the same round-off)
+            for j in range(n):
+                w = 0.0
+                e = 0.0
+                hq = 0.0
+                hv = 0.0
+                for m in range(n):
+                    w += W[k - 1, i, m] * E[m, j]
+                    e += Ek[k - 1, i, m] * E[m, j]
+                    hq += W[k - 1, i, m] * phi1[m, j]
+                    hv += Ek[k - 1, i, m] * phi1[m, j]
+                W[k, i, j] = phi1[i, j] + w
+                Ek[k, i, j] = e
+                Hq[k, i, j] = phi2[i, j] + hq
+                Hv[k, i, j] = hv
     return W, Hq, Ek, Hv
 
 
@@ -246,13 +253,19 @@ def condensed_hessian(H: np.ndarray, w2: np.ndarray, r2: np.ndarray) -> tuple[np
 
 @njit(cache=True)
 def scaled_copies(H: np.ndarray, factor: float, out: np.ndarray, out2: np.ndarray, with_second: bool) -> None:
-    """``out = factor H`` and, if ``with_second``, ``out2 = factor H`` (both the shape of H)."""
+    """``out = factor H`` and, if ``with_second``, ``out2 = factor H`` (both the shape of H).
+
+    H is symmetric and only its upper triangle is read (a rank update may have left the lower
+    one stale); both outputs get the full symmetric matrix.
+    """
     for i in range(H.shape[0]):
-        for j in range(H.shape[1]):
+        for j in range(i, H.shape[1]):
             v = factor * H[i, j]
             out[i, j] = v
+            out[j, i] = v
             if with_second:
                 out2[i, j] = v
+                out2[j, i] = v
 
 @njit(cache=True)
 def csc_scatter(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, out: np.ndarray) -> None:

@@ -18,6 +18,7 @@ to q.
 from __future__ import annotations
 
 import numpy as np
+from scipy.linalg import blas
 
 from mpcarm.qp import _kernel
 from mpcarm.qp._builder import Builder, Pattern
@@ -79,11 +80,15 @@ class CondensedBuilder(Builder):
         pb.check_terminal()
         if pb.P_N is not None:  # (T U + f)' P_N (T U + f), x_N = T U + free response
             T, f = self._terminal_map(pb, Hq, Hv, Fx, Fv)
-            PT = pb.P_N @ T
-            self._H += 2.0 * (T.T @ PT)
-            qU += 2.0 * (f @ PT)
-            constant += float(f @ pb.P_N @ f)
-            h_max = float(np.max(np.diag(self._H)))
+            L = psd_root(pb.P_N) @ T  # P_N = R'R: 2 T' P_N T = 2 L'L, a rank-15 update of the upper triangle
+            H = self._H
+            out = blas.dsyrk(2.0, L, beta=1.0, c=H.T, trans=1, lower=1, overwrite_c=1)  # (H' is F-ordered)
+            if not np.shares_memory(out, H):  # (not in place: keep its upper triangle)
+                H[:] = out.T
+            Pf = pb.P_N @ f
+            qU += 2.0 * (T.T @ Pf)
+            constant += float(f @ Pf)
+            h_max = float(np.max(np.diag(H)))
         return constant, h_max
 
     def _terminal_map(self, pb: StageProblem, Hq: np.ndarray, Hv: np.ndarray, Fx: np.ndarray,
@@ -92,7 +97,7 @@ class CondensedBuilder(Builder):
         return terminal_map(pb, Hq, Hv, Fx, Fv)
 
 
-    def _fill_head(self, scale: float, dense: bool) -> None:
+    def _fill_head(self, scale: float, dense: bool) -> None:  # (from the upper triangle of H)
         nU = self.s_off - self.u_off
         head_2d = self._P_buffer[: self._n_head].reshape(nU, nU)
         block = self._dense[0][self.u_off:self.s_off, self.u_off:self.s_off] if dense else head_2d

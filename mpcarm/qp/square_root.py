@@ -129,7 +129,7 @@ def solve_mpc_square_root(
 
 def solve_reversed(
     B: np.ndarray, qu_rev: np.ndarray, rhs_rev: np.ndarray, nu: int, block: int = 8,
-    top_rhs: np.ndarray | None = None, dense_rows: int = 0,
+    top_rhs: np.ndarray | None = None, dense_rows: int = 0, top: np.ndarray | None = None,
 ) -> SquareRootSolution:
     """The core of :func:`solve_mpc_square_root` on already reversed data.
 
@@ -149,10 +149,13 @@ def solve_reversed(
         when None, the paper's criterion).
     dense_rows : int
         Rows at the top of B that are dense (before the reversed G).
+    top : numpy.ndarray, optional, shape (n, n), Fortran order
+        ``diag(qu_rev)`` made by the caller (overwritten); made here when None.
     """
     m, n = B.shape
-    top = np.zeros((n, n), order="F")
-    top[np.arange(n), np.arange(n)] = qu_rev
+    if top is None:
+        top = np.zeros((n, n), order="F")
+        top.reshape(-1, order="F")[:: n + 1] = qu_rev
     n_trap = m - dense_rows - (nu - 1)  # rows of the upper-trapezoidal part of the reversed G
     R, V, T, info = lapack.dtpqrt(n_trap, min(block, n), top, B, overwrite_a=1, overwrite_b=1)
     if info != 0:

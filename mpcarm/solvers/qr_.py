@@ -48,6 +48,7 @@ class QRBackend(Backend):
                 N = qp.N
                 self._qyw = np.tile(qp.layout.qy, N)
                 self._qu_rev = np.tile(qp.layout.qu, N)[::-1].copy()
+                self._top = np.asfortranarray(np.diag(self._qu_rev))  # Q_U, reversed (copied per solve)
             self.problem, self.qp = qp, None
             return
         if not isinstance(qp, QP) or qp.formulation != "condensed" or qp.ls is None:
@@ -102,6 +103,7 @@ class QRBackend(Backend):
             B = np.asfortranarray(np.vstack([(R @ T)[:, ::-1], B]))
             rhs = np.concatenate([-(R @ f), rhs])
             dense = len(f)
-        sol = solve_reversed(B, self._qu_rev, rhs, NJ, top_rhs=top_rhs, dense_rows=dense)
+        sol = solve_reversed(B, self._qu_rev, rhs, NJ, top_rhs=top_rhs, dense_rows=dense,
+                             top=self._top.copy(order="F"))
         return Solution(status=Status.SOLVED, x=sol.U, y=None, obj=sol.cost, iterations=1, setup_time=0.0,
                         solve_time=time.perf_counter() - t0, raw=sol)
