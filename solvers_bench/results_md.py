@@ -148,6 +148,7 @@ def _jobs(quick: bool) -> list[tuple[str, list[str]]]:
             ("solvers_bench.breakdown", ["--horizon", "10"]),
             ("solvers_bench.rebuild", ["--horizon", "10", "--every", "40"]),
             ("solvers_bench.ltv", ["--repeats", "1", "--problems", "paper_demo", "--backends", "clarabel"]),
+            ("solvers_bench.reference_timing", []),
             ("solvers_bench", ["study", "constrained-vs-unconstrained", "--quick",
                                "--mc-samples", "1", "--out", "study_results_quick"]),
             ("solvers_bench", ["run", "--quick", "--max-steps", "40", "--horizons", "5,10",
@@ -161,6 +162,7 @@ def _jobs(quick: bool) -> list[tuple[str, list[str]]]:
         ("solvers_bench.breakdown", []),
         ("solvers_bench.rebuild", []),
         ("solvers_bench.ltv", []),
+        ("solvers_bench.reference_timing", []),
         ("solvers_bench", ["study", "constrained-vs-unconstrained", "--out", "study_results"]),
         ("solvers_bench", ["run", "--out", "bench_results"]),
     ]

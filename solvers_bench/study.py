@@ -272,13 +272,23 @@ def write_study_report(out: Path) -> Path:
                "The path-parameter time law (`[path.limits]` only) against the limit-aware one (`[reference] "
                "time_law = \"limits\"`: TOPP-RA within the run's joint limits, docs/references.md), no payload.", "",
                "| problem | controller | time law | planned duration (s) | Cartesian RMS / max (mm) "
-               "| path deviation max (mm) | tau excess (N m) | qd excess (rad/s) |", "|" + "---|" * 8]
+               "| path deviation max (mm) | tau excess (N m) | qd excess (rad/s) | energy |", "|" + "---|" * 9]
         for r in sorted(law, key=lambda r: (r["problem"], r["controller"] != "qr", r["controller"], r["time_law"])):
             md.append(f"| {r['problem']} | {r['controller']} | {r['time_law']} | "
                       f"{float(r['planned_duration_s']):.3f} | "
                       f"{float(r['cartesian_rms_mm']):.3f} / {float(r['cartesian_max_mm']):.3f} | "
                       f"{float(r['path_deviation_max_mm']):.3f} | {float(r['tau_limit_excess']):.3g} | "
-                      f"{float(r['qd_limit_excess']):.3g} |")
+                      f"{float(r['qd_limit_excess']):.3g} | {float(r['energy_tau2_Ts']):.4g} |")
+        md += ["", "Energy is `sum tau^2 Ts` of the applied torques (N^2 m^2 s), as above. Excess is the largest "
+               "amount by which the planned torque or the simulated speed passes its limit (negative: the margin "
+               "left)."]
+        for r in sorted(law, key=lambda r: r["problem"]):
+            if r["controller"] == "qr" and r["time_law"] == "limits":
+                kept = float(r["tau_limit_excess"]) <= 0.01 and float(r["qd_limit_excess"]) <= 1e-3
+                md.append(f"- {r['problem']}: the unconstrained qr baseline on the limit-aware reference "
+                          f"{'keeps' if kept else 'does not keep'} the limits (torque excess "
+                          f"{float(r['tau_limit_excess']):.3g} N m, speed excess {float(r['qd_limit_excess']):.3g} "
+                          "rad/s).")
     md += ["", "## Trajectories", ""]
     ctrls = sorted({r["controller"] for r in nom}, key=lambda c: c != "qr")
     for prob in sorted({r["problem"] for r in nom}):

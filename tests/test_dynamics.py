@@ -174,6 +174,26 @@ def test_inverse_dynamics_vs_rnea(case):
                      what="tau")
 
 
+def test_inverse_dynamics_many_vs_rnea(case):
+    arm, model, data, qs, qds = case
+    qdds = np.random.default_rng(12).uniform(-3.0, 3.0, qs.shape)
+    taus = arm.inverse_dynamics_many(qs, qds, qdds)
+    assert taus.shape == qs.shape
+    for q, qd, qdd, tau in zip(qs, qds, qdds, taus, strict=True):
+        assert_close(tau, pin.rnea(model, data, q, qd, qdd), what="tau")
+
+
+def test_inverse_dynamics_many_bad_inputs():
+    arm = Arm.default()
+    z = np.zeros((3, NJ))
+    for args, field in [((np.zeros(NJ), np.zeros(NJ), np.zeros(NJ)), "q"), ((z, z[:2], z), "qd"),
+                        ((z, z, np.full((3, NJ), np.nan)), "qdd"), ((z, z, np.zeros((3, 4))), "qdd"),
+                        ((np.full((3, NJ), 1e200), np.full((3, NJ), 1e200), z), None)]:
+        with pytest.raises(ParameterError) as info:
+            arm.inverse_dynamics_many(*args)
+        assert field is None or info.value.field == field
+
+
 def test_forward_dynamics_vs_aba(case):
     arm, model, data, qs, qds = case
     rng = np.random.default_rng(12)

@@ -202,3 +202,33 @@ def terms(
     S, Ic = twists_and_inertias(theta_gain, d, a, alpha_off, alpha_gain, h0, masses, coms, inertias, q)
     M, dM, g = mass_terms(S, Ic, gravity)
     return M, christoffel(dM, qd), g
+
+
+@njit(cache=True)
+def inverse_dynamics_many(
+    theta_gain: np.ndarray,
+    d: np.ndarray,
+    a: np.ndarray,
+    alpha_off: np.ndarray,
+    alpha_gain: np.ndarray,
+    h0: float,
+    masses: np.ndarray,
+    coms: np.ndarray,
+    inertias: np.ndarray,
+    gravity: float,
+    Q: np.ndarray,
+    QD: np.ndarray,
+    QDD: np.ndarray,
+) -> np.ndarray:
+    """``tau_k = M(q_k) qdd_k + N(q_k, qd_k) qd_k + g(q_k)`` (n, 5) for the rows of Q, QD, QDD (n, 5)."""
+    n, nj = Q.shape
+    out = np.empty((n, nj))
+    for k in range(n):
+        M, N, g = terms(theta_gain, d, a, alpha_off, alpha_gain, h0, masses, coms, inertias, gravity,
+                        Q[k], QD[k])
+        for i in range(nj):
+            s = g[i]
+            for j in range(nj):
+                s += M[i, j] * QDD[k, j] + N[i, j] * QD[k, j]
+            out[k, i] = s
+    return out

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from mpcarm.arm._kernel import inverse_dynamics_many
 from mpcarm.arm.dynamics import RigidBodyModel
 from mpcarm.arm.inverse_kinematics import inverse_kinematics
 from mpcarm.arm.kinematics import (
@@ -216,6 +217,25 @@ class Arm:
         with np.errstate(all="ignore"):
             tau = M @ qdd + N @ qd + g
         return _finite_result(tau, {"q": q, "qd": qd, "qdd": qdd})
+
+    def inverse_dynamics_many(self, q: object, qd: object, qdd: object) -> np.ndarray:
+        """:meth:`inverse_dynamics` at many states in one compiled call (N m), shape (n, 5).
+
+        ``q``, ``qd``, ``qdd`` have shape (n, 5) (rad, rad/s, rad/s^2); the reference planner's
+        torque checks along a path.
+        """
+        arrays = {}
+        for name, value in (("q", q), ("qd", qd), ("qdd", qdd)):
+            arr = np.ascontiguousarray(as_joint_array(value, name))
+            if arr.ndim != 2:
+                raise ParameterError(name, f"must have shape (n, 5), got {arr.shape}", value)
+            arrays[name] = arr
+        if not arrays["q"].shape == arrays["qd"].shape == arrays["qdd"].shape:
+            raise ParameterError("qd", f"q, qd and qdd must have one shape, got {arrays['q'].shape}, "
+                                 f"{arrays['qd'].shape}, {arrays['qdd'].shape}", qd)
+        with np.errstate(all="ignore"):
+            tau = inverse_dynamics_many(*self.dynamics_data, arrays["q"], arrays["qd"], arrays["qdd"])
+        return _finite_result(tau, arrays)
 
     def energy(self, q: object, qd: object) -> float:
         """Kinetic plus potential energy (J), potential zero at z = 0."""

@@ -272,8 +272,10 @@ def _second_order(arm: Arm, tau_lim: np.ndarray | None, a_max: float, qdd_lim: n
 
     def inv_dyn(q6: np.ndarray, qd6: np.ndarray, qdd6: np.ndarray) -> np.ndarray:
         parts = []
-        if tau_lim is not None:
-            parts.append(arm.inverse_dynamics(q6[:NJ], qd6[:NJ], qdd6[:NJ])[rows_tau])
+        if tau_lim is not None:  # (toppra calls this at every grid point: Arm.terms, without input checks)
+            q, qd = np.ascontiguousarray(q6[:NJ], dtype=float), np.ascontiguousarray(qd6[:NJ], dtype=float)
+            M, N, g = arm.terms(q, qd)
+            parts.append((M @ qdd6[:NJ] + N @ qd + g)[rows_tau])
         if joints is None:
             parts.append(qdd6[NJ:])
             if qdd_lim is not None:
@@ -391,7 +393,7 @@ def segment_usage(arm: Arm, path: Path, geo: SegmentGeometry, profile: object, l
         if max(qd_share.max(), qdd_share.max()) > stop_above:
             tau_share = np.full(NJ, np.inf)
         else:
-            torques = np.array([arm.inverse_dynamics(q[k], qd[k], qdd[k]) for k in range(len(tau))])
+            torques = arm.inverse_dynamics_many(q, qd, qdd)
             tau_share = share(torques, limits.tau_max, "tau")
     return LimitUsage(qd=qd_share, tau=tau_share, qdd=qdd_share, at=at)
 
@@ -464,7 +466,7 @@ def plan_limit_aware_segment(
                         s=float(grid[k]), target=g[k].copy(), reason="joint speed", joint=j + 1)
     tau_lim = None if limits.tau_max is None else f * limits.tau_max
     if tau_lim is not None:
-        grav = np.array([arm.inverse_dynamics(qk, np.zeros(NJ), np.zeros(NJ)) for qk in q])
+        grav = arm.inverse_dynamics_many(q, np.zeros_like(q), np.zeros_like(q))
         over = np.abs(grav) > tau_lim
         if np.any(over):
             k, j = np.argwhere(over)[0]
