@@ -105,6 +105,41 @@ def test_terminal_cost_is_the_infinite_horizon_cost_to_go() -> None:
 
 
 @pytest.mark.parametrize("size", [10, 15])
+def test_terminal_map_and_root_rows_against_a_simulation(size: int) -> None:
+    # T U + f is what P_N weighs, checked against the model simulated for random U
+    # (StageProblem.simulate, terminal_error); (L, R f) = R (T, f) with R'R = P_N; a given root
+    # (the controller's, cached per weight) gives the QP that psd_root(P_N) gives.
+    from mpcarm.qp.condensed import terminal_map, terminal_root_rows
+    from mpcarm.qp.square_root import psd_root
+
+    rng = np.random.default_rng(3 + size)
+    N = 6
+    lay = Layout(N, 0.01, rng.uniform(0.5, 2, 5), np.full(5, 0.03), (), terminal_cost=True, terminal_size=size)
+    E, p1, p2, _, _, M, g = _model(rng.uniform(-1, 1, 10))
+    P = (terminal_weight(E, p1, p2, lay.qy, lay.qu) if size == 10
+         else rate_terminal_weight(E, p1, p2, lay.qy, lay.qu, np.full(5, 2.0)))
+    pb = StageProblem.frozen(lay, rng.normal(size=10), rng.normal(size=(N, 5)), E, p1, p2, M, g,
+                             u_ref=rng.normal(size=5), P_N=P, x_N_ref=rng.normal(size=10))
+    _, Hq, _, Hv = pb.markov()
+    Fx, Fv = pb.free_response()
+    T, f = terminal_map(pb, Hq, Hv, Fx, Fv)
+    for _ in range(3):
+        U = rng.normal(size=5 * N)
+        np.testing.assert_allclose(T @ U + f, pb.terminal_error(pb.simulate(U), U.reshape(N, 5)),
+                                   rtol=1e-10, atol=1e-12)
+    R = psd_root(P)
+    np.testing.assert_allclose(R.T @ R, P, rtol=1e-12, atol=1e-12 * np.abs(P).max())
+    L, Rf = terminal_root_rows(pb, Hq, Hv, Fx, Fv)
+    np.testing.assert_allclose(L, R @ T, rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(Rf, R @ f, rtol=1e-13, atol=1e-15)
+    given = dc.replace(pb, P_N_root=R, _markov=None, _free=None)
+    for form in ("condensed", "sparse"):
+        a, b = make_builder(form, lay).update(pb), make_builder(form, lay).update(given)
+        np.testing.assert_array_equal(a.P.data, b.P.data)
+        np.testing.assert_array_equal(a.q, b.q)
+
+
+@pytest.mark.parametrize("size", [10, 15])
 def test_formulations_agree_with_terminal_cost_and_input_target(size: int) -> None:
     rng = np.random.default_rng(size)
     N = 7

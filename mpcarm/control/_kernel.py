@@ -107,6 +107,13 @@ def relative_change(a: np.ndarray, b: np.ndarray) -> float:
 
 
 @njit(cache=True)
+def blocks_change(E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray, E0: np.ndarray, phi10: np.ndarray,
+                  phi20: np.ndarray) -> float:
+    """The largest :func:`relative_change` of the three blocks of eq. (16) from ``(E0, phi10, phi20)``."""
+    return max(relative_change(E, E0), relative_change(phi1, phi10), relative_change(phi2, phi20))
+
+
+@njit(cache=True)
 def applied_move(u: np.ndarray, tau: np.ndarray, M: np.ndarray, g: np.ndarray, tau_max: np.ndarray,
                  shift: np.ndarray) -> np.ndarray:
     """The move the actuators apply when they saturate the planned torque ``tau = M v + g``.

@@ -330,7 +330,8 @@ class MPC:
         x_N_ref = None
         if P_N is not None and self.horizon > 1:  # the reference's own speed at the horizon's end
             x_N_ref = np.concatenate([w[-1], (w[-1] - w[-2]) / self.Ts])
-        return StageProblem.frozen(self.layout, x, w, E, phi1, phi2, M, g, u_prev=u_prev, P_N=P_N, x_N_ref=x_N_ref)
+        return StageProblem.frozen(self.layout, x, w, E, phi1, phi2, M, g, u_prev=u_prev, P_N=P_N, x_N_ref=x_N_ref,
+                                   P_N_root=None if P_N is None else self._terminal.root)
 
     def _ltv_problem(self, x: np.ndarray, w: np.ndarray, E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray,
                      M: np.ndarray, g: np.ndarray, u_prev: np.ndarray | None) -> StageProblem:
@@ -348,7 +349,8 @@ class MPC:
         if P_N is not None and n > 1:
             x_N_ref = np.concatenate([w[-1], (w[-1] - w[-2]) / self.Ts])
         return StageProblem(layout=self.layout, x0=x, w=w, E=Es, phi1=F1, phi2=F2, M=Ms, g=gs, u_prev=u_prev,
-                            time_invariant=False, P_N=P_N, x_N_ref=x_N_ref)
+                            time_invariant=False, P_N=P_N, x_N_ref=x_N_ref,
+                            P_N_root=None if P_N is None else self._terminal.root)
 
     def step(self, x: object, w: object) -> StepResult:
         """One control step.

@@ -31,8 +31,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from mpcarm.control._kernel import model_matrices, relative_change
+from mpcarm.control._kernel import blocks_change, model_matrices
 from mpcarm.exceptions import ParameterError
+from mpcarm.qp.square_root import psd_root
 
 TERMINALS = ("auto", "none", "dare")
 """``terminal`` settings: "auto" is "dare" (this module's terminal cost) for the constrained
@@ -240,12 +241,13 @@ class TerminalWeight:
         self.failures = 0
         self._model: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._P: np.ndarray | None = None
+        self.root: np.ndarray | None = None
+        """``R`` with ``R' R`` the last weight returned (:func:`mpcarm.qp.square_root.psd_root`), solved with it."""
 
     def __call__(self, E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray) -> np.ndarray:
         """``P_N`` for the step's blocks (10x10, or 15x15 with ``r_du``)."""
         m = self._model
-        if (m is None or self._P is None or not max(relative_change(E, m[0]), relative_change(phi1, m[1]),
-                                                      relative_change(phi2, m[2])) <= self.tol):
+        if m is None or self._P is None or not blocks_change(E, phi1, phi2, *m) <= self.tol:
             try:
                 P = (terminal_weight(E, phi1, phi2, self.qy, self.qu) if self.r_du is None
                      else rate_terminal_weight(E, phi1, phi2, self.qy, self.qu, self.r_du))
@@ -259,6 +261,7 @@ class TerminalWeight:
                                      f"solution at this state with these weights and Ts ({exc}); use "
                                      "terminal='none' or less extreme weights", "dare") from exc
             self._P = P
+            self.root = psd_root(P)
             self._model = (E.copy(), phi1.copy(), phi2.copy())
             self.solves += 1
         return self._P

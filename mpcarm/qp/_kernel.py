@@ -71,6 +71,27 @@ def markov(
 
 
 @njit(cache=True)
+def terminal_matrix(Hq: np.ndarray, Hv: np.ndarray, nt: int) -> np.ndarray:
+    """T (nt, N nu) of ``x_N - x_N_ref = T U + f`` (:func:`mpcarm.qp.condensed.terminal_map`).
+
+    The blocks ``Hq[N-1-j]`` (angles) and ``Hv[N-1-j]`` (speeds) in the columns of ``u_j``, and for
+    ``nt = 15`` an identity on ``u_{N-1}`` (rows 10..14).
+    """
+    N, n, nu = Hq.shape
+    T = np.zeros((nt, N * nu))
+    for j in range(N):
+        k = N - 1 - j
+        for c in range(n):
+            for b in range(nu):
+                T[c, nu * j + b] = Hq[k, c, b]
+                T[n + c, nu * j + b] = Hv[k, c, b]
+    if nt > 2 * n:
+        for b in range(nu):
+            T[2 * n + b, nu * (N - 1) + b] = 1.0
+    return T
+
+
+@njit(cache=True)
 def toeplitz(H: np.ndarray) -> np.ndarray:
     """Block lower-triangular Toeplitz matrix (N ny, N nu) with ``H[i - j]`` in block (i, j)."""
     N, ny, nu = H.shape

@@ -23,7 +23,6 @@ from scipy.linalg import blas
 from mpcarm.qp import _kernel
 from mpcarm.qp._builder import Builder, Pattern
 from mpcarm.qp.problem import NJ, StageProblem
-from mpcarm.qp.square_root import psd_root
 
 
 class CondensedBuilder(Builder):
@@ -78,23 +77,16 @@ class CondensedBuilder(Builder):
             qU -= 2.0 * self._qu2N * r
             constant += float(np.sum(self._qu2N * r * r))
         pb.check_terminal()
-        if pb.P_N is not None:  # (T U + f)' P_N (T U + f), x_N = T U + free response
-            T, f = self._terminal_map(pb, Hq, Hv, Fx, Fv)
-            L = psd_root(pb.P_N) @ T  # P_N = R'R: 2 T' P_N T = 2 L'L, a rank-15 update of the upper triangle
+        if pb.P_N is not None:  # (T U + f)' P_N (T U + f) = |L U + R f|^2, x_N = T U + free response
+            L, Rf = terminal_root_rows(pb, Hq, Hv, Fx, Fv)
             H = self._H
             out = blas.dsyrk(2.0, L, beta=1.0, c=H.T, trans=1, lower=1, overwrite_c=1)  # (H' is F-ordered)
             if not np.shares_memory(out, H):  # (not in place: keep its upper triangle)
                 H[:] = out.T
-            Pf = pb.P_N @ f
-            qU += 2.0 * (T.T @ Pf)
-            constant += float(f @ Pf)
+            qU += 2.0 * (Rf @ L)
+            constant += float(Rf @ Rf)
             h_max = float(np.max(np.diag(H)))
         return constant, h_max
-
-    def _terminal_map(self, pb: StageProblem, Hq: np.ndarray, Hv: np.ndarray, Fx: np.ndarray,
-                      Fv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """What P_N weighs as ``T U + f`` (:func:`terminal_map`)."""
-        return terminal_map(pb, Hq, Hv, Fx, Fv)
 
 
     def _fill_head(self, scale: float, dense: bool) -> None:  # (from the upper triangle of H)
@@ -119,11 +111,34 @@ class CondensedBuilder(Builder):
         rows = [qyw[:, None] * G, np.diag(qu)]
         rhs = [qyw * (pb.w.ravel() - self._free[0]), np.zeros(NJ * self.N) if u_ref is None else qu * u_ref.ravel()]
         if pb.P_N is not None:
-            T, f = self._terminal_map(pb, Hq, Hv, *self._free)
-            R = psd_root(pb.P_N)
-            rows.append(R @ T)
-            rhs.append(-(R @ f))
+            L, Rf = terminal_root_rows(pb, Hq, Hv, *self._free)
+            rows.append(L)
+            rhs.append(-Rf)
         return np.vstack(rows), np.concatenate(rhs)
+
+
+def terminal_root_rows(pb: StageProblem, Hq: np.ndarray, Hv: np.ndarray, Fx: np.ndarray,
+                       Fv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(L, R f)`` with ``R' R = P_N`` and ``L = R T``: the terminal cost is ``|L U + R f|^2``.
+
+    R is :meth:`StageProblem.terminal_root`; T and f as in :func:`terminal_map`.
+    """
+    R = pb.terminal_root()
+    T, f = terminal_map(pb, Hq, Hv, Fx, Fv)
+    return R @ T, R @ f
+
+
+def terminal_offset(pb: StageProblem, Fx: np.ndarray, Fv: np.ndarray) -> np.ndarray:
+    """The offset f of :func:`terminal_map`: the free response's terminal state minus its target, (10,) or (15,)."""
+    N = pb.N
+    f = np.empty(pb.layout.terminal_size)
+    f[:NJ] = Fx[NJ * (N - 1):]
+    f[NJ:2 * NJ] = Fv[NJ * (N - 1):]
+    f[:2 * NJ] -= pb.terminal_target()
+    if len(f) > 2 * NJ:
+        ur = pb.input_target()
+        f[2 * NJ:] = 0.0 if ur is None else -ur[-1]
+    return f
 
 
 def terminal_map(pb: StageProblem, Hq: np.ndarray, Hv: np.ndarray, Fx: np.ndarray,
@@ -132,14 +147,4 @@ def terminal_map(pb: StageProblem, Hq: np.ndarray, Hv: np.ndarray, Fx: np.ndarra
 
     With ``layout.terminal_size`` 15 the last move follows: T (15, 5N), f (15,).
     """
-    N = pb.N
-    nt = pb.layout.terminal_size
-    T = np.zeros((nt, NJ * N))
-    T[:NJ] = np.transpose(Hq[::-1], (1, 0, 2)).reshape(NJ, NJ * N)
-    T[NJ:2 * NJ] = np.transpose(Hv[::-1], (1, 0, 2)).reshape(NJ, NJ * N)
-    f = np.concatenate([Fx[-NJ:], Fv[-NJ:]]) - pb.terminal_target()
-    if nt > 2 * NJ:
-        T[2 * NJ:, NJ * (N - 1):] = np.eye(NJ)
-        ur = pb.input_target()
-        f = np.concatenate([f, np.zeros(NJ) if ur is None else -ur[-1]])
-    return T, f
+    return _kernel.terminal_matrix(Hq, Hv, pb.layout.terminal_size), terminal_offset(pb, Fx, Fv)

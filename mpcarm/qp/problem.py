@@ -132,6 +132,9 @@ class StageProblem:
         (its size is fixed by ``layout.terminal_size``).
     x_N_ref : numpy.ndarray or None, shape (10,)
         Target of the terminal state; None for ``[w_{N-1}; 0]`` (the last reference, at rest).
+    P_N_root : numpy.ndarray or None, shape of P_N
+        A square root ``R`` with ``R' R = P_N`` (the controller's, computed once per terminal
+        weight); None: computed from ``P_N`` when needed (:meth:`terminal_root`).
     """
 
     layout: Layout
@@ -148,6 +151,7 @@ class StageProblem:
     u_ref: np.ndarray | None = None
     P_N: np.ndarray | None = None
     x_N_ref: np.ndarray | None = None
+    P_N_root: np.ndarray | None = None
     _markov: tuple[np.ndarray, ...] | None = field(default=None, repr=False)
     _free: tuple[np.ndarray, np.ndarray | None] | None = field(default=None, repr=False)
 
@@ -155,18 +159,19 @@ class StageProblem:
     def frozen(cls, layout: Layout, x0: np.ndarray, w: np.ndarray, E: np.ndarray, phi1: np.ndarray,
                phi2: np.ndarray, M: np.ndarray, g: np.ndarray, c: np.ndarray | None = None,
                u_prev: np.ndarray | None = None, u_ref: np.ndarray | None = None, P_N: np.ndarray | None = None,
-               x_N_ref: np.ndarray | None = None) -> StageProblem:
+               x_N_ref: np.ndarray | None = None, P_N_root: np.ndarray | None = None) -> StageProblem:
         """The paper's problem: one model (5x5 blocks, M, g of x_k) for every stage, no copies."""
         return cls(layout=layout, x0=x0, w=w, E=E[None], phi1=phi1[None], phi2=phi2[None], M=M[None], g=g[None],
                    c=None if c is None else np.reshape(c, (-1, NX)), u_prev=u_prev, time_invariant=True,
-                   u_ref=None if u_ref is None else np.reshape(u_ref, (-1, NJ)), P_N=P_N, x_N_ref=x_N_ref)
+                   u_ref=None if u_ref is None else np.reshape(u_ref, (-1, NJ)), P_N=P_N, x_N_ref=x_N_ref,
+                   P_N_root=P_N_root)
 
     def first_stage_frozen(self) -> StageProblem:
         """The problem with stage 0's model (E, phi1, phi2, M, g, c) for every stage; the cost unchanged."""
         return StageProblem(layout=self.layout, x0=self.x0, w=self.w, E=self.E[:1], phi1=self.phi1[:1],
                             phi2=self.phi2[:1], M=self.M[:1], g=self.g[:1],
                             c=None if self.c is None else self.c[:1], u_prev=self.u_prev, time_invariant=True,
-                            u_ref=self.u_ref, P_N=self.P_N, x_N_ref=self.x_N_ref)
+                            u_ref=self.u_ref, P_N=self.P_N, x_N_ref=self.x_N_ref, P_N_root=self.P_N_root)
 
     def check_terminal(self) -> None:
         """ParameterError unless ``P_N`` is given exactly when the layout has a terminal cost."""
@@ -179,6 +184,14 @@ class StageProblem:
         if self.P_N is not None and np.shape(self.P_N) != (n, n):
             raise ParameterError("P_N", f"must have shape ({n}, {n}) (layout.terminal_size), got "
                                  f"{np.shape(self.P_N)}", self.P_N)
+
+    def terminal_root(self) -> np.ndarray:
+        """``R`` with ``R' R = P_N``: the given ``P_N_root``, else :func:`~mpcarm.qp.square_root.psd_root`."""
+        if self.P_N_root is not None:
+            return self.P_N_root
+        from mpcarm.qp.square_root import psd_root
+
+        return psd_root(self.P_N)
 
     def terminal_error(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
         """What ``P_N`` weighs: ``x_N - x_N_ref`` (and ``u_{N-1} - u_ref_{N-1}``), from states X (N, 10)."""

@@ -20,10 +20,10 @@ import numpy as np
 
 from mpcarm.exceptions import ParameterError
 from mpcarm.qp import _kernel
-from mpcarm.qp.condensed import terminal_map
+from mpcarm.qp.condensed import terminal_root_rows
 from mpcarm.qp.problem import NJ, Layout, StageProblem
 from mpcarm.qp.qp import QP
-from mpcarm.qp.square_root import psd_root, solve_reversed, solve_square_root
+from mpcarm.qp.square_root import solve_reversed, solve_square_root
 from mpcarm.solvers.base import Backend, Solution, Status
 
 
@@ -80,7 +80,8 @@ class QRBackend(Backend):
         """Eq. (27)-(28) on the Markov blocks: ``Q_YW G`` reversed for LAPACK's ``tpqrt``.
 
         An input target fills the right-hand side of the ``Q_U`` rows; a terminal cost adds the
-        dense rows ``R T`` (``R' R = P_N``, ``x_N - x_N_ref = T U + f``) on top of the reversed G.
+        dense rows ``R T`` (``R' R = P_N``, ``x_N - x_N_ref = T U + f``: :func:`terminal_root_rows`) on
+        top of the reversed G.
         """
         pb.check_terminal()
         _, Hq, _, Hv = pb.markov()
@@ -98,11 +99,10 @@ class QRBackend(Backend):
                 top_rhs = self._qu_rev * ur.ravel()[::-1]
         dense = 0
         if pb.P_N is not None:
-            T, f = terminal_map(pb, Hq, Hv, Fx, Fv)
-            R = psd_root(pb.P_N)
-            B = np.asfortranarray(np.vstack([(R @ T)[:, ::-1], B]))
-            rhs = np.concatenate([-(R @ f), rhs])
-            dense = len(f)
+            L, Rf = terminal_root_rows(pb, Hq, Hv, Fx, Fv)
+            B = np.asfortranarray(np.vstack([L[:, ::-1], B]))
+            rhs = np.concatenate([-Rf, rhs])
+            dense = len(Rf)
         sol = solve_reversed(B, self._qu_rev, rhs, NJ, top_rhs=top_rhs, dense_rows=dense,
                              top=self._top.copy(order="F"))
         return Solution(status=Status.SOLVED, x=sol.U, y=None, obj=sol.cost, iterations=1, setup_time=0.0,
