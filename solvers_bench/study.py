@@ -281,7 +281,7 @@ def write_study_report(out: Path) -> Path:
                       f"{float(r['qd_limit_excess']):.3g} | {float(r['energy_tau2_Ts']):.4g} |")
         md += ["", "Energy is `sum tau^2 Ts` of the applied torques (N^2 m^2 s), as above. Excess is the largest "
                "amount by which the planned torque or the simulated speed passes its limit (negative: the margin "
-               "left)."]
+               "left).", ""]
         for r in sorted(law, key=lambda r: r["problem"]):
             if r["controller"] == "qr" and r["time_law"] == "limits":
                 kept = float(r["tau_limit_excess"]) <= 0.01 and float(r["qd_limit_excess"]) <= 1e-3
