@@ -292,3 +292,34 @@ def test_the_solver_benchmarks_keep_the_fast_move_a_stress_case() -> None:
     qd_max = bench.limits.qd_max
     assert np.any(np.max(np.abs(bench.make_reference().qd), axis=0) > qd_max)
     assert np.all(np.max(np.abs(own.make_reference().qd), axis=0) <= qd_max)
+
+
+def test_conditioning_scaling_keeps_the_optimum_and_makes_the_slack_diagonal_one() -> None:
+    # solvers_bench.conditioning's change of variables s = sigma s': truth is DAQP on both QPs
+    # (the same U, the slacks scaled back equal), and the objective at corresponding points.
+    from dataclasses import replace
+
+    from mpcarm.simulation import simulate
+    from mpcarm.solvers import SolverSettings, get_backend
+    from solvers_bench.conditioning import scaled_slacks
+    from solvers_bench.grid import bench_problem
+
+    p = bench_problem("limits_fast_move")
+    r = simulate(replace(p, terminal="none", estimator=None), solver="qpsolvers:daqp", formulation="condensed",
+                 horizon=10, capture_every=90)
+    assert len(r.qps) >= 2
+    for _, qp in r.qps:
+        sq, sigma = scaled_slacks(qp)
+        np.testing.assert_allclose(sq.P.diagonal()[sq.s_slice], 1.0, rtol=1e-12)
+        sols = []
+        for q in (qp, sq):
+            be = get_backend("qpsolvers:daqp", SolverSettings.tight())
+            be.setup(q)
+            sols.append(be.solve().x)
+        np.testing.assert_allclose(sq.inputs(sols[1]), qp.inputs(sols[0]), rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(sols[1][sq.s_slice] * sigma, sols[0][qp.s_slice], rtol=1e-6, atol=1e-9)
+        z = sols[0].copy()
+        z[qp.s_slice] += 0.1
+        zs = z.copy()
+        zs[sq.s_slice] /= sigma
+        assert sq.objective(zs) == pytest.approx(qp.objective(z), rel=1e-12)
