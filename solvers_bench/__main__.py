@@ -69,6 +69,7 @@ def _parser() -> argparse.ArgumentParser:
     rt.add_argument("--horizons", type=_csv(int))
     rt.add_argument("--max-steps", type=int)
     rt.add_argument("--core", type=int, help="core to pin to (default: the last one this process may use)")
+    add_results_options(rt, "realtime")
     e = sub.add_parser("export", help="captured QPs as an .npz test set")
     e.add_argument("results")
     e.add_argument("--out", required=True)
@@ -151,8 +152,19 @@ def _realtime(args: argparse.Namespace, command: str) -> int:
         raise UserError("horizons and --max-steps must be >= 1")
     if args.core is not None and hasattr(os, "sched_getaffinity") and args.core not in os.sched_getaffinity(0):
         raise UserError(f"--core {args.core} is not a core this process may use ({sorted(os.sched_getaffinity(0))})")
-    print(main_realtime(Path(args.out), args.quick, args.problem, args.backends, args.horizons, args.max_steps,
-                        args.core, command))
+    md = main_realtime(Path(args.out), args.quick, args.problem, args.backends, args.horizons, args.max_steps,
+                       args.core, command)
+    print(md)
+    if args.results:  # the tables under the run's command and machine (the plots stay in --out)
+        from solvers_bench.micro import machine_info
+        from solvers_bench.results_md import from_report, write_result
+
+        note = (f"The measurement is in the results directory `{Path(args.out).name}` (plots there); this file "
+                "holds its report's tables.")
+        path = write_result(args.results_name, "Real-time study: jitter and deadlines", command,
+                            from_report(md.read_text(), ("Plots",)), machine_info(), args.results,
+                            note=note)
+        print(f"written {path}")
     return 0
 
 

@@ -150,6 +150,7 @@ def _jobs(quick: bool) -> list[tuple[str, list[str]]]:
             ("solvers_bench.ltv", ["--repeats", "1", "--problems", "paper_demo", "--backends", "clarabel"]),
             ("solvers_bench.reference_timing", []),
             ("solvers_bench.conditioning", ["--every", "60"]),
+            ("solvers_bench", ["realtime", "--quick", "--out", "realtime_results_quick"]),
             ("solvers_bench", ["study", "constrained-vs-unconstrained", "--quick",
                                "--mc-samples", "1", "--out", "study_results_quick"]),
             ("solvers_bench", ["run", "--quick", "--max-steps", "40", "--horizons", "5,10",
@@ -165,6 +166,7 @@ def _jobs(quick: bool) -> list[tuple[str, list[str]]]:
         ("solvers_bench.ltv", []),
         ("solvers_bench.reference_timing", []),
         ("solvers_bench.conditioning", []),
+        ("solvers_bench", ["realtime", "--out", "realtime_results"]),
         ("solvers_bench", ["study", "constrained-vs-unconstrained", "--out", "study_results"]),
         ("solvers_bench", ["run", "--out", "bench_results"]),
     ]
