@@ -233,6 +233,9 @@ HIGHS_ON_SPARSE = ("HiGHS 1.16 stops with 'Solve error' on most of the fast move
 PROXQP_CVXPY_ON_CONDENSED = ("ProxQP through CVXPY reports some of the fast move's condensed QPs infeasible (CVXPY "
                              "passes it no infeasibility settings, which the qpsolvers route sets); see docs/results/")
 
+RICCATI_ON_CONDENSED = ("the riccati backend solves the sparse formulation by its stages; the condensed QP has "
+                        "none (its set-up refuses it)")
+
 _IP_TIGHT = Tolerances(1e-12, 1e-12, 200000)
 # The interior point solvers: the fast move's QPs are flat in U (qu = 1e-3), and a relative gap
 # of 1e-10 still leaves U visibly off the other backends' solution.
@@ -402,6 +405,19 @@ PROFILES: Mapping[str, SolverProfile] = MappingProxyType({p.name: p for p in (
     SolverProfile(
         name="qpoases",
         routes={"qpsolvers": Route(keywords={"time_limit": time_limit})},
+    ),
+    SolverProfile(
+        # mpcarm's own interior point method with a Riccati recursion over the stages
+        # (solvers/riccati_.py): it reads the sparse QP's stage structure and refuses the condensed
+        # one. Default 1e-8: an interior point method's last iterations are cheap, and the fast
+        # move's QPs are flat in U (qu = 1e-3); tight 1e-10, which double precision still reaches
+        # (the complementarity of the active rows bounds it).
+        name="riccati",
+        preferred_formulation="sparse",
+        poor_formulations={"condensed": RICCATI_ON_CONDENSED},
+        default=Tolerances(1e-8, 1e-8, 100),
+        tight=Tolerances(1e-10, 1e-10, 200),
+        routes={"native": Route()},
     ),
     SolverProfile(
         # The paper's unconstrained square-root solution ("qr"): no solver, no keyword.

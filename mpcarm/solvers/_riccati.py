@@ -1,0 +1,608 @@
+"""Compiled kernels of the "riccati" backend: a Mehrotra interior point method on the stage-wise QP.
+
+The backend (:mod:`mpcarm.solvers.riccati_`) maps the sparse QP onto an optimal-control QP with
+stages k = 0..N, each with the variables ``w_k = [x_k; u_k]`` (``x_k``: 15 entries, the state
+deviation ``e_k`` and the previous move ``v_{k-1}``; ``u_k``: 5 entries, the move ``v_k``; stage N
+has no move, stage 0 no state: ``x_0 = 0`` is fixed), the dynamics ``x_{k+1} = G_k w_k + b_k``
+(``G_k`` 15x20), a dense stage Hessian ``H_k`` (20x20) and gradient ``g_k``, a few global
+variables ``s`` (the soft groups' slacks) and inequality rows ``lo <= c'[w_k; s] <= hi``, each
+row on one stage and the slacks. Everything here works on those arrays; the map from and to the
+QP is the backend's.
+
+One iteration (:func:`ipm`) factors the Newton system of the barrier problem by a Riccati
+recursion over the stages, O(N) in time and memory, and eliminates the slacks by a Schur
+complement (``ns`` extra back-solves of the same factorisation, then an ``ns x ns`` Cholesky).
+Every array is allocated by the caller once (the backend's set-up); the iteration allocates
+nothing.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+NXA = 15
+"""Stage state size: the state deviation (10) and the previous move (5)."""
+NU = 5
+"""Stage input size."""
+NV = NXA + NU
+"""Stage variables ``[x_k; u_k]``."""
+
+SOLVED, INACCURATE, INFEASIBLE, MAX_ITER, NUMERICAL = 0, 1, 2, 3, 4
+"""Status codes of :func:`ipm`."""
+
+
+# -- loading the stage data from the QP's arrays ------------------------------------------------------
+@njit(cache=True)
+def load(P_data: np.ndarray, q: np.ndarray, A_data: np.ndarray, l: np.ndarray, u: np.ndarray,  # noqa: E741
+         p_stage: np.ndarray, p_i: np.ndarray, p_j: np.ndarray, q_stage: np.ndarray, q_var: np.ndarray,
+         d_alpha: np.ndarray, d_ptr: np.ndarray, d_var: np.ndarray, d_src: np.ndarray,
+         e_src: np.ndarray, r_qp: np.ndarray,
+         H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.ndarray, b: np.ndarray,
+         e_val: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
+    """Fill the stage arrays from the QP's value arrays through the set-up's maps.
+
+    ``p_*``: per stored entry of P, its stage (-1: the slacks' block) and the two variables it
+    joins; ``q_*``: per column, its stage (-1: slack) and variable; ``d_*``: per dynamics row
+    (``alpha e_{k+1}[a] + sum coef var = rhs``), the entry of ``alpha`` and the other entries in
+    stage k's variables; ``e_src``: per entry of an inequality row, its entry of ``A.data``;
+    ``r_qp``: the QP row of each inequality row. Returns False if a dynamics row has ``alpha = 0``.
+    """
+    H[:] = 0.0
+    g[:] = 0.0
+    Hss[:] = 0.0
+    G[:] = 0.0
+    b[:] = 0.0
+    for p in range(len(P_data)):
+        k, i, j, v = p_stage[p], p_i[p], p_j[p], P_data[p]
+        if k < 0:
+            Hss[i, j] += v
+            if i != j:
+                Hss[j, i] += v
+        else:
+            H[k, i, j] += v
+            if i != j:
+                H[k, j, i] += v
+    for c in range(len(q)):
+        if q_stage[c] < 0:
+            gs[q_var[c]] = q[c]
+        else:
+            g[q_stage[c], q_var[c]] += q[c]
+    N = G.shape[0]
+    for k in range(N):
+        for a in range(NU):
+            G[k, 10 + a, NXA + a] = 1.0  # the previous move of stage k+1 is the move of stage k
+    for d in range(len(d_alpha)):
+        k, a = d // 10, d % 10
+        alpha = A_data[d_alpha[d]]
+        if alpha == 0.0:
+            return False
+        for e in range(d_ptr[d], d_ptr[d + 1]):
+            G[k, a, d_var[e]] -= A_data[d_src[e]] / alpha
+        b[k, a] = l[d] / alpha
+    for e in range(len(e_src)):
+        e_val[e] = A_data[e_src[e]]
+    for r in range(len(r_qp)):
+        lo[r] = l[r_qp[r]]
+        hi[r] = u[r_qp[r]]
+    return True
+
+
+# -- small dense linear algebra (no allocation) ------------------------------------------------------------
+@njit(cache=True)
+def _cholesky(A: np.ndarray, n: int, L: np.ndarray) -> bool:
+    """Lower Cholesky factor of ``A[:n, :n]`` into ``L``; False if not positive definite."""
+    for j in range(n):
+        d = A[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if not d > 0.0:
+            return False
+        ljj = np.sqrt(d)
+        L[j, j] = ljj
+        for i in range(j + 1, n):
+            v = A[i, j]
+            for k in range(j):
+                v -= L[i, k] * L[j, k]
+            L[i, j] = v / ljj
+    return True
+
+
+@njit(cache=True)
+def _cho_solve(L: np.ndarray, n: int, x: np.ndarray) -> None:
+    """``x <- (L L')^-1 x`` in place."""
+    for i in range(n):
+        v = x[i]
+        for k in range(i):
+            v -= L[i, k] * x[k]
+        x[i] = v / L[i, i]
+    for i in range(n - 1, -1, -1):
+        v = x[i]
+        for k in range(i + 1, n):
+            v -= L[k, i] * x[k]
+        x[i] = v / L[i, i]
+
+
+# -- the Riccati recursion -----------------------------------------------------------------------------------
+@njit(cache=True)
+def factor(Ht: np.ndarray, G: np.ndarray, Ps: np.ndarray, Ls: np.ndarray, Ks: np.ndarray,
+           PG: np.ndarray, Mk: np.ndarray, col: np.ndarray) -> bool:
+    """Backward Riccati recursion of the equality-constrained stage QP with Hessians ``Ht``.
+
+    ``Ps[k]`` (15x15) is the cost-to-go Hessian of stage k (k = 1..N), ``Ls[k]`` the Cholesky
+    factor of ``R_k + B_k' P_{k+1} B_k`` and ``Ks[k]`` the feedback (5x15). ``PG``, ``Mk``, ``col``
+    are workspaces. False if a stage's input Hessian is not positive definite.
+    """
+    N = G.shape[0]
+    for i in range(NXA):
+        for j in range(NXA):
+            Ps[N, i, j] = Ht[N, i, j]
+    for k in range(N - 1, -1, -1):
+        P = Ps[k + 1]
+        Gk = G[k]
+        PG[:] = 0.0
+        for m in range(NXA):  # PG = P G_k, skipping G's zeros (about half of it)
+            for j in range(NV):
+                gv = Gk[m, j]
+                if gv != 0.0:
+                    for i in range(NXA):
+                        PG[i, j] += P[i, m] * gv
+        j0 = NXA if k == 0 else 0  # stage 0 has no state: only its input block is needed
+        for i in range(j0, NV):
+            for j in range(j0, i + 1):
+                v = Ht[k, i, j]
+                for m in range(NXA):
+                    gv = Gk[m, i]
+                    if gv != 0.0:
+                        v += gv * PG[m, j]
+                Mk[i, j] = v
+                Mk[j, i] = v
+        R = Mk[NXA:, NXA:]
+        L = Ls[k]
+        if not _cholesky(R, NU, L):
+            return False
+        if k == 0:
+            break
+        K = Ks[k]
+        for j in range(NXA):  # K = -R^-1 S, column by column
+            for a in range(NU):
+                col[a] = Mk[NXA + a, j]
+            _cho_solve(L, NU, col)
+            for a in range(NU):
+                K[a, j] = -col[a]
+        Pk = Ps[k]
+        for i in range(NXA):
+            for j in range(i + 1):
+                v = Mk[i, j]
+                for a in range(NU):
+                    v += Mk[NXA + a, i] * K[a, j]
+                Pk[i, j] = v
+        for i in range(NXA):  # symmetric from the lower triangle
+            for j in range(i + 1, NXA):
+                Pk[i, j] = Pk[j, i]
+    Ks[0, :, :] = 0.0
+    return True
+
+
+@njit(cache=True)
+def back_solve(gv: np.ndarray, bv: np.ndarray, G: np.ndarray, Ps: np.ndarray, Ls: np.ndarray, Ks: np.ndarray,
+               dw: np.ndarray, dpi: np.ndarray, p: np.ndarray, kk: np.ndarray, t: np.ndarray, gt: np.ndarray) -> None:
+    """Solve ``min sum_k w_k' Ht_k w_k / 2 + gv_k' w_k  s.t.  x_{k+1} = G_k w_k + bv_k, x_0 = 0``.
+
+    With the factorisation of :func:`factor`; returns the minimiser ``dw`` (N+1, 20) and the
+    dynamics multipliers ``dpi`` (``dpi[k]`` of ``x_k``, the gradient of the cost to go).
+    """
+    N = G.shape[0]
+    for i in range(NXA):
+        p[N, i] = gv[N, i]
+    for k in range(N - 1, -1, -1):
+        Gk = G[k]
+        P = Ps[k + 1]
+        for i in range(NXA):
+            v = p[k + 1, i]
+            for j in range(NXA):
+                v += P[i, j] * bv[k, j]
+            t[i] = v
+        for j in range(NV):
+            v = 0.0
+            for m in range(NXA):
+                v += Gk[m, j] * t[m]
+            gt[j] = v
+        for a in range(NU):
+            kk[k, a] = gv[k, NXA + a] + gt[NXA + a]
+        if k > 0:
+            K = Ks[k]
+            for i in range(NXA):
+                v = gv[k, i] + gt[i]
+                for a in range(NU):
+                    v += K[a, i] * kk[k, a]
+                p[k, i] = v
+        _cho_solve(Ls[k], NU, kk[k])
+        for a in range(NU):
+            kk[k, a] = -kk[k, a]
+    for i in range(NXA):
+        dw[0, i] = 0.0
+    for k in range(N):
+        K = Ks[k]
+        Gk = G[k]
+        for a in range(NU):
+            v = kk[k, a]
+            for j in range(NXA):
+                v += K[a, j] * dw[k, j]
+            dw[k, NXA + a] = v
+        for i in range(NXA):
+            v = bv[k, i]
+            for j in range(NV):
+                v += Gk[i, j] * dw[k, j]
+            dw[k + 1, i] = v
+        P = Ps[k + 1]
+        for i in range(NXA):
+            v = p[k + 1, i]
+            for j in range(NXA):
+                v += P[i, j] * dw[k + 1, j]
+            dpi[k + 1, i] = v
+    for a in range(NU):
+        dw[N, NXA + a] = 0.0
+    for i in range(NXA):
+        dpi[0, i] = 0.0
+
+
+# -- rows ----------------------------------------------------------------------------------------------
+@njit(cache=True)
+def _rows_dot(w: np.ndarray, s: np.ndarray, r_stage: np.ndarray, r_ptr: np.ndarray, e_var: np.ndarray,
+              e_val: np.ndarray, out: np.ndarray) -> None:
+    """``out_r = c_r' [w_{stage r}; s]`` for every inequality row."""
+    for r in range(len(r_stage)):
+        k = r_stage[r]
+        v = 0.0
+        for e in range(r_ptr[r], r_ptr[r + 1]):
+            j = e_var[e]
+            v += e_val[e] * (s[-1 - j] if j < 0 else w[k, j])
+        out[r] = v
+
+
+@njit(cache=True)
+def _rows_transpose_add(y: np.ndarray, r_stage: np.ndarray, r_ptr: np.ndarray, e_var: np.ndarray,
+                        e_val: np.ndarray, gw: np.ndarray, gs: np.ndarray) -> None:
+    """``[gw; gs] += C' y``."""
+    for r in range(len(r_stage)):
+        k = r_stage[r]
+        yr = y[r]
+        if yr == 0.0:
+            continue
+        for e in range(r_ptr[r], r_ptr[r + 1]):
+            j = e_var[e]
+            if j < 0:
+                gs[-1 - j] += e_val[e] * yr
+            else:
+                gw[k, j] += e_val[e] * yr
+
+
+@njit(cache=True)
+def _stage_gradient(H: np.ndarray, g: np.ndarray, G: np.ndarray, w: np.ndarray, pi: np.ndarray,
+                    out: np.ndarray) -> None:
+    """``out = H w + g + G' pi_{k+1} - [pi_k; 0]`` per stage (stage 0's state part zero)."""
+    N = G.shape[0]
+    for k in range(N + 1):
+        nv = NXA if k == N else NV
+        for i in range(NV):
+            v = 0.0
+            if i < nv:
+                v = g[k, i]
+                for j in range(nv):
+                    v += H[k, i, j] * w[k, j]
+                if k < N:
+                    for m in range(NXA):
+                        v += G[k, m, i] * pi[k + 1, m]
+                if i < NXA:
+                    v -= pi[k, i]
+            out[k, i] = v
+    for i in range(NXA):
+        out[0, i] = 0.0
+
+
+@njit(cache=True)
+def _step_to_boundary(v: np.ndarray, dv: np.ndarray, has: np.ndarray, alpha: float) -> float:
+    for r in range(len(v)):
+        if has[r] and dv[r] < 0.0:
+            a = -v[r] / dv[r]
+            if a < alpha:
+                alpha = a
+    return alpha
+
+
+# -- the interior point method --------------------------------------------------------------------------------
+@njit(cache=True)
+def ipm(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.ndarray, b: np.ndarray,
+        r_stage: np.ndarray, r_ptr: np.ndarray, e_var: np.ndarray, e_val: np.ndarray,
+        lo: np.ndarray, hi: np.ndarray, has_l: np.ndarray, has_u: np.ndarray,
+        eps_abs: float, eps_rel: float, max_iter: int,
+        w: np.ndarray, s: np.ndarray, pi: np.ndarray, tl: np.ndarray, tu: np.ndarray,
+        laml: np.ndarray, lamu: np.ndarray,
+        Ht: np.ndarray, Hws: np.ndarray, Hsst: np.ndarray, Ps: np.ndarray, Ls: np.ndarray, Ks: np.ndarray,
+        PG: np.ndarray, Mk: np.ndarray, col: np.ndarray, p: np.ndarray, kk: np.ndarray, t: np.ndarray,
+        gt: np.ndarray, W: np.ndarray, Wpi: np.ndarray, zero_b: np.ndarray, S: np.ndarray, LS: np.ndarray,
+        rd: np.ndarray, rds: np.ndarray, re: np.ndarray, rl: np.ndarray, ru: np.ndarray, cz: np.ndarray,
+        sig: np.ndarray, rho: np.ndarray, gw: np.ndarray, gss: np.ndarray, dw: np.ndarray, ds: np.ndarray,
+        dpi: np.ndarray, dcz: np.ndarray, dtl: np.ndarray, dtu: np.ndarray, dll: np.ndarray, dlu: np.ndarray,
+        atw: np.ndarray, ats: np.ndarray, yr: np.ndarray, info: np.ndarray) -> int:
+    """Mehrotra predictor-corrector interior point method on the stage QP (see the module docstring).
+
+    Rows ``lo <= c'z <= hi`` with slacks ``tl = c'z - lo``, ``tu = hi - c'z`` on their finite sides
+    (``has_l``, ``has_u``) and multipliers ``laml``, ``lamu >= 0`` (the QP's ``y = lamu - laml``).
+    Starts from ``w, s, pi, tl, tu, laml, lamu`` as given (infeasible start). Stops when the
+    dynamics, rows and stationarity residuals are within ``eps_abs + eps_rel * scale`` and the
+    mean complementarity within ``eps_abs``; or when the multipliers certify that the rows are
+    infeasible (the Farkas test of :func:`_infeasible`); or after ``max_iter`` iterations.
+    ``info`` receives (iterations, primal residual, dual residual, mu). The remaining arguments
+    are workspaces. Returns a status code (:data:`SOLVED` ...).
+    """
+    N = G.shape[0]
+    ns = len(s)
+    nr = len(lo)
+    n_sides = 0
+    for r in range(nr):
+        n_sides += has_l[r] + has_u[r]
+    gscale = 0.0
+    for k in range(N + 1):
+        for i in range(NV):
+            gscale = max(gscale, abs(g[k, i]))
+    for j in range(ns):
+        gscale = max(gscale, abs(gs[j]))
+    bscale = 0.0
+    for k in range(N):
+        for i in range(NXA):
+            bscale = max(bscale, abs(b[k, i]))
+    for r in range(nr):
+        if has_l[r]:
+            bscale = max(bscale, abs(lo[r]))
+        if has_u[r]:
+            bscale = max(bscale, abs(hi[r]))
+    tol_p = eps_abs + eps_rel * bscale
+    tol_d = eps_abs + eps_rel * gscale
+    status = MAX_ITER
+    it = 0
+    res_p = res_d = mu = np.inf
+    while True:
+        # -- residuals -----------------------------------------------------------------------
+        _rows_dot(w, s, r_stage, r_ptr, e_var, e_val, cz)
+        _stage_gradient(H, g, G, w, pi, rd)
+        for j in range(ns):
+            v = gs[j]
+            for i in range(ns):
+                v += Hss[j, i] * s[i]
+            rds[j] = v
+        for r in range(nr):
+            yr[r] = lamu[r] - laml[r]
+        _rows_transpose_add(yr, r_stage, r_ptr, e_var, e_val, rd, rds)
+        res_p = 0.0
+        for k in range(N):
+            for i in range(NXA):
+                v = b[k, i] - w[k + 1, i]
+                for j in range(NV):
+                    v += G[k, i, j] * w[k, j]
+                re[k, i] = v
+                res_p = max(res_p, abs(v))
+        gap = 0.0
+        for r in range(nr):
+            rl[r] = cz[r] - lo[r] - tl[r] if has_l[r] else 0.0
+            ru[r] = hi[r] - cz[r] - tu[r] if has_u[r] else 0.0
+            res_p = max(res_p, abs(rl[r]), abs(ru[r]))
+            if has_l[r]:
+                gap += tl[r] * laml[r]
+            if has_u[r]:
+                gap += tu[r] * lamu[r]
+        mu = gap / n_sides if n_sides else 0.0
+        res_d = 0.0
+        for k in range(N + 1):
+            for i in range(NV):
+                res_d = max(res_d, abs(rd[k, i]))
+        for j in range(ns):
+            res_d = max(res_d, abs(rds[j]))
+        if not (np.isfinite(res_p) and np.isfinite(res_d) and np.isfinite(mu)):
+            status = NUMERICAL
+            break
+        if res_p <= tol_p and res_d <= tol_d and mu <= eps_abs:
+            status = SOLVED
+            break
+        if it > 0 and res_p > tol_p and _infeasible(G, b, pi, r_stage, r_ptr, e_var, e_val, lo, hi, has_l, has_u,
+                                                    laml, lamu, yr, atw, ats):
+            status = INFEASIBLE
+            break
+        if it >= max_iter:
+            status = MAX_ITER
+            break
+        it += 1
+        # -- the Newton matrix: H + C' Sigma C, by stages, the slacks' coupling apart ---------------
+        for r in range(nr):
+            v = 0.0
+            if has_l[r]:
+                v += laml[r] / tl[r]
+            if has_u[r]:
+                v += lamu[r] / tu[r]
+            sig[r] = v
+        Ht[:] = H
+        Hws[:] = 0.0
+        Hsst[:] = Hss
+        for r in range(nr):
+            k, sr = r_stage[r], sig[r]
+            if sr == 0.0:
+                continue
+            for e1 in range(r_ptr[r], r_ptr[r + 1]):
+                j1, c1 = e_var[e1], sr * e_val[e1]
+                for e2 in range(r_ptr[r], r_ptr[r + 1]):
+                    j2, c = e_var[e2], c1 * e_val[e2]
+                    if j1 >= 0 and j2 >= 0:
+                        Ht[k, j1, j2] += c
+                    elif j1 < 0 and j2 < 0:
+                        Hsst[-1 - j1, -1 - j2] += c
+                    elif j1 >= 0:
+                        Hws[-1 - j2, k, j1] += c
+        if not factor(Ht, G, Ps, Ls, Ks, PG, Mk, col):
+            status = NUMERICAL
+            break
+        if ns:
+            for j in range(ns):
+                back_solve(Hws[j], zero_b, G, Ps, Ls, Ks, W[j], Wpi[j], p, kk, t, gt)
+            for i in range(ns):
+                for j in range(ns):
+                    v = Hsst[i, j]
+                    for k in range(N + 1):
+                        for m in range(NV):
+                            v += Hws[i, k, m] * W[j, k, m]
+                    S[i, j] = v
+            for i in range(ns):  # symmetric up to round-off
+                for j in range(i):
+                    v = 0.5 * (S[i, j] + S[j, i])
+                    S[i, j] = v
+                    S[j, i] = v
+            if not _cholesky(S, ns, LS):
+                status = NUMERICAL
+                break
+        # -- predictor (affine) and corrector -----------------------------------------------------
+        alpha = 0.0
+        sigma_mu = 0.0
+        for phase in range(2):
+            for r in range(nr):
+                v = 0.0
+                if has_u[r]:
+                    rc = tu[r] * lamu[r] - sigma_mu
+                    if phase == 1:
+                        rc += dtu[r] * dlu[r]
+                    v += (-rc - lamu[r] * ru[r]) / tu[r]
+                if has_l[r]:
+                    rc = tl[r] * laml[r] - sigma_mu
+                    if phase == 1:
+                        rc += dtl[r] * dll[r]
+                    v -= (-rc - laml[r] * rl[r]) / tl[r]
+                rho[r] = v
+            gw[:] = rd
+            gss[:] = rds
+            _rows_transpose_add(rho, r_stage, r_ptr, e_var, e_val, gw, gss)
+            back_solve(gw, re, G, Ps, Ls, Ks, dw, dpi, p, kk, t, gt)
+            if ns:
+                for i in range(ns):
+                    v = -gss[i]
+                    for k in range(N + 1):
+                        for m in range(NV):
+                            v -= Hws[i, k, m] * dw[k, m]
+                    ds[i] = v
+                _cho_solve(LS, ns, ds)
+                for j in range(ns):
+                    dsj = ds[j]
+                    for k in range(N + 1):
+                        for m in range(NV):
+                            dw[k, m] += dsj * W[j, k, m]
+                        for m in range(NXA):
+                            dpi[k, m] += dsj * Wpi[j, k, m]
+            _rows_dot(dw, ds, r_stage, r_ptr, e_var, e_val, dcz)
+            for r in range(nr):
+                if has_l[r]:
+                    rc = tl[r] * laml[r] - sigma_mu + (dtl[r] * dll[r] if phase == 1 else 0.0)
+                    dtl[r] = rl[r] + dcz[r]
+                    dll[r] = (-rc - laml[r] * dtl[r]) / tl[r]
+                else:
+                    dtl[r] = 0.0
+                    dll[r] = 0.0
+                if has_u[r]:
+                    rc = tu[r] * lamu[r] - sigma_mu + (dtu[r] * dlu[r] if phase == 1 else 0.0)
+                    dtu[r] = ru[r] - dcz[r]
+                    dlu[r] = (-rc - lamu[r] * dtu[r]) / tu[r]
+                else:
+                    dtu[r] = 0.0
+                    dlu[r] = 0.0
+            alpha = _step_to_boundary(tl, dtl, has_l, 1.0)
+            alpha = _step_to_boundary(tu, dtu, has_u, alpha)
+            alpha = _step_to_boundary(laml, dll, has_l, alpha)
+            alpha = _step_to_boundary(lamu, dlu, has_u, alpha)
+            if phase == 0:
+                if n_sides == 0:
+                    break
+                gap_aff = 0.0
+                for r in range(nr):
+                    if has_l[r]:
+                        gap_aff += (tl[r] + alpha * dtl[r]) * (laml[r] + alpha * dll[r])
+                    if has_u[r]:
+                        gap_aff += (tu[r] + alpha * dtu[r]) * (lamu[r] + alpha * dlu[r])
+                mu_aff = gap_aff / n_sides
+                ratio = mu_aff / mu if mu > 0.0 else 0.0
+                sigma_mu = ratio * ratio * ratio * mu
+        alpha = min(1.0, 0.995 * alpha) if n_sides else 1.0
+        # -- the step ------------------------------------------------------------------------
+        for k in range(N + 1):
+            for m in range(NV):
+                w[k, m] += alpha * dw[k, m]
+            for m in range(NXA):
+                pi[k, m] += alpha * dpi[k, m]
+        for j in range(ns):
+            s[j] += alpha * ds[j]
+        for r in range(nr):
+            if has_l[r]:
+                tl[r] += alpha * dtl[r]
+                laml[r] += alpha * dll[r]
+            if has_u[r]:
+                tu[r] += alpha * dtu[r]
+                lamu[r] += alpha * dlu[r]
+    info[0] = it
+    info[1] = res_p
+    info[2] = res_d
+    info[3] = mu
+    return status
+
+
+@njit(cache=True)
+def _infeasible(G: np.ndarray, b: np.ndarray, pi: np.ndarray, r_stage: np.ndarray, r_ptr: np.ndarray,
+                e_var: np.ndarray, e_val: np.ndarray, lo: np.ndarray, hi: np.ndarray, has_l: np.ndarray,
+                has_u: np.ndarray, laml: np.ndarray, lamu: np.ndarray, yr: np.ndarray, atw: np.ndarray,
+                ats: np.ndarray) -> bool:
+    """The current multipliers are a Farkas certificate of infeasible rows (to a relative 1e-7).
+
+    With ``y`` the multipliers of all the constraints (``-pi`` of the dynamics ``x_{k+1} - G_k w_k
+    = b_k``, ``lamu - laml`` of the rows), the rows are infeasible when ``A' y = 0`` and
+    ``sum b' y_dyn + hi' lamu - lo' laml < 0`` (OSQP's test, on the iterate). Both are checked
+    relative to ``|y|``, which diverges on an infeasible problem; ``|y|`` must also exceed 1e6 (the
+    multipliers of this scaled QP are small on its feasible problems), so that a feasible
+    problem with large, nearly cancelling multipliers is not taken for an infeasible one.
+    """
+    N = G.shape[0]
+    ny = 0.0
+    support = 0.0
+    for k in range(1, N + 1):
+        for i in range(NXA):
+            ny = max(ny, abs(pi[k, i]))
+            support -= b[k - 1, i] * pi[k, i]
+    for r in range(len(yr)):
+        yr[r] = lamu[r] - laml[r]
+        ny = max(ny, abs(yr[r]))
+        if has_u[r]:
+            support += hi[r] * lamu[r]
+        if has_l[r]:
+            support -= lo[r] * laml[r]
+    if not ny > 1e6:
+        return False
+    eps = 1e-7 * ny
+    if not support < -eps:
+        return False
+    atw[:] = 0.0
+    ats[:] = 0.0
+    for k in range(N + 1):
+        nv = NXA if k == N else NV
+        for i in range(nv):
+            v = 0.0
+            if k < N:
+                for m in range(NXA):
+                    v += G[k, m, i] * pi[k + 1, m]
+            if i < NXA and k > 0:
+                v -= pi[k, i]
+            atw[k, i] = v
+    _rows_transpose_add(yr, r_stage, r_ptr, e_var, e_val, atw, ats)
+    for k in range(N + 1):
+        for i in range(NV):
+            if k == 0 and i < NXA:
+                continue
+            if abs(atw[k, i]) > eps:
+                return False
+    for j in range(len(ats)):
+        if abs(ats[j]) > eps:
+            return False
+    return True

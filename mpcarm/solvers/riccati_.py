@@ -1,0 +1,266 @@
+"""A structure-exploiting interior point backend: Mehrotra's method with a Riccati recursion over the stages.
+
+The sparse QP of a step (:mod:`mpcarm.qp.sparse`, ``z = [e_1..e_N, U Ts, s]``) is an optimal-control
+QP: every row but the slacks' couples at most two consecutive moves and one stage's state. This
+backend solves it as one (after HPIPM, Frison and Diehl 2020):
+
+* **stages.** Stage k = 0..N has the state ``x_k = [e_k; v_{k-1}]`` (the deviation of the
+  predicted state and the previous scaled move ``v = u Ts``: 15 entries) and the input ``v_k``
+  (5 entries); stage 0 has no state (``e_0`` and ``v_{-1}`` are not variables: the measured state
+  and ``u_prev`` are in the QP's right-hand sides), stage N no input. The dynamics rows of the QP
+  give ``e_{k+1} = A_k e_k + B_k v_k + c_k``, and ``x_{k+1}[10:] = v_k`` carries the move. Each
+  limit row then lies in one stage: torque rows on ``v_k``, speed and angle rows on ``e_k``, rate
+  rows ``v_k - v_{k-1}`` on ``(x_k, v_k)``, the 15x15 terminal weight on ``x_N``.
+* **the stage data are read from the QP itself**, not from the :class:`~mpcarm.qp.StageProblem`:
+  :meth:`RiccatiBackend.setup` maps every stored entry of P, q, A, l, u to its stage block once
+  (from the sparsity pattern and the column layout ``u_slice``, ``s_slice``), and an update is one
+  compiled gather (:func:`mpcarm.solvers._riccati.load`). The backend thus solves exactly the QP
+  the controller's acceptance check (:func:`mpcarm.control.safeguard.check`) verifies, and also a
+  QP written by :meth:`QP.save` (the captured QPs of the tests). A pattern that is not stage-wise
+  (the condensed form) is refused at set-up.
+* **the method.** A primal-dual interior point method, Mehrotra predictor-corrector
+  (:func:`mpcarm.solvers._riccati.ipm`), infeasible start, one step length for primal and dual.
+  Its Newton system is the KKT system of an equality-constrained stage QP with Hessian
+  ``H + C' Sigma C``, solved by the backward Riccati recursion (O(N) per iteration; the input
+  blocks ``R + B'PB`` are positive definite since ``qu > 0``). An interior point method was
+  chosen over an active-set one because its iteration count hardly grows with N or with the
+  number of active limits (an active set method on these QPs changes many rows per step at a
+  fast move), and each iteration has the same, fixed cost: a predictable step time.
+* **slacks.** The soft groups' slacks (5 per soft group, each shared by all stages) are few and
+  global: they are eliminated by a Schur complement, ``ns`` back-solves of the Riccati
+  factorisation per iteration and an ``ns x ns`` Cholesky, not carried as states.
+* **infeasible limits** are detected on the iterates: when the multipliers diverge (``|y| > 1e6``
+  on this scaled QP) and, normalised, satisfy Farkas' conditions (``A'y ~ 0`` and the support
+  function of the bounds negative, OSQP's test) while the rows are still violated, the QP is
+  reported :attr:`Status.PRIMAL_INFEASIBLE`. No homogeneous embedding is used.
+* **warm start: none.** Interior point iterates must stay well inside the bounds; a shifted plan
+  sits on the active bounds and makes a poor start (Clarabel's backend ignores it for the same
+  reason). Every solve starts from ``z = 0`` with unit slacks and multipliers, which costs about
+  as many iterations at every step.
+
+The multipliers are returned in the package's convention for every row of the QP (dynamics rows
+included), so that :meth:`QP.residuals` and the safeguard apply unchanged; ``obj`` is
+``z'Pz/2 + q'z``. Every workspace is allocated at set-up; an iteration allocates nothing.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from mpcarm.exceptions import ParameterError
+from mpcarm.qp.qp import QP
+from mpcarm.solvers import _riccati as _k
+from mpcarm.solvers.base import Backend, Solution, Status
+from mpcarm.solvers.profiles import PROFILES
+
+_PROFILE = PROFILES["riccati"]
+_STATUS = {_k.SOLVED: Status.SOLVED, _k.INACCURATE: Status.SOLVED_INACCURATE,
+           _k.INFEASIBLE: Status.PRIMAL_INFEASIBLE, _k.MAX_ITER: Status.MAX_ITER,
+           _k.NUMERICAL: Status.NUMERICAL_ERROR}
+NX, NJ = 10, 5
+
+
+class _StageMap:
+    """Where each column, P entry and A entry of a sparse QP lies in the stage problem (built once)."""
+
+    def __init__(self, qp: QP) -> None:
+        if qp.formulation != "sparse":
+            raise ParameterError("formulation", "the riccati backend solves the sparse formulation (its stage "
+                                 f"structure); got the {qp.formulation} one", qp.formulation)
+        self.u_off, self.s_off, n = qp.u_slice.start, qp.s_slice.start, qp.n
+        self.N = N = (self.s_off - self.u_off) // NJ
+        self.ns = n - self.s_off
+        if N < 1 or self.u_off != NX * N or qp.s_slice.stop != n:
+            raise ParameterError("qp", "not the sparse formulation's column layout [e_1..e_N, U Ts, s]", qp.u_slice)
+        self.n, self.m = n, qp.m
+        self._map_hessian(qp)
+        self._map_rows(qp)
+
+    def homes(self, c: int) -> list[tuple[int, int]]:
+        """The (stage, variable) pairs that hold column c (a move is an input and the next stage's state)."""
+        if c < self.u_off:
+            return [(c // NX + 1, c % NX)]
+        k, b = divmod(c - self.u_off, NJ)
+        return [(k, _k.NXA + b)] + ([(k + 1, NX + b)] if k + 1 <= self.N else [])
+
+    def common(self, cols: np.ndarray, what: str) -> tuple[int, list[int]]:
+        """The first stage that holds every non-slack column of ``cols``, and their variables there.
+
+        A slack j is the variable ``-1 - j``; the stage is -1 when ``cols`` are slacks only.
+        """
+        stages = None
+        for c in cols:
+            if c < self.s_off:
+                h = {st for st, _ in self.homes(int(c))}
+                stages = h if stages is None else stages & h
+        if stages is None:
+            return -1, [-1 - (int(c) - self.s_off) for c in cols]
+        if not stages:
+            raise ParameterError("qp", f"{what} joins variables of stages that are not one stage apart: the "
+                                 "riccati backend needs the sparse formulation's stage structure", sorted(cols))
+        k = min(stages)
+        return k, [-1 - (int(c) - self.s_off) if c >= self.s_off else dict(self.homes(int(c)))[k] for c in cols]
+
+    def _map_hessian(self, qp: QP) -> None:
+        P = qp.P
+        cols = np.repeat(np.arange(self.n), np.diff(P.indptr))
+        self.p_stage = np.empty(P.nnz, dtype=np.int64)
+        self.p_i = np.empty(P.nnz, dtype=np.int64)
+        self.p_j = np.empty(P.nnz, dtype=np.int64)
+        for p, (r, c) in enumerate(zip(P.indices, cols, strict=True)):
+            k, (vi, vj) = self.common(np.array([r, c]), "the Hessian")
+            if (vi < 0) != (vj < 0):
+                raise ParameterError("qp", "the Hessian couples a slack with a stage variable", (int(r), int(c)))
+            self.p_stage[p] = k
+            self.p_i[p], self.p_j[p] = (-1 - vi, -1 - vj) if k < 0 else (vi, vj)
+        self.q_stage = np.empty(self.n, dtype=np.int64)
+        self.q_var = np.empty(self.n, dtype=np.int64)
+        for c in range(self.n):
+            if c >= self.s_off:
+                self.q_stage[c], self.q_var[c] = -1, c - self.s_off
+            else:
+                self.q_stage[c], self.q_var[c] = self.homes(c)[0]
+
+    def _map_rows(self, qp: QP) -> None:
+        A, N = qp.A, self.N
+        cols = np.repeat(np.arange(self.n), np.diff(A.indptr))
+        pos = np.arange(A.nnz)
+        order = np.lexsort((cols, A.indices))
+        rows, cols, pos = A.indices[order], cols[order], pos[order]
+        starts = np.searchsorted(rows, np.arange(self.m + 1))
+        nd = NX * N
+        self.d_alpha = np.empty(nd, dtype=np.int64)
+        d_ptr, d_var, d_src = [0], [], []
+        for d in range(nd):
+            k = d // NX
+            sl = slice(starts[d], starts[d + 1])
+            found = False
+            for c, ps in zip(cols[sl], pos[sl], strict=True):
+                if c == d:  # e_{k+1}[a] of row d
+                    self.d_alpha[d], found = ps, True
+                    continue
+                home = dict(self.homes(int(c))) if c < self.s_off else {}
+                if k not in home:
+                    raise ParameterError("qp", f"dynamics row {d} is not x_(k+1) = A_k x_k + B_k u_k + c_k", d)
+                d_var.append(home[k])
+                d_src.append(ps)
+            if not found:
+                raise ParameterError("qp", f"dynamics row {d} lacks its state e_(k+1)", d)
+            d_ptr.append(len(d_var))
+        self.d_ptr = np.array(d_ptr, dtype=np.int64)
+        self.d_var = np.array(d_var, dtype=np.int64)
+        self.d_src = np.array(d_src, dtype=np.int64)
+        self.r_qp = np.arange(nd, self.m, dtype=np.int64)
+        self.r_stage = np.empty(len(self.r_qp), dtype=np.int64)
+        r_ptr, e_var, e_src = [0], [], []
+        for i, r in enumerate(self.r_qp):
+            sl = slice(starts[r], starts[r + 1])
+            k, var = self.common(cols[sl], f"row {r}")
+            if k < 0:
+                k = 0  # slacks only: the stage is not read
+            self.r_stage[i] = k
+            e_var += var
+            e_src += list(pos[sl])
+            r_ptr.append(len(e_var))
+        self.r_ptr = np.array(r_ptr, dtype=np.int64)
+        self.e_var = np.array(e_var, dtype=np.int64)
+        self.e_src = np.array(e_src, dtype=np.int64)
+
+
+class RiccatiBackend(Backend):
+    """Interior point on the sparse QP with a Riccati recursion (see the module docstring).
+
+    Settings: ``eps_abs``, ``eps_rel``: the residuals' tolerances (dynamics and limit rows
+    ``<= eps_abs + eps_rel max|bounds|``, stationarity ``<= eps_abs + eps_rel max|q|``) and the
+    mean complementarity's (``<= eps_abs``); ``max_iter``: iterations. ``options`` are not used.
+    """
+
+    name = "riccati"
+    preferred_formulation = _PROFILE.preferred_on("native")
+    poor_formulations = _PROFILE.poor_on("native")
+    supports_warm_start = False
+
+    def setup(self, qp: QP) -> None:
+        t0 = time.perf_counter()
+        self._map = mp = _StageMap(qp)
+        N, ns, nr, nd = mp.N, mp.ns, len(mp.r_qp), NX * mp.N
+        NV, NXA, NU = _k.NV, _k.NXA, _k.NU
+        z = np.zeros
+        self._data = dict(H=z((N + 1, NV, NV)), g=z((N + 1, NV)), Hss=z((ns, ns)), gs=z(ns), G=z((N, NXA, NV)),
+                          b=z((N, NXA)), e_val=z(len(mp.e_var)), lo=z(nr), hi=z(nr))
+        self._iterate = dict(w=z((N + 1, NV)), s=z(ns), pi=z((N + 1, NXA)), tl=z(nr), tu=z(nr), laml=z(nr),
+                             lamu=z(nr))
+        self._work = dict(
+            Ht=z((N + 1, NV, NV)), Hws=z((ns, N + 1, NV)), Hsst=z((ns, ns)), Ps=z((N + 1, NXA, NXA)),
+            Ls=z((N, NU, NU)), Ks=z((N, NU, NXA)), PG=z((NXA, NV)), Mk=z((NV, NV)), col=z(NU), p=z((N + 1, NXA)),
+            kk=z((N, NU)), t=z(NXA), gt=z(NV), W=z((ns, N + 1, NV)), Wpi=z((ns, N + 1, NXA)), zero_b=z((N, NXA)),
+            S=z((ns, ns)), LS=z((ns, ns)), rd=z((N + 1, NV)), rds=z(ns), re=z((N, NXA)), rl=z(nr), ru=z(nr),
+            cz=z(nr), sig=z(nr), rho=z(nr), gw=z((N + 1, NV)), gss=z(ns), dw=z((N + 1, NV)), ds=z(ns),
+            dpi=z((N + 1, NXA)), dcz=z(nr), dtl=z(nr), dtu=z(nr), dll=z(nr), dlu=z(nr), atw=z((N + 1, NV)),
+            ats=z(ns), yr=z(nr), info=z(4))
+        self._has_l = np.zeros(nr, dtype=np.bool_)
+        self._has_u = np.zeros(nr, dtype=np.bool_)
+        self._y = np.zeros(qp.m)
+        self._x = np.zeros(qp.n)
+        self._nd = nd
+        self._setup_once = time.perf_counter() - t0
+        self._load(qp)
+        self._setup_time += self._setup_once
+
+    def update(self, qp: QP) -> None:
+        mp = getattr(self, "_map", None)
+        if (mp is None or qp.n != mp.n or qp.m != mp.m or qp.formulation != "sparse" or qp.A.nnz != len(mp.d_src)
+                + len(mp.e_src) + len(mp.d_alpha) or qp.P.nnz != len(mp.p_stage)):
+            self.setup(qp)
+            return
+        self._load(qp)
+
+    def _load(self, qp: QP) -> None:
+        t0 = time.perf_counter()
+        self.qp = qp
+        mp, d = self._map, self._data
+        nd = self._nd
+        self._ok = bool(np.array_equal(qp.l[:nd], qp.u[:nd])) and _k.load(
+            qp.P.data, qp.q, qp.A.data, qp.l, qp.u, mp.p_stage, mp.p_i, mp.p_j, mp.q_stage, mp.q_var,
+            mp.d_alpha, mp.d_ptr, mp.d_var, mp.d_src, mp.e_src, mp.r_qp,
+            d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], d["e_val"], d["lo"], d["hi"])
+        np.isfinite(d["lo"], out=self._has_l)
+        np.isfinite(d["hi"], out=self._has_u)
+        self._setup_time = time.perf_counter() - t0
+
+    def solve(self) -> Solution:
+        t0 = time.perf_counter()
+        if not self._ok:
+            return Solution(status=Status.ERROR, setup_time=self._setup_time,
+                            raw={"reason": "dynamics rows are not equalities x_(k+1) = A x + B u + c"})
+        d, it, wk, mp = self._data, self._iterate, self._work, self._map
+        for key in ("w", "s", "pi"):  # a cold start (see the module docstring)
+            it[key][:] = 0.0
+        for key in ("tl", "tu"):
+            it[key][:] = 1.0
+        it["laml"][:] = self._has_l  # unit multipliers on the finite sides, none on the free ones
+        it["lamu"][:] = self._has_u
+        st = self.settings
+        code = _k.ipm(d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr, mp.e_var, d["e_val"],
+                      d["lo"], d["hi"], self._has_l, self._has_u, float(st.eps_abs), float(st.eps_rel),
+                      int(st.max_iter), **it, **wk)
+        info = wk["info"]
+        status = _STATUS[int(code)]
+        raw = {"primal_residual": float(info[1]), "dual_residual": float(info[2]), "mu": float(info[3])}
+        if not status.ok:
+            return Solution(status=status, iterations=int(info[0]), setup_time=self._setup_time,
+                            solve_time=time.perf_counter() - t0, raw=raw)
+        x, y = self._x, self._y
+        N, w = mp.N, it["w"]
+        x[: mp.u_off] = w[1:, :NX].ravel()
+        x[mp.u_off: mp.s_off] = w[:N, _k.NXA:].ravel()
+        x[mp.s_off:] = it["s"]
+        alpha = self.qp.A.data[mp.d_alpha]
+        y[: self._nd] = -it["pi"][1:, :NX].ravel() / alpha
+        y[self._nd:] = it["lamu"] - it["laml"]
+        x, y = x.copy(), y.copy()
+        obj = float(0.5 * x @ self.qp.hess_dot(x) + self.qp.q @ x)
+        return Solution(status=status, x=x, y=y, obj=obj, iterations=int(info[0]), setup_time=self._setup_time,
+                        solve_time=time.perf_counter() - t0, raw=raw)
