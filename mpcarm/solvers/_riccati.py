@@ -30,6 +30,9 @@ NV = NXA + NU
 
 SOLVED, INACCURATE, INFEASIBLE, MAX_ITER, NUMERICAL = 0, 1, 2, 3, 4
 """Status codes of :func:`ipm`."""
+POLISHED, POLISH_SINGULAR, POLISH_RESIDUAL, POLISH_VIOLATED, POLISH_SIGN = 0, 1, 2, 3, 4
+"""Outcomes of :func:`polish`: accepted; a singular KKT system; residuals not reached; a row
+left out violated; an active row's multiplier of the wrong sign."""
 
 
 # -- loading the stage data from the QP's arrays ------------------------------------------------------
@@ -421,44 +424,10 @@ def ipm(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.nda
             if has_u[r]:
                 v += lamu[r] / tu[r]
             sig[r] = v
-        Ht[:] = H
-        Hws[:] = 0.0
-        Hsst[:] = Hss
-        for r in range(nr):
-            k, sr = r_stage[r], sig[r]
-            if sr == 0.0:
-                continue
-            for e1 in range(r_ptr[r], r_ptr[r + 1]):
-                j1, c1 = e_var[e1], sr * e_val[e1]
-                for e2 in range(r_ptr[r], r_ptr[r + 1]):
-                    j2, c = e_var[e2], c1 * e_val[e2]
-                    if j1 >= 0 and j2 >= 0:
-                        Ht[k, j1, j2] += c
-                    elif j1 < 0 and j2 < 0:
-                        Hsst[-1 - j1, -1 - j2] += c
-                    elif j1 >= 0:
-                        Hws[-1 - j2, k, j1] += c
-        if not factor(Ht, G, Ps, Ls, Ks, PG, Mk, col):
+        if not _newton_matrix(H, Hss, r_stage, r_ptr, e_var, e_val, sig, G, Ht, Hws, Hsst, Ps, Ls, Ks, PG, Mk,
+                              col, p, kk, t, gt, W, Wpi, zero_b, S, LS):
             status = NUMERICAL
             break
-        if ns:
-            for j in range(ns):
-                back_solve(Hws[j], zero_b, G, Ps, Ls, Ks, W[j], Wpi[j], p, kk, t, gt)
-            for i in range(ns):
-                for j in range(ns):
-                    v = Hsst[i, j]
-                    for k in range(N + 1):
-                        for m in range(NV):
-                            v += Hws[i, k, m] * W[j, k, m]
-                    S[i, j] = v
-            for i in range(ns):  # symmetric up to round-off
-                for j in range(i):
-                    v = 0.5 * (S[i, j] + S[j, i])
-                    S[i, j] = v
-                    S[j, i] = v
-            if not _cholesky(S, ns, LS):
-                status = NUMERICAL
-                break
         # -- predictor (affine) and corrector -----------------------------------------------------
         alpha = 0.0
         sigma_mu = 0.0
@@ -479,22 +448,7 @@ def ipm(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.nda
             gw[:] = rd
             gss[:] = rds
             _rows_transpose_add(rho, r_stage, r_ptr, e_var, e_val, gw, gss)
-            back_solve(gw, re, G, Ps, Ls, Ks, dw, dpi, p, kk, t, gt)
-            if ns:
-                for i in range(ns):
-                    v = -gss[i]
-                    for k in range(N + 1):
-                        for m in range(NV):
-                            v -= Hws[i, k, m] * dw[k, m]
-                    ds[i] = v
-                _cho_solve(LS, ns, ds)
-                for j in range(ns):
-                    dsj = ds[j]
-                    for k in range(N + 1):
-                        for m in range(NV):
-                            dw[k, m] += dsj * W[j, k, m]
-                        for m in range(NXA):
-                            dpi[k, m] += dsj * Wpi[j, k, m]
+            _newton_solve(gw, gss, re, G, Hws, Ps, Ls, Ks, W, Wpi, LS, dw, ds, dpi, p, kk, t, gt)
             _rows_dot(dw, ds, r_stage, r_ptr, e_var, e_val, dcz)
             for r in range(nr):
                 if has_l[r]:
@@ -606,3 +560,249 @@ def _infeasible(G: np.ndarray, b: np.ndarray, pi: np.ndarray, r_stage: np.ndarra
         if abs(ats[j]) > eps:
             return False
     return True
+
+
+# -- polishing on the active set ------------------------------------------------------------------------------
+@njit(cache=True)
+def _newton_matrix(H: np.ndarray, Hss: np.ndarray, r_stage: np.ndarray, r_ptr: np.ndarray, e_var: np.ndarray,
+                   e_val: np.ndarray, sig: np.ndarray, G: np.ndarray, Ht: np.ndarray, Hws: np.ndarray,
+                   Hsst: np.ndarray, Ps: np.ndarray, Ls: np.ndarray, Ks: np.ndarray, PG: np.ndarray, Mk: np.ndarray,
+                   col: np.ndarray, p: np.ndarray, kk: np.ndarray, t: np.ndarray, gt: np.ndarray, W: np.ndarray,
+                   Wpi: np.ndarray, zero_b: np.ndarray, S: np.ndarray, LS: np.ndarray) -> bool:
+    """Factor ``H + C' diag(sig) C`` (stages by Riccati, the slacks by their Schur complement)."""
+    N = G.shape[0]
+    ns = Hss.shape[0]
+    Ht[:] = H
+    Hws[:] = 0.0
+    Hsst[:] = Hss
+    for r in range(len(r_stage)):
+        k, sr = r_stage[r], sig[r]
+        if sr == 0.0:
+            continue
+        for e1 in range(r_ptr[r], r_ptr[r + 1]):
+            j1, c1 = e_var[e1], sr * e_val[e1]
+            for e2 in range(r_ptr[r], r_ptr[r + 1]):
+                j2, c = e_var[e2], c1 * e_val[e2]
+                if j1 >= 0 and j2 >= 0:
+                    Ht[k, j1, j2] += c
+                elif j1 < 0 and j2 < 0:
+                    Hsst[-1 - j1, -1 - j2] += c
+                elif j1 >= 0:
+                    Hws[-1 - j2, k, j1] += c
+    if not factor(Ht, G, Ps, Ls, Ks, PG, Mk, col):
+        return False
+    if ns == 0:
+        return True
+    for j in range(ns):
+        back_solve(Hws[j], zero_b, G, Ps, Ls, Ks, W[j], Wpi[j], p, kk, t, gt)
+    for i in range(ns):
+        for j in range(ns):
+            v = Hsst[i, j]
+            for k in range(N + 1):
+                for m in range(NV):
+                    v += Hws[i, k, m] * W[j, k, m]
+            S[i, j] = v
+    for i in range(ns):
+        for j in range(i):
+            v = 0.5 * (S[i, j] + S[j, i])
+            S[i, j] = v
+            S[j, i] = v
+    return _cholesky(S, ns, LS)
+
+
+@njit(cache=True)
+def _newton_solve(gw: np.ndarray, gss: np.ndarray, re: np.ndarray, G: np.ndarray, Hws: np.ndarray,
+                  Ps: np.ndarray, Ls: np.ndarray, Ks: np.ndarray, W: np.ndarray, Wpi: np.ndarray, LS: np.ndarray,
+                  dw: np.ndarray, ds: np.ndarray, dpi: np.ndarray, p: np.ndarray, kk: np.ndarray, t: np.ndarray,
+                  gt: np.ndarray) -> None:
+    """The step of the system :func:`_newton_matrix` factored, for the residuals ``gw``, ``gss``, ``re``.
+
+    ``gw``, ``gss``: the stage and slack gradients; ``re``: the dynamics residuals.
+    """
+    N = G.shape[0]
+    ns = len(ds)
+    back_solve(gw, re, G, Ps, Ls, Ks, dw, dpi, p, kk, t, gt)
+    if ns == 0:
+        return
+    for i in range(ns):
+        v = -gss[i]
+        for k in range(N + 1):
+            for m in range(NV):
+                v -= Hws[i, k, m] * dw[k, m]
+        ds[i] = v
+    _cho_solve(LS, ns, ds)
+    for j in range(ns):
+        dsj = ds[j]
+        for k in range(N + 1):
+            for m in range(NV):
+                dw[k, m] += dsj * W[j, k, m]
+            for m in range(NXA):
+                dpi[k, m] += dsj * Wpi[j, k, m]
+
+
+@njit(cache=True)
+def polish(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.ndarray, b: np.ndarray,
+           r_stage: np.ndarray, r_ptr: np.ndarray, e_var: np.ndarray, e_val: np.ndarray,
+           lo: np.ndarray, hi: np.ndarray, has_l: np.ndarray, has_u: np.ndarray, tol: float, rho: float,
+           refine: int, rounds: int, ratio: float, w: np.ndarray, s: np.ndarray, pi: np.ndarray, tl: np.ndarray,
+           tu: np.ndarray, laml: np.ndarray, lamu: np.ndarray, wp: np.ndarray, sp: np.ndarray, pip: np.ndarray, yp: np.ndarray,
+           side: np.ndarray, bnd: np.ndarray, wc: np.ndarray, sc: np.ndarray, czc: np.ndarray,
+           Ht: np.ndarray, Hws: np.ndarray, Hsst: np.ndarray, Ps: np.ndarray, Ls: np.ndarray, Ks: np.ndarray,
+           PG: np.ndarray, Mk: np.ndarray, col: np.ndarray, p: np.ndarray, kk: np.ndarray, t: np.ndarray,
+           gt: np.ndarray, W: np.ndarray, Wpi: np.ndarray, zero_b: np.ndarray, S: np.ndarray, LS: np.ndarray,
+           rd: np.ndarray, rds: np.ndarray, re: np.ndarray, cz: np.ndarray, sig: np.ndarray, rho_r: np.ndarray,
+           gw: np.ndarray, gss: np.ndarray, dw: np.ndarray, ds: np.ndarray, dpi: np.ndarray, dcz: np.ndarray) -> int:
+    """The exact solution on the interior point solution's active set, if it is the optimum.
+
+    A row side is taken as active where its multiplier exceeds ``ratio`` times its slack
+    (``lam > ratio t``). The
+    equality-constrained QP of those rows is solved by iterative refinement of its regularised
+    KKT system (``rho``: the rows' penalty, ``refine`` steps at most), each step one back-solve
+    of the factorisation of ``H + rho C_A' C_A``. The result (``wp, sp, pip``, row multipliers
+    ``yp``) is accepted when its KKT residuals are within ``tol``, every other row holds to
+    ``tol`` and every active multiplier has its sign: it is then the QP's optimum, exact up to
+    round-off, whatever the interior point tolerance was. Otherwise a few steps of a primal
+    active-set method follow (``rounds`` solves in all), from the interior point solution (nearly
+    feasible): the step towards the set's solution stops at the first row left out that it would
+    violate, which joins the set; at a feasible solution, the row of the most wrong-signed
+    multiplier leaves it. Every set is thus consistent (``wc, sc, czc``: the current point).
+    Returns :data:`POLISHED` or why not.
+    """
+    nr = len(lo)
+    for r in range(nr):
+        side[r] = 0
+        sig[r] = 0.0
+        yp[r] = 0.0
+        au = has_u[r] and lamu[r] > ratio * tu[r]
+        al = has_l[r] and laml[r] > ratio * tl[r]
+        if au and (not al or lamu[r] >= laml[r]):
+            side[r], bnd[r], sig[r] = 1, hi[r], rho
+            yp[r] = lamu[r] - laml[r]
+        elif al:
+            side[r], bnd[r], sig[r] = -1, lo[r], rho
+            yp[r] = lamu[r] - laml[r]
+    wc[:] = w  # the current point of the active-set steps, nearly feasible
+    sc[:] = s
+    _rows_dot(wc, sc, r_stage, r_ptr, e_var, e_val, czc)
+    wp[:] = w
+    sp[:] = s
+    pip[:] = pi
+    outcome = POLISH_VIOLATED
+    for _ in range(rounds):
+        outcome = _polish_on(H, g, Hss, gs, G, b, r_stage, r_ptr, e_var, e_val, tol, rho, refine, wp, sp, pip, yp,
+                             side, bnd, Ht, Hws, Hsst, Ps, Ls, Ks, PG, Mk, col, p, kk, t, gt, W, Wpi, zero_b, S, LS,
+                             rd, rds, re, cz, sig, rho_r, gw, gss, dw, ds, dpi, dcz)
+        if outcome != POLISHED:
+            return outcome
+        _rows_dot(wp, sp, r_stage, r_ptr, e_var, e_val, cz)
+        alpha, block, bside = 1.0, -1, 0  # the ratio test on the rows left out, from the current point
+        for r in range(nr):
+            if side[r] != 0:
+                continue
+            d = cz[r] - czc[r]
+            if has_u[r] and cz[r] > hi[r] + tol:
+                a = (hi[r] - czc[r]) / d if d > 0.0 else 0.0
+                a = min(max(a, 0.0), 1.0)
+                if a < alpha or block < 0:
+                    alpha, block, bside = a, r, 1
+            if has_l[r] and cz[r] < lo[r] - tol:
+                a = (lo[r] - czc[r]) / d if d < 0.0 else 0.0
+                a = min(max(a, 0.0), 1.0)
+                if a < alpha or block < 0:
+                    alpha, block, bside = a, r, -1
+        if block >= 0:  # step to the first row met; it joins the set
+            for k in range(wc.shape[0]):
+                for m in range(NV):
+                    wc[k, m] += alpha * (wp[k, m] - wc[k, m])
+            for j in range(len(sc)):
+                sc[j] += alpha * (sp[j] - sc[j])
+            for r in range(nr):
+                czc[r] += alpha * (cz[r] - czc[r])
+            side[block], sig[block] = bside, rho
+            bnd[block] = hi[block] if bside > 0 else lo[block]
+            wp[:] = wc
+            sp[:] = sc
+            outcome = POLISH_VIOLATED
+            continue
+        worst, drop = -tol, -1  # feasible: the row of the most wrong-signed multiplier leaves
+        for r in range(nr):
+            if side[r] != 0 and side[r] * yp[r] < worst:
+                worst, drop = side[r] * yp[r], r
+        if drop < 0:
+            return POLISHED
+        side[drop], sig[drop], yp[drop] = 0, 0.0, 0.0
+        wc[:] = wp
+        sc[:] = sp
+        czc[:] = cz
+        outcome = POLISH_SIGN
+    return outcome
+
+
+@njit(cache=True)
+def _polish_on(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.ndarray, b: np.ndarray,
+               r_stage: np.ndarray, r_ptr: np.ndarray, e_var: np.ndarray, e_val: np.ndarray, tol: float, rho: float,
+               refine: int, wp: np.ndarray, sp: np.ndarray, pip: np.ndarray, yp: np.ndarray, side: np.ndarray,
+               bnd: np.ndarray, Ht: np.ndarray, Hws: np.ndarray, Hsst: np.ndarray, Ps: np.ndarray, Ls: np.ndarray,
+               Ks: np.ndarray, PG: np.ndarray, Mk: np.ndarray, col: np.ndarray, p: np.ndarray, kk: np.ndarray,
+               t: np.ndarray, gt: np.ndarray, W: np.ndarray, Wpi: np.ndarray, zero_b: np.ndarray, S: np.ndarray,
+               LS: np.ndarray, rd: np.ndarray, rds: np.ndarray, re: np.ndarray, cz: np.ndarray, sig: np.ndarray,
+               rho_r: np.ndarray, gw: np.ndarray, gss: np.ndarray, dw: np.ndarray, ds: np.ndarray, dpi: np.ndarray,
+               dcz: np.ndarray) -> int:
+    """Solve the QP with the rows ``side != 0`` held at ``bnd`` by refinement from ``wp, sp, pip, yp``."""
+    N = G.shape[0]
+    ns = len(sp)
+    nr = len(side)
+    if not _newton_matrix(H, Hss, r_stage, r_ptr, e_var, e_val, sig, G, Ht, Hws, Hsst, Ps, Ls, Ks, PG, Mk, col,
+                          p, kk, t, gt, W, Wpi, zero_b, S, LS):
+        return POLISH_SINGULAR
+    res = np.inf
+    for _ in range(refine + 1):
+        _rows_dot(wp, sp, r_stage, r_ptr, e_var, e_val, cz)
+        _stage_gradient(H, g, G, wp, pip, rd)
+        for j in range(ns):
+            v = gs[j]
+            for i in range(ns):
+                v += Hss[j, i] * sp[i]
+            rds[j] = v
+        _rows_transpose_add(yp, r_stage, r_ptr, e_var, e_val, rd, rds)
+        res = 0.0
+        for k in range(N):
+            for i in range(NXA):
+                v = b[k, i] - wp[k + 1, i]
+                for j in range(NV):
+                    v += G[k, i, j] * wp[k, j]
+                re[k, i] = v
+                res = max(res, abs(v))
+        for k in range(N + 1):
+            for i in range(NV):
+                res = max(res, abs(rd[k, i]))
+        for j in range(ns):
+            res = max(res, abs(rds[j]))
+        for r in range(nr):
+            rho_r[r] = 0.0
+            if side[r] != 0:
+                v = cz[r] - bnd[r]
+                res = max(res, abs(v))
+                rho_r[r] = rho * v
+        if not np.isfinite(res):
+            return POLISH_RESIDUAL
+        if res <= 1e-3 * tol:
+            break
+        gw[:] = rd
+        gss[:] = rds
+        _rows_transpose_add(rho_r, r_stage, r_ptr, e_var, e_val, gw, gss)
+        _newton_solve(gw, gss, re, G, Hws, Ps, Ls, Ks, W, Wpi, LS, dw, ds, dpi, p, kk, t, gt)
+        _rows_dot(dw, ds, r_stage, r_ptr, e_var, e_val, dcz)
+        for k in range(N + 1):
+            for m in range(NV):
+                wp[k, m] += dw[k, m]
+            for m in range(NXA):
+                pip[k, m] += dpi[k, m]
+        for j in range(ns):
+            sp[j] += ds[j]
+        for r in range(nr):
+            if side[r] != 0:
+                yp[r] += rho * dcz[r] + rho_r[r]
+    if not res <= tol:
+        return POLISH_RESIDUAL
+    return POLISHED

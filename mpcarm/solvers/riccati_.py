@@ -60,6 +60,20 @@ _STATUS = {_k.SOLVED: Status.SOLVED, _k.INACCURATE: Status.SOLVED_INACCURATE,
            _k.INFEASIBLE: Status.PRIMAL_INFEASIBLE, _k.MAX_ITER: Status.MAX_ITER,
            _k.NUMERICAL: Status.NUMERICAL_ERROR}
 NX, NJ = 10, 5
+POLISH_LEVELS = (1e-5, 1e-7)
+"""Interior point tolerances at which a polish is tried before the requested one (if looser than it)."""
+RHO = 1e6
+"""Penalty of the active rows in the polish's regularised KKT system (the scaled QP's Hessian is of order 1)."""
+REFINE = 10
+"""Iterative refinement steps of the polish at most."""
+T0, LAM0 = 100.0, 0.01
+"""The interior point method's start: every row slack and multiplier (of a finite side)."""
+RATIO = 1.0
+"""A row side joins the polish's first active set when its multiplier exceeds RATIO times its slack."""
+ROUNDS = 30
+"""Active sets the polish solves at most (the interior point guess, then primal active-set steps)."""
+_POLISH_WORK = ("Ht", "Hws", "Hsst", "Ps", "Ls", "Ks", "PG", "Mk", "col", "p", "kk", "t", "gt", "W", "Wpi", "zero_b",
+                "S", "LS", "rd", "rds", "re", "cz", "sig", "rho_r", "gw", "gss", "dw", "ds", "dpi", "dcz")
 
 
 class _StageMap:
@@ -200,10 +214,12 @@ class RiccatiBackend(Backend):
             cz=z(nr), sig=z(nr), rho=z(nr), gw=z((N + 1, NV)), gss=z(ns), dw=z((N + 1, NV)), ds=z(ns),
             dpi=z((N + 1, NXA)), dcz=z(nr), dtl=z(nr), dtu=z(nr), dll=z(nr), dlu=z(nr), atw=z((N + 1, NV)),
             ats=z(ns), yr=z(nr), info=z(4))
+        self._polish_work = {k: self._work['rho' if k == 'rho_r' else k] for k in _POLISH_WORK}
+        self._polish = dict(wp=z((N + 1, NV)), sp=z(ns), pip=z((N + 1, NXA)), yp=z(nr),
+                            side=np.zeros(nr, dtype=np.int64), bnd=z(nr), wc=z((N + 1, NV)),
+                            sc=z(ns), czc=z(nr))
         self._has_l = np.zeros(nr, dtype=np.bool_)
         self._has_u = np.zeros(nr, dtype=np.bool_)
-        self._y = np.zeros(qp.m)
-        self._x = np.zeros(qp.n)
         self._nd = nd
         self._setup_once = time.perf_counter() - t0
         self._load(qp)
@@ -239,28 +255,45 @@ class RiccatiBackend(Backend):
         for key in ("w", "s", "pi"):  # a cold start (see the module docstring)
             it[key][:] = 0.0
         for key in ("tl", "tu"):
-            it[key][:] = 1.0
-        it["laml"][:] = self._has_l  # unit multipliers on the finite sides, none on the free ones
-        it["lamu"][:] = self._has_u
+            it[key][:] = T0
+        it["laml"][:] = self._has_l * LAM0  # multipliers on the finite sides only
+        it["lamu"][:] = self._has_u * LAM0
         st = self.settings
-        code = _k.ipm(d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr, mp.e_var, d["e_val"],
-                      d["lo"], d["hi"], self._has_l, self._has_u, float(st.eps_abs), float(st.eps_rel),
-                      int(st.max_iter), **it, **wk)
+        eps = float(st.eps_abs)
+        polished, used, outcomes = False, 0, []
+        for level in [e for e in POLISH_LEVELS if e > eps] + [eps]:
+            code = _k.ipm(d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr, mp.e_var,
+                          d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, level, max(level, float(st.eps_rel)),
+                          int(st.max_iter) - used, **it, **wk)
+            used += int(wk["info"][0])
+            if code != _k.SOLVED:
+                break
+            outcome = _k.polish(d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr, mp.e_var,
+                                d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, eps, RHO, REFINE, ROUNDS, RATIO,
+                                **it, **self._polish, **self._polish_work)
+            outcomes.append(int(outcome))
+            polished = outcome == _k.POLISHED
+            if polished:
+                break
         info = wk["info"]
         status = _STATUS[int(code)]
-        raw = {"primal_residual": float(info[1]), "dual_residual": float(info[2]), "mu": float(info[3])}
+        raw = {"primal_residual": float(info[1]), "dual_residual": float(info[2]), "mu": float(info[3]),
+               "polished": polished, "polish_outcomes": outcomes}
         if not status.ok:
-            return Solution(status=status, iterations=int(info[0]), setup_time=self._setup_time,
+            return Solution(status=status, iterations=used, setup_time=self._setup_time,
                             solve_time=time.perf_counter() - t0, raw=raw)
-        x, y = self._x, self._y
-        N, w = mp.N, it["w"]
+        if polished:
+            pol = self._polish
+            w, s, pi, yrow = pol["wp"], pol["sp"], pol["pip"], pol["yp"]
+        else:
+            w, s, pi, yrow = it["w"], it["s"], it["pi"], it["lamu"] - it["laml"]
+        x, y = np.empty(mp.n), np.empty(mp.m)
+        N = mp.N
         x[: mp.u_off] = w[1:, :NX].ravel()
         x[mp.u_off: mp.s_off] = w[:N, _k.NXA:].ravel()
-        x[mp.s_off:] = it["s"]
-        alpha = self.qp.A.data[mp.d_alpha]
-        y[: self._nd] = -it["pi"][1:, :NX].ravel() / alpha
-        y[self._nd:] = it["lamu"] - it["laml"]
-        x, y = x.copy(), y.copy()
+        x[mp.s_off:] = s
+        y[: self._nd] = -pi[1:, :NX].ravel() / self.qp.A.data[mp.d_alpha]
+        y[self._nd:] = yrow
         obj = float(0.5 * x @ self.qp.hess_dot(x) + self.qp.q @ x)
-        return Solution(status=status, x=x, y=y, obj=obj, iterations=int(info[0]), setup_time=self._setup_time,
+        return Solution(status=status, x=x, y=y, obj=obj, iterations=used, setup_time=self._setup_time,
                         solve_time=time.perf_counter() - t0, raw=raw)
