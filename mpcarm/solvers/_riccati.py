@@ -30,6 +30,10 @@ NV = NXA + NU
 
 SOLVED, INACCURATE, INFEASIBLE, MAX_ITER, NUMERICAL = 0, 1, 2, 3, 4
 """Status codes of :func:`ipm`."""
+INFEASIBLE_Y = 1e4
+"""The multipliers' size (inf-norm) above which the iterates are tested for a certificate of infeasibility."""
+INFEASIBLE_EPS = 1e-6
+"""Relative tolerance of that test (:func:`_infeasible`)."""
 POLISHED, POLISH_SINGULAR, POLISH_RESIDUAL, POLISH_VIOLATED, POLISH_SIGN = 0, 1, 2, 3, 4
 """Outcomes of :func:`polish`: accepted; a singular KKT system; residuals not reached; a row
 left out violated; an active row's multiplier of the wrong sign."""
@@ -497,6 +501,9 @@ def ipm(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.nda
             if has_u[r]:
                 tu[r] += alpha * dtu[r]
                 lamu[r] += alpha * dlu[r]
+    if status == NUMERICAL and res_p > tol_p and _infeasible(G, b, pi, r_stage, r_ptr, e_var, e_val, lo, hi, has_l,
+                                                             has_u, laml, lamu, yr, atw, ats):
+        status = INFEASIBLE  # the factorisation failed on diverging multipliers that certify it
     info[0] = it
     info[1] = res_p
     info[2] = res_d
@@ -509,14 +516,15 @@ def _infeasible(G: np.ndarray, b: np.ndarray, pi: np.ndarray, r_stage: np.ndarra
                 e_var: np.ndarray, e_val: np.ndarray, lo: np.ndarray, hi: np.ndarray, has_l: np.ndarray,
                 has_u: np.ndarray, laml: np.ndarray, lamu: np.ndarray, yr: np.ndarray, atw: np.ndarray,
                 ats: np.ndarray) -> bool:
-    """The current multipliers are a Farkas certificate of infeasible rows (to a relative 1e-7).
+    """The current multipliers are a Farkas certificate of infeasible rows (to :data:`INFEASIBLE_EPS`).
 
     With ``y`` the multipliers of all the constraints (``-pi`` of the dynamics ``x_{k+1} - G_k w_k
     = b_k``, ``lamu - laml`` of the rows), the rows are infeasible when ``A' y = 0`` and
     ``sum b' y_dyn + hi' lamu - lo' laml < 0`` (OSQP's test, on the iterate). Both are checked
-    relative to ``|y|``, which diverges on an infeasible problem; ``|y|`` must also exceed 1e6 (the
-    multipliers of this scaled QP are small on its feasible problems), so that a feasible
-    problem with large, nearly cancelling multipliers is not taken for an infeasible one.
+    relative to ``|y|``, which diverges on an infeasible problem; ``|y|`` must also exceed
+    :data:`INFEASIBLE_Y` (the multipliers of this scaled QP are small on its feasible problems),
+    so that a feasible problem with large, nearly cancelling multipliers is not taken for an
+    infeasible one.
     """
     N = G.shape[0]
     ny = 0.0
@@ -532,9 +540,9 @@ def _infeasible(G: np.ndarray, b: np.ndarray, pi: np.ndarray, r_stage: np.ndarra
             support += hi[r] * lamu[r]
         if has_l[r]:
             support -= lo[r] * laml[r]
-    if not ny > 1e6:
+    if not ny > INFEASIBLE_Y:
         return False
-    eps = 1e-7 * ny
+    eps = INFEASIBLE_EPS * ny
     if not support < -eps:
         return False
     atw[:] = 0.0
