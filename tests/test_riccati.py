@@ -68,6 +68,17 @@ def _daqp(qp: QP):  # noqa: ANN202
     return be.solve()
 
 
+def _infeasible(qp: QP, ref) -> bool:  # noqa: ANN001
+    """DAQP's answer is infeasible; where DAQP fails (it does on some nearly singular QPs), Clarabel's."""
+    if ref.status.ok:
+        return False
+    if ref.status is Status.PRIMAL_INFEASIBLE:
+        return True
+    be = get_backend("clarabel", SolverSettings.tight("clarabel"))
+    be.setup(qp)
+    return be.solve().status is Status.PRIMAL_INFEASIBLE
+
+
 def _riccati(qp: QP, settings: SolverSettings | None = None):  # noqa: ANN202
     be = get_backend("riccati", settings or SolverSettings.tight("riccati"))
     be.setup(qp)
@@ -113,7 +124,7 @@ def test_it_agrees_with_daqp_on_random_stage_problems():
         pb = _random_problem(rng, N, (0, 10, 15)[trial % 3], trial % 2 == 0, (0.3, 3.0)[trial % 4 >= 2], soft)
         qs, qc = make_builder("sparse", pb.layout).update(pb), _condensed(pb)
         ref, sol = _daqp(qc), _riccati(qs)
-        if ref.status is Status.PRIMAL_INFEASIBLE:
+        if _infeasible(qs, ref):
             assert sol.status is Status.PRIMAL_INFEASIBLE, (trial, sol.status, sol.raw)
             infeasible += 1
             continue
@@ -202,7 +213,7 @@ def test_horizons_of_one_to_six_and_free_bounds(seed, N, terminal, u_prev, soft)
         p = replace(pb, layout=layout)
         qs, qc = make_builder("sparse", layout).update(p), _condensed(p)
         ref = _daqp(qc)
-        if ref.status is Status.PRIMAL_INFEASIBLE:
+        if _infeasible(qs, ref):
             assert _riccati(qs).status is Status.PRIMAL_INFEASIBLE
             continue
         _check_against(qs, _riccati(qs), qc, ref)

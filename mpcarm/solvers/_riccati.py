@@ -332,7 +332,8 @@ def ipm(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.nda
         rd: np.ndarray, rds: np.ndarray, re: np.ndarray, rl: np.ndarray, ru: np.ndarray, cz: np.ndarray,
         sig: np.ndarray, rho: np.ndarray, gw: np.ndarray, gss: np.ndarray, dw: np.ndarray, ds: np.ndarray,
         dpi: np.ndarray, dcz: np.ndarray, dtl: np.ndarray, dtu: np.ndarray, dll: np.ndarray, dlu: np.ndarray,
-        atw: np.ndarray, ats: np.ndarray, yr: np.ndarray, info: np.ndarray) -> int:
+        atw: np.ndarray, ats: np.ndarray, yr: np.ndarray, ind_l: np.ndarray, ind_u: np.ndarray,
+        info: np.ndarray) -> int:
     """Mehrotra predictor-corrector interior point method on the stage QP (see the module docstring).
 
     Rows ``lo <= c'z <= hi`` with slacks ``tl = c'z - lo``, ``tu = hi - c'z`` on their finite sides
@@ -341,8 +342,10 @@ def ipm(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.nda
     dynamics, rows and stationarity residuals are within ``eps_abs + eps_rel * scale`` and the
     mean complementarity within ``eps_abs``; or when the multipliers certify that the rows are
     infeasible (the Farkas test of :func:`_infeasible`); or after ``max_iter`` iterations.
-    ``info`` receives (iterations, primal residual, dual residual, mu). The remaining arguments
-    are workspaces. Returns a status code (:data:`SOLVED` ...).
+    ``info`` receives (iterations, primal residual, dual residual, mu); ``ind_l``, ``ind_u`` the
+    Tapia indicators of the last step (``dt/t - dlam/lam``, negative for a side that is becoming
+    active, whatever the rows' scaling). The remaining arguments are workspaces. Returns a status
+    code (:data:`SOLVED` ...).
     """
     N = G.shape[0]
     ns = len(s)
@@ -496,9 +499,11 @@ def ipm(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.nda
             s[j] += alpha * ds[j]
         for r in range(nr):
             if has_l[r]:
+                ind_l[r] = dtl[r] / tl[r] - dll[r] / laml[r]  # < 0: t falls faster than lam (Tapia)
                 tl[r] += alpha * dtl[r]
                 laml[r] += alpha * dll[r]
             if has_u[r]:
+                ind_u[r] = dtu[r] / tu[r] - dlu[r] / lamu[r]
                 tu[r] += alpha * dtu[r]
                 lamu[r] += alpha * dlu[r]
     if status == NUMERICAL and res_p > tol_p and _infeasible(G, b, pi, r_stage, r_ptr, e_var, e_val, lo, hi, has_l,
@@ -655,15 +660,17 @@ def polish(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.
            refine: int, rounds: int, ratio: float, w: np.ndarray, s: np.ndarray, pi: np.ndarray, tl: np.ndarray,
            tu: np.ndarray, laml: np.ndarray, lamu: np.ndarray, wp: np.ndarray, sp: np.ndarray, pip: np.ndarray,
            yp: np.ndarray, side: np.ndarray, bnd: np.ndarray, wc: np.ndarray, sc: np.ndarray, czc: np.ndarray,
-           Ht: np.ndarray, Hws: np.ndarray, Hsst: np.ndarray, Ps: np.ndarray, Ls: np.ndarray, Ks: np.ndarray,
+           ind_l: np.ndarray, ind_u: np.ndarray, Ht: np.ndarray, Hws: np.ndarray, Hsst: np.ndarray, Ps: np.ndarray,
+           Ls: np.ndarray, Ks: np.ndarray,
            PG: np.ndarray, Mk: np.ndarray, col: np.ndarray, p: np.ndarray, kk: np.ndarray, t: np.ndarray,
            gt: np.ndarray, W: np.ndarray, Wpi: np.ndarray, zero_b: np.ndarray, S: np.ndarray, LS: np.ndarray,
            rd: np.ndarray, rds: np.ndarray, re: np.ndarray, cz: np.ndarray, sig: np.ndarray, rho_r: np.ndarray,
            gw: np.ndarray, gss: np.ndarray, dw: np.ndarray, ds: np.ndarray, dpi: np.ndarray, dcz: np.ndarray) -> int:
     """The exact solution on the interior point solution's active set, if it is the optimum.
 
-    A row side is taken as active where its multiplier exceeds ``ratio`` times its slack
-    (``lam > ratio t``). The
+    A row side is taken as active where the last step's Tapia indicator says so (``ind < 0``:
+    its slack falls faster than its multiplier; ``ratio <= 0``), or where its multiplier exceeds
+    ``ratio`` times its slack (``lam > ratio t``; depends on the rows' scaling). The
     equality-constrained QP of those rows is solved by iterative refinement of its regularised
     KKT system (``rho``: the rows' penalty, ``refine`` steps at most), each step one back-solve
     of the factorisation of ``H + rho C_A' C_A``. The result (``wp, sp, pip``, row multipliers
@@ -681,8 +688,8 @@ def polish(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.
         side[r] = 0
         sig[r] = 0.0
         yp[r] = 0.0
-        au = has_u[r] and lamu[r] > ratio * tu[r]
-        al = has_l[r] and laml[r] > ratio * tl[r]
+        au = has_u[r] and (ind_u[r] < 0.0 if ratio <= 0.0 else lamu[r] > ratio * tu[r])
+        al = has_l[r] and (ind_l[r] < 0.0 if ratio <= 0.0 else laml[r] > ratio * tl[r])
         if au and (not al or lamu[r] >= laml[r]):
             side[r], bnd[r], sig[r] = 1, hi[r], rho
             yp[r] = lamu[r] - laml[r]

@@ -409,13 +409,13 @@ PROFILES: Mapping[str, SolverProfile] = MappingProxyType({p.name: p for p in (
     SolverProfile(
         # mpcarm's own interior point method with a Riccati recursion over the stages
         # (solvers/riccati_.py): it reads the sparse QP's stage structure and refuses the condensed
-        # one. Default 1e-8: an interior point method's last iterations are cheap, and the fast
-        # move's QPs are flat in U (qu = 1e-3); tight 1e-10, which double precision still reaches
-        # (the complementarity of the active rows bounds it).
+        # one. Default and tight 1e-10: the fast move's QPs are flat in U (qu = 1e-3), and an
+        # interior point solution at 1e-8 whose polish fails is visibly off daqp's first torque
+        # (0.3 N m, tests/test_riccati.py); the last iterations are cheap.
         name="riccati",
         preferred_formulation="sparse",
         poor_formulations={"condensed": RICCATI_ON_CONDENSED},
-        default=Tolerances(1e-8, 1e-8, 100),
+        default=Tolerances(1e-10, 1e-10, 200),
         tight=Tolerances(1e-10, 1e-10, 200),
         routes={"native": Route()},
     ),

@@ -68,12 +68,14 @@ REFINE = 10
 """Iterative refinement steps of the polish at most."""
 T0, LAM0 = 100.0, 0.01
 """The interior point method's start: every row slack and multiplier (of a finite side)."""
-RATIO = 1.0
-"""A row side joins the polish's first active set when its multiplier exceeds RATIO times its slack."""
-ROUNDS = 30
+RATIO = 0.0
+"""0: a row side joins the polish's first active set by its Tapia indicator; > 0: when its multiplier
+exceeds RATIO times its slack (scale-dependent: the multipliers of the scaled QP are small)."""
+ROUNDS = 5
 """Active sets the polish solves at most (the interior point guess, then primal active-set steps)."""
 _POLISH_WORK = ("Ht", "Hws", "Hsst", "Ps", "Ls", "Ks", "PG", "Mk", "col", "p", "kk", "t", "gt", "W", "Wpi", "zero_b",
-                "S", "LS", "rd", "rds", "re", "cz", "sig", "rho_r", "gw", "gss", "dw", "ds", "dpi", "dcz")
+                "S", "LS", "rd", "rds", "re", "cz", "sig", "rho_r", "gw", "gss", "dw", "ds", "dpi", "dcz", "ind_l",
+                "ind_u")
 
 
 class _StageMap:
@@ -213,7 +215,7 @@ class RiccatiBackend(Backend):
             S=z((ns, ns)), LS=z((ns, ns)), rd=z((N + 1, NV)), rds=z(ns), re=z((N, NXA)), rl=z(nr), ru=z(nr),
             cz=z(nr), sig=z(nr), rho=z(nr), gw=z((N + 1, NV)), gss=z(ns), dw=z((N + 1, NV)), ds=z(ns),
             dpi=z((N + 1, NXA)), dcz=z(nr), dtl=z(nr), dtu=z(nr), dll=z(nr), dlu=z(nr), atw=z((N + 1, NV)),
-            ats=z(ns), yr=z(nr), info=z(4))
+            ats=z(ns), yr=z(nr), ind_l=z(nr), ind_u=z(nr), info=z(4))
         self._polish_work = {k: self._work['rho' if k == 'rho_r' else k] for k in _POLISH_WORK}
         self._polish = dict(wp=z((N + 1, NV)), sp=z(ns), pip=z((N + 1, NXA)), yp=z(nr),
                             side=np.zeros(nr, dtype=np.int64), bnd=z(nr), wc=z((N + 1, NV)),
