@@ -109,7 +109,7 @@ def _check_against(qp: QP, sol, ref_qp: QP, ref) -> None:  # noqa: ANN001
 def test_the_backend_is_registered_with_a_profile():
     assert "riccati" in available()
     be = get_backend("riccati")
-    assert be.preferred_formulation == "sparse" and "condensed" in be.poor_formulations
+    assert be.preferred_formulation == "sparse"
     assert be.settings.eps_abs == SolverSettings.default("riccati").eps_abs
 
 

@@ -233,9 +233,6 @@ HIGHS_ON_SPARSE = ("HiGHS 1.16 stops with 'Solve error' on most of the fast move
 PROXQP_CVXPY_ON_CONDENSED = ("ProxQP through CVXPY reports some of the fast move's condensed QPs infeasible (CVXPY "
                              "passes it no infeasibility settings, which the qpsolvers route sets); see docs/results/")
 
-RICCATI_ON_CONDENSED = ("the riccati backend solves the sparse formulation by its stages; the condensed QP has "
-                        "none (its set-up refuses it)")
-
 _IP_TIGHT = Tolerances(1e-12, 1e-12, 200000)
 # The interior point solvers: the fast move's QPs are flat in U (qu = 1e-3), and a relative gap
 # of 1e-10 still leaves U visibly off the other backends' solution.
@@ -408,13 +405,13 @@ PROFILES: Mapping[str, SolverProfile] = MappingProxyType({p.name: p for p in (
     ),
     SolverProfile(
         # mpcarm's own interior point method with a Riccati recursion over the stages
-        # (solvers/riccati_.py): it reads the sparse QP's stage structure and refuses the condensed
-        # one. Default and tight 1e-10: the fast move's QPs are flat in U (qu = 1e-3), and an
-        # interior point solution at 1e-8 whose polish fails is visibly off daqp's first torque
-        # (0.3 N m, tests/test_riccati.py); the last iterations are cheap.
+        # (solvers/riccati_.py): it reads the sparse QP's stage structure; its set-up refuses the
+        # condensed QP (a ParameterError, not a known failure: no poor formulation is listed).
+        # Default and tight 1e-10: the fast move's QPs are flat in U (qu = 1e-3), and an interior
+        # point solution at 1e-8 whose polish fails is visibly off daqp's first torque
+        # (tests/test_riccati.py, the closed loop); the last iterations are cheap.
         name="riccati",
         preferred_formulation="sparse",
-        poor_formulations={"condensed": RICCATI_ON_CONDENSED},
         default=Tolerances(1e-10, 1e-10, 200),
         tight=Tolerances(1e-10, 1e-10, 200),
         routes={"native": Route()},
