@@ -193,11 +193,14 @@ def factor(Ht: np.ndarray, G: np.ndarray, Ps: np.ndarray, Ls: np.ndarray, Ks: np
 
 @njit(cache=True)
 def back_solve(gv: np.ndarray, bv: np.ndarray, G: np.ndarray, Ps: np.ndarray, Ls: np.ndarray, Ks: np.ndarray,
-               dw: np.ndarray, dpi: np.ndarray, p: np.ndarray, kk: np.ndarray, t: np.ndarray, gt: np.ndarray) -> None:
+               dw: np.ndarray, dpi: np.ndarray, p: np.ndarray, kk: np.ndarray, t: np.ndarray, gt: np.ndarray,
+               has_b: bool = True) -> None:
     """Solve ``min sum_k w_k' Ht_k w_k / 2 + gv_k' w_k  s.t.  x_{k+1} = G_k w_k + bv_k, x_0 = 0``.
 
     With the factorisation of :func:`factor`; returns the minimiser ``dw`` (N+1, 20) and the
     dynamics multipliers ``dpi`` (``dpi[k]`` of ``x_k``, the gradient of the cost to go).
+    ``has_b=False`` takes ``bv = 0`` (the slacks' columns of the Schur complement). The products
+    with ``G_k`` skip its zeros (about half of it: the previous move enters no dynamics row).
     """
     N = G.shape[0]
     for i in range(NXA):
@@ -207,20 +210,24 @@ def back_solve(gv: np.ndarray, bv: np.ndarray, G: np.ndarray, Ps: np.ndarray, Ls
         P = Ps[k + 1]
         for i in range(NXA):
             v = p[k + 1, i]
-            for j in range(NXA):
-                v += P[i, j] * bv[k, j]
+            if has_b:
+                for j in range(NXA):
+                    v += P[i, j] * bv[k, j]
             t[i] = v
         for j in range(NV):
-            v = 0.0
-            for m in range(NXA):
-                v += Gk[m, j] * t[m]
-            gt[j] = v
+            gt[j] = gv[k, j]
+        for m in range(NXA):
+            tm = t[m]
+            for j in range(NV):
+                gm = Gk[m, j]
+                if gm != 0.0:
+                    gt[j] += gm * tm
         for a in range(NU):
-            kk[k, a] = gv[k, NXA + a] + gt[NXA + a]
+            kk[k, a] = gt[NXA + a]
         if k > 0:
             K = Ks[k]
             for i in range(NXA):
-                v = gv[k, i] + gt[i]
+                v = gt[i]
                 for a in range(NU):
                     v += K[a, i] * kk[k, a]
                 p[k, i] = v
@@ -234,13 +241,16 @@ def back_solve(gv: np.ndarray, bv: np.ndarray, G: np.ndarray, Ps: np.ndarray, Ls
         Gk = G[k]
         for a in range(NU):
             v = kk[k, a]
-            for j in range(NXA):
-                v += K[a, j] * dw[k, j]
+            if k > 0:
+                for j in range(NXA):
+                    v += K[a, j] * dw[k, j]
             dw[k, NXA + a] = v
         for i in range(NXA):
-            v = bv[k, i]
+            v = bv[k, i] if has_b else 0.0
             for j in range(NV):
-                v += Gk[i, j] * dw[k, j]
+                gij = Gk[i, j]
+                if gij != 0.0:
+                    v += gij * dw[k, j]
             dw[k + 1, i] = v
         P = Ps[k + 1]
         for i in range(NXA):
@@ -488,6 +498,8 @@ def ipm(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.nda
                 mu_aff = gap_aff / n_sides
                 ratio = mu_aff / mu if mu > 0.0 else 0.0
                 sigma_mu = ratio * ratio * ratio * mu
+                if mu < res_d:  # keep centred while stationarity lags (else mu collapses first)
+                    sigma_mu = max(sigma_mu, 0.3 * mu)
         alpha = min(1.0, 0.995 * alpha) if n_sides else 1.0
         # -- the step ------------------------------------------------------------------------
         for k in range(N + 1):
@@ -607,7 +619,7 @@ def _newton_matrix(H: np.ndarray, Hss: np.ndarray, r_stage: np.ndarray, r_ptr: n
     if ns == 0:
         return True
     for j in range(ns):
-        back_solve(Hws[j], zero_b, G, Ps, Ls, Ks, W[j], Wpi[j], p, kk, t, gt)
+        back_solve(Hws[j], zero_b, G, Ps, Ls, Ks, W[j], Wpi[j], p, kk, t, gt, False)
     for i in range(ns):
         for j in range(ns):
             v = Hsst[i, j]

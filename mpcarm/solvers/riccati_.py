@@ -60,14 +60,16 @@ _STATUS = {_k.SOLVED: Status.SOLVED, _k.INACCURATE: Status.SOLVED_INACCURATE,
            _k.INFEASIBLE: Status.PRIMAL_INFEASIBLE, _k.MAX_ITER: Status.MAX_ITER,
            _k.NUMERICAL: Status.NUMERICAL_ERROR}
 NX, NJ = 10, 5
-POLISH_LEVELS = (1e-5, 1e-7)
+POLISH_LEVELS = ()
 """Interior point tolerances at which a polish is tried before the requested one (if looser than it)."""
 RHO = 1e6
 """Penalty of the active rows in the polish's regularised KKT system (the scaled QP's Hessian is of order 1)."""
 REFINE = 10
 """Iterative refinement steps of the polish at most."""
-T0, LAM0 = 100.0, 0.01
-"""The interior point method's start: every row slack and multiplier (of a finite side)."""
+T0, LAM0 = 0.1, 0.01
+"""The interior point method's start: the row slacks of ``z = 0`` (at least T0), multipliers LAM0 (finite
+sides). Tuned on the fast move's QPs: 13 to 16 iterations, against 18 for unit-scale slacks of 100 and 30
+to 80 for slacks of 1 to 10."""
 RATIO = 0.0
 """0: a row side joins the polish's first active set by its Tapia indicator; > 0: when its multiplier
 exceeds RATIO times its slack (scale-dependent: the multipliers of the scaled QP are small)."""
@@ -256,8 +258,8 @@ class RiccatiBackend(Backend):
         d, it, wk, mp = self._data, self._iterate, self._work, self._map
         for key in ("w", "s", "pi"):  # a cold start (see the module docstring)
             it[key][:] = 0.0
-        for key in ("tl", "tu"):
-            it[key][:] = T0
+        np.maximum(-np.where(self._has_l, d["lo"], 0.0), T0, out=it["tl"])  # the slacks of z = 0, at least T0
+        np.maximum(np.where(self._has_u, d["hi"], 0.0), T0, out=it["tu"])
         it["laml"][:] = self._has_l * LAM0  # multipliers on the finite sides only
         it["lamu"][:] = self._has_u * LAM0
         st = self.settings
