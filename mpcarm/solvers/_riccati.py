@@ -11,7 +11,9 @@ QP is the backend's.
 
 One iteration (:func:`ipm`) factors the Newton system of the barrier problem by a Riccati
 recursion over the stages, O(N) in time and memory, and eliminates the slacks by a Schur
-complement (``ns`` extra back-solves of the same factorisation, then an ``ns x ns`` Cholesky).
+complement: their ``ns`` columns are carried through the same backward recursion (what ``ns``
+back-solves of the factorisation would give, at about a quarter of their cost), then an
+``ns x ns`` Cholesky.
 Every array is allocated by the caller once (the backend's set-up); the iteration allocates
 nothing.
 """
@@ -191,79 +193,6 @@ def factor(Ht: np.ndarray, G: np.ndarray, Ps: np.ndarray, Ls: np.ndarray, Ks: np
     return True
 
 
-@njit(cache=True)
-def back_solve(gv: np.ndarray, bv: np.ndarray, G: np.ndarray, Ps: np.ndarray, Ls: np.ndarray, Ks: np.ndarray,
-               dw: np.ndarray, dpi: np.ndarray, p: np.ndarray, kk: np.ndarray, t: np.ndarray, gt: np.ndarray,
-               has_b: bool = True) -> None:
-    """Solve ``min sum_k w_k' Ht_k w_k / 2 + gv_k' w_k  s.t.  x_{k+1} = G_k w_k + bv_k, x_0 = 0``.
-
-    With the factorisation of :func:`factor`; returns the minimiser ``dw`` (N+1, 20) and the
-    dynamics multipliers ``dpi`` (``dpi[k]`` of ``x_k``, the gradient of the cost to go).
-    ``has_b=False`` takes ``bv = 0`` (the slacks' columns of the Schur complement). The products
-    with ``G_k`` skip its zeros (about half of it: the previous move enters no dynamics row).
-    """
-    N = G.shape[0]
-    for i in range(NXA):
-        p[N, i] = gv[N, i]
-    for k in range(N - 1, -1, -1):
-        Gk = G[k]
-        P = Ps[k + 1]
-        for i in range(NXA):
-            v = p[k + 1, i]
-            if has_b:
-                for j in range(NXA):
-                    v += P[i, j] * bv[k, j]
-            t[i] = v
-        for j in range(NV):
-            gt[j] = gv[k, j]
-        for m in range(NXA):
-            tm = t[m]
-            for j in range(NV):
-                gm = Gk[m, j]
-                if gm != 0.0:
-                    gt[j] += gm * tm
-        for a in range(NU):
-            kk[k, a] = gt[NXA + a]
-        if k > 0:
-            K = Ks[k]
-            for i in range(NXA):
-                v = gt[i]
-                for a in range(NU):
-                    v += K[a, i] * kk[k, a]
-                p[k, i] = v
-        _cho_solve(Ls[k], NU, kk[k])
-        for a in range(NU):
-            kk[k, a] = -kk[k, a]
-    for i in range(NXA):
-        dw[0, i] = 0.0
-    for k in range(N):
-        K = Ks[k]
-        Gk = G[k]
-        for a in range(NU):
-            v = kk[k, a]
-            if k > 0:
-                for j in range(NXA):
-                    v += K[a, j] * dw[k, j]
-            dw[k, NXA + a] = v
-        for i in range(NXA):
-            v = bv[k, i] if has_b else 0.0
-            for j in range(NV):
-                gij = Gk[i, j]
-                if gij != 0.0:
-                    v += gij * dw[k, j]
-            dw[k + 1, i] = v
-        P = Ps[k + 1]
-        for i in range(NXA):
-            v = p[k + 1, i]
-            for j in range(NXA):
-                v += P[i, j] * dw[k + 1, j]
-            dpi[k + 1, i] = v
-    for a in range(NU):
-        dw[N, NXA + a] = 0.0
-    for i in range(NXA):
-        dpi[0, i] = 0.0
-
-
 # -- rows ----------------------------------------------------------------------------------------------
 @njit(cache=True)
 def _rows_dot(w: np.ndarray, s: np.ndarray, r_stage: np.ndarray, r_ptr: np.ndarray, e_var: np.ndarray,
@@ -338,7 +267,7 @@ def ipm(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.nda
         laml: np.ndarray, lamu: np.ndarray,
         Ht: np.ndarray, Hws: np.ndarray, Hsst: np.ndarray, Ps: np.ndarray, Ls: np.ndarray, Ks: np.ndarray,
         PG: np.ndarray, Mk: np.ndarray, col: np.ndarray, p: np.ndarray, kk: np.ndarray, t: np.ndarray,
-        gt: np.ndarray, W: np.ndarray, Wpi: np.ndarray, zero_b: np.ndarray, S: np.ndarray, LS: np.ndarray,
+        gt: np.ndarray, Gam: np.ndarray, KS: np.ndarray, Fw: np.ndarray, S: np.ndarray, LS: np.ndarray,
         rd: np.ndarray, rds: np.ndarray, re: np.ndarray, rl: np.ndarray, ru: np.ndarray, cz: np.ndarray,
         sig: np.ndarray, rho: np.ndarray, gw: np.ndarray, gss: np.ndarray, dw: np.ndarray, ds: np.ndarray,
         dpi: np.ndarray, dcz: np.ndarray, dtl: np.ndarray, dtu: np.ndarray, dll: np.ndarray, dlu: np.ndarray,
@@ -442,7 +371,7 @@ def ipm(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.nda
                 v += lamu[r] / tu[r]
             sig[r] = v
         if not _newton_matrix(H, Hss, r_stage, r_ptr, e_var, e_val, sig, G, Ht, Hws, Hsst, Ps, Ls, Ks, PG, Mk,
-                              col, p, kk, t, gt, W, Wpi, zero_b, S, LS):
+                              col, p, kk, t, gt, Gam, KS, Fw, S, LS):
             status = NUMERICAL
             break
         # -- predictor (affine) and corrector -----------------------------------------------------
@@ -465,7 +394,7 @@ def ipm(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.nda
             gw[:] = rd
             gss[:] = rds
             _rows_transpose_add(rho, r_stage, r_ptr, e_var, e_val, gw, gss)
-            _newton_solve(gw, gss, re, G, Hws, Ps, Ls, Ks, W, Wpi, LS, dw, ds, dpi, p, kk, t, gt)
+            _newton_solve(gw, gss, re, G, Hws, Ps, Ls, Ks, Gam, KS, LS, dw, ds, dpi, p, kk, t, gt)
             _rows_dot(dw, ds, r_stage, r_ptr, e_var, e_val, dcz)
             for r in range(nr):
                 if has_l[r]:
@@ -592,9 +521,17 @@ def _infeasible(G: np.ndarray, b: np.ndarray, pi: np.ndarray, r_stage: np.ndarra
 def _newton_matrix(H: np.ndarray, Hss: np.ndarray, r_stage: np.ndarray, r_ptr: np.ndarray, e_var: np.ndarray,
                    e_val: np.ndarray, sig: np.ndarray, G: np.ndarray, Ht: np.ndarray, Hws: np.ndarray,
                    Hsst: np.ndarray, Ps: np.ndarray, Ls: np.ndarray, Ks: np.ndarray, PG: np.ndarray, Mk: np.ndarray,
-                   col: np.ndarray, p: np.ndarray, kk: np.ndarray, t: np.ndarray, gt: np.ndarray, W: np.ndarray,
-                   Wpi: np.ndarray, zero_b: np.ndarray, S: np.ndarray, LS: np.ndarray) -> bool:
-    """Factor ``H + C' diag(sig) C`` (stages by Riccati, the slacks by their Schur complement)."""
+                   col: np.ndarray, p: np.ndarray, kk: np.ndarray, t: np.ndarray, gt: np.ndarray, Gam: np.ndarray,
+                   KS: np.ndarray, Fw: np.ndarray, S: np.ndarray, LS: np.ndarray) -> bool:
+    """Factor ``H + C' diag(sig) C``: the stages by Riccati, the slacks by their Schur complement.
+
+    The slacks' columns ``F`` (``Hws``: how the rows couple the slacks with each stage) are carried
+    through the same backward recursion as a parameter of the cost to go,
+    ``V_k(x, s) = x'P_k x/2 + x'Gam_k s + ...``: ``KS_k = -(R + B'PB)^-1 (F_u + B'Gam_{k+1})`` (the
+    moves' response to the slacks) and ``Gam_k = F_x + A'Gam_{k+1} + K_k'(F_u + B'Gam_{k+1})``. Their
+    sum ``S = Hss - F'K^-1 F`` (the Schur complement of the stage system, what ``ns`` back-solves
+    would give) is factored by Cholesky into ``LS``. ``Fw`` is a workspace.
+    """
     N = G.shape[0]
     ns = Hss.shape[0]
     Ht[:] = H
@@ -618,16 +555,43 @@ def _newton_matrix(H: np.ndarray, Hss: np.ndarray, r_stage: np.ndarray, r_ptr: n
         return False
     if ns == 0:
         return True
-    for j in range(ns):
-        back_solve(Hws[j], zero_b, G, Ps, Ls, Ks, W[j], Wpi[j], p, kk, t, gt, False)
-    for i in range(ns):
+    for i in range(NXA):
         for j in range(ns):
-            v = Hsst[i, j]
-            for k in range(N + 1):
-                for m in range(NV):
-                    v += Hws[i, k, m] * W[j, k, m]
-            S[i, j] = v
-    for i in range(ns):
+            Gam[N, i, j] = Hws[j, N, i]
+    S[:] = Hsst
+    for k in range(N - 1, -1, -1):
+        Gk = G[k]
+        Gn = Gam[k + 1]
+        for v in range(NV):  # Fw = F_k + G_k' Gam_{k+1}
+            for j in range(ns):
+                Fw[v, j] = Hws[j, k, v]
+        for m in range(NXA):
+            for v in range(NV):
+                gmv = Gk[m, v]
+                if gmv != 0.0:
+                    for j in range(ns):
+                        Fw[v, j] += gmv * Gn[m, j]
+        for j in range(ns):
+            for a in range(NU):
+                col[a] = Fw[NXA + a, j]
+            _cho_solve(Ls[k], NU, col)
+            for a in range(NU):
+                KS[k, a, j] = -col[a]
+        for i in range(ns):
+            for j in range(ns):
+                v = 0.0
+                for a in range(NU):
+                    v += Fw[NXA + a, i] * KS[k, a, j]
+                S[i, j] += v
+        if k > 0:
+            K = Ks[k]
+            for i in range(NXA):
+                for j in range(ns):
+                    v = Fw[i, j]
+                    for a in range(NU):
+                        v += K[a, i] * Fw[NXA + a, j]
+                    Gam[k, i, j] = v
+    for i in range(ns):  # symmetric up to round-off
         for j in range(i):
             v = 0.5 * (S[i, j] + S[j, i])
             S[i, j] = v
@@ -637,32 +601,93 @@ def _newton_matrix(H: np.ndarray, Hss: np.ndarray, r_stage: np.ndarray, r_ptr: n
 
 @njit(cache=True)
 def _newton_solve(gw: np.ndarray, gss: np.ndarray, re: np.ndarray, G: np.ndarray, Hws: np.ndarray,
-                  Ps: np.ndarray, Ls: np.ndarray, Ks: np.ndarray, W: np.ndarray, Wpi: np.ndarray, LS: np.ndarray,
+                  Ps: np.ndarray, Ls: np.ndarray, Ks: np.ndarray, Gam: np.ndarray, KS: np.ndarray, LS: np.ndarray,
                   dw: np.ndarray, ds: np.ndarray, dpi: np.ndarray, p: np.ndarray, kk: np.ndarray, t: np.ndarray,
                   gt: np.ndarray) -> None:
     """The step of the system :func:`_newton_matrix` factored, for the residuals ``gw``, ``gss``, ``re``.
 
-    ``gw``, ``gss``: the stage and slack gradients; ``re``: the dynamics residuals.
+    ``gw``, ``gss``: the stage and slack gradients; ``re``: the dynamics residuals. The backward
+    pass also gathers the slacks' gradient of the cost to go (``Gam' b`` and ``KS' r``), the
+    slacks' step is solved with ``LS``, and the forward pass adds their response (``KS``, ``Gam``).
+    Returns the step ``dw``, ``ds`` and the dynamics multipliers' ``dpi``.
     """
     N = G.shape[0]
     ns = len(ds)
-    back_solve(gw, re, G, Ps, Ls, Ks, dw, dpi, p, kk, t, gt)
-    if ns == 0:
-        return
-    for i in range(ns):
-        v = -gss[i]
-        for k in range(N + 1):
-            for m in range(NV):
-                v -= Hws[i, k, m] * dw[k, m]
-        ds[i] = v
-    _cho_solve(LS, ns, ds)
     for j in range(ns):
-        dsj = ds[j]
-        for k in range(N + 1):
-            for m in range(NV):
-                dw[k, m] += dsj * W[j, k, m]
-            for m in range(NXA):
-                dpi[k, m] += dsj * Wpi[j, k, m]
+        ds[j] = 0.0
+    for i in range(NXA):
+        p[N, i] = gw[N, i]
+    for k in range(N - 1, -1, -1):
+        Gk = G[k]
+        P = Ps[k + 1]
+        for i in range(NXA):
+            v = p[k + 1, i]
+            for j in range(NXA):
+                v += P[i, j] * re[k, j]
+            t[i] = v
+        for j in range(NV):
+            gt[j] = gw[k, j]
+        for m in range(NXA):
+            tm = t[m]
+            for j in range(NV):
+                gm = Gk[m, j]
+                if gm != 0.0:
+                    gt[j] += gm * tm
+        for a in range(NU):
+            kk[k, a] = gt[NXA + a]
+        if k > 0:
+            K = Ks[k]
+            for i in range(NXA):
+                v = gt[i]
+                for a in range(NU):
+                    v += K[a, i] * kk[k, a]
+                p[k, i] = v
+        for j in range(ns):  # the slacks' gradient of the cost to go
+            v = 0.0
+            for i in range(NXA):
+                v += Gam[k + 1, i, j] * re[k, i]
+            for a in range(NU):
+                v += KS[k, a, j] * kk[k, a]
+            ds[j] += v
+        _cho_solve(Ls[k], NU, kk[k])
+        for a in range(NU):
+            kk[k, a] = -kk[k, a]
+    if ns:
+        for j in range(ns):
+            ds[j] = -(gss[j] + ds[j])
+        _cho_solve(LS, ns, ds)
+    for i in range(NXA):
+        dw[0, i] = 0.0
+    for k in range(N):
+        K = Ks[k]
+        Gk = G[k]
+        for a in range(NU):
+            v = kk[k, a]
+            if k > 0:
+                for j in range(NXA):
+                    v += K[a, j] * dw[k, j]
+            for j in range(ns):
+                v += KS[k, a, j] * ds[j]
+            dw[k, NXA + a] = v
+        for i in range(NXA):
+            v = re[k, i]
+            for j in range(NV):
+                gij = Gk[i, j]
+                if gij != 0.0:
+                    v += gij * dw[k, j]
+            dw[k + 1, i] = v
+        P = Ps[k + 1]
+        for i in range(NXA):
+            v = p[k + 1, i]
+            for j in range(NXA):
+                v += P[i, j] * dw[k + 1, j]
+            for j in range(ns):
+                v += Gam[k + 1, i, j] * ds[j]
+            dpi[k + 1, i] = v
+    for a in range(NU):
+        dw[N, NXA + a] = 0.0
+    for i in range(NXA):
+        dpi[0, i] = 0.0
 
 
 @njit(cache=True)
@@ -675,7 +700,7 @@ def polish(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.
            ind_l: np.ndarray, ind_u: np.ndarray, Ht: np.ndarray, Hws: np.ndarray, Hsst: np.ndarray, Ps: np.ndarray,
            Ls: np.ndarray, Ks: np.ndarray,
            PG: np.ndarray, Mk: np.ndarray, col: np.ndarray, p: np.ndarray, kk: np.ndarray, t: np.ndarray,
-           gt: np.ndarray, W: np.ndarray, Wpi: np.ndarray, zero_b: np.ndarray, S: np.ndarray, LS: np.ndarray,
+           gt: np.ndarray, Gam: np.ndarray, KS: np.ndarray, Fw: np.ndarray, S: np.ndarray, LS: np.ndarray,
            rd: np.ndarray, rds: np.ndarray, re: np.ndarray, cz: np.ndarray, sig: np.ndarray, rho_r: np.ndarray,
            gw: np.ndarray, gss: np.ndarray, dw: np.ndarray, ds: np.ndarray, dpi: np.ndarray, dcz: np.ndarray) -> int:
     """The exact solution on the interior point solution's active set, if it is the optimum.
@@ -717,7 +742,7 @@ def polish(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.
     outcome = POLISH_VIOLATED
     for _ in range(rounds):
         outcome = _polish_on(H, g, Hss, gs, G, b, r_stage, r_ptr, e_var, e_val, tol, rho, refine, wp, sp, pip, yp,
-                             side, bnd, Ht, Hws, Hsst, Ps, Ls, Ks, PG, Mk, col, p, kk, t, gt, W, Wpi, zero_b, S, LS,
+                             side, bnd, Ht, Hws, Hsst, Ps, Ls, Ks, PG, Mk, col, p, kk, t, gt, Gam, KS, Fw, S, LS,
                              rd, rds, re, cz, sig, rho_r, gw, gss, dw, ds, dpi, dcz)
         if outcome != POLISHED:
             return outcome
@@ -771,7 +796,7 @@ def _polish_on(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G:
                refine: int, wp: np.ndarray, sp: np.ndarray, pip: np.ndarray, yp: np.ndarray, side: np.ndarray,
                bnd: np.ndarray, Ht: np.ndarray, Hws: np.ndarray, Hsst: np.ndarray, Ps: np.ndarray, Ls: np.ndarray,
                Ks: np.ndarray, PG: np.ndarray, Mk: np.ndarray, col: np.ndarray, p: np.ndarray, kk: np.ndarray,
-               t: np.ndarray, gt: np.ndarray, W: np.ndarray, Wpi: np.ndarray, zero_b: np.ndarray, S: np.ndarray,
+               t: np.ndarray, gt: np.ndarray, Gam: np.ndarray, KS: np.ndarray, Fw: np.ndarray, S: np.ndarray,
                LS: np.ndarray, rd: np.ndarray, rds: np.ndarray, re: np.ndarray, cz: np.ndarray, sig: np.ndarray,
                rho_r: np.ndarray, gw: np.ndarray, gss: np.ndarray, dw: np.ndarray, ds: np.ndarray, dpi: np.ndarray,
                dcz: np.ndarray) -> int:
@@ -780,7 +805,7 @@ def _polish_on(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G:
     ns = len(sp)
     nr = len(side)
     if not _newton_matrix(H, Hss, r_stage, r_ptr, e_var, e_val, sig, G, Ht, Hws, Hsst, Ps, Ls, Ks, PG, Mk, col,
-                          p, kk, t, gt, W, Wpi, zero_b, S, LS):
+                          p, kk, t, gt, Gam, KS, Fw, S, LS):
         return POLISH_SINGULAR
     res = np.inf
     for _ in range(refine + 1):
@@ -818,7 +843,7 @@ def _polish_on(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G:
         gw[:] = rd
         gss[:] = rds
         _rows_transpose_add(rho_r, r_stage, r_ptr, e_var, e_val, gw, gss)
-        _newton_solve(gw, gss, re, G, Hws, Ps, Ls, Ks, W, Wpi, LS, dw, ds, dpi, p, kk, t, gt)
+        _newton_solve(gw, gss, re, G, Hws, Ps, Ls, Ks, Gam, KS, LS, dw, ds, dpi, p, kk, t, gt)
         _rows_dot(dw, ds, r_stage, r_ptr, e_var, e_val, dcz)
         for k in range(N + 1):
             for m in range(NV):

@@ -75,7 +75,7 @@ RATIO = 0.0
 exceeds RATIO times its slack (scale-dependent: the multipliers of the scaled QP are small)."""
 ROUNDS = 5
 """Active sets the polish solves at most (the interior point guess, then primal active-set steps)."""
-_POLISH_WORK = ("Ht", "Hws", "Hsst", "Ps", "Ls", "Ks", "PG", "Mk", "col", "p", "kk", "t", "gt", "W", "Wpi", "zero_b",
+_POLISH_WORK = ("Ht", "Hws", "Hsst", "Ps", "Ls", "Ks", "PG", "Mk", "col", "p", "kk", "t", "gt", "Gam", "KS", "Fw",
                 "S", "LS", "rd", "rds", "re", "cz", "sig", "rho_r", "gw", "gss", "dw", "ds", "dpi", "dcz", "ind_l",
                 "ind_u")
 
@@ -213,7 +213,7 @@ class RiccatiBackend(Backend):
         self._work = dict(
             Ht=z((N + 1, NV, NV)), Hws=z((ns, N + 1, NV)), Hsst=z((ns, ns)), Ps=z((N + 1, NXA, NXA)),
             Ls=z((N, NU, NU)), Ks=z((N, NU, NXA)), PG=z((NXA, NV)), Mk=z((NV, NV)), col=z(NU), p=z((N + 1, NXA)),
-            kk=z((N, NU)), t=z(NXA), gt=z(NV), W=z((ns, N + 1, NV)), Wpi=z((ns, N + 1, NXA)), zero_b=z((N, NXA)),
+            kk=z((N, NU)), t=z(NXA), gt=z(NV), Gam=z((N + 1, NXA, ns)), KS=z((N, NU, ns)), Fw=z((NV, ns)),
             S=z((ns, ns)), LS=z((ns, ns)), rd=z((N + 1, NV)), rds=z(ns), re=z((N, NXA)), rl=z(nr), ru=z(nr),
             cz=z(nr), sig=z(nr), rho=z(nr), gw=z((N + 1, NV)), gss=z(ns), dw=z((N + 1, NV)), ds=z(ns),
             dpi=z((N + 1, NXA)), dcz=z(nr), dtl=z(nr), dtu=z(nr), dll=z(nr), dlu=z(nr), atw=z((N + 1, NV)),
