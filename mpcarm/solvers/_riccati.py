@@ -261,7 +261,7 @@ def _step_to_boundary(v: np.ndarray, dv: np.ndarray, has: np.ndarray, alpha: flo
 @njit(cache=True)
 def ipm(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.ndarray, b: np.ndarray,
         r_stage: np.ndarray, r_ptr: np.ndarray, e_var: np.ndarray, e_val: np.ndarray,
-        lo: np.ndarray, hi: np.ndarray, has_l: np.ndarray, has_u: np.ndarray,
+        lo: np.ndarray, hi: np.ndarray, has_l: np.ndarray, has_u: np.ndarray, eqr: np.ndarray, rho_eq: float,
         eps_abs: float, eps_rel: float, max_iter: int,
         w: np.ndarray, s: np.ndarray, pi: np.ndarray, tl: np.ndarray, tu: np.ndarray,
         laml: np.ndarray, lamu: np.ndarray,
@@ -277,6 +277,9 @@ def ipm(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.nda
 
     Rows ``lo <= c'z <= hi`` with slacks ``tl = c'z - lo``, ``tu = hi - c'z`` on their finite sides
     (``has_l``, ``has_u``) and multipliers ``laml``, ``lamu >= 0`` (the QP's ``y = lamu - laml``).
+    Rows of equal bounds (``eqr``; neither side flagged) are equalities with a free multiplier
+    (kept in ``lamu``), by a proximal term: ``c'dz - dy / rho_eq = -(c'z - hi)`` (no barrier,
+    whose two slacks would both have to vanish).
     Starts from ``w, s, pi, tl, tu, laml, lamu`` as given (infeasible start). Stops when the
     dynamics, rows and stationarity residuals are within ``eps_abs + eps_rel * scale`` and the
     mean complementarity within ``eps_abs``; or when the multipliers certify that the rows are
@@ -335,7 +338,7 @@ def ipm(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.nda
         gap = 0.0
         for r in range(nr):
             rl[r] = cz[r] - lo[r] - tl[r] if has_l[r] else 0.0
-            ru[r] = hi[r] - cz[r] - tu[r] if has_u[r] else 0.0
+            ru[r] = hi[r] - cz[r] - tu[r] if has_u[r] else (cz[r] - hi[r] if eqr[r] else 0.0)
             res_p = max(res_p, abs(rl[r]), abs(ru[r]))
             if has_l[r]:
                 gap += tl[r] * laml[r]
@@ -355,7 +358,7 @@ def ipm(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.nda
             status = SOLVED
             break
         if it > 0 and res_p > tol_p and _infeasible(G, b, pi, r_stage, r_ptr, e_var, e_val, lo, hi, has_l, has_u,
-                                                    laml, lamu, yr, atw, ats):
+                                                    eqr, laml, lamu, yr, atw, ats):
             status = INFEASIBLE
             break
         if it >= max_iter:
@@ -369,6 +372,8 @@ def ipm(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.nda
                 v += laml[r] / tl[r]
             if has_u[r]:
                 v += lamu[r] / tu[r]
+            if eqr[r]:
+                v = rho_eq
             sig[r] = v
         if not _newton_matrix(H, Hss, r_stage, r_ptr, e_var, e_val, sig, G, Ht, Hws, Hsst, Ps, Ls, Ks, PG, Mk,
                               col, p, kk, t, gt, Gam, KS, Fw, S, LS):
@@ -390,6 +395,8 @@ def ipm(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.nda
                     if phase == 1:
                         rc += dtl[r] * dll[r]
                     v -= (-rc - laml[r] * rl[r]) / tl[r]
+                if eqr[r]:
+                    v = rho_eq * ru[r]
                 rho[r] = v
             gw[:] = rd
             gss[:] = rds
@@ -410,7 +417,7 @@ def ipm(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.nda
                     dlu[r] = (-rc - lamu[r] * dtu[r]) / tu[r]
                 else:
                     dtu[r] = 0.0
-                    dlu[r] = 0.0
+                    dlu[r] = rho_eq * (dcz[r] + ru[r]) if eqr[r] else 0.0
             alpha = _step_to_boundary(tl, dtl, has_l, 1.0)
             alpha = _step_to_boundary(tu, dtu, has_u, alpha)
             alpha = _step_to_boundary(laml, dll, has_l, alpha)
@@ -447,8 +454,10 @@ def ipm(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.nda
                 ind_u[r] = dtu[r] / tu[r] - dlu[r] / lamu[r]
                 tu[r] += alpha * dtu[r]
                 lamu[r] += alpha * dlu[r]
+            elif eqr[r]:
+                lamu[r] += alpha * dlu[r]
     if status == NUMERICAL and res_p > tol_p and _infeasible(G, b, pi, r_stage, r_ptr, e_var, e_val, lo, hi, has_l,
-                                                             has_u, laml, lamu, yr, atw, ats):
+                                                             has_u, eqr, laml, lamu, yr, atw, ats):
         status = INFEASIBLE  # the factorisation failed on diverging multipliers that certify it
     info[0] = it
     info[1] = res_p
@@ -460,7 +469,7 @@ def ipm(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.nda
 @njit(cache=True)
 def _infeasible(G: np.ndarray, b: np.ndarray, pi: np.ndarray, r_stage: np.ndarray, r_ptr: np.ndarray,
                 e_var: np.ndarray, e_val: np.ndarray, lo: np.ndarray, hi: np.ndarray, has_l: np.ndarray,
-                has_u: np.ndarray, laml: np.ndarray, lamu: np.ndarray, yr: np.ndarray, atw: np.ndarray,
+                has_u: np.ndarray, eqr: np.ndarray, laml: np.ndarray, lamu: np.ndarray, yr: np.ndarray, atw: np.ndarray,
                 ats: np.ndarray) -> bool:
     """The current multipliers are a Farkas certificate of infeasible rows (to :data:`INFEASIBLE_EPS`).
 
@@ -482,7 +491,7 @@ def _infeasible(G: np.ndarray, b: np.ndarray, pi: np.ndarray, r_stage: np.ndarra
     for r in range(len(yr)):
         yr[r] = lamu[r] - laml[r]
         ny = max(ny, abs(yr[r]))
-        if has_u[r]:
+        if has_u[r] or eqr[r]:
             support += hi[r] * lamu[r]
         if has_l[r]:
             support -= lo[r] * laml[r]
@@ -693,11 +702,11 @@ def _newton_solve(gw: np.ndarray, gss: np.ndarray, re: np.ndarray, G: np.ndarray
 @njit(cache=True)
 def polish(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.ndarray, b: np.ndarray,
            r_stage: np.ndarray, r_ptr: np.ndarray, e_var: np.ndarray, e_val: np.ndarray,
-           lo: np.ndarray, hi: np.ndarray, has_l: np.ndarray, has_u: np.ndarray, tol: float, rho: float,
-           refine: int, rounds: int, ratio: float, w: np.ndarray, s: np.ndarray, pi: np.ndarray, tl: np.ndarray,
-           tu: np.ndarray, laml: np.ndarray, lamu: np.ndarray, wp: np.ndarray, sp: np.ndarray, pip: np.ndarray,
-           yp: np.ndarray, side: np.ndarray, bnd: np.ndarray, wc: np.ndarray, sc: np.ndarray, czc: np.ndarray,
-           ind_l: np.ndarray, ind_u: np.ndarray, Ht: np.ndarray, Hws: np.ndarray, Hsst: np.ndarray, Ps: np.ndarray,
+           lo: np.ndarray, hi: np.ndarray, has_l: np.ndarray, has_u: np.ndarray, eqr: np.ndarray, tol: float,
+           rho: float, refine: int, rounds: int, ratio: float, w: np.ndarray, s: np.ndarray, pi: np.ndarray,
+           tl: np.ndarray, tu: np.ndarray, laml: np.ndarray, lamu: np.ndarray, wp: np.ndarray, sp: np.ndarray,
+           pip: np.ndarray, yp: np.ndarray, side: np.ndarray, bnd: np.ndarray, wc: np.ndarray, sc: np.ndarray,
+           czc: np.ndarray, ind_l: np.ndarray, ind_u: np.ndarray, Ht: np.ndarray, Hws: np.ndarray, Hsst: np.ndarray, Ps: np.ndarray,
            Ls: np.ndarray, Ks: np.ndarray,
            PG: np.ndarray, Mk: np.ndarray, col: np.ndarray, p: np.ndarray, kk: np.ndarray, t: np.ndarray,
            gt: np.ndarray, Gam: np.ndarray, KS: np.ndarray, Fw: np.ndarray, S: np.ndarray, LS: np.ndarray,
@@ -705,7 +714,8 @@ def polish(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.
            gw: np.ndarray, gss: np.ndarray, dw: np.ndarray, ds: np.ndarray, dpi: np.ndarray, dcz: np.ndarray) -> int:
     """The exact solution on the interior point solution's active set, if it is the optimum.
 
-    A row side is taken as active where the last step's Tapia indicator says so (``ind < 0``:
+    Rows of equal bounds (``eqr``) are always held (``side = 2``, a multiplier of either sign).
+    Another row side is taken as active where the last step's Tapia indicator says so (``ind < 0``:
     its slack falls faster than its multiplier; ``ratio <= 0``), or where its multiplier exceeds
     ``ratio`` times its slack (``lam > ratio t``; depends on the rows' scaling). The
     equality-constrained QP of those rows is solved by iterative refinement of its regularised
@@ -733,6 +743,9 @@ def polish(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.
         elif al:
             side[r], bnd[r], sig[r] = -1, lo[r], rho
             yp[r] = lamu[r] - laml[r]
+        elif eqr[r]:  # an equality: always held, its multiplier of either sign
+            side[r], bnd[r], sig[r] = 2, hi[r], rho
+            yp[r] = lamu[r]
     wc[:] = w  # the current point of the active-set steps, nearly feasible
     sc[:] = s
     _rows_dot(wc, sc, r_stage, r_ptr, e_var, e_val, czc)
@@ -778,7 +791,7 @@ def polish(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.
             continue
         worst, drop = -tol, -1  # feasible: the row of the most wrong-signed multiplier leaves
         for r in range(nr):
-            if side[r] != 0 and side[r] * yp[r] < worst:
+            if (side[r] == 1 or side[r] == -1) and side[r] * yp[r] < worst:
                 worst, drop = side[r] * yp[r], r
         if drop < 0:
             return POLISHED

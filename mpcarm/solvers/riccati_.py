@@ -63,13 +63,15 @@ NX, NJ = 10, 5
 POLISH_LEVELS = ()
 """Interior point tolerances at which a polish is tried before the requested one (if looser than it)."""
 RHO = 1e6
+RHO_EQ = 1e6
+"""The proximal weight ``1/delta`` of the rows of equal bounds in the interior point method."""
 """Penalty of the active rows in the polish's regularised KKT system (the scaled QP's Hessian is of order 1)."""
 REFINE = 10
 """Iterative refinement steps of the polish at most."""
-T0, LAM0 = 0.1, 0.01
-"""The interior point method's start: the row slacks of ``z = 0`` (at least T0), multipliers LAM0 (finite
-sides). Tuned on the fast move's QPs: 13 to 16 iterations, against 18 for unit-scale slacks of 100 and 30
-to 80 for slacks of 1 to 10."""
+T0, MU0 = 0.03, 0.01
+"""The interior point method's start: the row slacks of ``z = 0`` (at least T0) and multipliers that centre
+them (``t lam = MU0``; none on free sides). Tuned on the fast move's QPs (medians at N = 20, 80, 160: 11, 12,
+17 iterations; uncentred unit multipliers and slacks of 1 to 100: 18 to 80)."""
 RATIO = 0.0
 """0: a row side joins the polish's first active set by its Tapia indicator; > 0: when its multiplier
 exceeds RATIO times its slack (scale-dependent: the multipliers of the scaled QP are small)."""
@@ -224,6 +226,7 @@ class RiccatiBackend(Backend):
                             sc=z(ns), czc=z(nr))
         self._has_l = np.zeros(nr, dtype=np.bool_)
         self._has_u = np.zeros(nr, dtype=np.bool_)
+        self._eq = np.zeros(nr, dtype=np.bool_)
         self._nd = nd
         self._setup_once = time.perf_counter() - t0
         self._load(qp)
@@ -248,6 +251,9 @@ class RiccatiBackend(Backend):
             d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], d["e_val"], d["lo"], d["hi"])
         np.isfinite(d["lo"], out=self._has_l)
         np.isfinite(d["hi"], out=self._has_u)
+        np.logical_and(self._has_l, d["lo"] == d["hi"], out=self._eq)  # equalities: no barrier
+        self._has_l[self._eq] = False
+        self._has_u[self._eq] = False
         self._setup_time = time.perf_counter() - t0
 
     def solve(self) -> Solution:
@@ -260,21 +266,21 @@ class RiccatiBackend(Backend):
             it[key][:] = 0.0
         np.maximum(-np.where(self._has_l, d["lo"], 0.0), T0, out=it["tl"])  # the slacks of z = 0, at least T0
         np.maximum(np.where(self._has_u, d["hi"], 0.0), T0, out=it["tu"])
-        it["laml"][:] = self._has_l * LAM0  # multipliers on the finite sides only
-        it["lamu"][:] = self._has_u * LAM0
+        np.divide(MU0 * self._has_l, it["tl"], out=it["laml"])  # centred: t lam = MU0 on every finite side
+        np.divide(MU0 * self._has_u, it["tu"], out=it["lamu"])
         st = self.settings
         eps = float(st.eps_abs)
         polished, used, outcomes = False, 0, []
         for level in [e for e in POLISH_LEVELS if e > eps] + [eps]:
             code = _k.ipm(d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr, mp.e_var,
-                          d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, level, max(level, float(st.eps_rel)),
-                          int(st.max_iter) - used, **it, **wk)
+                          d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, self._eq, RHO_EQ, level,
+                          max(level, float(st.eps_rel)), int(st.max_iter) - used, **it, **wk)
             used += int(wk["info"][0])
             if code != _k.SOLVED:
                 break
             outcome = _k.polish(d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr, mp.e_var,
-                                d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, eps, RHO, REFINE, ROUNDS, RATIO,
-                                **it, **self._polish, **self._polish_work)
+                                d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, self._eq, eps, RHO, REFINE,
+                                ROUNDS, RATIO, **it, **self._polish, **self._polish_work)
             outcomes.append(int(outcome))
             polished = outcome == _k.POLISHED
             if polished:
