@@ -27,16 +27,26 @@ backend solves it as one (after HPIPM, Frison and Diehl 2020):
   number of active limits (an active set method on these QPs changes many rows per step at a
   fast move), and each iteration has the same, fixed cost: a predictable step time.
 * **slacks.** The soft groups' slacks (5 per soft group, each shared by all stages) are few and
-  global: they are eliminated by a Schur complement, ``ns`` back-solves of the Riccati
-  factorisation per iteration and an ``ns x ns`` Cholesky, not carried as states.
-* **infeasible limits** are detected on the iterates: when the multipliers diverge (``|y| > 1e6``
+  global: they are eliminated by a Schur complement, not carried as states. Their columns go
+  through the same backward recursion as a parameter of the cost to go (what ``ns`` back-solves
+  of the factorisation would give, at a fraction of the cost), then an ``ns x ns`` Cholesky.
+* **rows of equal bounds** are equalities with a free multiplier (a proximal term), not two
+  barrier sides whose slacks would both have to vanish.
+* **polish.** The fast move's QPs are flat in U (``qu = 1e-3``): an interior point solution is
+  visibly off the exact one unless its complementarity is tiny. After the interior point method,
+  the QP is solved with the rows its Tapia indicators call active held at their bounds
+  (regularised KKT system by iterative refinement, with the same Riccati machinery), followed if
+  needed by a few primal active-set steps (:func:`mpcarm.solvers._riccati.polish`). The result
+  is used only if it satisfies the KKT conditions of the whole QP; it is then exact to round-off
+  (``Solution.raw["polished"]``), else the interior point solution is returned.
+* **infeasible limits** are detected on the iterates: when the multipliers diverge (``|y| > 1e4``
   on this scaled QP) and, normalised, satisfy Farkas' conditions (``A'y ~ 0`` and the support
   function of the bounds negative, OSQP's test) while the rows are still violated, the QP is
   reported :attr:`Status.PRIMAL_INFEASIBLE`. No homogeneous embedding is used.
 * **warm start: none.** Interior point iterates must stay well inside the bounds; a shifted plan
   sits on the active bounds and makes a poor start (Clarabel's backend ignores it for the same
-  reason). Every solve starts from ``z = 0`` with unit slacks and multipliers, which costs about
-  as many iterations at every step.
+  reason). Every solve starts from ``z = 0`` with the row slacks of ``z = 0`` (at least
+  :data:`T0`) and multipliers that centre them (:data:`MU0`).
 
 The multipliers are returned in the package's convention for every row of the QP (dynamics rows
 included), so that :meth:`QP.residuals` and the safeguard apply unchanged; ``obj`` is
