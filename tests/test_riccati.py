@@ -273,3 +273,4 @@ def test_the_closed_loop_gives_daqps_torques_and_keeps_the_limits(fast_move):
                                atol=1e-6 * np.max(np.abs(r_daqp.tau_planned)))
     lim = r.limits
     assert np.all(np.abs(r.tau_planned) <= lim.tau_max * (1 + 1e-6))  # the hard group
+    assert np.all(np.abs(r.qd) <= lim.qd_max)  # the soft speed limits hold on this run
