@@ -363,6 +363,8 @@ def ipm(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.nda
             break
         if it >= max_iter:
             status = MAX_ITER
+            if res_p <= 1e3 * tol_p and res_d <= 1e3 * tol_d and mu <= 1e3 * eps_abs:
+                status = INACCURATE  # within a thousand times the tolerances
             break
         it += 1
         # -- the Newton matrix: H + C' Sigma C, by stages, the slacks' coupling apart ---------------
@@ -401,7 +403,7 @@ def ipm(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.nda
             gw[:] = rd
             gss[:] = rds
             _rows_transpose_add(rho, r_stage, r_ptr, e_var, e_val, gw, gss)
-            _newton_solve(gw, gss, re, G, Hws, Ps, Ls, Ks, Gam, KS, LS, dw, ds, dpi, p, kk, t, gt)
+            _newton_solve(gw, gss, re, G, Ps, Ls, Ks, Gam, KS, LS, dw, ds, dpi, p, kk, t, gt)
             _rows_dot(dw, ds, r_stage, r_ptr, e_var, e_val, dcz)
             for r in range(nr):
                 if has_l[r]:
@@ -609,9 +611,8 @@ def _newton_matrix(H: np.ndarray, Hss: np.ndarray, r_stage: np.ndarray, r_ptr: n
 
 
 @njit(cache=True)
-def _newton_solve(gw: np.ndarray, gss: np.ndarray, re: np.ndarray, G: np.ndarray, Hws: np.ndarray,
-                  Ps: np.ndarray, Ls: np.ndarray, Ks: np.ndarray, Gam: np.ndarray, KS: np.ndarray, LS: np.ndarray,
-                  dw: np.ndarray, ds: np.ndarray, dpi: np.ndarray, p: np.ndarray, kk: np.ndarray, t: np.ndarray,
+def _newton_solve(gw: np.ndarray, gss: np.ndarray, re: np.ndarray, G: np.ndarray, Ps: np.ndarray, Ls: np.ndarray,
+                  Ks: np.ndarray, Gam: np.ndarray, KS: np.ndarray, LS: np.ndarray, dw: np.ndarray, ds: np.ndarray, dpi: np.ndarray, p: np.ndarray, kk: np.ndarray, t: np.ndarray,
                   gt: np.ndarray) -> None:
     """The step of the system :func:`_newton_matrix` factored, for the residuals ``gw``, ``gss``, ``re``.
 
@@ -703,7 +704,7 @@ def _newton_solve(gw: np.ndarray, gss: np.ndarray, re: np.ndarray, G: np.ndarray
 def polish(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.ndarray, b: np.ndarray,
            r_stage: np.ndarray, r_ptr: np.ndarray, e_var: np.ndarray, e_val: np.ndarray,
            lo: np.ndarray, hi: np.ndarray, has_l: np.ndarray, has_u: np.ndarray, eqr: np.ndarray, tol: float,
-           rho: float, refine: int, rounds: int, ratio: float, w: np.ndarray, s: np.ndarray, pi: np.ndarray,
+           rho: float, refine: int, rounds: int, w: np.ndarray, s: np.ndarray, pi: np.ndarray,
            tl: np.ndarray, tu: np.ndarray, laml: np.ndarray, lamu: np.ndarray, wp: np.ndarray, sp: np.ndarray,
            pip: np.ndarray, yp: np.ndarray, side: np.ndarray, bnd: np.ndarray, wc: np.ndarray, sc: np.ndarray,
            czc: np.ndarray, ind_l: np.ndarray, ind_u: np.ndarray, Ht: np.ndarray, Hws: np.ndarray,
@@ -716,8 +717,8 @@ def polish(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.
 
     Rows of equal bounds (``eqr``) are always held (``side = 2``, a multiplier of either sign).
     Another row side is taken as active where the last step's Tapia indicator says so (``ind < 0``:
-    its slack falls faster than its multiplier; ``ratio <= 0``), or where its multiplier exceeds
-    ``ratio`` times its slack (``lam > ratio t``; depends on the rows' scaling). The
+    its slack falls faster than its multiplier; unlike ``lam > t``, this does not depend on the
+    rows' scaling, and the multipliers of the scaled QP are small). The
     equality-constrained QP of those rows is solved by iterative refinement of its regularised
     KKT system (``rho``: the rows' penalty, ``refine`` steps at most), each step one back-solve
     of the factorisation of ``H + rho C_A' C_A``. The result (``wp, sp, pip``, row multipliers
@@ -735,8 +736,8 @@ def polish(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.
         side[r] = 0
         sig[r] = 0.0
         yp[r] = 0.0
-        au = has_u[r] and (ind_u[r] < 0.0 if ratio <= 0.0 else lamu[r] > ratio * tu[r])
-        al = has_l[r] and (ind_l[r] < 0.0 if ratio <= 0.0 else laml[r] > ratio * tl[r])
+        au = has_u[r] and ind_u[r] < 0.0
+        al = has_l[r] and ind_l[r] < 0.0
         if au and (not al or lamu[r] >= laml[r]):
             side[r], bnd[r], sig[r] = 1, hi[r], rho
             yp[r] = lamu[r] - laml[r]
@@ -856,7 +857,7 @@ def _polish_on(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G:
         gw[:] = rd
         gss[:] = rds
         _rows_transpose_add(rho_r, r_stage, r_ptr, e_var, e_val, gw, gss)
-        _newton_solve(gw, gss, re, G, Hws, Ps, Ls, Ks, Gam, KS, LS, dw, ds, dpi, p, kk, t, gt)
+        _newton_solve(gw, gss, re, G, Ps, Ls, Ks, Gam, KS, LS, dw, ds, dpi, p, kk, t, gt)
         _rows_dot(dw, ds, r_stage, r_ptr, e_var, e_val, dcz)
         for k in range(N + 1):
             for m in range(NV):

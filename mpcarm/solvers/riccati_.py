@@ -82,9 +82,6 @@ T0, MU0 = 0.03, 0.01
 """The interior point method's start: the row slacks of ``z = 0`` (at least T0) and multipliers that centre
 them (``t lam = MU0``; none on free sides). Tuned on the fast move's QPs (medians at N = 20, 80, 160: 11, 12,
 17 iterations; uncentred unit multipliers and slacks of 1 to 100: 18 to 80)."""
-RATIO = 0.0
-"""0: a row side joins the polish's first active set by its Tapia indicator; > 0: when its multiplier
-exceeds RATIO times its slack (scale-dependent: the multipliers of the scaled QP are small)."""
 ROUNDS = 5
 """Active sets the polish solves at most (the interior point guess, then primal active-set steps)."""
 _POLISH_WORK = ("Ht", "Hws", "Hsst", "Ps", "Ls", "Ks", "PG", "Mk", "col", "p", "kk", "t", "gt", "Gam", "KS", "Fw",
@@ -284,16 +281,19 @@ class RiccatiBackend(Backend):
         for level in [e for e in POLISH_LEVELS if e > eps] + [eps]:
             code = _k.ipm(d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr, mp.e_var,
                           d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, self._eq, RHO_EQ, level,
-                          max(level, float(st.eps_rel)), int(st.max_iter) - used, **it, **wk)
+                          level if level > eps else float(st.eps_rel), int(st.max_iter) - used, **it, **wk)
             used += int(wk["info"][0])
-            if code != _k.SOLVED:
+            if code not in (_k.SOLVED, _k.INACCURATE):
                 break
             outcome = _k.polish(d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr, mp.e_var,
                                 d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, self._eq, eps, RHO, REFINE,
-                                ROUNDS, RATIO, **it, **self._polish, **self._polish_work)
+                                ROUNDS, **it, **self._polish, **self._polish_work)
             outcomes.append(int(outcome))
             polished = outcome == _k.POLISHED
             if polished:
+                code = _k.SOLVED  # exact, whatever the interior point method reached
+                break
+            if code == _k.INACCURATE:
                 break
         info = wk["info"]
         status = _STATUS[int(code)]
