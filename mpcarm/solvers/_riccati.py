@@ -612,8 +612,8 @@ def _newton_matrix(H: np.ndarray, Hss: np.ndarray, r_stage: np.ndarray, r_ptr: n
 
 @njit(cache=True)
 def _newton_solve(gw: np.ndarray, gss: np.ndarray, re: np.ndarray, G: np.ndarray, Ps: np.ndarray, Ls: np.ndarray,
-                  Ks: np.ndarray, Gam: np.ndarray, KS: np.ndarray, LS: np.ndarray, dw: np.ndarray, ds: np.ndarray, dpi: np.ndarray, p: np.ndarray, kk: np.ndarray, t: np.ndarray,
-                  gt: np.ndarray) -> None:
+                  Ks: np.ndarray, Gam: np.ndarray, KS: np.ndarray, LS: np.ndarray, dw: np.ndarray, ds: np.ndarray,
+                  dpi: np.ndarray, p: np.ndarray, kk: np.ndarray, t: np.ndarray, gt: np.ndarray) -> None:
     """The step of the system :func:`_newton_matrix` factored, for the residuals ``gw``, ``gss``, ``re``.
 
     ``gw``, ``gss``: the stage and slack gradients; ``re``: the dynamics residuals. The backward
