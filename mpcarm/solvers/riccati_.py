@@ -82,7 +82,7 @@ T0, MU0 = 0.03, 0.01
 """The interior point method's start: the row slacks of ``z = 0`` (at least T0) and multipliers that centre
 them (``t lam = MU0``; none on free sides). Tuned on the fast move's QPs (medians at N = 20, 80, 160: 11, 12,
 17 iterations; uncentred unit multipliers and slacks of 1 to 100: 18 to 80)."""
-ROUNDS = 5
+ROUNDS = 10
 """Active sets the polish solves at most (the interior point guess, then primal active-set steps)."""
 _POLISH_WORK = ("Ht", "Hws", "Hsst", "Ps", "Ls", "Ks", "PG", "Mk", "col", "p", "kk", "t", "gt", "Gam", "KS", "Fw",
                 "S", "LS", "rd", "rds", "re", "cz", "sig", "rho_r", "gw", "gss", "dw", "ds", "dpi", "dcz", "ind_l",
