@@ -46,7 +46,8 @@ backend solves it as one (after HPIPM, Frison and Diehl 2020):
 * **warm start: none.** Interior point iterates must stay well inside the bounds; a shifted plan
   sits on the active bounds and makes a poor start (Clarabel's backend ignores it for the same
   reason). Every solve starts from ``z = 0`` with the row slacks of ``z = 0`` (at least
-  :data:`T0`) and multipliers that centre them (:data:`MU0`).
+  :data:`T0`) and multipliers that centre them (:data:`MU0`). (Tried: starting from the shifted
+  plan with its row slacks took as many iterations on the fast move's closed loop.)
 
 The multipliers are returned in the package's convention for every row of the QP (dynamics rows
 included), so that :meth:`QP.residuals` and the safeguard apply unchanged; ``obj`` is
