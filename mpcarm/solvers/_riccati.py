@@ -29,6 +29,8 @@ NU = 5
 """Stage input size."""
 NV = NXA + NU
 """Stage variables ``[x_k; u_k]``."""
+NX = 10
+"""The state deviation's part of a stage state."""
 
 SOLVED, INACCURATE, INFEASIBLE, MAX_ITER, NUMERICAL = 0, 1, 2, 3, 4
 """Status codes of :func:`ipm`."""
@@ -134,6 +136,69 @@ def _cho_solve(L: np.ndarray, n: int, x: np.ndarray) -> None:
 
 # -- the Riccati recursion -----------------------------------------------------------------------------------
 @njit(cache=True)
+def _augmented(Gk: np.ndarray) -> bool:
+    """``G_k = [[A, 0, B], [0, 0, I]]``: the dynamics do not read the previous move (the sparse QP's)."""
+    for m in range(NX):
+        for j in range(NX, NXA):
+            if Gk[m, j] != 0.0:
+                return False
+    for m in range(NX, NXA):
+        for j in range(NV):
+            if Gk[m, j] != (1.0 if j == m + NU else 0.0):
+                return False
+    return True
+
+
+@njit(cache=True)
+def _stage_matrix_augmented(Hk: np.ndarray, Gk: np.ndarray, P: np.ndarray, PG: np.ndarray, Mk: np.ndarray,
+                            inputs_only: bool) -> None:
+    """``Mk = H_k + G_k' P G_k`` for ``G_k = [[A, 0, B], [0, 0, I]]`` by its 10x10 and 10x5 blocks.
+
+    With ``P = [[P11, P12], [P21, P22]]`` (10 + 5) and ``U = B'P11 + P21``: the state block is
+    ``A'P11 A`` (top left), the cross block ``[U A, 0]``, the input block ``U B + B'P12 + P22``.
+    ``PG`` holds ``P11 A`` (its first 10x10) and ``U`` (rows 10..14). Only the input block for
+    stage 0 (``inputs_only``).
+    """
+    for a in range(NU):  # U = B'P11 + P21 (5 x 10)
+        for j in range(NX):
+            v = P[NX + a, j]
+            for m in range(NX):
+                v += Gk[m, NXA + a] * P[m, j]
+            PG[NX + a, j] = v
+    for a in range(NU):  # the input block
+        for b in range(a + 1):
+            v = Hk[NXA + a, NXA + b] + P[NX + a, NX + b]
+            for m in range(NX):
+                v += PG[NX + a, m] * Gk[m, NXA + b] + Gk[m, NXA + a] * P[m, NX + b]
+            Mk[NXA + a, NXA + b] = v
+            Mk[NXA + b, NXA + a] = v
+    if inputs_only:
+        return
+    for i in range(NX):  # P11 A
+        for j in range(NX):
+            v = 0.0
+            for m in range(NX):
+                v += P[i, m] * Gk[m, j]
+            PG[i, j] = v
+    for i in range(NXA):  # the state block: A'P11 A in its top left
+        for j in range(i + 1):
+            v = Hk[i, j]
+            if i < NX:
+                for m in range(NX):
+                    v += Gk[m, i] * PG[m, j]
+            Mk[i, j] = v
+            Mk[j, i] = v
+    for a in range(NU):  # the cross block [U A, 0]
+        for j in range(NXA):
+            v = Hk[NXA + a, j]
+            if j < NX:
+                for m in range(NX):
+                    v += PG[NX + a, m] * Gk[m, j]
+            Mk[NXA + a, j] = v
+            Mk[j, NXA + a] = v
+
+
+@njit(cache=True)
 def factor(Ht: np.ndarray, G: np.ndarray, Ps: np.ndarray, Ls: np.ndarray, Ks: np.ndarray,
            PG: np.ndarray, Mk: np.ndarray, col: np.ndarray) -> bool:
     """Backward Riccati recursion of the equality-constrained stage QP with Hessians ``Ht``.
@@ -149,23 +214,26 @@ def factor(Ht: np.ndarray, G: np.ndarray, Ps: np.ndarray, Ls: np.ndarray, Ks: np
     for k in range(N - 1, -1, -1):
         P = Ps[k + 1]
         Gk = G[k]
-        PG[:] = 0.0
-        for m in range(NXA):  # PG = P G_k, skipping G's zeros (about half of it)
-            for j in range(NV):
-                gv = Gk[m, j]
-                if gv != 0.0:
-                    for i in range(NXA):
-                        PG[i, j] += P[i, m] * gv
         j0 = NXA if k == 0 else 0  # stage 0 has no state: only its input block is needed
-        for i in range(j0, NV):
-            for j in range(j0, i + 1):
-                v = Ht[k, i, j]
-                for m in range(NXA):
-                    gv = Gk[m, i]
+        if _augmented(Gk):
+            _stage_matrix_augmented(Ht[k], Gk, P, PG, Mk, k == 0)
+        else:
+            PG[:] = 0.0
+            for m in range(NXA):  # PG = P G_k, skipping G's zeros
+                for j in range(NV):
+                    gv = Gk[m, j]
                     if gv != 0.0:
-                        v += gv * PG[m, j]
-                Mk[i, j] = v
-                Mk[j, i] = v
+                        for i in range(NXA):
+                            PG[i, j] += P[i, m] * gv
+            for i in range(j0, NV):
+                for j in range(j0, i + 1):
+                    v = Ht[k, i, j]
+                    for m in range(NXA):
+                        gv = Gk[m, i]
+                        if gv != 0.0:
+                            v += gv * PG[m, j]
+                    Mk[i, j] = v
+                    Mk[j, i] = v
         R = Mk[NXA:, NXA:]
         L = Ls[k]
         if not _cholesky(R, NU, L):
