@@ -74,15 +74,15 @@ NX, NJ = 10, 5
 POLISH_LEVELS = ()
 """Interior point tolerances at which a polish is tried before the requested one (if looser than it)."""
 RHO = 1e6
+"""Penalty of the active rows in the polish's regularised KKT system (the scaled QP's Hessian is of order 1)."""
 RHO_EQ = 1e6
 """The proximal weight ``1/delta`` of the rows of equal bounds in the interior point method."""
-"""Penalty of the active rows in the polish's regularised KKT system (the scaled QP's Hessian is of order 1)."""
 REFINE = 10
 """Iterative refinement steps of the polish at most."""
 T0, MU0 = 0.03, 0.01
 """The interior point method's start: the row slacks of ``z = 0`` (at least T0) and multipliers that centre
-them (``t lam = MU0``; none on free sides). Tuned on the fast move's QPs (medians at N = 20, 80, 160: 11, 12,
-17 iterations; uncentred unit multipliers and slacks of 1 to 100: 18 to 80)."""
+them (``t lam = MU0``; none on free sides). Tuned on the fast move's QPs at several horizons: fewer iterations
+than uncentred multipliers or larger slack floors (which took up to several times as many)."""
 ROUNDS = 10
 """Active sets the polish solves at most (the interior point guess, then primal active-set steps)."""
 _POLISH_WORK = ("Ht", "Hws", "Hsst", "Ps", "Ls", "Ks", "PG", "Mk", "col", "p", "kk", "t", "gt", "Gam", "KS", "Fw",
