@@ -772,7 +772,7 @@ def _newton_solve(gw: np.ndarray, gss: np.ndarray, re: np.ndarray, G: np.ndarray
 def polish(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.ndarray, b: np.ndarray,
            r_stage: np.ndarray, r_ptr: np.ndarray, e_var: np.ndarray, e_val: np.ndarray,
            lo: np.ndarray, hi: np.ndarray, has_l: np.ndarray, has_u: np.ndarray, eqr: np.ndarray, tol: float,
-           rho: float, refine: int, rounds: int, w: np.ndarray, s: np.ndarray, pi: np.ndarray,
+           rho: float, refine: int, rounds: int, ratio: float, w: np.ndarray, s: np.ndarray, pi: np.ndarray,
            tl: np.ndarray, tu: np.ndarray, laml: np.ndarray, lamu: np.ndarray, wp: np.ndarray, sp: np.ndarray,
            pip: np.ndarray, yp: np.ndarray, side: np.ndarray, bnd: np.ndarray, wc: np.ndarray, sc: np.ndarray,
            czc: np.ndarray, ind_l: np.ndarray, ind_u: np.ndarray, Ht: np.ndarray, Hws: np.ndarray,
@@ -786,7 +786,8 @@ def polish(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.
     Rows of equal bounds (``eqr``) are always held (``side = 2``, a multiplier of either sign).
     Another row side is taken as active where the last step's Tapia indicator says so (``ind < 0``:
     its slack falls faster than its multiplier; unlike ``lam > t``, this does not depend on the
-    rows' scaling, and the multipliers of the scaled QP are small). The
+    rows' scaling, and the multipliers of the scaled QP are small), for ``ratio <= 0``; else where
+    ``lam > ratio t`` (the second guess of the backend when the first set is inconsistent). The
     equality-constrained QP of those rows is solved by iterative refinement of its regularised
     KKT system (``rho``: the rows' penalty, ``refine`` steps at most), each step one back-solve
     of the factorisation of ``H + rho C_A' C_A``. The result (``wp, sp, pip``, row multipliers
@@ -804,8 +805,8 @@ def polish(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.
         side[r] = 0
         sig[r] = 0.0
         yp[r] = 0.0
-        au = has_u[r] and ind_u[r] < 0.0
-        al = has_l[r] and ind_l[r] < 0.0
+        au = has_u[r] and (ind_u[r] < 0.0 if ratio <= 0.0 else lamu[r] > ratio * tu[r])
+        al = has_l[r] and (ind_l[r] < 0.0 if ratio <= 0.0 else laml[r] > ratio * tl[r])
         if au and (not al or lamu[r] >= laml[r]):
             side[r], bnd[r], sig[r] = 1, hi[r], rho
             yp[r] = lamu[r] - laml[r]

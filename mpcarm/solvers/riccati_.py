@@ -84,6 +84,9 @@ T0, MU0 = 0.03, 0.01
 them (``t lam = MU0``; none on free sides). Tuned on the fast move's QPs at several horizons: fewer iterations
 than uncentred multipliers or larger slack floors (which took up to several times as many)."""
 ROUNDS = 10
+GUESSES = (0.0, 1.0)
+"""The polish's first active sets, in turn while the last one was inconsistent (its KKT residual not
+reached): 0 the Tapia indicators, r > 0 the rows with ``lam > r t``."""
 """Active sets the polish solves at most (the interior point guess, then primal active-set steps)."""
 _POLISH_WORK = ("Ht", "Hws", "Hsst", "Ps", "Ls", "Ks", "PG", "Mk", "col", "p", "kk", "t", "gt", "Gam", "KS", "Fw",
                 "S", "LS", "rd", "rds", "re", "cz", "sig", "rho_r", "gw", "gss", "dw", "ds", "dpi", "dcz", "ind_l",
@@ -286,10 +289,13 @@ class RiccatiBackend(Backend):
             used += int(wk["info"][0])
             if code not in (_k.SOLVED, _k.INACCURATE):
                 break
-            outcome = _k.polish(d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr, mp.e_var,
-                                d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, self._eq, eps, RHO, REFINE,
-                                ROUNDS, **it, **self._polish, **self._polish_work)
-            outcomes.append(int(outcome))
+            for ratio in GUESSES:  # the Tapia indicators' set, then lam > t if that one is inconsistent
+                outcome = _k.polish(d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr,
+                                    mp.e_var, d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, self._eq, eps,
+                                    RHO, REFINE, ROUNDS, ratio, **it, **self._polish, **self._polish_work)
+                outcomes.append(int(outcome))
+                if outcome != _k.POLISH_RESIDUAL:
+                    break
             polished = outcome == _k.POLISHED
             if polished:
                 code = _k.SOLVED  # exact, whatever the interior point method reached
