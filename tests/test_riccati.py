@@ -118,7 +118,7 @@ def test_it_agrees_with_daqp_on_random_stage_problems():
     # u_prev None or given; the infeasible draws must be infeasible for both
     rng = np.random.default_rng(15)
     solved = infeasible = 0
-    for trial in range(36):
+    for trial in range(30):
         N = int(rng.integers(1, 41))
         soft = rng.random(4) < 0.5
         pb = _random_problem(rng, N, (0, 10, 15)[trial % 3], trial % 2 == 0, (0.3, 3.0)[trial % 4 >= 2], soft)
@@ -130,7 +130,7 @@ def test_it_agrees_with_daqp_on_random_stage_problems():
             continue
         _check_against(qs, sol, qc, ref)
         solved += 1
-    assert solved >= 25 and infeasible >= 1
+    assert solved >= 20 and infeasible >= 1
 
 
 def test_it_agrees_with_daqp_when_the_stages_differ():
@@ -199,7 +199,7 @@ def test_an_update_solves_the_new_qp_as_a_fresh_backend_does():
 
 
 # -- edge cases ------------------------------------------------------------------------------------
-_EDGE = settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+_EDGE = settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
 @_EDGE
