@@ -404,6 +404,19 @@ PROFILES: Mapping[str, SolverProfile] = MappingProxyType({p.name: p for p in (
         routes={"qpsolvers": Route(keywords={"time_limit": time_limit})},
     ),
     SolverProfile(
+        # mpcarm's own interior point method with a Riccati recursion over the stages
+        # (solvers/riccati_.py): it reads the sparse QP's stage structure; its set-up refuses the
+        # condensed QP (a ParameterError, not a known failure: no poor formulation is listed).
+        # Default and tight 1e-10: the fast move's QPs are flat in U (qu = 1e-3), and an interior
+        # point solution at 1e-8 whose polish fails is visibly off daqp's first torque
+        # (tests/test_riccati.py, the closed loop); the last iterations are cheap.
+        name="riccati",
+        preferred_formulation="sparse",
+        default=Tolerances(1e-10, 1e-10, 200),
+        tight=Tolerances(1e-10, 1e-10, 200),
+        routes={"native": Route()},
+    ),
+    SolverProfile(
         # The paper's unconstrained square-root solution ("qr"): no solver, no keyword.
         name="qr",
         preferred_formulation="condensed",

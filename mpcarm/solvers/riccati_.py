@@ -1,0 +1,326 @@
+"""A structure-exploiting interior point backend: Mehrotra's method with a Riccati recursion over the stages.
+
+The sparse QP of a step (:mod:`mpcarm.qp.sparse`, ``z = [e_1..e_N, U Ts, s]``) is an optimal-control
+QP: every row but the slacks' couples at most two consecutive moves and one stage's state. This
+backend solves it as one (after HPIPM, Frison and Diehl 2020):
+
+* **stages.** Stage k = 0..N has the state ``x_k = [e_k; v_{k-1}]`` (the deviation of the
+  predicted state and the previous scaled move ``v = u Ts``: 15 entries) and the input ``v_k``
+  (5 entries); stage 0 has no state (``e_0`` and ``v_{-1}`` are not variables: the measured state
+  and ``u_prev`` are in the QP's right-hand sides), stage N no input. The dynamics rows of the QP
+  give ``e_{k+1} = A_k e_k + B_k v_k + c_k``, and ``x_{k+1}[10:] = v_k`` carries the move. Each
+  limit row then lies in one stage: torque rows on ``v_k``, speed and angle rows on ``e_k``, rate
+  rows ``v_k - v_{k-1}`` on ``(x_k, v_k)``, the 15x15 terminal weight on ``x_N``.
+* **the stage data are read from the QP itself**, not from the :class:`~mpcarm.qp.StageProblem`:
+  :meth:`RiccatiBackend.setup` maps every stored entry of P, q, A, l, u to its stage block once
+  (from the sparsity pattern and the column layout ``u_slice``, ``s_slice``), and an update is one
+  compiled gather (:func:`mpcarm.solvers._riccati.load`). The backend thus solves exactly the QP
+  the controller's acceptance check (:func:`mpcarm.control.safeguard.check`) verifies, and also a
+  QP written by :meth:`QP.save` (the captured QPs of the tests). A pattern that is not stage-wise
+  (the condensed form) is refused at set-up.
+* **the method.** A primal-dual interior point method, Mehrotra predictor-corrector
+  (:func:`mpcarm.solvers._riccati.ipm`), infeasible start, one step length for primal and dual.
+  Its Newton system is the KKT system of an equality-constrained stage QP with Hessian
+  ``H + C' Sigma C``, solved by the backward Riccati recursion (O(N) per iteration; the input
+  blocks ``R + B'PB`` are positive definite since ``qu > 0``). An interior point method was
+  chosen over an active-set one because its iteration count hardly grows with N or with the
+  number of active limits (an active set method on these QPs changes many rows per step at a
+  fast move), and each iteration has the same, fixed cost: a predictable step time.
+* **slacks.** The soft groups' slacks (5 per soft group, each shared by all stages) are few and
+  global: they are eliminated by a Schur complement, not carried as states. Their columns go
+  through the same backward recursion as a parameter of the cost to go (what ``ns`` back-solves
+  of the factorisation would give, at a fraction of the cost), then an ``ns x ns`` Cholesky.
+* **rows of equal bounds** are equalities with a free multiplier (a proximal term), not two
+  barrier sides whose slacks would both have to vanish.
+* **polish.** The fast move's QPs are flat in U (``qu = 1e-3``): an interior point solution is
+  visibly off the exact one unless its complementarity is tiny. After the interior point method,
+  the QP is solved with the rows its Tapia indicators call active held at their bounds
+  (regularised KKT system by iterative refinement, with the same Riccati machinery), followed if
+  needed by a few primal active-set steps (:func:`mpcarm.solvers._riccati.polish`). The result
+  is used only if it satisfies the KKT conditions of the whole QP; it is then exact to round-off
+  (``Solution.raw["polished"]``), else the interior point solution is returned.
+* **infeasible limits** are detected on the iterates: when the multipliers diverge (``|y| > 1e4``
+  on this scaled QP) and, normalised, satisfy Farkas' conditions (``A'y ~ 0`` and the support
+  function of the bounds negative, OSQP's test) while the rows are still violated, the QP is
+  reported :attr:`Status.PRIMAL_INFEASIBLE`. No homogeneous embedding is used.
+* **warm start: none.** Interior point iterates must stay well inside the bounds; a shifted plan
+  sits on the active bounds and makes a poor start (Clarabel's backend ignores it for the same
+  reason). Every solve starts from ``z = 0`` with the row slacks of ``z = 0`` (at least
+  :data:`T0`) and multipliers that centre them (:data:`MU0`). (Tried: starting from the shifted
+  plan with its row slacks took as many iterations on the fast move's closed loop.)
+
+The multipliers are returned in the package's convention for every row of the QP (dynamics rows
+included), so that :meth:`QP.residuals` and the safeguard apply unchanged; ``obj`` is
+``z'Pz/2 + q'z``. Every workspace is allocated at set-up; an iteration allocates nothing.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from mpcarm.exceptions import ParameterError
+from mpcarm.qp.qp import QP
+from mpcarm.solvers import _riccati as _k
+from mpcarm.solvers.base import Backend, Solution, Status
+from mpcarm.solvers.profiles import PROFILES
+
+_PROFILE = PROFILES["riccati"]
+_STATUS = {_k.SOLVED: Status.SOLVED, _k.INACCURATE: Status.SOLVED_INACCURATE,
+           _k.INFEASIBLE: Status.PRIMAL_INFEASIBLE, _k.MAX_ITER: Status.MAX_ITER,
+           _k.NUMERICAL: Status.NUMERICAL_ERROR}
+NX, NJ = 10, 5
+POLISH_LEVELS = ()
+"""Interior point tolerances at which a polish is tried before the requested one (if looser than it)."""
+RHO = 1e6
+"""Penalty of the active rows in the polish's regularised KKT system (the scaled QP's Hessian is of order 1)."""
+RHO_EQ = 1e6
+"""The proximal weight ``1/delta`` of the rows of equal bounds in the interior point method."""
+REFINE = 10
+"""Iterative refinement steps of the polish at most."""
+T0, MU0 = 0.03, 0.01
+"""The interior point method's start: the row slacks of ``z = 0`` (at least T0) and multipliers that centre
+them (``t lam = MU0``; none on free sides). Tuned on the fast move's QPs at several horizons: fewer iterations
+than uncentred multipliers or larger slack floors (which took up to several times as many)."""
+ROUNDS = 10
+GUESSES = (0.0, 1.0)
+"""The polish's first active sets, in turn while the last one was inconsistent (its KKT residual not
+reached): 0 the Tapia indicators, r > 0 the rows with ``lam > r t``."""
+"""Active sets the polish solves at most (the interior point guess, then primal active-set steps)."""
+_POLISH_WORK = ("Ht", "Hws", "Hsst", "Ps", "Ls", "Ks", "PG", "Mk", "col", "p", "kk", "t", "gt", "Gam", "KS", "Fw",
+                "S", "LS", "rd", "rds", "re", "cz", "sig", "rho_r", "gw", "gss", "dw", "ds", "dpi", "dcz", "ind_l",
+                "ind_u")
+
+
+class _StageMap:
+    """Where each column, P entry and A entry of a sparse QP lies in the stage problem (built once)."""
+
+    def __init__(self, qp: QP) -> None:
+        if qp.formulation != "sparse":
+            raise ParameterError("formulation", "the riccati backend solves the sparse formulation (its stage "
+                                 f"structure); got the {qp.formulation} one", qp.formulation)
+        self.u_off, self.s_off, n = qp.u_slice.start, qp.s_slice.start, qp.n
+        self.N = N = (self.s_off - self.u_off) // NJ
+        self.ns = n - self.s_off
+        if N < 1 or self.u_off != NX * N or qp.s_slice.stop != n:
+            raise ParameterError("qp", "not the sparse formulation's column layout [e_1..e_N, U Ts, s]", qp.u_slice)
+        self.n, self.m = n, qp.m
+        self._map_hessian(qp)
+        self._map_rows(qp)
+
+    def homes(self, c: int) -> list[tuple[int, int]]:
+        """The (stage, variable) pairs that hold column c (a move is an input and the next stage's state)."""
+        if c < self.u_off:
+            return [(c // NX + 1, c % NX)]
+        k, b = divmod(c - self.u_off, NJ)
+        return [(k, _k.NXA + b)] + ([(k + 1, NX + b)] if k + 1 <= self.N else [])
+
+    def common(self, cols: np.ndarray, what: str) -> tuple[int, list[int]]:
+        """The first stage that holds every non-slack column of ``cols``, and their variables there.
+
+        A slack j is the variable ``-1 - j``; the stage is -1 when ``cols`` are slacks only.
+        """
+        stages = None
+        for c in cols:
+            if c < self.s_off:
+                h = {st for st, _ in self.homes(int(c))}
+                stages = h if stages is None else stages & h
+        if stages is None:
+            return -1, [-1 - (int(c) - self.s_off) for c in cols]
+        if not stages:
+            raise ParameterError("qp", f"{what} joins variables of stages that are not one stage apart: the "
+                                 "riccati backend needs the sparse formulation's stage structure", sorted(cols))
+        k = min(stages)
+        return k, [-1 - (int(c) - self.s_off) if c >= self.s_off else dict(self.homes(int(c)))[k] for c in cols]
+
+    def _map_hessian(self, qp: QP) -> None:
+        P = qp.P
+        cols = np.repeat(np.arange(self.n), np.diff(P.indptr))
+        self.p_stage = np.empty(P.nnz, dtype=np.int64)
+        self.p_i = np.empty(P.nnz, dtype=np.int64)
+        self.p_j = np.empty(P.nnz, dtype=np.int64)
+        for p, (r, c) in enumerate(zip(P.indices, cols, strict=True)):
+            k, (vi, vj) = self.common(np.array([r, c]), "the Hessian")
+            if (vi < 0) != (vj < 0):
+                raise ParameterError("qp", "the Hessian couples a slack with a stage variable", (int(r), int(c)))
+            self.p_stage[p] = k
+            self.p_i[p], self.p_j[p] = (-1 - vi, -1 - vj) if k < 0 else (vi, vj)
+        self.q_stage = np.empty(self.n, dtype=np.int64)
+        self.q_var = np.empty(self.n, dtype=np.int64)
+        for c in range(self.n):
+            if c >= self.s_off:
+                self.q_stage[c], self.q_var[c] = -1, c - self.s_off
+            else:
+                self.q_stage[c], self.q_var[c] = self.homes(c)[0]
+
+    def _map_rows(self, qp: QP) -> None:
+        A, N = qp.A, self.N
+        cols = np.repeat(np.arange(self.n), np.diff(A.indptr))
+        pos = np.arange(A.nnz)
+        order = np.lexsort((cols, A.indices))
+        rows, cols, pos = A.indices[order], cols[order], pos[order]
+        starts = np.searchsorted(rows, np.arange(self.m + 1))
+        nd = NX * N
+        self.d_alpha = np.empty(nd, dtype=np.int64)
+        d_ptr, d_var, d_src = [0], [], []
+        for d in range(nd):
+            k = d // NX
+            sl = slice(starts[d], starts[d + 1])
+            found = False
+            for c, ps in zip(cols[sl], pos[sl], strict=True):
+                if c == d:  # e_{k+1}[a] of row d
+                    self.d_alpha[d], found = ps, True
+                    continue
+                home = dict(self.homes(int(c))) if c < self.s_off else {}
+                if k not in home:
+                    raise ParameterError("qp", f"dynamics row {d} is not x_(k+1) = A_k x_k + B_k u_k + c_k", d)
+                d_var.append(home[k])
+                d_src.append(ps)
+            if not found:
+                raise ParameterError("qp", f"dynamics row {d} lacks its state e_(k+1)", d)
+            d_ptr.append(len(d_var))
+        self.d_ptr = np.array(d_ptr, dtype=np.int64)
+        self.d_var = np.array(d_var, dtype=np.int64)
+        self.d_src = np.array(d_src, dtype=np.int64)
+        self.r_qp = np.arange(nd, self.m, dtype=np.int64)
+        self.r_stage = np.empty(len(self.r_qp), dtype=np.int64)
+        r_ptr, e_var, e_src = [0], [], []
+        for i, r in enumerate(self.r_qp):
+            sl = slice(starts[r], starts[r + 1])
+            k, var = self.common(cols[sl], f"row {r}")
+            if k < 0:
+                k = 0  # slacks only: the stage is not read
+            self.r_stage[i] = k
+            e_var += var
+            e_src += list(pos[sl])
+            r_ptr.append(len(e_var))
+        self.r_ptr = np.array(r_ptr, dtype=np.int64)
+        self.e_var = np.array(e_var, dtype=np.int64)
+        self.e_src = np.array(e_src, dtype=np.int64)
+
+
+class RiccatiBackend(Backend):
+    """Interior point on the sparse QP with a Riccati recursion (see the module docstring).
+
+    Settings: ``eps_abs``, ``eps_rel``: the residuals' tolerances (dynamics and limit rows
+    ``<= eps_abs + eps_rel max|bounds|``, stationarity ``<= eps_abs + eps_rel max|q|``) and the
+    mean complementarity's (``<= eps_abs``); ``max_iter``: iterations. ``options`` are not used.
+    """
+
+    name = "riccati"
+    preferred_formulation = _PROFILE.preferred_on("native")
+    poor_formulations = _PROFILE.poor_on("native")
+    supports_warm_start = False
+
+    def setup(self, qp: QP) -> None:
+        t0 = time.perf_counter()
+        self._map = mp = _StageMap(qp)
+        N, ns, nr, nd = mp.N, mp.ns, len(mp.r_qp), NX * mp.N
+        NV, NXA, NU = _k.NV, _k.NXA, _k.NU
+        z = np.zeros
+        self._data = dict(H=z((N + 1, NV, NV)), g=z((N + 1, NV)), Hss=z((ns, ns)), gs=z(ns), G=z((N, NXA, NV)),
+                          b=z((N, NXA)), e_val=z(len(mp.e_var)), lo=z(nr), hi=z(nr))
+        self._iterate = dict(w=z((N + 1, NV)), s=z(ns), pi=z((N + 1, NXA)), tl=z(nr), tu=z(nr), laml=z(nr),
+                             lamu=z(nr))
+        self._work = dict(
+            Ht=z((N + 1, NV, NV)), Hws=z((ns, N + 1, NV)), Hsst=z((ns, ns)), Ps=z((N + 1, NXA, NXA)),
+            Ls=z((N, NU, NU)), Ks=z((N, NU, NXA)), PG=z((NXA, NV)), Mk=z((NV, NV)), col=z(NU), p=z((N + 1, NXA)),
+            kk=z((N, NU)), t=z(NXA), gt=z(NV), Gam=z((N + 1, NXA, ns)), KS=z((N, NU, ns)), Fw=z((NV, ns)),
+            S=z((ns, ns)), LS=z((ns, ns)), rd=z((N + 1, NV)), rds=z(ns), re=z((N, NXA)), rl=z(nr), ru=z(nr),
+            cz=z(nr), sig=z(nr), rho=z(nr), gw=z((N + 1, NV)), gss=z(ns), dw=z((N + 1, NV)), ds=z(ns),
+            dpi=z((N + 1, NXA)), dcz=z(nr), dtl=z(nr), dtu=z(nr), dll=z(nr), dlu=z(nr), atw=z((N + 1, NV)),
+            ats=z(ns), yr=z(nr), ind_l=z(nr), ind_u=z(nr), info=z(4))
+        self._polish_work = {k: self._work['rho' if k == 'rho_r' else k] for k in _POLISH_WORK}
+        self._polish = dict(wp=z((N + 1, NV)), sp=z(ns), pip=z((N + 1, NXA)), yp=z(nr),
+                            side=np.zeros(nr, dtype=np.int64), bnd=z(nr), wc=z((N + 1, NV)),
+                            sc=z(ns), czc=z(nr))
+        self._has_l = np.zeros(nr, dtype=np.bool_)
+        self._has_u = np.zeros(nr, dtype=np.bool_)
+        self._eq = np.zeros(nr, dtype=np.bool_)
+        self._nd = nd
+        self._setup_once = time.perf_counter() - t0
+        self._load(qp)
+        self._setup_time += self._setup_once
+
+    def update(self, qp: QP) -> None:
+        mp = getattr(self, "_map", None)
+        if (mp is None or qp.n != mp.n or qp.m != mp.m or qp.formulation != "sparse" or qp.A.nnz != len(mp.d_src)
+                + len(mp.e_src) + len(mp.d_alpha) or qp.P.nnz != len(mp.p_stage)):
+            self.setup(qp)
+            return
+        self._load(qp)
+
+    def _load(self, qp: QP) -> None:
+        t0 = time.perf_counter()
+        self.qp = qp
+        mp, d = self._map, self._data
+        nd = self._nd
+        self._ok = bool(np.array_equal(qp.l[:nd], qp.u[:nd])) and _k.load(
+            qp.P.data, qp.q, qp.A.data, qp.l, qp.u, mp.p_stage, mp.p_i, mp.p_j, mp.q_stage, mp.q_var,
+            mp.d_alpha, mp.d_ptr, mp.d_var, mp.d_src, mp.e_src, mp.r_qp,
+            d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], d["e_val"], d["lo"], d["hi"])
+        np.isfinite(d["lo"], out=self._has_l)
+        np.isfinite(d["hi"], out=self._has_u)
+        np.logical_and(self._has_l, d["lo"] == d["hi"], out=self._eq)  # equalities: no barrier
+        self._has_l[self._eq] = False
+        self._has_u[self._eq] = False
+        self._setup_time = time.perf_counter() - t0
+
+    def solve(self) -> Solution:
+        t0 = time.perf_counter()
+        if not self._ok:
+            return Solution(status=Status.ERROR, setup_time=self._setup_time,
+                            raw={"reason": "dynamics rows are not equalities x_(k+1) = A x + B u + c"})
+        d, it, wk, mp = self._data, self._iterate, self._work, self._map
+        for key in ("w", "s", "pi"):  # a cold start (see the module docstring)
+            it[key][:] = 0.0
+        np.maximum(-np.where(self._has_l, d["lo"], 0.0), T0, out=it["tl"])  # the slacks of z = 0, at least T0
+        np.maximum(np.where(self._has_u, d["hi"], 0.0), T0, out=it["tu"])
+        np.divide(MU0 * self._has_l, it["tl"], out=it["laml"])  # centred: t lam = MU0 on every finite side
+        np.divide(MU0 * self._has_u, it["tu"], out=it["lamu"])
+        st = self.settings
+        eps = float(st.eps_abs)
+        polished, used, outcomes = False, 0, []
+        for level in [e for e in POLISH_LEVELS if e > eps] + [eps]:
+            code = _k.ipm(d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr, mp.e_var,
+                          d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, self._eq, RHO_EQ, level,
+                          level if level > eps else float(st.eps_rel), int(st.max_iter) - used, **it, **wk)
+            used += int(wk["info"][0])
+            if code not in (_k.SOLVED, _k.INACCURATE):
+                break
+            for ratio in GUESSES:  # the Tapia indicators' set, then lam > t if that one is inconsistent
+                outcome = _k.polish(d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr,
+                                    mp.e_var, d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, self._eq, eps,
+                                    RHO, REFINE, ROUNDS, ratio, **it, **self._polish, **self._polish_work)
+                outcomes.append(int(outcome))
+                if outcome != _k.POLISH_RESIDUAL:
+                    break
+            polished = outcome == _k.POLISHED
+            if polished:
+                code = _k.SOLVED  # exact, whatever the interior point method reached
+                break
+            if code == _k.INACCURATE:
+                break
+        info = wk["info"]
+        status = _STATUS[int(code)]
+        raw = {"primal_residual": float(info[1]), "dual_residual": float(info[2]), "mu": float(info[3]),
+               "polished": polished, "polish_outcomes": outcomes}
+        if not status.ok:
+            return Solution(status=status, iterations=used, setup_time=self._setup_time,
+                            solve_time=time.perf_counter() - t0, raw=raw)
+        if polished:
+            pol = self._polish
+            w, s, pi, yrow = pol["wp"], pol["sp"], pol["pip"], pol["yp"]
+        else:
+            w, s, pi, yrow = it["w"], it["s"], it["pi"], it["lamu"] - it["laml"]
+        x, y = np.empty(mp.n), np.empty(mp.m)
+        N = mp.N
+        x[: mp.u_off] = w[1:, :NX].ravel()
+        x[mp.u_off: mp.s_off] = w[:N, _k.NXA:].ravel()
+        x[mp.s_off:] = s
+        y[: self._nd] = -pi[1:, :NX].ravel() / self.qp.A.data[mp.d_alpha]
+        y[self._nd:] = yrow
+        obj = float(0.5 * x @ self.qp.hess_dot(x) + self.qp.q @ x)
+        return Solution(status=status, x=x, y=y, obj=obj, iterations=used, setup_time=self._setup_time,
+                        solve_time=time.perf_counter() - t0, raw=raw)
