@@ -104,6 +104,17 @@ def test_terminal_cost_is_the_infinite_horizon_cost_to_go() -> None:
     assert r5.cost == pytest.approx(r600.cost, rel=1e-6)
 
 
+def _random_terminal_problem(rng: np.random.Generator, N: int, size: int) -> tuple:
+    """(layout, problem, P_N) of a random state, weights and targets; P_N the DARE weight of ``size``."""
+    lay = Layout(N, 0.01, rng.uniform(0.5, 2, 5), np.full(5, 0.03), (), terminal_cost=True, terminal_size=size)
+    E, p1, p2, _, _, M, g = _model(rng.uniform(-1, 1, 10))
+    P = (terminal_weight(E, p1, p2, lay.qy, lay.qu) if size == 10
+         else rate_terminal_weight(E, p1, p2, lay.qy, lay.qu, np.full(5, 2.0)))
+    pb = StageProblem.frozen(lay, rng.normal(size=10), rng.normal(size=(N, 5)), E, p1, p2, M, g,
+                             u_ref=rng.normal(size=5), P_N=P, x_N_ref=rng.normal(size=10))
+    return lay, pb, P
+
+
 @pytest.mark.parametrize("size", [10, 15])
 def test_terminal_map_and_root_rows_against_a_simulation(size: int) -> None:
     # T U + f is what P_N weighs, checked against the model simulated for random U
@@ -114,12 +125,7 @@ def test_terminal_map_and_root_rows_against_a_simulation(size: int) -> None:
 
     rng = np.random.default_rng(3 + size)
     N = 6
-    lay = Layout(N, 0.01, rng.uniform(0.5, 2, 5), np.full(5, 0.03), (), terminal_cost=True, terminal_size=size)
-    E, p1, p2, _, _, M, g = _model(rng.uniform(-1, 1, 10))
-    P = (terminal_weight(E, p1, p2, lay.qy, lay.qu) if size == 10
-         else rate_terminal_weight(E, p1, p2, lay.qy, lay.qu, np.full(5, 2.0)))
-    pb = StageProblem.frozen(lay, rng.normal(size=10), rng.normal(size=(N, 5)), E, p1, p2, M, g,
-                             u_ref=rng.normal(size=5), P_N=P, x_N_ref=rng.normal(size=10))
+    lay, pb, P = _random_terminal_problem(rng, N, size)
     _, Hq, _, Hv = pb.markov()
     Fx, Fv = pb.free_response()
     T, f = terminal_map(pb, Hq, Hv, Fx, Fv)
@@ -143,12 +149,7 @@ def test_terminal_map_and_root_rows_against_a_simulation(size: int) -> None:
 def test_formulations_agree_with_terminal_cost_and_input_target(size: int) -> None:
     rng = np.random.default_rng(size)
     N = 7
-    lay = Layout(N, 0.01, rng.uniform(0.5, 2, 5), np.full(5, 0.03), (), terminal_cost=True, terminal_size=size)
-    E, p1, p2, _, _, M, g = _model(rng.uniform(-1, 1, 10))
-    P = (terminal_weight(E, p1, p2, lay.qy, lay.qu) if size == 10
-         else rate_terminal_weight(E, p1, p2, lay.qy, lay.qu, np.full(5, 2.0)))
-    pb = StageProblem.frozen(lay, rng.normal(size=10), rng.normal(size=(N, 5)), E, p1, p2, M, g,
-                             u_ref=rng.normal(size=5), P_N=P, x_N_ref=rng.normal(size=10))
+    lay, pb, P = _random_terminal_problem(rng, N, size)
     qr = QRBackend()
     qr.setup(pb)
     sol = qr.solve()

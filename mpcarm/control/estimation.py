@@ -497,13 +497,20 @@ class KalmanEstimator:
                 raise ParameterError("y", f"must be {NY} finite numbers [q, qd], got shape {y.shape}", y)
             _check_shape("A", A, (NX, NX))
             _check_shape("B", B, (NX, NJ))
+        self._start(y)
+        if self._L is None or not _model_change(A, B, self._Ag, self._Bg) <= self.settings.gain_tol:
+            self._solve_gain(A, B)
+        return self._corrected(_correct(self._z_pred, y, self._L, self._C), y)
+
+    def _start(self, y: np.ndarray) -> None:
+        """Before any state: start from the measurement ``y`` (a ParameterError if it is not finite)."""
         if self._z_pred is None:
             if not _validate.all_finite(y):
                 raise ParameterError("y", "must be 10 finite numbers [q, qd]", y)
             self.reset(y)
-        if self._L is None or not _model_change(A, B, self._Ag, self._Bg) <= self.settings.gain_tol:
-            self._solve_gain(A, B)
-        z = _correct(self._z_pred, y, self._L, self._C)
+
+    def _corrected(self, z: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Keep the corrected estimate z (read-only) and return ``(x_hat, d_hat)``; NaN: y was not finite."""
         if math.isnan(z[0]):
             raise ParameterError("y", "must be 10 finite numbers [q, qd]", y)
         z.flags.writeable = False
@@ -524,10 +531,7 @@ class KalmanEstimator:
         A, B : numpy.ndarray, shapes (10, 10) and (10, 5)
             The step's model, for :meth:`predict`.
         """
-        if self._z_pred is None:
-            if not _validate.all_finite(y):
-                raise ParameterError("y", "must be 10 finite numbers [q, qd]", y)
-            self.reset(y)
+        self._start(y)
         if self._L is None:
             A, B = _kernel.model_matrices(E, phi1, phi2)
             done = False
@@ -537,11 +541,7 @@ class KalmanEstimator:
         if not done:
             self._solve_gain(A, B)
             z = _correct(self._z_pred, y, self._L, self._C)
-        if math.isnan(z[0]):
-            raise ParameterError("y", "must be 10 finite numbers [q, qd]", y)
-        z.flags.writeable = False
-        self._z = z
-        return z[:NX], (z[NX:] if self.nd else self._zero_d), A, B
+        return (*self._corrected(z, y), A, B)
 
     def predict(self, u: np.ndarray, A: np.ndarray, B: np.ndarray, trusted: bool = False) -> None:
         """Time update to the next step with the applied move.
