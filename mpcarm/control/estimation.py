@@ -491,12 +491,7 @@ class KalmanEstimator:
         (the previous measurement of the step is forgotten).
         """
         if not trusted:
-            if not isinstance(y, np.ndarray) or y.dtype != np.float64:
-                y = _vector("y", y, NY)
-            elif y.shape != (NY,):
-                raise ParameterError("y", f"must be {NY} finite numbers [q, qd], got shape {y.shape}", y)
-            _check_shape("A", A, (NX, NX))
-            _check_shape("B", B, (NX, NJ))
+            y = _checked_step("y", y, NY, "finite numbers [q, qd]", A, B)
         self._start(y)
         if self._L is None or not _model_change(A, B, self._Ag, self._Bg) <= self.settings.gain_tol:
             self._solve_gain(A, B)
@@ -569,16 +564,8 @@ class KalmanEstimator:
         from the last prediction.
         """
         if not trusted:
-            if not isinstance(u, np.ndarray) or u.dtype != np.float64:
-                u = _vector("u", u, NJ)
-            elif u.shape != (NJ,):
-                raise ParameterError("u", f"must be {NJ} finite numbers (rad/s^2), got shape {u.shape}", u)
-            _check_shape("A", A, (NX, NX))
-            _check_shape("B", B, (NX, NJ))
-        z = self._z if self._z is not None else self._z_pred
-        if z is None:
-            raise ParameterError("x0", "the estimator has no state yet: call reset(x0) or correct(y) first")
-        z_pred = _predict(z, u, A, B, self._input)
+            u = _checked_step("u", u, NJ, "finite numbers (rad/s^2)", A, B)
+        z_pred = _predict(self._last_state(), u, A, B, self._input)
         if math.isnan(z_pred[0]):
             for name, a in (("u", u), ("A", A), ("B", B)):
                 if not _validate.all_finite(a):
@@ -597,10 +584,7 @@ class KalmanEstimator:
         planned move the saturation looks like a disturbance). Shapes (5,), (5, 5) and as in
         :meth:`predict`.
         """
-        z = self._z if self._z is not None else self._z_pred
-        if z is None:
-            raise ParameterError("x0", "the estimator has no state yet: call reset(x0) or correct(y) first")
-        z_pred = _predict_applied(z, u, tau, M, g, tau_max, shift, A, B, self._input)
+        z_pred = _predict_applied(self._last_state(), u, tau, M, g, tau_max, shift, A, B, self._input)
         if math.isnan(z_pred[0]):
             for name, a in (("u", u), ("tau", tau), ("M", M), ("g", g), ("A", A), ("B", B)):
                 if not _validate.all_finite(a):
@@ -608,6 +592,13 @@ class KalmanEstimator:
             raise ParameterError("x0", "the prediction overflowed (the state or disturbance estimate diverged)")
         self._z_pred = z_pred
         self._z = None
+
+    def _last_state(self) -> np.ndarray:
+        """What a time update starts from: the corrected estimate, else the last prediction."""
+        z = self._z if self._z is not None else self._z_pred
+        if z is None:
+            raise ParameterError("x0", "the estimator has no state yet: call reset(x0) or correct(y) first")
+        return z
 
     @property
     def state(self) -> np.ndarray | None:
@@ -624,6 +615,17 @@ def _vector(name: str, value: object, n: int) -> np.ndarray:
     if arr.shape != (n,) or not _validate.all_finite(arr):
         raise ParameterError(name, f"must be {n} finite numbers, got shape {arr.shape}", value)
     return arr
+
+
+def _checked_step(name: str, v: object, n: int, what: str, A: object, B: object) -> np.ndarray:
+    """The vector ``v`` (n,) of an untrusted :meth:`KalmanEstimator.correct` / ``predict`` call, A and B checked."""
+    if not isinstance(v, np.ndarray) or v.dtype != np.float64:
+        v = _vector(name, v, n)
+    elif v.shape != (n,):
+        raise ParameterError(name, f"must be {n} {what}, got shape {v.shape}", v)
+    _check_shape("A", A, (NX, NX))
+    _check_shape("B", B, (NX, NJ))
+    return v
 
 
 def _check_shape(name: str, a: object, shape: tuple[int, int]) -> None:

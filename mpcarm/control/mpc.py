@@ -381,17 +381,14 @@ class MPC:
         self.k += 1
         return res
 
-    def _moves(self, V: np.ndarray) -> np.ndarray:
-        """The moves U (N 5,) of a plan V in the problem's variables: ``U = V - d`` (input disturbance)."""
+    def _moves(self, V: np.ndarray, sign: float = -1.0) -> np.ndarray:
+        """The moves ``U = V - d`` (N 5,) of a plan V in the problem's variables (input disturbance d).
+
+        ``sign=+1`` maps back: the plan ``V = U + d`` of moves U.
+        """
         if self.input_shift is None:
             return V
-        return (V.reshape(self.horizon, NJ) - self.input_shift).ravel()
-
-    def _plan_variables(self, U: np.ndarray) -> np.ndarray:
-        """The plan V (N 5,) in the problem's variables of moves U (N 5,): ``V = U + d``."""
-        if self.input_shift is None:
-            return U
-        return (U.reshape(self.horizon, NJ) + self.input_shift).ravel()
+        return (V.reshape(self.horizon, NJ) + sign * self.input_shift).ravel()
 
     def _predict(self, pb: StageProblem, U: np.ndarray) -> np.ndarray:
         """Predicted outputs (N, 5) of the plan U (N 5,): ``F x + G U`` (eq. 23-24)."""
@@ -496,12 +493,12 @@ class MPC:
     def _fallback(self, pb: StageProblem) -> tuple[str, np.ndarray]:
         """The documented fallback order: shifted previous plan, then clipped unconstrained.
 
-        Returns the plan in the problem's variables (:meth:`_plan_variables`).
+        Returns the plan in the problem's variables (``V = U + d``, :meth:`_moves`).
         """
         shifted = safeguard.shifted_plan(self._plan, self.horizon)
         if shifted is not None:
             U, self._plan = shifted
-            return FALLBACK_SHIFTED, self._plan_variables(U)
+            return FALLBACK_SHIFTED, self._moves(U, sign=1.0)
         self._qr.update(pb if pb.time_invariant else pb.first_stage_frozen())
         U = self._qr.solve().x.reshape(self.horizon, NJ)
         U = safeguard.clip_first_move(U, pb.M[0], pb.g[0], self.limits.tau_max)

@@ -30,6 +30,7 @@ from mpcarm import _validate
 from mpcarm.exceptions import ParameterError
 from mpcarm.qp import _kernel
 from mpcarm.qp.limits import GROUP_ORDER, LimitGroup
+from mpcarm.qp.square_root import psd_root
 
 NJ = 5
 """Inputs (joints) per stage."""
@@ -187,11 +188,7 @@ class StageProblem:
 
     def terminal_root(self) -> np.ndarray:
         """``R`` with ``R' R = P_N``: the given ``P_N_root``, else :func:`~mpcarm.qp.square_root.psd_root`."""
-        if self.P_N_root is not None:
-            return self.P_N_root
-        from mpcarm.qp.square_root import psd_root
-
-        return psd_root(self.P_N)
+        return self.P_N_root if self.P_N_root is not None else psd_root(self.P_N)
 
     def terminal_error(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
         """What ``P_N`` weighs: ``x_N - x_N_ref`` (and ``u_{N-1} - u_ref_{N-1}``), from states X (N, 10)."""
