@@ -36,8 +36,25 @@ def _finite(a: np.ndarray) -> bool:
     return True
 
 
+@njit(cache=True)
+def _finite2(a: np.ndarray, b: np.ndarray) -> bool:
+    return _finite(a) and _finite(b)
+
+
+@njit(cache=True)
+def _finite3(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> bool:
+    return _finite(a) and _finite(b) and _finite(c)
+
+
 def all_finite(*arrays: np.ndarray) -> bool:
-    """True when every entry of every float64 array is finite (neither NaN nor infinite)."""
+    """True when every entry of every float64 array is finite (neither NaN nor infinite).
+
+    Up to three arrays in one compiled call (the controller's step checks two or three).
+    """
+    if len(arrays) == 3:
+        return _finite3(*arrays)
+    if len(arrays) == 2:
+        return _finite2(*arrays)
     for a in arrays:
         if not _finite(a):
             return False

@@ -354,9 +354,9 @@ def test_the_controllers_fused_calls_equal_correct_and_predict():
         if np.any(np.abs(tau) > tau_max):
             applied = np.linalg.solve(M, np.clip(tau, -tau_max, tau_max) - g) - shift
         a.predict(applied, A, B)
-        b.predict_applied(u, tau, M, g, tau_max, shift, A, B)
+        b.predict_applied(u, tau, M, g, tau_max, shift, E, p1, p2)
         np.testing.assert_allclose(b.state, a.state, rtol=1e-10, atol=1e-12)
     assert a.solves == b.solves == 1
     with pytest.raises(ParameterError) as info:
-        b.predict_applied(u, np.full(5, np.nan), M, g, tau_max, shift, A, B)
+        b.predict_applied(u, np.full(5, np.nan), M, g, tau_max, shift, E, p1, p2)
     assert info.value.field == "tau"

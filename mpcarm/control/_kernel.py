@@ -11,7 +11,7 @@ import math
 import numpy as np
 from numba import njit
 
-from mpcarm.qp._kernel import _matmul
+from mpcarm.qp._kernel import _matmul, forced_response
 
 
 @njit(cache=True)
@@ -148,3 +148,28 @@ def shifted_gravity(M: np.ndarray, g: np.ndarray, d: np.ndarray) -> np.ndarray:
             s -= M[i, j] * d[j]
         out[i] = s
     return out
+
+
+@njit(cache=True)
+def plan_outputs(M: np.ndarray, g: np.ndarray, V: np.ndarray, Fx: np.ndarray, Hq: np.ndarray, shift: np.ndarray,
+                 has_shift: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The qr step's outputs from its plan V (N 5,), in one call.
+
+    ``tau = M v_0 + g`` (5,) (eq. 15), the predicted angles ``Y = F x + G V`` (N, 5) (eq. 24, ``Fx``
+    (N 5,) the free response, ``Hq`` (N, 5, 5) the Markov blocks), and, with ``has_shift``, the
+    moves ``U = V - shift`` written over V (the plan's variables ``v = u + d``).
+    """
+    n = g.shape[0]
+    tau = np.empty(n)
+    for i in range(n):
+        s = 0.0
+        for j in range(n):
+            s += M[i, j] * V[j]
+        tau[i] = s + g[i]
+    Y = forced_response(Hq, V)
+    for k in range(Y.shape[0]):
+        Y[k] += Fx[k]
+    if has_shift:
+        for k in range(V.shape[0]):
+            V[k] -= shift[k % n]
+    return tau, Y.reshape(Y.shape[0] // n, n)

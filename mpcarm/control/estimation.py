@@ -242,19 +242,51 @@ def _correct(z_pred: np.ndarray, y: np.ndarray, L: np.ndarray, C: np.ndarray) ->
 
 
 @njit(cache=True)
-def _measurement_update(E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray, y: np.ndarray, z_pred: np.ndarray,
-                        L: np.ndarray, C: np.ndarray, Ag: np.ndarray, Bg: np.ndarray,
-                        tol: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
-    """``(A, B, z, done)`` in one call: the model of eq. (16), and :func:`_correct` when the gain fits.
+def _blocks_change(E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray, Eg: np.ndarray, phi1g: np.ndarray,
+                   phi2g: np.ndarray) -> float:
+    """:func:`_model_change` of ``A = [[I, Phi1], [0, E]]``, ``B = [[Phi2], [Phi1]]`` from their blocks.
 
-    ``done`` is False (and ``z`` is ``z_pred``) when the model has moved from ``(Ag, Bg)`` by more
-    than ``tol`` (or is not finite): the gain must be solved again first.
+    The same number without forming A and B: the identity and zero blocks add nothing to
+    ``||A - A_g||_max`` and the identity's 1 to ``||A_g||_max``; inf when a block is not finite.
     """
-    A, B = _kernel.model_matrices(E, phi1, phi2)
-    change = max(_kernel.relative_change(A, Ag), _kernel.relative_change(B, Bg))
-    if not change <= tol:
-        return A, B, z_pred, False
-    return A, B, _correct(z_pred, y, L, C), True
+    dE = dp1 = dp2 = 0.0
+    nE = np1 = np2 = 0.0
+    n = E.shape[0]
+    for i in range(n):
+        for j in range(n):
+            e, a, b = E[i, j], phi1[i, j], phi2[i, j]
+            if not (math.isfinite(e) and math.isfinite(a) and math.isfinite(b)):
+                return math.inf
+            dE = max(dE, abs(e - Eg[i, j]))
+            dp1 = max(dp1, abs(a - phi1g[i, j]))
+            dp2 = max(dp2, abs(b - phi2g[i, j]))
+            nE = max(nE, abs(Eg[i, j]))
+            np1 = max(np1, abs(phi1g[i, j]))
+            np2 = max(np2, abs(phi2g[i, j]))
+    change_a = max(dp1, dE) / max(max(1.0, np1, nE), 1e-300)
+    change_b = max(dp2, dp1) / max(max(np2, np1), 1e-300)
+    return max(change_a, change_b)
+
+
+@njit(cache=True)
+def _measurement_step(E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray, y: np.ndarray, z_pred: np.ndarray,
+                      L: np.ndarray, C: np.ndarray, Eg: np.ndarray, phi1g: np.ndarray, phi2g: np.ndarray,
+                      tol: float, M: np.ndarray, g: np.ndarray,
+                      shift: bool) -> tuple[np.ndarray, np.ndarray, bool]:
+    """``(z, g_plan, done)`` in one call: :func:`_correct` when the gain fits the step's model.
+
+    ``done`` is False (and ``z`` is ``z_pred``) when the model of eq. (16) has moved from the
+    gain's ``(Eg, phi1g, phi2g)`` by more than ``tol`` (:func:`_blocks_change`) or is not finite:
+    the gain must be solved again first. ``g_plan`` is the torque rows' offset ``g - M d`` of
+    the corrected ``d`` with ``shift`` (the input disturbance, when done and finite;
+    :func:`mpcarm.control._kernel.shifted_gravity`), else ``g`` itself.
+    """
+    if not _blocks_change(E, phi1, phi2, Eg, phi1g, phi2g) <= tol:
+        return z_pred, g, False
+    z = _correct(z_pred, y, L, C)
+    if shift and math.isfinite(z[0]):
+        return z, _kernel.shifted_gravity(M, g, z[NX:]), True
+    return z, g, True
 
 
 @njit(cache=True)
@@ -282,11 +314,41 @@ def _predict(z: np.ndarray, u: np.ndarray, A: np.ndarray, B: np.ndarray, input_d
 
 
 @njit(cache=True)
+def _predict_blocks(z: np.ndarray, v: np.ndarray, E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray,
+                    input_disturbance: bool) -> np.ndarray:
+    """:func:`_predict` with ``A``, ``B`` given by their blocks of eq. (16); the same sums, in the same order."""
+    n = E.shape[0]
+    nx = 2 * n
+    out = z.copy()
+    w = np.empty(n)
+    for j in range(n):
+        w[j] = v[j] + z[nx + j] if input_disturbance else v[j]
+        if not math.isfinite(v[j]):
+            out[0] = math.nan
+            return out
+    for i in range(n):  # q+ = q + Phi1 qd + Phi2 w;  qd+ = E qd + Phi1 w
+        sq = z[i]
+        sv = 0.0
+        for j in range(n):
+            sq += phi1[i, j] * z[n + j]
+            sv += E[i, j] * z[n + j]
+        for j in range(n):
+            sq += phi2[i, j] * w[j]
+            sv += phi1[i, j] * w[j]
+        out[i] = sq
+        out[n + i] = sv
+    for i in range(nx):
+        if not math.isfinite(out[i]):
+            out[0] = math.nan
+    return out
+
+
+@njit(cache=True)
 def _predict_applied(z: np.ndarray, u: np.ndarray, tau: np.ndarray, M: np.ndarray, g: np.ndarray,
-                     tau_max: np.ndarray, shift: np.ndarray, A: np.ndarray, B: np.ndarray,
+                     tau_max: np.ndarray, shift: np.ndarray, E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray,
                      input_disturbance: bool) -> np.ndarray:
-    """:func:`_predict` with the move the actuators apply (:func:`mpcarm.control._kernel.applied_move`)."""
-    return _predict(z, _kernel.applied_move(u, tau, M, g, tau_max, shift), A, B, input_disturbance)
+    """:func:`_predict_blocks` with the move the actuators apply (:func:`mpcarm.control._kernel.applied_move`)."""
+    return _predict_blocks(z, _kernel.applied_move(u, tau, M, g, tau_max, shift), E, phi1, phi2, input_disturbance)
 
 
 class KalmanEstimator:
@@ -338,6 +400,8 @@ class KalmanEstimator:
         self._C = C
         self._zero_d = np.zeros(NJ)
         self._zero_d.flags.writeable = False
+        self._zero_M = np.zeros((NJ, NJ))
+        self._blocks_g: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # the gain's E, Phi1, Phi2
         self.solves = 0
         self._L: np.ndarray | None = None
         self._P: np.ndarray | None = None
@@ -433,6 +497,10 @@ class KalmanEstimator:
         self._L = np.ascontiguousarray(L)
         self._Ag = np.array(A, dtype=float, order="C")
         self._Bg = np.array(B, dtype=float, order="C")
+        blocks = (self._Ag[NJ:, NJ:].copy(), self._Ag[:NJ, NJ:].copy(), self._Bg[:NJ].copy())  # E, Phi1, Phi2
+        Ab, Bb = _kernel.model_matrices(*blocks)
+        structured = np.array_equal(Ab, self._Ag) and np.array_equal(Bb, self._Bg)
+        self._blocks_g = blocks if structured else None  # (a model of another form: no block test)
         self.solves += 1
 
     # -- the steps ----------------------------------------------------------------------------
@@ -526,17 +594,37 @@ class KalmanEstimator:
         A, B : numpy.ndarray, shapes (10, 10) and (10, 5)
             The step's model, for :meth:`predict`.
         """
-        self._start(y)
-        if self._L is None:
-            A, B = _kernel.model_matrices(E, phi1, phi2)
-            done = False
-        else:
-            A, B, z, done = _measurement_update(E, phi1, phi2, y, self._z_pred, self._L, self._C, self._Ag,
-                                                self._Bg, self.settings.gain_tol)
+        x, d, _ = self.correct_step(y, E, phi1, phi2, self._zero_M, self._zero_d, shift=False)
+        return (x, d, *_kernel.model_matrices(E, phi1, phi2))
+
+    def correct_step(self, y: np.ndarray, E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray, M: np.ndarray,
+                     g: np.ndarray, shift: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`correct` with the model's blocks of eq. (16), and the gravity of the plan's variables.
+
+        The controller's path, one compiled call (trusted float64 arrays; finiteness is still
+        checked). ``A = [[I, Phi1], [0, E]]``, ``B = [[Phi2], [Phi1]]`` (5x5 blocks) are formed only
+        when the gain is solved again. ``M`` (5, 5) and ``g`` (5,) (N m) are the step's mass matrix
+        and gravity.
+
+        Returns
+        -------
+        x_hat, d_hat : numpy.ndarray, shapes (10,) and (5,)
+            As :meth:`correct`.
+        g_plan : numpy.ndarray, shape (5,)
+            ``g - M d_hat`` for the input disturbance when ``shift`` (the torque rows
+            ``tau = M v + g_plan`` in the plan's variables ``v = u + d``), else ``g`` itself.
+        """
+        shift = shift and self._input
+        done = False
+        if self._L is not None and self._z_pred is not None and self._blocks_g is not None:
+            z, g_plan, done = _measurement_step(E, phi1, phi2, y, self._z_pred, self._L, self._C, *self._blocks_g,
+                                                self.settings.gain_tol, M, g, shift)
         if not done:
-            self._solve_gain(A, B)
+            self._start(y)
+            self._solve_gain(*_kernel.model_matrices(E, phi1, phi2))
             z = _correct(self._z_pred, y, self._L, self._C)
-        return (*self._corrected(z, y), A, B)
+            g_plan = _kernel.shifted_gravity(M, g, z[NX:]) if shift and math.isfinite(z[0]) else g
+        return (*self._corrected(z, y), g_plan)
 
     def predict(self, u: np.ndarray, A: np.ndarray, B: np.ndarray, trusted: bool = False) -> None:
         """Time update to the next step with the applied move.
@@ -575,18 +663,18 @@ class KalmanEstimator:
         self._z = None
 
     def predict_applied(self, u: np.ndarray, tau: np.ndarray, M: np.ndarray, g: np.ndarray, tau_max: np.ndarray,
-                        shift: np.ndarray, A: np.ndarray, B: np.ndarray) -> None:
+                        shift: np.ndarray, E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray) -> None:
         """:meth:`predict` with the move the actuators apply when they saturate the planned torque.
 
-        The controller's path (trusted float64 arrays). The planned torque is ``tau = M v + g``
-        with ``v = u + shift``; when some ``|tau_j| > tau_max_j`` the move is
+        The controller's path (trusted float64 arrays), with the step's model by its blocks
+        ``E``, ``phi1``, ``phi2`` (5, 5) of eq. (16) (as :meth:`correct_step`). The planned torque
+        is ``tau = M v + g`` with ``v = u + shift``; when some ``|tau_j| > tau_max_j`` the move is
         ``M^-1 (clip(tau, +-tau_max) - g) - shift`` instead of ``u`` (anti-windup: with the
-        planned move the saturation looks like a disturbance). Shapes (5,), (5, 5) and as in
-        :meth:`predict`.
+        planned move the saturation looks like a disturbance). Vectors (5,), M (5, 5).
         """
-        z_pred = _predict_applied(self._last_state(), u, tau, M, g, tau_max, shift, A, B, self._input)
+        z_pred = _predict_applied(self._last_state(), u, tau, M, g, tau_max, shift, E, phi1, phi2, self._input)
         if math.isnan(z_pred[0]):
-            for name, a in (("u", u), ("tau", tau), ("M", M), ("g", g), ("A", A), ("B", B)):
+            for name, a in (("u", u), ("tau", tau), ("M", M), ("g", g), ("E", E), ("phi1", phi1), ("phi2", phi2)):
                 if not _validate.all_finite(a):
                     raise ParameterError(name, "must be finite", a)
             raise ParameterError("x0", "the prediction overflowed (the state or disturbance estimate diverged)")

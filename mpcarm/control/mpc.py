@@ -280,11 +280,13 @@ class MPC:
         self._zero_shift = np.zeros(NJ)
         if self.layout.terminal_cost:
             self._terminal = TerminalWeight(self.weights.qy, self.weights.qu, self._r_du, self._terminal_tol)
-        self._AB: tuple[np.ndarray, np.ndarray] | None = None
         self._x_lin: np.ndarray | None = None  # "ltv": the states x_{k+1..k+N-1} the last plan predicted
 
     def check_inputs(self, x: object, w: object) -> tuple[np.ndarray, np.ndarray]:
         """Validate a state (10,) and a reference window (N, 5)."""
+        if (type(x) is np.ndarray and type(w) is np.ndarray and x.dtype == np.float64 and w.dtype == np.float64
+                and x.shape == (NX,) and w.shape == (self.horizon, NJ) and _validate.all_finite(x, w)):
+            return x, w  # (the controller's own arrays: one compiled check)
         try:
             x = np.asarray(x, dtype=float)
         except (TypeError, ValueError) as exc:
@@ -313,19 +315,19 @@ class MPC:
             raise np.linalg.LinAlgError(f"mass matrix is not positive definite (dposv info={info})")
         E, phi1, phi2 = _kernel.zoh_blocks(-K, self.Ts)
         shift = None
+        g_plan = g
         if self.estimator is not None:  # plan from the estimate (the model at the measured state)
-            x, d, A, B = self.estimator.correct_blocks(x, E, phi1, phi2)
-            self._AB, self.d_hat = (A, B), d.copy()
+            x, d, g_plan = self.estimator.correct_step(x, E, phi1, phi2, M, g)  # tau = M v + (g - M d)
+            self.d_hat = d  # (a read-only view of this step's estimate)
             if self.estimator_settings.disturbance == "input":
                 shift = self.d_hat  # plan in v = u + d (the class docstring)
             elif self.estimator_settings.disturbance == "output":
                 w = w - d  # the model's angles plus the offset follow w
         self.input_shift = shift
         u_prev = self._u_prev if shift is None or self._u_prev is None else self._u_prev + shift
-        if self._x_lin is not None:  # "ltv" with a previous plan
+        if self._x_lin is not None:  # "ltv" with a previous plan (it shifts every stage's g itself)
             return self._ltv_problem(x, w, E, phi1, phi2, M, g, u_prev)
-        if shift is not None:  # tau = M u + g = M v + (g - M d)
-            g = _kernel.shifted_gravity(M, g, shift)
+        g = g_plan
         P_N = self._terminal(E, phi1, phi2) if self._terminal is not None else None
         x_N_ref = None
         if P_N is not None and self.horizon > 1:  # the reference's own speed at the horizon's end
@@ -376,7 +378,7 @@ class MPC:
             pb = self.last_problem  # (anti-windup: else saturation looks like a disturbance)
             self.estimator.predict_applied(res.u, res.tau, pb.M[0], pb.g[0], self.limits.tau_max,
                                            self._zero_shift if self.input_shift is None else self.input_shift,
-                                           *self._AB)
+                                           pb.E[0], pb.phi1[0], pb.phi2[0])
         res.timings["total"] = time.perf_counter() - t0  # the whole step (checks, time update)
         self.k += 1
         return res
@@ -406,9 +408,17 @@ class MPC:
         sol = self._qr.solve()  # eq. (27)-(28)
         t3 = time.perf_counter()
         V = sol.x
-        tau = pb.M[0] @ V[:NJ] + pb.g[0]  # eq. (15)
-        Y = self._predict(pb, V)
-        U = self._moves(V)
+        if pb.time_invariant:  # tau (eq. 15), Y (eq. 24) and U = V - d in one call (V: this solve's own)
+            _, Hq, _, _ = pb.markov()
+            Fx, _ = pb.free_response(speeds=False)
+            shift = self.input_shift
+            tau, Y = _kernel.plan_outputs(pb.M[0], pb.g[0], V, Fx, Hq,
+                                          self._zero_shift if shift is None else shift, shift is not None)
+            U = V
+        else:
+            tau = pb.M[0] @ V[:NJ] + pb.g[0]  # eq. (15)
+            Y = self._predict(pb, V)
+            U = self._moves(V)
         u = U[:NJ]
         t4 = time.perf_counter()
         timings = {"model": t1 - t0, "build": t2 - t1, "solve": t3 - t2, "total": t4 - t0}
