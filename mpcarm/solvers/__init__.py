@@ -1,7 +1,8 @@
 """QP backends of the constrained MPC, behind one interface (:class:`Backend`).
 
-Built in: ``"qr"`` (the paper's unconstrained square-root solution), ``"riccati"`` (an interior
-point method with a Riccati recursion over the stages of the sparse QP, compiled here), ``"osqp"``,
+Built in: ``"qr"`` (the paper's unconstrained square-root solution), ``"lqr"`` (the same solution by
+a Riccati recursion, linear in N), ``"riccati"`` (an interior point method with a Riccati recursion
+over the stages of the sparse QP, compiled here), ``"osqp"``,
 ``"clarabel"`` and ``"daqp"`` through their own APIs, ``"qpsolvers:<name>"`` for every solver
 qpsolvers finds installed, and ``"cvxpy"`` / ``"cvxpy:<SOLVER>"`` (a DPP-parametrised problem).
 Third-party backends register through the entry-point group ``mpcarm.solvers`` (see
@@ -29,6 +30,7 @@ _BUILTIN = {
     "clarabel": ("mpcarm.solvers.clarabel_", "ClarabelBackend", "pip install clarabel"),
     "daqp": ("mpcarm.solvers.daqp_", "DAQPBackend", "pip install daqp"),
     "riccati": ("mpcarm.solvers.riccati_", "RiccatiBackend", ""),
+    "lqr": ("mpcarm.solvers.lqr_", "LQRBackend", ""),
 }
 _FAMILIES = {
     "qpsolvers": ("mpcarm.solvers.qpsolvers_", "pip install qpsolvers"),

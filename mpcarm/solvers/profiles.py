@@ -422,6 +422,13 @@ PROFILES: Mapping[str, SolverProfile] = MappingProxyType({p.name: p for p in (
         preferred_formulation="condensed",
         routes={"native": Route()},
     ),
+    SolverProfile(
+        # The same unconstrained solution by a Riccati recursion ("lqr", solvers/lqr_.py): no
+        # solver, no keyword; it reads the stage-wise problem, no formulation.
+        name="lqr",
+        preferred_formulation="condensed",
+        routes={"native": Route()},
+    ),
 )})
 """Solver name -> its profile."""
 
