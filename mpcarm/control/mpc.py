@@ -60,8 +60,8 @@ class StepResult:
         Predicted outputs (joint angles, rad) for steps k+1..k+N.
     cost : float
         ``J`` of eq. (18) at the optimum.
-    c_z : numpy.ndarray
-        Square-root residual, ``cost = c_z' c_z`` (eq. 28).
+    c_z : numpy.ndarray or None
+        Square-root residual, ``cost = c_z' c_z`` (eq. 28), from "qr"; None from the other backends.
     timings : dict
         Seconds spent in ``model`` (dynamics, eq. 13-16, and the estimator's measurement
         update), ``build`` (eq. 23-27), ``solve`` (eq. 28), ``total`` (including the torque of
@@ -110,8 +110,9 @@ class MPC:
     weights : Weights, optional
         Q_yW and Q_u. Defaults to ``Weights()``.
     solver : str
-        ``"qr"``: the paper's unconstrained square-root solution (limits ignored); any other
-        name of :func:`mpcarm.solvers.available` solves the constrained QP.
+        ``"qr"``: the paper's unconstrained square-root solution (limits ignored); ``"lqr"``: the
+        same solution by a Riccati recursion (:mod:`mpcarm.solvers.lqr_`); any other name of
+        :func:`mpcarm.solvers.available` solves the constrained QP.
     formulation : {"auto", "condensed", "sparse"}
         QP formulation; "auto" takes the backend's preferred one.
     limits : LimitSettings, optional
@@ -402,8 +403,8 @@ class MPC:
         pb.markov()  # eq. (23)-(24): the build
         pb.free_response(speeds=False)
         t2 = time.perf_counter()
-        self._qr.update(pb)
-        sol = self._qr.solve()  # eq. (27)-(28)
+        self.backend.update(pb)  # "qr" (or "lqr": the same minimiser)
+        sol = self.backend.solve()  # eq. (27)-(28)
         t3 = time.perf_counter()
         V = sol.x
         tau = pb.M[0] @ V[:NJ] + pb.g[0]  # eq. (15)
@@ -413,8 +414,8 @@ class MPC:
         t4 = time.perf_counter()
         timings = {"model": t1 - t0, "build": t2 - t1, "solve": t3 - t2, "total": t4 - t0}
         self._plan = U.reshape(self.horizon, NJ)
-        return StepResult(tau=tau, u=u, U=self._plan.copy(), Y=Y, cost=sol.obj, c_z=sol.raw.c_z, timings=timings,
-                          iterations=1)
+        return StepResult(tau=tau, u=u, U=self._plan.copy(), Y=Y, cost=sol.obj, c_z=getattr(sol.raw, "c_z", None),
+                          timings=timings, iterations=1)
 
     def _shifted(self, z: np.ndarray) -> np.ndarray:
         """The previous QP solution shifted by one step (warm start)."""

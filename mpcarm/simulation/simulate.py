@@ -127,7 +127,7 @@ class SimulationResult:
         return {
             "problem": self.problem.name,
             "solver": self.solver,
-            "formulation": self.formulation if self.solver != "qr" else "square-root",
+            "formulation": {"qr": "square-root", "lqr": "riccati-recursion"}.get(self.solver, self.formulation),
             "horizon": self.horizon,
             "Ts": self.problem.Ts,
             "point": self.problem.path.point,
