@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
             "| backend | formulation (* = the backend's preferred) | relative difference in U: max / median "
             "| relative difference in J: max | failed solves |",
             "|---|---|---|---|---|"]
-    for backend in args.backends or [b for b in available() if b not in ("qr", "qpsolvers:daqp")]:
+    for backend in args.backends or [b for b in available() if b not in ("qr", "lqr", "qpsolvers:daqp")]:
         if args.eps is not None:
             settings = SolverSettings(eps_abs=args.eps, eps_rel=args.eps, max_iter=200000)
         elif args.settings == "tight":

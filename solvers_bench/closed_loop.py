@@ -16,7 +16,16 @@ from typing import Any
 
 import numpy as np
 
-from solvers_bench.grid import Cell, Grid, bench_problem, closed_loop_cells, problem_name, supports_warm_start, truncate
+from solvers_bench.grid import (
+    UNCONSTRAINED,
+    Cell,
+    Grid,
+    bench_problem,
+    closed_loop_cells,
+    problem_name,
+    supports_warm_start,
+    truncate,
+)
 from solvers_bench.results import (
     CLOSED_CSV,
     QP_DIR,
@@ -70,7 +79,7 @@ def run_cell(cell: Cell, grid: Grid, problems: _Problems, out: Path, capture: bo
     t0 = time.perf_counter()
     try:
         res = simulate(problem, solver=cell.backend, horizon=cell.horizon, reference=reference,
-                       formulation=None if cell.backend == "qr" else cell.formulation,
+                       formulation=None if cell.backend in UNCONSTRAINED else cell.formulation,
                        capture_every=grid.capture_every if capture else None, warm_start=cell.start != "cold")
     except Exception as exc:  # noqa: BLE001 - a backend that cannot run is a row, not a crash
         row.update(status="error", error=f"{type(exc).__name__}: {exc}"[:300], wall_s=time.perf_counter() - t0)
@@ -126,7 +135,7 @@ def capture_backend(grid: Grid, available: list[str]) -> str | None:
     Its repeat-0 runs are captured: the warm ones when it supports warm starts, else the cold ones
     (clarabel, the default, is an interior-point solver without warm start).
     """
-    cands = [grid.capture_backend] + [b for b in grid.backends if b != "qr"]
+    cands = [grid.capture_backend] + [b for b in grid.backends if b not in UNCONSTRAINED]
     return next((b for b in cands if b in available and b in grid.backends), None)
 
 

@@ -53,7 +53,7 @@ def run(problem_path: str, horizon: int, warmup: int, backends: list[str] | None
     baseline = {"backend": "qr (unconstrained baseline)", "cartesian_rms_mm": s["cartesian_rms_mm"],
                 "tau_limit_excess": s["tau_limit_excess"], "qd_limit_excess": s["qd_limit_excess"],
                 "max_abs_tau": s["max_abs_tau"]}
-    for name in backends or [b for b in available() if b != "qr"]:
+    for name in backends or [b for b in available() if b not in ("qr", "lqr")]:
         for form in ("condensed", "sparse"):
             if (name, form) in SLOW and not include_slow:
                 rows.append({"backend": name, "formulation": form, "error": "skipped: " + SLOW[(name, form)]})

@@ -32,7 +32,7 @@ class Grid:
     horizons : tuple of int
         MPC horizons N.
     formulations : tuple of str
-        ``"condensed"``, ``"sparse"`` (the "qr" baseline has its own square-root form).
+        ``"condensed"``, ``"sparse"`` (the unconstrained "qr" and "lqr" have their own: UNCONSTRAINED).
     repeats : int
         Closed-loop repeats of every cell (timing noise).
     max_steps : int or None
@@ -141,11 +141,15 @@ def excluded(backend: str, formulation: str) -> str | None:
     return None
 
 
+UNCONSTRAINED = {"qr": "square-root", "lqr": "riccati-recursion"}
+"""The unconstrained backends (no QP, no formulation) -> the name of their method in the cells."""
+
+
 def supports_warm_start(backend: str) -> bool:
     """Whether the MPC warm_start flag changes anything for this backend."""
     from mpcarm.solvers import get_backend
 
-    if backend == "qr":
+    if backend in UNCONSTRAINED:
         return False
     return bool(get_backend(backend).supports_warm_start)
 
@@ -170,13 +174,14 @@ def closed_loop_cells(grid: Grid, available: list[str]) -> tuple[list[Cell], lis
         if backend not in available:
             skipped.append((backend, "*", "not installed"))
             continue
-        forms = ("square-root",) if backend == "qr" else grid.formulations
+        forms = (UNCONSTRAINED[backend],) if backend in UNCONSTRAINED else grid.formulations
         for form in forms:
             why = excluded(backend, form)
             if why:
                 skipped.append((backend, form, why))
                 continue
-            starts = ("warm", "cold") if supports_warm_start(backend) else ("n/a",) if backend == "qr" else ("cold",)
+            starts = ("warm", "cold") if supports_warm_start(backend) else ("n/a",) if backend in UNCONSTRAINED \
+                else ("cold",)
             for prob in grid.problems:
                 for h in grid.horizons:
                     for start in starts:

@@ -19,7 +19,7 @@ from mpcarm.simulation import simulate
 from mpcarm.solvers import SolverSettings, available, get_backend
 
 PROBLEMS = Path(__file__).resolve().parents[1] / "problems"
-CONSTRAINED = [b for b in available() if b != "qr"]
+CONSTRAINED = [b for b in available() if b not in ("qr", "lqr")]  # the unconstrained ones out
 # Backends cross-checked here on QPs captured from closed-loop runs (the families' other members
 # are checked on constructed QPs in test_backends_family.py, cvxpy's compile being slow).
 CROSS = ["osqp", "clarabel", "daqp", "qpsolvers:daqp", "qpsolvers:proxqp", "qpsolvers:piqp", "qpsolvers:quadprog",

@@ -27,7 +27,7 @@ from mpcarm.solvers import available
 PROBLEMS = FsPath(__file__).resolve().parents[1] / "problems"
 ARM = Arm.default()
 START = np.array([0.45, -0.15, 0.45, -0.3, 0.0])
-CONSTRAINED = [b for b in available() if b != "qr"]
+CONSTRAINED = [b for b in available() if b not in ("qr", "lqr")]  # the unconstrained ones out
 
 
 @pytest.fixture(scope="module")

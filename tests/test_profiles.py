@@ -19,8 +19,9 @@ from mpcarm.exceptions import NoSolverProfile, ParameterError, SolverNotFound
 from mpcarm.qp.qp import QP
 from mpcarm.solvers import SolverSettings, Status, available, get_backend, profiles
 
-BUILT_IN = [n for n in available() if n in ("qr", "osqp", "clarabel", "daqp") or n.startswith(("qpsolvers", "cvxpy"))]
-SOLVERS = [n for n in BUILT_IN if n != "qr"]  # the "qr" backend solves the unconstrained problem only
+BUILT_IN = [n for n in available() if n in ("qr", "lqr", "osqp", "clarabel", "daqp")
+            or n.startswith(("qpsolvers", "cvxpy"))]
+SOLVERS = [n for n in BUILT_IN if n not in ("qr", "lqr")]  # "qr" and "lqr" solve the unconstrained problem only
 
 
 def _route_and_solver(name: str) -> tuple[str, str | None]:

@@ -272,7 +272,7 @@ def _payload_targets(p, solver: str) -> tuple[float, float]:  # noqa: ANN001
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("backend", [b for b in available() if b != "qr" and not b.startswith("cvxpy")
+@pytest.mark.parametrize("backend", [b for b in available() if b not in ("qr", "lqr") and not b.startswith("cvxpy")
                                      and b not in ("qpsolvers:osqp", "qpsolvers:clarabel", "qpsolvers:daqp")])
 def test_payload_targets_every_constrained_backend(backend: str) -> None:
     """paper_demo_payload as shipped, the defaults (estimator, terminal cost): <= 1 mm during the
