@@ -4,7 +4,7 @@ It minimises the same criterion as the "qr" backend (:mod:`mpcarm.solvers.qr_`):
 stage-wise problem (:class:`mpcarm.qp.StageProblem`) without its limits, with the input target
 ``u_ref``, the affine term ``c`` and the terminal cost ``P_N`` (on ``x_N - x_N_ref``, or with the
 last move when ``P_N`` is 15x15) where the problem has them. Instead of the QR of the condensed
-system (27), whose cost grows with N^2 (N^3 for the factorisation), it runs the backward Riccati
+system (27) (N^2 Markov blocks; the factorisation's flops grow with N^3), it runs the backward Riccati
 recursion of the stage model ``x_{i+1} = A_i x_i + B_i u_i + c_i`` and a forward pass
 (:func:`mpcarm.solvers._lqr.solve`): linear in N, and stages that differ (``time_invariant``
 False) cost the same. The two are equal to round-off (tests/test_lqr.py).
