@@ -47,6 +47,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--max-steps", type=int, help="truncate every closed-loop run to this many steps")
     r.add_argument("--capture-every", type=int)
     r.add_argument("--no-open-loop", action="store_true")
+    r.add_argument("--no-sweep", action="store_true",
+                   help="without the grid's horizon sweep (also left out when --problems or --backends is given)")
     add_results_options(r, "bench")
     rp = sub.add_parser("report", help="report.md/html and plots of a results directory")
     rp.add_argument("results_dir", metavar="results")
@@ -91,6 +93,8 @@ def _run(args: argparse.Namespace, command: str) -> int:
                                           "capture_every") if getattr(args, k) is not None}
     if args.no_open_loop:
         over["open_loop"] = False
+    if args.no_sweep or args.problems or args.backends:  # a grid of one's own: no sweep of other routes
+        over["sweep"] = None
     grid = dataclasses.replace(grid, **over)
     avail = available()
     for prob in grid.problems:

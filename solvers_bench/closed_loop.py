@@ -22,6 +22,7 @@ from solvers_bench.grid import (
     Grid,
     bench_problem,
     closed_loop_cells,
+    in_grid,
     problem_name,
     supports_warm_start,
     truncate,
@@ -157,7 +158,7 @@ def run_closed_loop(grid: Grid, out: Path, available: list[str], progress: bool 
     atomic_write_text(out / "excluded.json", json.dumps([list(e) for e in excluded], indent=1) + "\n")
     for cell in tqdm(todo, desc="closed loop", unit="run", disable=not progress):
         # captured with or without the open-loop pass, so that `export` works after `run --no-open-loop`
-        capture = (cell.backend == cap and cell.repeat == 0
+        capture = (cell.backend == cap and cell.repeat == 0 and in_grid(cell, grid)
                    and (cell.start == "warm" or not supports_warm_start(cell.backend)))
         table.append(run_cell(cell, grid, problems, out, capture))
     return len(todo), len(cells) - len(todo)

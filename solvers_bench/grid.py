@@ -20,6 +20,35 @@ _PER_SAMPLE = ("t", "y", "yd", "ydd", "yddd", "q", "qd", "qdd", "segment", "sigm
 
 
 @dataclass(frozen=True)
+class Sweep:
+    """A horizon sweep: the fastest routes on one problem over long horizons (issue #15).
+
+    Its cells are run with the grid's (one repeat each) and land in the same ``closed_loop.csv``;
+    the report gives their step times against N (a table, the crossovers and a log-log plot).
+    They supply no captured QPs (the open-loop pass stays at the grid's horizons).
+
+    Attributes
+    ----------
+    problem : str
+        Problem name or path.
+    routes : tuple of (str, str)
+        ``(backend, formulation)``; the unconstrained backends take their method name
+        (:data:`UNCONSTRAINED`).
+    horizons : tuple of int
+        Horizons N.
+    """
+
+    problem: str
+    routes: tuple[tuple[str, str], ...]
+    horizons: tuple[int, ...]
+
+
+FAST_ROUTES = (("qr", "square-root"), ("lqr", "riccati-recursion"), ("daqp", "condensed"), ("riccati", "sparse"),
+               ("clarabel", "sparse"))
+"""The sweep's routes: the unconstrained baseline (QR and Riccati forms) and the fastest constrained ones."""
+
+
+@dataclass(frozen=True)
 class Grid:
     """What ``python -m solvers_bench run`` runs.
 
@@ -46,6 +75,8 @@ class Grid:
         warm starts, else its cold ones; clarabel has none). Captured also without ``open_loop``.
     open_loop : bool
         Run the open-loop pass.
+    sweep : Sweep or None
+        A horizon sweep run with the grid (None: none).
     """
 
     problems: tuple[str, ...]
@@ -58,7 +89,11 @@ class Grid:
     capture_every: int = 10
     capture_backend: str = "clarabel"
     open_loop: bool = True
+    sweep: Sweep | None = None
 
+
+SWEEP = Sweep(problem="limits_fast_move", routes=FAST_ROUTES, horizons=(10, 20, 40, 80, 160))
+"""The default grid's horizon sweep: the fast move, every limit on, N = 10..160."""
 
 DEFAULT = Grid(
     # Sized to run in about 15-25 minutes on the 2-core machine; FULL is the whole grid (hours).
@@ -68,6 +103,7 @@ DEFAULT = Grid(
     repeats=1,
     max_steps=200,
     capture_every=20,
+    sweep=SWEEP,
 )
 FULL = Grid(
     problems=("paper_demo", "paper_demo_payload", "limits_fast_move"),
@@ -75,6 +111,7 @@ FULL = Grid(
               "qpsolvers:quadprog", "qpsolvers:highs"),
     horizons=(5, 10, 20, 40),
     repeats=3,
+    sweep=SWEEP,
 )
 
 QUICK = Grid(
@@ -84,6 +121,7 @@ QUICK = Grid(
     repeats=1,
     max_steps=150,
     capture_every=15,
+    sweep=Sweep(problem="limits_fast_move", routes=FAST_ROUTES[:4], horizons=(10, 40, 160)),
 )
 
 
@@ -187,10 +225,34 @@ def closed_loop_cells(grid: Grid, available: list[str]) -> tuple[list[Cell], lis
                     for start in starts:
                         for rep in range(grid.repeats):
                             cells.append(Cell(problem_name(prob), backend, form, h, start, rep))
+    if grid.sweep is not None:
+        cells += _sweep_cells(grid.sweep, available, {c.key() for c in cells}, skipped)
     # Problem-major order: all backends of one problem and horizon together.
     order = {problem_name(p): i for i, p in enumerate(grid.problems)}
-    cells.sort(key=lambda c: (order[c.problem], c.horizon, c.repeat))
+    cells.sort(key=lambda c: (order.get(c.problem, len(order)), c.horizon, c.repeat))
     return cells, skipped
+
+
+def _sweep_cells(sweep: Sweep, available: list[str], have: set[tuple[str, ...]],
+                 skipped: list[tuple[str, str, str]]) -> list[Cell]:
+    """The sweep's cells that the grid does not already run (one repeat, the route's natural start)."""
+    cells = []
+    for backend, form in sweep.routes:
+        if backend not in available:
+            skipped.append((backend, form, "not installed (horizon sweep)"))
+            continue
+        start = "warm" if supports_warm_start(backend) else "n/a" if backend in UNCONSTRAINED else "cold"
+        for h in sweep.horizons:
+            cell = Cell(problem_name(sweep.problem), backend, form, h, start, 0)
+            if cell.key() not in have:
+                cells.append(cell)
+                have.add(cell.key())
+    return cells
+
+
+def in_grid(cell: Cell, grid: Grid) -> bool:
+    """Whether a cell is one of the grid's own (not only of its horizon sweep)."""
+    return cell.horizon in grid.horizons and cell.problem in {problem_name(p) for p in grid.problems}
 
 
 def truncate(reference: object, max_steps: int | None) -> object:

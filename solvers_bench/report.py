@@ -86,6 +86,74 @@ def closed_loop_table(rows: list[dict[str, str]]) -> tuple[str, dict[tuple[str, 
     return "\n".join(lines), agg
 
 
+def _route_times(agg: dict[tuple[str, ...], dict[str, float]], problem: str, backend: str,
+                 form: str) -> dict[int, dict[str, float]]:
+    """The aggregated statistics of one route on one problem by horizon (its warm start where it has one)."""
+    rank = {"warm": 0, "n/a": 1, "cold": 2}
+    best: dict[int, tuple[int, dict[str, float]]] = {}
+    for k, a in agg.items():
+        if (k[0], k[2], k[3]) == (problem, backend, form):
+            h, r = int(k[1]), rank.get(k[4], 3)
+            if h not in best or r < best[h][0]:
+                best[h] = (r, a)
+    return {h: a for h, (_, a) in best.items()}
+
+
+def crossover(faster: dict[int, float], slower: dict[int, float]) -> int | None:
+    """The smallest horizon from which on ``faster``'s time is below ``slower``'s at every larger common one.
+
+    None when it is not below at the largest common horizon (or there is none).
+    """
+    common = sorted(set(faster) & set(slower))
+    n = None
+    for h in reversed(common):
+        if faster[h] < slower[h]:
+            n = h
+        else:
+            break
+    return n
+
+
+SWEEP_PAIRS = ((("riccati", "sparse"), ("daqp", "condensed")), (("riccati", "sparse"), ("clarabel", "sparse")),
+               (("lqr", "riccati-recursion"), ("qr", "square-root")))
+"""The crossovers the report states: (route, the route it is compared with)."""
+
+
+def sweep_section(agg: dict[tuple[str, ...], dict[str, float]], sweep: dict[str, Any] | None) -> list[str]:
+    """Markdown of the horizon sweep: median step time (and p99/median) by route and N, and the crossovers."""
+    if not sweep:
+        return []
+    prob = Path(str(sweep["problem"])).stem
+    hs = [int(h) for h in sweep["horizons"]]
+    routes = [tuple(r) for r in sweep["routes"]]
+    times = {r: _route_times(agg, prob, *r) for r in routes}
+    lines = ["## Horizon sweep", "",
+             f"The fastest routes on `{prob}` (every limit on, the path time law) over the horizons "
+             f"{', '.join(map(str, hs))}: median step time in ms (model + build + solve), and in brackets the "
+             "ratio p99 / median. One run per cell (the warm start where the backend has one).", "",
+             "| route | " + " | ".join(f"N = {h}" for h in hs) + " |", "|---|" + "---|" * len(hs)]
+    for r in routes:
+        cells = []
+        for h in hs:
+            a = times[r].get(h)
+            cells.append("-" if a is None else
+                         f"{a['total_median_ms']:.3g} ({a['total_p99_ms'] / a['total_median_ms']:.2g})")
+        lines.append(f"| {r[0]} {r[1]} | " + " | ".join(cells) + " |")
+    lines.append("")
+    for a, b in SWEEP_PAIRS:
+        if a not in times or b not in times:
+            continue
+        fa = {h: v["total_median_ms"] for h, v in times[a].items() if h in hs}
+        fb = {h: v["total_median_ms"] for h, v in times[b].items() if h in hs}
+        if not set(fa) & set(fb):
+            continue
+        n = crossover(fa, fb)
+        lines.append(f"- `{a[0]}` ({a[1]}) against `{b[0]}` ({b[1]}): " + (
+            f"faster from N = {n} on (at every swept N from there)." if n is not None else
+            "not faster at the largest swept N."))
+    return lines + [""]
+
+
 def open_loop_table(rows: list[dict[str, str]], deadline_us: float
                     ) -> tuple[str, dict[str, dict[str, float]], dict[str, float]]:
     """qpbenchmark-style table per (backend, start) over the QPs every solver saw.
@@ -157,7 +225,8 @@ def solver_options() -> list[str]:
     return out
 
 
-def _plots(out: Path, rows: list[dict[str, str]], agg: dict, ostats: dict) -> list[tuple[str, str]]:
+def _plots(out: Path, rows: list[dict[str, str]], agg: dict, ostats: dict,
+           sweep: dict[str, Any] | None = None) -> list[tuple[str, str]]:
     figs: list[tuple[str, str]] = []
     ok = [r for r in rows if r["status"] == "ok"]
     # 1. step-time distributions per backend (largest horizon of each problem, repeat 0)
@@ -207,6 +276,23 @@ def _plots(out: Path, rows: list[dict[str, str]], agg: dict, ostats: dict) -> li
         name = f"horizon_{prob}.png"
         fig.savefig(out / name)
         figs.append((f"Time against horizon, {prob}", name))
+    # 2b. the horizon sweep's routes alone
+    if sweep:
+        prob = Path(str(sweep["problem"])).stem
+        fig, ax = _fig()
+        for i, r in enumerate(tuple(r) for r in sweep["routes"]):
+            pts = sorted((h, a["total_median_ms"]) for h, a in _route_times(agg, prob, *r).items())
+            if pts:
+                ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", color=f"C{i % 10}",
+                        ls="--" if r[1] == "sparse" else "-", label=f"{r[0]} {r[1]}")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("horizon N")
+        ax.set_ylabel("median step time (ms)")
+        ax.set_title(f"{prob}: horizon sweep of the fastest routes")
+        ax.legend(fontsize=7)
+        fig.savefig(out / "sweep.png")
+        figs.append(("Horizon sweep", "sweep.png"))
     # 3. success rate and shifted geometric mean
     if ostats:
         names = sorted(ostats, key=lambda n: (n.split(" ")[1], ostats[n]["shgeom"]))
@@ -255,7 +341,8 @@ def write_report(out: str | Path) -> Path:
     ts_ms = float(next((r["Ts_ms"] for r in rows if r.get("Ts_ms")), 10.0))
     ctab, agg = closed_loop_table(rows)
     otab, ostats, limits = open_loop_table(orows, ts_ms * 1e3)
-    figs = _plots(out, rows, agg, ostats)
+    sweep = machine.get("grid", {}).get("sweep")
+    figs = _plots(out, rows, agg, ostats, sweep)
     excl = json.loads((out / "excluded.json").read_text()) if (out / "excluded.json").exists() else []
     errors = [r for r in rows if r["status"] != "ok"]
     blas = ", ".join(f"{b.get('internal_api')} {b.get('version')} ({b.get('num_threads')} thread(s))"
@@ -282,6 +369,7 @@ def write_report(out: str | Path) -> Path:
                                           for r in errors] + [""]
     if excl:
         md += ["Excluded from the grid:", ""] + [f"- {b} ({f}): {why}" for b, f, why in excl] + [""]
+    md += sweep_section(agg, sweep)
     limit_text = ", ".join(f"{form} {t / 1e6:.3g} s" for form, t in limits.items())
     md += ["## Open loop", "",
            f"{len(orows)} solves of the captured QPs. Success: status ok and primal, dual and complementarity "

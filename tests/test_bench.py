@@ -328,3 +328,50 @@ def test_conditioning_scaling_keeps_the_optimum_and_makes_the_slack_diagonal_one
         zs = z.copy()
         zs[sq.s_slice] /= sigma
         assert sq.objective(zs) == pytest.approx(qp.objective(z), rel=1e-12)
+
+
+def test_crossover_is_the_horizon_from_which_on_a_route_stays_faster() -> None:
+    from solvers_bench.report import crossover
+
+    slow = {10: 1.0, 20: 2.0, 40: 8.0, 80: 30.0}
+    assert crossover({10: 2.0, 20: 1.5, 40: 4.0, 80: 9.0}, slow) == 20
+    assert crossover({10: 0.5, 20: 3.0, 40: 4.0, 80: 9.0}, slow) == 40  # faster at 10, not at 20: from 40 on
+    assert crossover({10: 0.5, 20: 1.0, 40: 9.0, 80: 40.0}, slow) is None  # slower at the largest N
+    assert crossover({160: 1.0}, slow) is None  # no common horizon
+
+
+def test_horizon_sweep_runs_its_routes_without_capturing_and_reports_them(tmp_path: Path) -> None:
+    # The real harness on a small sweep: the grid's own cells plus the sweep's, no QP captured from
+    # the sweep's horizons, and the report's table, crossovers and plot.
+    from dataclasses import asdict
+
+    from mpcarm.solvers import available
+    from solvers_bench.closed_loop import run_closed_loop
+    from solvers_bench.grid import FAST_ROUTES, Grid, Sweep, closed_loop_cells
+    from solvers_bench.report import write_report
+    from solvers_bench.results import write_machine
+
+    sweep = Sweep(problem="limits_fast_move", routes=FAST_ROUTES[:4], horizons=(5, 12))
+    grid = Grid(problems=("limits_fast_move",), backends=("qr", "daqp"), horizons=(5,), formulations=("condensed",),
+                repeats=1, max_steps=25, warmup=5, capture_every=10, capture_backend="daqp", open_loop=False,
+                sweep=sweep)
+    cells, _ = closed_loop_cells(grid, available())
+    keys = [c.key() for c in cells]
+    assert len(keys) == len(set(keys))  # the grid's qr and daqp at N = 5 are not run twice
+    assert {(c.backend, c.formulation, c.horizon) for c in cells} == {
+        (b, f, h) for b, f in FAST_ROUTES[:4] for h in (5, 12)}
+    out = tmp_path / "sweep"
+    write_machine(out, {"command": "test", "grid": asdict(grid)})
+    run_closed_loop(grid, out, available(), progress=False)
+    rows = read_rows(out / "closed_loop.csv")
+    assert len(rows) == 9 and all(r["status"] == "ok" for r in rows)  # daqp of the grid: warm and cold
+    index = read_rows(out / "qps" / "index.csv")
+    assert index and {r["horizon"] for r in index} == {"5"}  # the grid's horizon only
+    md = write_report(out).read_text()
+    section = md[md.index("## Horizon sweep"):]
+    for route in ("qr square-root", "lqr riccati-recursion", "daqp condensed", "riccati sparse"):
+        line = next(ln for ln in section.splitlines() if ln.startswith(f"| {route} |"))
+        assert line.count("(") == 2 and "-" not in line.split("|")[2]  # a time at both horizons
+    assert "`riccati` (sparse) against `daqp` (condensed):" in section
+    assert "`lqr` (riccati-recursion) against `qr` (square-root):" in section
+    assert (out / "sweep.png").stat().st_size > 1000
