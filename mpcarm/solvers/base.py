@@ -9,6 +9,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from mpcarm import _validate
 from mpcarm.qp.qp import QP
 
 
@@ -102,6 +103,10 @@ class Solution:
         Seconds, measured around the solver calls.
     raw : Any
         The solver's own result object.
+    deadline : str
+        Set when a deadline (:meth:`Backend.set_deadline`, or the backend's own iteration cap) stopped
+        the solve: what stopped it and what was returned (the best feasible iterate, status
+        ``solved_inaccurate``; or nothing, status ``time_limit`` / ``max_iter``). Empty otherwise.
     """
 
     status: Status
@@ -112,6 +117,7 @@ class Solution:
     setup_time: float = 0.0
     solve_time: float = 0.0
     raw: Any = None
+    deadline: str = ""
 
     def is_finite(self) -> bool:
         """A primal solution exists and is finite."""
@@ -135,6 +141,9 @@ class Backend(ABC):
     enforces_limits: ClassVar[bool] = True
     """The backend keeps the limit rows (every QP solver); the "qr" baseline ignores them."""
     """The backend reads the stage-wise problem (:class:`mpcarm.qp.StageProblem`) instead of a QP."""
+    supports_deadline: ClassVar[bool] = False
+    """The backend honours :meth:`set_deadline`: stopped early, it returns its best iterate that satisfies the
+    QP's equalities and hard rows (``solved_inaccurate``, :attr:`Solution.deadline`) instead of failing."""
     uses_dense_form: ClassVar[bool] = False
     """The backend reads ``QP.P_dense`` and ``QP.A_dense`` (the builder then fills them, condensed form)."""
     poor_formulations: ClassVar[dict[str, str]] = {}
@@ -144,6 +153,21 @@ class Backend(ABC):
     def __init__(self, settings: SolverSettings | None = None) -> None:
         self.settings = settings if settings is not None else SolverSettings()
         self.qp: QP | None = None
+        self.deadline: float | None = None
+
+    def set_deadline(self, seconds: float | None) -> None:
+        """The wall time (s, >= 0) each later solve may take, measured from the start of :meth:`solve`; None: none.
+
+        Only a backend with :attr:`supports_deadline` reads it (the others ignore it).
+
+        Raises
+        ------
+        ParameterError
+            ``seconds`` is neither None nor a finite number of seconds >= 0.
+        """
+        if seconds is not None:
+            seconds = _validate.seconds("deadline", seconds, lo=0.0)
+        self.deadline = seconds
 
     @abstractmethod
     def setup(self, qp: QP) -> None:

@@ -62,8 +62,9 @@ import numpy as np
 
 from mpcarm.exceptions import ParameterError
 from mpcarm.qp.qp import QP
+from mpcarm.solvers import _feasible
 from mpcarm.solvers import _riccati as _k
-from mpcarm.solvers.base import Backend, Solution, Status
+from mpcarm.solvers.base import Backend, Solution, SolverSettings, Status
 from mpcarm.solvers.profiles import PROFILES
 
 _PROFILE = PROFILES["riccati"]
@@ -88,6 +89,9 @@ GUESSES = (0.0, 1.0)
 """The polish's first active sets, in turn while the last one was inconsistent (its KKT residual not
 reached): 0 the Tapia indicators, r > 0 the rows with ``lam > r t``."""
 """Active sets the polish solves at most (the interior point guess, then primal active-set steps)."""
+FEASIBILITY_TOL = 1e-6
+"""A deadline stop's iterate satisfies the hard rows to ``FEASIBILITY_TOL (1 + max |finite bound|)`` (the QP's
+scaled units; the acceptance check's primal test, :data:`mpcarm.control.safeguard.KKT_TOLERANCE`, is looser)."""
 _POLISH_WORK = ("Ht", "Hws", "Hsst", "Ps", "Ls", "Ks", "PG", "Mk", "col", "p", "kk", "t", "gt", "Gam", "KS", "Fw",
                 "S", "LS", "rd", "rds", "re", "cz", "sig", "rho_r", "gw", "gss", "dw", "ds", "dpi", "dcz", "ind_l",
                 "ind_u")
@@ -163,7 +167,7 @@ class _StageMap:
         starts = np.searchsorted(rows, np.arange(self.m + 1))
         nd = NX * N
         self.d_alpha = np.empty(nd, dtype=np.int64)
-        d_ptr, d_var, d_src = [0], [], []
+        d_ptr, d_var, d_src, d_col = [0], [], [], []
         for d in range(nd):
             k = d // NX
             sl = slice(starts[d], starts[d + 1])
@@ -177,12 +181,14 @@ class _StageMap:
                     raise ParameterError("qp", f"dynamics row {d} is not x_(k+1) = A_k x_k + B_k u_k + c_k", d)
                 d_var.append(home[k])
                 d_src.append(ps)
+                d_col.append(c)
             if not found:
                 raise ParameterError("qp", f"dynamics row {d} lacks its state e_(k+1)", d)
             d_ptr.append(len(d_var))
         self.d_ptr = np.array(d_ptr, dtype=np.int64)
         self.d_var = np.array(d_var, dtype=np.int64)
         self.d_src = np.array(d_src, dtype=np.int64)
+        self.d_col = np.array(d_col, dtype=np.int64)  # the QP columns of d_src (a deadline stop's states)
         self.r_qp = np.arange(nd, self.m, dtype=np.int64)
         self.r_stage = np.empty(len(self.r_qp), dtype=np.int64)
         r_ptr, e_var, e_src = [0], [], []
@@ -200,18 +206,51 @@ class _StageMap:
         self.e_src = np.array(e_src, dtype=np.int64)
 
 
+def _deadline_iterations(settings: SolverSettings) -> int | None:
+    """The option ``deadline_iterations`` (an integer >= 1, or None)."""
+    cap = settings.options.get("deadline_iterations")
+    if cap is None:
+        return None
+    if isinstance(cap, (bool, np.bool_)) or not isinstance(cap, (int, np.integer)) or cap < 1:
+        raise ParameterError("options.deadline_iterations", f"must be an integer >= 1 (interior point iterations "
+                             f"per solve) or None, got {cap!r}", cap)
+    return int(cap)
+
+
 class RiccatiBackend(Backend):
     """Interior point on the sparse QP with a Riccati recursion (see the module docstring).
 
     Settings: ``eps_abs``, ``eps_rel``: the residuals' tolerances (dynamics and limit rows
     ``<= eps_abs + eps_rel max|bounds|``, stationarity ``<= eps_abs + eps_rel max|q|``) and the
-    mean complementarity's (``<= eps_abs``); ``max_iter``: iterations. ``options`` are not used.
+    mean complementarity's (``<= eps_abs``); ``max_iter``: iterations (reaching it is a failure,
+    ``max_iter``). ``options``: ``deadline_iterations`` (int >= 1, default none), an iteration cap that
+    acts as a deadline (below); other keys are not used.
+
+    **Deadlines.** With a deadline (:meth:`set_deadline`, seconds from the start of :meth:`solve`) or
+    ``deadline_iterations``, the interior point method runs one iteration per kernel call (the same
+    iterates as one call) and, after each, the iterate is made feasible for the QP by
+    :func:`mpcarm.solvers._feasible.feasible_point` (its inputs kept; the states rebuilt by the
+    dynamics rows, the slacks set to their least value for these states) and kept if it satisfies
+    the hard rows to :data:`FEASIBILITY_TOL` and has the lowest objective so far. The method stops
+    after the iteration cap, or when the time left is less than the last iteration took (an
+    iteration is started only if the time left covers the last one's: at least one is run, so a
+    deadline of 0 stops after the first). Stopped, the solve returns the best such point
+    (``solved_inaccurate``, no multipliers: those of an unconverged iterate mean nothing) or, if no
+    iterate qualified, ``time_limit`` (the wall-time deadline) or ``max_iter`` (the cap), with
+    :attr:`Solution.deadline` saying what stopped it. A solve that converges first is unchanged,
+    except that its polish is skipped if the deadline has passed (the interior point solution is
+    then returned, ``raw["polish_skipped"]``).
     """
 
     name = "riccati"
     preferred_formulation = _PROFILE.preferred_on("native")
     poor_formulations = _PROFILE.poor_on("native")
     supports_warm_start = False
+    supports_deadline = True
+
+    def __init__(self, settings: SolverSettings | None = None) -> None:
+        super().__init__(settings)
+        self._cap = _deadline_iterations(self.settings)
 
     def setup(self, qp: QP) -> None:
         t0 = time.perf_counter()
@@ -239,6 +278,9 @@ class RiccatiBackend(Backend):
         self._has_u = np.zeros(nr, dtype=np.bool_)
         self._eq = np.zeros(nr, dtype=np.bool_)
         self._nd = nd
+        self._cand = z(mp.n)  # a deadline stop's candidate point, its A z, the best one so far
+        self._cand_Az = z(mp.m)
+        self._best = z(mp.n)
         self._setup_once = time.perf_counter() - t0
         self._load(qp)
         self._setup_time += self._setup_once
@@ -267,6 +309,47 @@ class RiccatiBackend(Backend):
         self._has_u[self._eq] = False
         self._setup_time = time.perf_counter() - t0
 
+    def _ipm(self, eps_abs: float, eps_rel: float, max_iter: int) -> int:
+        """One run of the interior point kernel from the current iterate; its status code."""
+        d, mp = self._data, self._map
+        return _k.ipm(d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr, mp.e_var,
+                      d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, self._eq, RHO_EQ, eps_abs, eps_rel,
+                      max_iter, **self._iterate, **self._work)
+
+    def _consider(self, iteration: int) -> None:
+        """Make the current iterate feasible (:func:`~mpcarm.solvers._feasible.feasible_point`); keep it if best."""
+        mp, qp = self._map, self.qp
+        z = self._cand
+        z[mp.u_off: mp.s_off] = self._iterate["w"][: mp.N, _k.NXA:].ravel()
+        A, P = qp.A, qp.P
+        violation, obj = _feasible.feasible_point(A.indptr, A.indices, A.data, qp.l, qp.u, P.indptr, P.indices,
+                                                  P.data, qp.q, self._nd, mp.s_off, mp.d_alpha, mp.d_ptr, mp.d_col,
+                                                  mp.d_src, z, self._cand_Az)
+        if violation <= self._feas_tol and obj < self._best_obj:
+            self._best[:] = z
+            self._best_obj, self._best_iter, self._best_violation = float(obj), iteration, float(violation)
+
+    def _ipm_until(self, eps_abs: float, eps_rel: float, max_iter: int, used: int, t_end: float | None,
+                   cap: int | None) -> tuple[int, int, str]:
+        """The interior point method one iteration per call, until it ends or the deadline stops it.
+
+        Returns the status code, the iterations run and, when the deadline stopped it, what did
+        (``"time budget"``, ``"iteration cap"``; else ``""``). ``used``: the solve's iterations before.
+        """
+        n = 0
+        while True:
+            ts = time.perf_counter()
+            code = self._ipm(eps_abs, eps_rel, min(1, max_iter - n))
+            n += int(self._work["info"][0])
+            if code in (_k.SOLVED, _k.INFEASIBLE, _k.NUMERICAL) or n >= max_iter:
+                return code, n, ""
+            self._consider(used + n)  # an iterate the method goes on from
+            now = time.perf_counter()
+            if cap is not None and used + n >= cap:
+                return code, n, "iteration cap"
+            if t_end is not None and now + (now - ts) > t_end:  # the next iteration would not fit
+                return code, n, "time budget"
+
     def solve(self) -> Solution:
         t0 = time.perf_counter()
         if not self._ok:
@@ -281,13 +364,27 @@ class RiccatiBackend(Backend):
         np.divide(MU0 * self._has_u, it["tu"], out=it["lamu"])
         st = self.settings
         eps = float(st.eps_abs)
-        polished, used, outcomes = False, 0, []
+        seconds = getattr(self, "deadline", None)
+        t_end = None if seconds is None else t0 + seconds
+        cap = self._cap
+        timed = t_end is not None or cap is not None
+        if timed:
+            qp = self.qp
+            bounds = np.concatenate([qp.l[np.isfinite(qp.l)], qp.u[np.isfinite(qp.u)]])
+            self._feas_tol = FEASIBILITY_TOL * (1.0 + float(np.max(np.abs(bounds), initial=0.0)))
+            self._best_obj, self._best_iter, self._best_violation = np.inf, -1, np.inf
+        polished, used, outcomes, stopped, polish_skipped = False, 0, [], "", False
         for level in [e for e in POLISH_LEVELS if e > eps] + [eps]:
-            code = _k.ipm(d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr, mp.e_var,
-                          d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, self._eq, RHO_EQ, level,
-                          level if level > eps else float(st.eps_rel), int(st.max_iter) - used, **it, **wk)
-            used += int(wk["info"][0])
-            if code not in (_k.SOLVED, _k.INACCURATE):
+            rel = level if level > eps else float(st.eps_rel)
+            if timed:
+                code, n, stopped = self._ipm_until(level, rel, int(st.max_iter) - used, used, t_end, cap)
+            else:
+                code, n = self._ipm(level, rel, int(st.max_iter) - used), int(wk["info"][0])
+            used += n
+            if stopped or code not in (_k.SOLVED, _k.INACCURATE):
+                break
+            if t_end is not None and time.perf_counter() >= t_end:
+                polish_skipped = True  # converged, but no time is left for the polish
                 break
             for ratio in GUESSES:  # the Tapia indicators' set, then lam > t if that one is inconsistent
                 outcome = _k.polish(d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr,
@@ -303,9 +400,11 @@ class RiccatiBackend(Backend):
             if code == _k.INACCURATE:
                 break
         info = wk["info"]
-        status = _STATUS[int(code)]
         raw = {"primal_residual": float(info[1]), "dual_residual": float(info[2]), "mu": float(info[3]),
-               "polished": polished, "polish_outcomes": outcomes}
+               "polished": polished, "polish_outcomes": outcomes, "polish_skipped": polish_skipped}
+        if stopped:
+            return self._stopped(stopped, seconds, cap, used, raw, t0)
+        status = _STATUS[int(code)]
         if not status.ok:
             return Solution(status=status, iterations=used, setup_time=self._setup_time,
                             solve_time=time.perf_counter() - t0, raw=raw)
@@ -324,3 +423,19 @@ class RiccatiBackend(Backend):
         obj = float(0.5 * x @ self.qp.hess_dot(x) + self.qp.q @ x)
         return Solution(status=status, x=x, y=y, obj=obj, iterations=used, setup_time=self._setup_time,
                         solve_time=time.perf_counter() - t0, raw=raw)
+
+    def _stopped(self, what: str, seconds: float | None, cap: int | None, used: int, raw: dict,
+                 t0: float) -> Solution:
+        """The solution of a solve the deadline stopped: the best feasible iterate, or a failure without one."""
+        limit = f"time budget {seconds * 1e3:.3f} ms" if what == "time budget" else f"iteration cap {cap}"
+        raw = dict(raw, best_iteration=self._best_iter, best_violation=self._best_violation)
+        if self._best_iter < 0:
+            status = Status.TIME_LIMIT if what == "time budget" else Status.MAX_ITER
+            return Solution(status=status, iterations=used, setup_time=self._setup_time,
+                            solve_time=time.perf_counter() - t0, raw=raw,
+                            deadline=f"deadline ({limit}): stopped after {used} iterations; no iterate satisfied "
+                                     "the hard limits")
+        return Solution(status=Status.SOLVED_INACCURATE, x=self._best.copy(), obj=self._best_obj, iterations=used,
+                        setup_time=self._setup_time, solve_time=time.perf_counter() - t0, raw=raw,
+                        deadline=f"deadline ({limit}): stopped after {used} iterations; the best feasible iterate "
+                                 f"(iteration {self._best_iter}, states by the dynamics, least slacks)")
