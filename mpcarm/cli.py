@@ -225,6 +225,9 @@ def format_summary(summary: dict[str, Any], files: dict[str, Path] | None = None
     add("inaccurate solves", "inaccurate",
         fmt=lambda v: f"{v} (solver said solved_inaccurate; used, since within the KKT check of docs/simulation.md)"
         if v else "0")
+    if s.get("deadline_stops"):
+        add("deadline stops", "deadline_stops",
+            fmt=lambda v: f"{v} (of the inaccurate solves: stopped by the time budget, the best feasible iterate used)")
     if isinstance(s.get("statuses"), dict):
         rows.append(("statuses", ", ".join(f"{k} {v}" for k, v in s["statuses"].items())))
     add("wall time", "wall_time_s", fmt=lambda v: f"{v:.2f} s")

@@ -76,6 +76,10 @@ class StepResult:
         Solver iterations.
     fallback_reason : str
         Why the step fell back (empty when it did not).
+    deadline_reason : str
+        Set when the step used a solve that a deadline stopped early (the backend's best feasible
+        iterate, status ``"solved_inaccurate"``; ``MPC(time_budget=...)`` on a backend with
+        deadlines): what stopped it and what was used. Empty otherwise.
     """
 
     tau: np.ndarray
@@ -89,6 +93,7 @@ class StepResult:
     solver_status: str = "solved"
     iterations: int | None = None
     fallback_reason: str = ""
+    deadline_reason: str = ""
 
     @property
     def fallback(self) -> bool:
@@ -119,7 +124,11 @@ class MPC:
     settings : mpcarm.solvers.SolverSettings, optional
         Solver tolerances and options.
     time_budget : float, optional
-        Seconds a solve may take; a slower solve makes the step fall back.
+        Seconds a solve may take (measured around the backend's solve). A backend with deadlines
+        (``backend.supports_deadline``: "riccati") gets it as its deadline and, stopped by it, returns
+        its best iterate that satisfies the equalities and hard limits: the step uses it
+        (``"solved_inaccurate"``, ``StepResult.deadline_reason``). With any other backend a slower
+        solve makes the step fall back.
     strict : bool
         Raise :class:`mpcarm.SolverError` instead of falling back.
     check_kkt : bool
@@ -153,7 +162,8 @@ class MPC:
     Notes
     -----
     **Failure policy.** A solve that raises, returns a non-success status, non-finite numbers,
-    takes longer than ``time_budget`` or fails the KKT check makes the step fall back, in
+    takes longer than ``time_budget`` (a backend without deadlines; one with them stops in time and
+    returns its best feasible iterate, or a failure status) or fails the KKT check makes the step fall back, in
     this order: (1) the previous plan shifted by one step (``"fallback_shifted"``), while
     one is left; (2) the unconstrained square-root solution with its torque clipped to the
     limits (``"fallback_clipped"``). The step's ``status`` records which; a simulation
@@ -441,10 +451,13 @@ class MPC:
                         backend.warm_start(self._shifted(self._z), self._y)
                     elif not self.use_warm_start:  # a true cold start (solvers keep their last iterate)
                         backend.warm_start(np.zeros(qp.n), np.zeros(qp.m))
+            deadline = backend.supports_deadline
+            if deadline:  # the budget of the solve itself (what the acceptance check measures)
+                backend.set_deadline(self.time_budget)
             ts = time.perf_counter()
             sol = backend.solve()
             solve_wall = time.perf_counter() - ts
-            return sol, safeguard.check(qp, sol, solve_wall, self.time_budget, self.check_kkt)
+            return sol, safeguard.check(qp, sol, solve_wall, self.time_budget, self.check_kkt, deadline=deadline)
         except Exception as exc:  # noqa: BLE001 - any solver failure falls back, never stops the run
             self._set_up = False  # set up again at the next step
             return None, safeguard.exception_rejection(exc)  # whatever the backend returned is not used
@@ -488,6 +501,7 @@ class MPC:
             status=status, solver_status=sol.status.value if sol is not None else "exception",
             iterations=sol.iterations if sol is not None else None,
             fallback_reason="" if rejection is None else rejection.detail,
+            deadline_reason=sol.deadline if rejection is None else "",
         )
 
     def _fallback(self, pb: StageProblem) -> tuple[str, np.ndarray]:

@@ -1,7 +1,9 @@
 """What the controller does with a solver's answer: accept it, or fall back.
 
 :func:`check` is the acceptance test of a solution (status, finiteness, time budget, KKT
-residuals) and returns a :class:`Rejection` record, or None when the solution may be used.
+residuals) and returns a :class:`Rejection` record, or None when the solution may be used. A
+backend that keeps to the time budget itself (a deadline) is not rejected for its time: its
+early-stopped best iterate (``solved_inaccurate``) is used like any other accepted solution.
 :func:`fallback` is the documented fallback order: the previous plan shifted by one step while one
 is left, then the unconstrained square-root solution with its first torque clipped to the limits.
 Strict mode maps a rejection's :class:`Kind` to an exception (:func:`raise_for`).
@@ -47,7 +49,8 @@ class Rejection:
     solver_status: str = ""
 
 
-def check(qp: QP, sol: Solution, solve_wall: float, time_budget: float | None, check_kkt: bool) -> Rejection | None:
+def check(qp: QP, sol: Solution, solve_wall: float, time_budget: float | None, check_kkt: bool,
+          deadline: bool = False) -> Rejection | None:
     """Why a solution of ``qp`` cannot be used, or None when it can.
 
     Parameters
@@ -60,12 +63,18 @@ def check(qp: QP, sol: Solution, solve_wall: float, time_budget: float | None, c
         Seconds a solve may take.
     check_kkt : bool
         Verify the primal (and, with multipliers, the dual) residual within :data:`KKT_TOLERANCE`.
+    deadline : bool
+        The backend kept to ``time_budget`` itself (:meth:`mpcarm.solvers.base.Backend.set_deadline`: it
+        stops and returns its best feasible iterate, overrunning by at most its last iteration): the
+        solve is not rejected for its time. Its other tests apply (a deadline stop has no multipliers,
+        so the KKT check is the primal one).
     """
     if not sol.status.ok:
-        return Rejection(Kind.STATUS, f"status {sol.status.value}", sol.status.value)
+        detail = f"status {sol.status.value}" + (f" ({sol.deadline})" if sol.deadline else "")
+        return Rejection(Kind.STATUS, detail, sol.status.value)
     if not sol.is_finite() or sol.x.shape != (qp.n,):
         return Rejection(Kind.NON_FINITE, "non-finite or malformed solution", sol.status.value)
-    if time_budget is not None and solve_wall > time_budget:
+    if time_budget is not None and not deadline and solve_wall > time_budget:
         return Rejection(Kind.TIME_BUDGET, f"time budget: {solve_wall * 1e3:.3f} ms > {time_budget * 1e3:.3f} ms",
                          sol.status.value)
     if check_kkt:

@@ -85,6 +85,7 @@ class SimulationResult:
     limits: LimitSettings
     wall_time: float = 0.0
     fallbacks: int = 0
+    deadline_stops: int = 0
     iterations: np.ndarray | None = None
     formulation: str = "condensed"
     qps: list = field(default_factory=list)
@@ -158,6 +159,7 @@ class SimulationResult:
             "deadline_misses": int(np.sum(self.step_times[:, 3] > self.problem.Ts)),
             "fallbacks": int(self.fallbacks),
             "inaccurate": int(np.sum(self.status == Status.SOLVED_INACCURATE.value)),
+            "deadline_stops": int(self.deadline_stops),
             "iterations": ({"median": float(np.median(self.iterations)), "max": int(np.max(self.iterations))}
                            if self.iterations is not None and len(self.iterations) and np.all(self.iterations >= 0)
                            else None),
@@ -274,6 +276,7 @@ def simulate(
     err = np.empty(K)
     status = np.empty(K, dtype="U32")
     iterations = np.full(K, -1, dtype=np.int64)
+    deadline_stops = 0
     t_wall = time.perf_counter()
     diverged = None
     for k in range(K):
@@ -293,6 +296,7 @@ def simulate(
         cost[k] = res.cost
         status[k] = res.status
         iterations[k] = -1 if res.iterations is None else res.iterations
+        deadline_stops += bool(res.deadline_reason)
         if why:  # stop cleanly (docs/simulation.md): keep the step if its state is finite, else the ones before
             diverged = {"step": k, "t_s": float(reference.t[k]), "reason": why}
             K = k + 1 if np.all(np.isfinite(X[k + 1])) and np.isfinite(err[k]) else k
@@ -312,5 +316,5 @@ def simulate(
         y=y, y_ref=reference.y[: K + 1].copy(), tau_planned=tau_planned, tau_applied=tau_applied,
         step_times=step_times, status=status, cost=cost, integration_error=err, reference=reference,
         limits=limits, wall_time=wall, fallbacks=int(np.sum(np.char.startswith(status, "fallback"))),
-        iterations=iterations, formulation=ctrl.formulation, qps=qps, diverged=diverged,
+        deadline_stops=deadline_stops, iterations=iterations, formulation=ctrl.formulation, qps=qps, diverged=diverged,
     )

@@ -227,14 +227,16 @@ class RiccatiBackend(Backend):
     acts as a deadline (below); other keys are not used.
 
     **Deadlines.** With a deadline (:meth:`set_deadline`, seconds from the start of :meth:`solve`) or
-    ``deadline_iterations``, the interior point method runs one iteration per kernel call (the same
-    iterates as one call) and, after each, the iterate is made feasible for the QP by
+    ``deadline_iterations``, the interior point method runs in kernel calls of half the iterations
+    left (to the cap, or to the deadline at the iteration time measured in this solve; the first
+    call with a deadline runs one), the same iterates as one call, so that the last iterations before
+    the stop are one call each. After each call the iterate is made feasible for the QP by
     :func:`mpcarm.solvers._feasible.feasible_point` (its inputs kept; the states rebuilt by the
     dynamics rows, the slacks set to their least value for these states) and kept if it satisfies
-    the hard rows to :data:`FEASIBILITY_TOL` and has the lowest objective so far. The method stops
-    after the iteration cap, or when the time left is less than the last iteration took (an
-    iteration is started only if the time left covers the last one's: at least one is run, so a
-    deadline of 0 stops after the first). Stopped, the solve returns the best such point
+    the hard rows to :data:`FEASIBILITY_TOL` and has the lowest objective so far: the best iterate
+    is the best of those evaluated. The method stops at the iteration cap, or when the time left is
+    less than the last iteration took (at least one iteration is run, so a deadline of 0 stops after
+    the first; the overrun is at most about one iteration). Stopped, the solve returns the best such point
     (``solved_inaccurate``, no multipliers: those of an unconverged iterate mean nothing) or, if no
     iterate qualified, ``time_limit`` (the wall-time deadline) or ``max_iter`` (the cap), with
     :attr:`Solution.deadline` saying what stopped it. A solve that converges first is unchanged,
@@ -331,23 +333,36 @@ class RiccatiBackend(Backend):
 
     def _ipm_until(self, eps_abs: float, eps_rel: float, max_iter: int, used: int, t_end: float | None,
                    cap: int | None) -> tuple[int, int, str]:
-        """The interior point method one iteration per call, until it ends or the deadline stops it.
+        """The interior point method in calls of a few iterations, until it ends or the deadline stops it.
 
-        Returns the status code, the iterations run and, when the deadline stopped it, what did
-        (``"time budget"``, ``"iteration cap"``; else ``""``). ``used``: the solve's iterations before.
+        Each call runs half the iterations left (to ``max_iter``, the cap, or the deadline at the
+        iteration time measured so far; one for the first call with a wall-time deadline), so that the
+        calls shrink to one iteration as the deadline nears; the iterate at the end of each call is
+        evaluated (:meth:`_consider`). The iterates are those of one call (the kernel goes on from
+        the iterate it is given). Returns the status code, the iterations run and, when the deadline
+        stopped it, what did (``"time budget"``, ``"iteration cap"``; else ``""``). ``used``: the
+        solve's iterations before.
         """
-        n = 0
+        n, t_iter, now = 0, None, time.perf_counter()
         while True:
+            left = max_iter - n
+            if cap is not None:
+                left = min(left, cap - used - n)
+            if t_end is not None and t_iter is not None:
+                left = min(left, int((t_end - now) / t_iter))
+            chunk = 1 if t_end is not None and t_iter is None else max(1, (left + 1) // 2)
             ts = time.perf_counter()
-            code = self._ipm(eps_abs, eps_rel, min(1, max_iter - n))
-            n += int(self._work["info"][0])
+            code = self._ipm(eps_abs, eps_rel, min(chunk, max_iter - n))
+            k = int(self._work["info"][0])
+            n += k
             if code in (_k.SOLVED, _k.INFEASIBLE, _k.NUMERICAL) or n >= max_iter:
                 return code, n, ""
             self._consider(used + n)  # an iterate the method goes on from
             now = time.perf_counter()
+            t_iter = (now - ts) / max(k, 1)
             if cap is not None and used + n >= cap:
                 return code, n, "iteration cap"
-            if t_end is not None and now + (now - ts) > t_end:  # the next iteration would not fit
+            if t_end is not None and now + t_iter > t_end:  # the next iteration would not fit
                 return code, n, "time budget"
 
     def solve(self) -> Solution:
