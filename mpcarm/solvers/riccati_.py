@@ -49,6 +49,13 @@ backend solves it as one (after HPIPM, Frison and Diehl 2020):
   :data:`T0`) and multipliers that centre them (:data:`MU0`). (Tried: starting from the shifted
   plan with its row slacks took as many iterations on the fast move's closed loop.)
 
+* **deadlines** (:attr:`RiccatiBackend.supports_deadline`): with a wall-time deadline
+  (:meth:`~mpcarm.solvers.base.Backend.set_deadline`, the controller's ``time_budget``) or the
+  iteration cap ``options["deadline_iterations"]``, a solve stopped early returns the best iterate,
+  made feasible for the QP (inputs kept, states by the dynamics rows, least slacks:
+  :mod:`mpcarm.solvers._feasible`), that satisfies the hard rows: ``solved_inaccurate`` with
+  :attr:`Solution.deadline` (:class:`RiccatiBackend`).
+
 The multipliers are returned in the package's convention for every row of the QP (dynamics rows
 included), so that :meth:`QP.residuals` and the safeguard apply unchanged; ``obj`` is
 ``z'Pz/2 + q'z``. Every workspace is allocated at set-up; an iteration allocates nothing.
