@@ -274,3 +274,67 @@ def test_the_closed_loop_gives_daqps_torques_and_keeps_the_limits(fast_move):
     lim = r.limits
     assert np.all(np.abs(r.tau_planned) <= lim.tau_max * (1 + 1e-6))  # the hard group
     assert np.all(np.abs(r.qd) <= lim.qd_max)  # the soft speed limits hold on this run
+
+
+# -- the warm start (an active-set check of the previous step's rows) ------------------------------
+@pytest.fixture(scope="module")
+def consecutive(fast_move):
+    """Every QP of the fast move's first 60 steps (the sparse form, daqp's closed loop)."""
+    problem, ref = fast_move
+    return [qp for _, qp in simulate(problem, solver="daqp", formulation="sparse", reference=ref,
+                                     capture_every=1).qps]
+
+
+def test_a_warm_start_from_the_last_step_gives_the_optimum_without_iterations(consecutive):
+    be = get_backend("riccati", SolverSettings.tight("riccati"))
+    be.setup(consecutive[0])
+    last = be.solve()
+    warm = 0
+    for qp in consecutive[1:]:
+        be.update(qp)
+        be.warm_start(last.x, last.y)
+        sol = be.solve()
+        _check_against(qp, sol, qp, _daqp(qp))  # exact, and the KKT conditions of the whole QP
+        if sol.raw.get("warm"):
+            warm += 1
+            assert sol.iterations == 0 and sol.raw["polished"]
+        else:
+            assert sol.iterations > 0  # the cold interior point solve
+        last = sol
+    assert warm >= 0.8 * (len(consecutive) - 1)  # the previous rows are this step's on most steps
+
+
+def test_a_wrong_warm_start_falls_back_to_the_cold_solve(consecutive):
+    rng = np.random.default_rng(3)
+    for qp in consecutive[5::20]:
+        be = get_backend("riccati", SolverSettings.tight("riccati"))
+        be.setup(qp)
+        be.warm_start(rng.normal(size=qp.n), 10 * rng.choice([-1.0, 1.0], size=qp.m))  # every row "active"
+        sol = be.solve()
+        _check_against(qp, sol, qp, _daqp(qp))
+        assert not sol.raw.get("warm") and sol.iterations > 0
+
+
+def test_warm_start_inputs(consecutive):
+    qp = consecutive[10]
+    be = get_backend("riccati", SolverSettings.tight("riccati"))
+    be.setup(qp)
+    with pytest.raises(ParameterError, match="warm start"):
+        be.warm_start(np.zeros(qp.n + 1), np.ones(qp.m))
+    be.warm_start(np.zeros(qp.n), np.zeros(qp.m))  # zeros: a true cold start
+    cold = be.solve()
+    assert not cold.raw.get("warm") and cold.iterations > 0
+    be.warm_start(cold.x, cold.y)  # its own optimum: found again by the check alone
+    again = be.solve()
+    assert again.raw.get("warm") and again.iterations == 0
+    np.testing.assert_allclose(again.x, cold.x, rtol=0, atol=1e-8 * max(1.0, np.max(np.abs(cold.x))))
+
+
+def test_the_warm_closed_loop_equals_the_cold_one(fast_move):
+    problem, ref = fast_move
+    warm = simulate(problem, solver="riccati", reference=ref)  # the controller's default: warm
+    cold = simulate(problem, solver="riccati", reference=ref, warm_start=False)
+    assert warm.fallbacks == cold.fallbacks == 0
+    np.testing.assert_allclose(warm.tau_planned, cold.tau_planned, rtol=0,
+                               atol=1e-6 * np.max(np.abs(cold.tau_planned)))
+    assert np.mean(np.asarray(warm.iterations) == 0) >= 0.8 and np.all(np.asarray(cold.iterations) > 0)

@@ -43,11 +43,19 @@ backend solves it as one (after HPIPM, Frison and Diehl 2020):
   on this scaled QP) and, normalised, satisfy Farkas' conditions (``A'y ~ 0`` and the support
   function of the bounds negative, OSQP's test) while the rows are still violated, the QP is
   reported :attr:`Status.PRIMAL_INFEASIBLE`. No homogeneous embedding is used.
-* **warm start: none.** Interior point iterates must stay well inside the bounds; a shifted plan
-  sits on the active bounds and makes a poor start (Clarabel's backend ignores it for the same
-  reason). Every solve starts from ``z = 0`` with the row slacks of ``z = 0`` (at least
-  :data:`T0`) and multipliers that centre them (:data:`MU0`). (Tried: starting from the shifted
-  plan with its row slacks took as many iterations on the fast move's closed loop.)
+* **warm start: active set first, interior point cold** (:meth:`RiccatiBackend.warm_start`).
+  Interior point iterates must stay well inside the bounds; a shifted plan sits on the active
+  bounds and makes a poor start for them (tried: starting the interior point method from the
+  shifted plan with its row slacks took as many iterations on the fast move's closed loop). The
+  warm start is therefore an active-set one, as the daqp backend's: the rows the previous step's
+  multipliers call active (the same rows, ``|y| > eps_abs``) are held at their bounds and the
+  polish (below) is solved on them from the shifted plan, its primal active-set steps correcting
+  the set (:data:`ROUNDS` sets at most). When its answer satisfies the KKT conditions of the whole
+  QP it is the optimum, exact to round-off, and the interior point method is not run
+  (``iterations`` 0, ``raw["warm"]``); else the solve is the cold one: from ``z = 0`` with the row
+  slacks of ``z = 0`` (at least :data:`T0`) and multipliers that centre them (:data:`MU0`). (The
+  guess "the same row one stage later", the shift of the primal, was tried: the polish succeeded
+  on far fewer of the fast move's steps than with the same rows.)
 
 * **deadlines** (:attr:`RiccatiBackend.supports_deadline`): with a wall-time deadline
   (:meth:`~mpcarm.solvers.base.Backend.set_deadline`, the controller's ``time_budget``) or the
@@ -254,12 +262,29 @@ class RiccatiBackend(Backend):
     name = "riccati"
     preferred_formulation = _PROFILE.preferred_on("native")
     poor_formulations = _PROFILE.poor_on("native")
-    supports_warm_start = False
+    supports_warm_start = True
     supports_deadline = True
 
     def __init__(self, settings: SolverSettings | None = None) -> None:
         super().__init__(settings)
         self._cap = _deadline_iterations(self.settings)
+        self._warm: tuple[np.ndarray, np.ndarray] | None = None
+
+    def warm_start(self, x: np.ndarray | None, y: np.ndarray | None = None) -> None:
+        """Try the active set of (x, y) first at the next solve (the module docstring, "warm start").
+
+        ``x`` (n,): the previous solution shifted by one step (the controller's); ``y`` (m,): the
+        previous step's multipliers. All zeros (or None) is a cold start.
+        """
+        if x is None or y is None or (not np.any(x) and not np.any(y)):
+            self._warm = None
+            return
+        x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+        mp = getattr(self, "_map", None)
+        if mp is None or x.shape != (mp.n,) or y.shape != (mp.m,):
+            raise ParameterError("x", f"a warm start of this QP needs x ({getattr(mp, 'n', '?')},) and y "
+                                 f"({getattr(mp, 'm', '?')},), got {x.shape} and {y.shape}", x.shape)
+        self._warm = (x, y)
 
     def setup(self, qp: QP) -> None:
         t0 = time.perf_counter()
@@ -378,6 +403,11 @@ class RiccatiBackend(Backend):
             return Solution(status=Status.ERROR, setup_time=self._setup_time,
                             raw={"reason": "dynamics rows are not equalities x_(k+1) = A x + B u + c"})
         d, it, wk, mp = self._data, self._iterate, self._work, self._map
+        warm, self._warm = self._warm, None
+        if warm is not None:
+            sol = self._warm_polish(*warm, t0)
+            if sol is not None:
+                return sol
         for key in ("w", "s", "pi"):  # a cold start (see the module docstring)
             it[key][:] = 0.0
         np.maximum(-np.where(self._has_l, d["lo"], 0.0), T0, out=it["tl"])  # the slacks of z = 0, at least T0
@@ -432,9 +462,13 @@ class RiccatiBackend(Backend):
                             solve_time=time.perf_counter() - t0, raw=raw)
         if polished:
             pol = self._polish
-            w, s, pi, yrow = pol["wp"], pol["sp"], pol["pip"], pol["yp"]
-        else:
-            w, s, pi, yrow = it["w"], it["s"], it["pi"], it["lamu"] - it["laml"]
+            return self._solution(pol["wp"], pol["sp"], pol["pip"], pol["yp"], status, used, raw, t0)
+        return self._solution(it["w"], it["s"], it["pi"], it["lamu"] - it["laml"], status, used, raw, t0)
+
+    def _solution(self, w: np.ndarray, s: np.ndarray, pi: np.ndarray, yrow: np.ndarray, status: Status, used: int,
+                  raw: dict, t0: float) -> Solution:
+        """The QP's ``x``, ``y`` (the package's convention) and objective from a stage point and its multipliers."""
+        mp = self._map
         x, y = np.empty(mp.n), np.empty(mp.m)
         N = mp.N
         x[: mp.u_off] = w[1:, :NX].ravel()
@@ -445,6 +479,43 @@ class RiccatiBackend(Backend):
         obj = float(0.5 * x @ self.qp.hess_dot(x) + self.qp.q @ x)
         return Solution(status=status, x=x, y=y, obj=obj, iterations=used, setup_time=self._setup_time,
                         solve_time=time.perf_counter() - t0, raw=raw)
+
+    def _warm_polish(self, x: np.ndarray, y: np.ndarray, t0: float) -> Solution | None:
+        """The polish on the warm start's active set; its exact solution, or None (then a cold solve).
+
+        The rows the previous step's multipliers call active (``|y| > eps_abs``, the same rows: as
+        the daqp backend's active-set check) are held at their bounds, from the shifted plan as the
+        point of the active-set steps
+        (:func:`mpcarm.solvers._riccati.polish`); the answer is used only when it satisfies the KKT
+        conditions of the whole QP (then it is this QP's optimum, exact to round-off).
+        """
+        d, it, mp = self._data, self._iterate, self._map
+        N, nd = mp.N, self._nd
+        w = it["w"]
+        w[:] = 0.0
+        w[1:, :NX] = x[: mp.u_off].reshape(N, NX)
+        V = x[mp.u_off: mp.s_off].reshape(N, NJ)
+        w[:N, _k.NXA:] = V
+        w[1:, NX:_k.NXA] = V
+        it["s"][:] = x[mp.s_off:]
+        it["pi"][:] = 0.0
+        prev = y[nd:]  # lamu - laml of the previous step's rows
+        eps = float(self.settings.eps_abs)  # (an interior point solution's inactive multipliers are not 0)
+        up = self._has_u & (prev > eps)
+        lo = self._has_l & (prev < -eps)
+        it["lamu"][:] = up
+        it["laml"][:] = lo
+        it["tu"][:] = ~up
+        it["tl"][:] = ~lo
+        outcome = _k.polish(d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr, mp.e_var,
+                            d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, self._eq, eps, RHO, REFINE,
+                            ROUNDS, 1.0, **it, **self._polish, **self._polish_work)
+        if outcome != _k.POLISHED:
+            return None
+        pol = self._polish
+        raw = {"primal_residual": float("nan"), "dual_residual": float("nan"), "mu": 0.0, "polished": True,
+               "polish_outcomes": [int(outcome)], "polish_skipped": False, "warm": True}
+        return self._solution(pol["wp"], pol["sp"], pol["pip"], pol["yp"], Status.SOLVED, 0, raw, t0)
 
     def _stopped(self, what: str, seconds: float | None, cap: int | None, used: int, raw: dict,
                  t0: float) -> Solution:
