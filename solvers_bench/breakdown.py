@@ -50,6 +50,13 @@ def run(problem_path: str, backend: str, formulation: str, horizon: int, warmup:
     patched = [(Builder, "update", "QP builder: update"), (cls, "update", f"{backend}: update"),
                (cls, "warm_start", f"{backend}: warm_start"), (cls, "solve", f"{backend}: solve"),
                (safeguard, "check", "controller: acceptance check")]
+    if backend == "riccati":  # the calls inside its update and solve (per call; not every solve makes each)
+        from mpcarm.solvers import _riccati
+        patched += [(cls, "_load", "riccati, in update: stage gather (load)"),
+                    (cls, "_warm_polish", "riccati, in solve: warm active-set check"),
+                    (cls, "_ipm", "riccati, in solve: interior point kernel (a cold solve)"),
+                    (_riccati, "polish", "riccati, in solve: polish kernel (each call)"),
+                    (cls, "_solution", "riccati, in solve: solution assembly")]
     originals = [(owner, name, getattr(owner, name)) for owner, name, _ in patched]
     try:
         for owner, name, label in patched:
@@ -60,13 +67,19 @@ def run(problem_path: str, backend: str, formulation: str, horizon: int, warmup:
             setattr(owner, name, fn)
     rows = []
     for _, _, label in patched:
-        t = np.asarray(times[label][warmup:]) * 1e3
+        t = np.asarray(times[label][warmup:] if label in CALLED_EVERY_STEP or not label.startswith("riccati,")
+                       else times[label]) * 1e3
         if len(t):
             rows.append((label, float(np.median(t)), float(np.percentile(t, 99))))
     st = result.step_times[warmup:] * 1e3
     for i, part in enumerate(("model", "build", "solve", "total")):
         rows.append((f"step: {part}", float(np.median(st[:, i])), float(np.percentile(st[:, i], 99))))
     return rows
+
+
+CALLED_EVERY_STEP = ("riccati, in update: stage gather (load)",)
+"""The inner calls made once a step (their first ``warmup`` calls left out like the step's); the other
+inner calls are made on some steps only, and every one of them counts."""
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -160,6 +160,27 @@ def test_breakdown_times_each_call_of_a_step():
     assert not hasattr(DAQPBackend.solve, "__wrapped__") and DAQPBackend.solve.__name__ == "solve"  # restored
 
 
+def test_breakdown_of_riccati_times_its_inner_calls_and_counts_its_paths():
+    from collections import Counter
+
+    from solvers_bench import breakdown
+
+    paths = Counter()
+    rows = {label: (med, p99) for label, med, p99 in breakdown.run(
+        str(Path(__file__).resolve().parents[1] / "problems" / "limits_fast_move.toml"), "riccati", "sparse", 5, 10,
+        paths)}
+    assert set(paths) <= {"active set check", "interior point", "interior point after a failed warm check"}
+    assert paths["active set check"] > paths["interior point after a failed warm check"]  # the warm check holds
+    assert 1 <= paths["interior point"] <= 3  # the first step (and a set-up again): no warm start yet
+    for label in ("riccati, in update: stage gather (load)", "riccati, in solve: warm active-set check",
+                  "riccati, in solve: polish kernel (each call)", "riccati, in solve: solution assembly"):
+        assert rows[label][0] > 0
+    assert rows["riccati: solve"][0] > rows["riccati, in solve: solution assembly"][0]
+    from mpcarm.solvers import _riccati
+    from mpcarm.solvers.riccati_ import RiccatiBackend
+    assert RiccatiBackend._load.__name__ == "_load" and hasattr(_riccati.polish, "py_func")  # restored (numba)
+
+
 def test_agreement_table(capsys: pytest.CaptureFixture[str]) -> None:
     """``solvers_bench.agreement``: DAQP's own backend against DAQP through qpsolvers, at each kind of settings."""
     from solvers_bench import agreement

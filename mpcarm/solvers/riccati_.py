@@ -453,7 +453,8 @@ class RiccatiBackend(Backend):
                 break
         info = wk["info"]
         raw = {"primal_residual": float(info[1]), "dual_residual": float(info[2]), "mu": float(info[3]),
-               "polished": polished, "polish_outcomes": outcomes, "polish_skipped": polish_skipped}
+               "polished": polished, "polish_outcomes": outcomes, "polish_skipped": polish_skipped,
+               "path": "interior point" + (" after a failed warm check" if warm is not None else "")}
         if stopped:
             return self._stopped(stopped, seconds, cap, used, raw, t0)
         status = _STATUS[int(code)]
@@ -514,7 +515,7 @@ class RiccatiBackend(Backend):
             return None
         pol = self._polish
         raw = {"primal_residual": float("nan"), "dual_residual": float("nan"), "mu": 0.0, "polished": True,
-               "polish_outcomes": [int(outcome)], "polish_skipped": False, "warm": True}
+               "polish_outcomes": [int(outcome)], "polish_skipped": False, "warm": True, "path": "active set check"}
         return self._solution(pol["wp"], pol["sp"], pol["pip"], pol["yp"], Status.SOLVED, 0, raw, t0)
 
     def _stopped(self, what: str, seconds: float | None, cap: int | None, used: int, raw: dict,
