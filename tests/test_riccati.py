@@ -252,13 +252,15 @@ def fast_move():
     return p, short
 
 
-def test_it_agrees_with_daqp_on_captured_qps(fast_move):
+def test_it_agrees_with_daqp_on_captured_qps_of_every_shipped_problem(fast_move):
     problem, ref = fast_move
     demo = load_problem(PROBLEMS / "paper_demo.toml")
     qps = simulate(problem, solver="daqp", formulation="sparse", reference=ref, capture_every=12).qps
     qps += simulate(replace(demo, terminal="none", estimator=None), solver="daqp", formulation="sparse", horizon=10,
                     capture_every=150).qps
-    assert 6 <= len(qps) <= 12
+    payload = load_problem(PROBLEMS / "paper_demo_payload.toml")  # as shipped: the defaults' terminal cost, estimator
+    qps += simulate(payload, solver="daqp", formulation="sparse", horizon=10, capture_every=200).qps
+    assert 8 <= len(qps) <= 16
     for _, qp in qps:
         _check_against(qp, _riccati(qp), qp, _daqp(qp))
 

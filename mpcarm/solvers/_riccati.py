@@ -941,3 +941,35 @@ def _polish_on(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G:
     if not res <= tol:
         return POLISH_RESIDUAL
     return POLISHED
+
+
+@njit(cache=True)
+def warm_guess(x: np.ndarray, y: np.ndarray, u_off: int, s_off: int, nd: int, eps: float, has_l: np.ndarray,
+               has_u: np.ndarray, w: np.ndarray, s: np.ndarray, pi: np.ndarray, tl: np.ndarray, tu: np.ndarray,
+               laml: np.ndarray, lamu: np.ndarray) -> None:
+    """The warm start's point and active set for :func:`polish` (``ratio > 0``), in place.
+
+    The stage point of the sparse QP's ``x = [e_1..e_N, V, s]`` (``w[k] = [e_k; v_{k-1}; v_k]``,
+    ``s``; ``pi = 0``), and each limit row's side from the previous multipliers ``y[nd:]``: upper
+    when ``y > eps``, lower when ``y < -eps`` (``lam = 1``, ``t = 0`` on that side), else none.
+    """
+    N = w.shape[0] - 1
+    w[:] = 0.0
+    for k in range(N):
+        for i in range(NX):
+            w[k + 1, i] = x[k * NX + i]
+        for j in range(NU):
+            v = x[u_off + k * NU + j]
+            w[k, NXA + j] = v
+            w[k + 1, NX + j] = v
+    for j in range(len(s)):
+        s[j] = x[s_off + j]
+    pi[:] = 0.0
+    for r in range(len(tl)):
+        prev = y[nd + r]
+        up = has_u[r] and prev > eps
+        lo = has_l[r] and prev < -eps
+        lamu[r] = 1.0 if up else 0.0
+        laml[r] = 1.0 if lo else 0.0
+        tu[r] = 0.0 if up else 1.0
+        tl[r] = 0.0 if lo else 1.0

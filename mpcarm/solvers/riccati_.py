@@ -491,23 +491,9 @@ class RiccatiBackend(Backend):
         conditions of the whole QP (then it is this QP's optimum, exact to round-off).
         """
         d, it, mp = self._data, self._iterate, self._map
-        N, nd = mp.N, self._nd
-        w = it["w"]
-        w[:] = 0.0
-        w[1:, :NX] = x[: mp.u_off].reshape(N, NX)
-        V = x[mp.u_off: mp.s_off].reshape(N, NJ)
-        w[:N, _k.NXA:] = V
-        w[1:, NX:_k.NXA] = V
-        it["s"][:] = x[mp.s_off:]
-        it["pi"][:] = 0.0
-        prev = y[nd:]  # lamu - laml of the previous step's rows
         eps = float(self.settings.eps_abs)  # (an interior point solution's inactive multipliers are not 0)
-        up = self._has_u & (prev > eps)
-        lo = self._has_l & (prev < -eps)
-        it["lamu"][:] = up
-        it["laml"][:] = lo
-        it["tu"][:] = ~up
-        it["tl"][:] = ~lo
+        _k.warm_guess(x, y, mp.u_off, mp.s_off, self._nd, eps, self._has_l, self._has_u, it["w"], it["s"], it["pi"],
+                      it["tl"], it["tu"], it["laml"], it["lamu"])
         outcome = _k.polish(d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr, mp.e_var,
                             d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, self._eq, eps, RHO, REFINE,
                             ROUNDS, 1.0, **it, **self._polish, **self._polish_work)
