@@ -20,6 +20,8 @@ nothing.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
@@ -973,3 +975,44 @@ def warm_guess(x: np.ndarray, y: np.ndarray, u_off: int, s_off: int, nd: int, ep
         laml[r] = 1.0 if lo else 0.0
         tu[r] = 0.0 if up else 1.0
         tl[r] = 0.0 if lo else 1.0
+
+
+@njit(cache=True)
+def cold_start(lo: np.ndarray, hi: np.ndarray, has_l: np.ndarray, has_u: np.ndarray, t0: float, mu0: float,
+               w: np.ndarray, s: np.ndarray, pi: np.ndarray, tl: np.ndarray, tu: np.ndarray, laml: np.ndarray,
+               lamu: np.ndarray) -> None:
+    """The interior point method's cold start, in place.
+
+    ``z = 0``, the row slacks of ``z = 0`` (at least ``t0``) and multipliers that centre them
+    (``t lam = mu0`` on every finite side, 0 on the others).
+    """
+    w[:] = 0.0
+    s[:] = 0.0
+    pi[:] = 0.0
+    for r in range(len(lo)):
+        tl[r] = max(-lo[r] if has_l[r] else -0.0, t0)
+        tu[r] = max(hi[r] if has_u[r] else 0.0, t0)
+        laml[r] = (mu0 if has_l[r] else 0.0) / tl[r]
+        lamu[r] = (mu0 if has_u[r] else 0.0) / tu[r]
+
+
+@njit(cache=True)
+def equal_bounds(lo: np.ndarray, hi: np.ndarray, n: int) -> bool:
+    """Whether the first ``n`` rows have equal bounds (the dynamics rows are equalities)."""
+    for r in range(n):
+        if not lo[r] == hi[r]:
+            return False
+    return True
+
+
+@njit(cache=True)
+def sides(lo: np.ndarray, hi: np.ndarray, has_l: np.ndarray, has_u: np.ndarray, eq: np.ndarray) -> None:
+    """Each limit row's barrier sides, in place: a finite lower, a finite upper bound, or an equality.
+
+    A row of equal (finite) bounds is an equality (``eq``) with neither side.
+    """
+    for r in range(len(lo)):
+        e = math.isfinite(lo[r]) and lo[r] == hi[r]
+        eq[r] = e
+        has_l[r] = math.isfinite(lo[r]) and not e
+        has_u[r] = math.isfinite(hi[r]) and not e

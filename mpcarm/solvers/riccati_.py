@@ -66,7 +66,9 @@ backend solves it as one (after HPIPM, Frison and Diehl 2020):
 
 The multipliers are returned in the package's convention for every row of the QP (dynamics rows
 included), so that :meth:`QP.residuals` and the safeguard apply unchanged; ``obj`` is
-``z'Pz/2 + q'z``. Every workspace is allocated at set-up; an iteration allocates nothing.
+``z'Pz/2 + q'z``. Every workspace is allocated at set-up; an iteration allocates nothing, and an
+update and a solve only the returned ``x`` and ``y`` (the gather, the rows' sides, the cold start and the
+warm guess are compiled calls in place; a deadline's bookkeeping aside).
 """
 
 from __future__ import annotations
@@ -332,15 +334,11 @@ class RiccatiBackend(Backend):
         self.qp = qp
         mp, d = self._map, self._data
         nd = self._nd
-        self._ok = bool(np.array_equal(qp.l[:nd], qp.u[:nd])) and _k.load(
+        self._ok = _k.equal_bounds(qp.l, qp.u, nd) and _k.load(
             qp.P.data, qp.q, qp.A.data, qp.l, qp.u, mp.p_stage, mp.p_i, mp.p_j, mp.q_stage, mp.q_var,
             mp.d_alpha, mp.d_ptr, mp.d_var, mp.d_src, mp.e_src, mp.r_qp,
             d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], d["e_val"], d["lo"], d["hi"])
-        np.isfinite(d["lo"], out=self._has_l)
-        np.isfinite(d["hi"], out=self._has_u)
-        np.logical_and(self._has_l, d["lo"] == d["hi"], out=self._eq)  # equalities: no barrier
-        self._has_l[self._eq] = False
-        self._has_u[self._eq] = False
+        _k.sides(d["lo"], d["hi"], self._has_l, self._has_u, self._eq)  # equalities: no barrier
         self._setup_time = time.perf_counter() - t0
 
     def _ipm(self, eps_abs: float, eps_rel: float, max_iter: int) -> int:
@@ -408,12 +406,8 @@ class RiccatiBackend(Backend):
             sol = self._warm_polish(*warm, t0)
             if sol is not None:
                 return sol
-        for key in ("w", "s", "pi"):  # a cold start (see the module docstring)
-            it[key][:] = 0.0
-        np.maximum(-np.where(self._has_l, d["lo"], 0.0), T0, out=it["tl"])  # the slacks of z = 0, at least T0
-        np.maximum(np.where(self._has_u, d["hi"], 0.0), T0, out=it["tu"])
-        np.divide(MU0 * self._has_l, it["tl"], out=it["laml"])  # centred: t lam = MU0 on every finite side
-        np.divide(MU0 * self._has_u, it["tu"], out=it["lamu"])
+        _k.cold_start(d["lo"], d["hi"], self._has_l, self._has_u, T0, MU0, it["w"], it["s"], it["pi"], it["tl"],
+                      it["tu"], it["laml"], it["lamu"])  # (see the module docstring)
         st = self.settings
         eps = float(st.eps_abs)
         seconds = getattr(self, "deadline", None)
