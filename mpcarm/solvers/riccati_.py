@@ -66,9 +66,10 @@ backend solves it as one (after HPIPM, Frison and Diehl 2020):
 
 The multipliers are returned in the package's convention for every row of the QP (dynamics rows
 included), so that :meth:`QP.residuals` and the safeguard apply unchanged; ``obj`` is
-``z'Pz/2 + q'z``. Every workspace is allocated at set-up; an iteration allocates nothing, and an
-update and a solve only the returned ``x`` and ``y`` (the gather, the rows' sides, the cold start and the
-warm guess are compiled calls in place; a deadline's bookkeeping aside).
+``z'Pz/2 + q'z``. Every workspace is allocated at set-up; an iteration allocates nothing. The
+update's gather and the rows' sides, the cold start and the warm guess are compiled calls in place;
+what a solve allocates is its returned solution (``x``, ``y`` and the objective's product; a
+deadline's bookkeeping aside).
 """
 
 from __future__ import annotations
