@@ -782,7 +782,8 @@ def polish(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.
            PG: np.ndarray, Mk: np.ndarray, col: np.ndarray, p: np.ndarray, kk: np.ndarray, t: np.ndarray,
            gt: np.ndarray, Gam: np.ndarray, KS: np.ndarray, Fw: np.ndarray, S: np.ndarray, LS: np.ndarray,
            rd: np.ndarray, rds: np.ndarray, re: np.ndarray, cz: np.ndarray, sig: np.ndarray, rho_r: np.ndarray,
-           gw: np.ndarray, gss: np.ndarray, dw: np.ndarray, ds: np.ndarray, dpi: np.ndarray, dcz: np.ndarray) -> int:
+           gw: np.ndarray, gss: np.ndarray, dw: np.ndarray, ds: np.ndarray, dpi: np.ndarray, dcz: np.ndarray,
+           greedy: bool = False) -> int:
     """The exact solution on the interior point solution's active set, if it is the optimum.
 
     Rows of equal bounds (``eqr``) are always held (``side = 2``, a multiplier of either sign).
@@ -800,7 +801,11 @@ def polish(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.
     feasible): the step towards the set's solution stops at the first row left out that it would
     violate, which joins the set; at a feasible solution, the row of the most wrong-signed
     multiplier leaves it. Every set is thus consistent (``wc, sc, czc``: the current point).
-    Returns :data:`POLISHED` or why not.
+    ``greedy`` (the warm start's guess, not an interior point solution): every row the set's
+    solution violates joins the set at once; at the first feasible solution every wrong-signed row
+    leaves it at once, at later ones the most wrong-signed one (fewer sets, so fewer
+    factorisations, when many rows change from one step to the next; not monotone, but an answer
+    is accepted only on the same KKT test). Returns :data:`POLISHED` or why not.
     """
     nr = len(lo)
     for r in range(nr):
@@ -825,6 +830,7 @@ def polish(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.
     sp[:] = s
     pip[:] = pi
     outcome = POLISH_VIOLATED
+    dropped_once = False
     for _ in range(rounds):
         outcome = _polish_on(H, g, Hss, gs, G, b, r_stage, r_ptr, e_var, e_val, tol, rho, refine, wp, sp, pip, yp,
                              side, bnd, Ht, Hws, Hsst, Ps, Ls, Ks, PG, Mk, col, p, kk, t, gt, Gam, KS, Fw, S, LS,
@@ -832,6 +838,36 @@ def polish(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.
         if outcome != POLISHED:
             return outcome
         _rows_dot(wp, sp, r_stage, r_ptr, e_var, e_val, cz)
+        if greedy:
+            changed = False
+            for r in range(nr):  # every violated row joins
+                if side[r] != 0:
+                    continue
+                if has_u[r] and cz[r] > hi[r] + tol:
+                    side[r], bnd[r], sig[r], yp[r] = 1, hi[r], rho, 0.0
+                    changed = True
+                elif has_l[r] and cz[r] < lo[r] - tol:
+                    side[r], bnd[r], sig[r], yp[r] = -1, lo[r], rho, 0.0
+                    changed = True
+            if changed:
+                outcome = POLISH_VIOLATED
+                continue
+            worst, drop = -tol, -1  # feasible: the wrong-signed rows leave (all of them the first time)
+            for r in range(nr):
+                if (side[r] == 1 or side[r] == -1) and side[r] * yp[r] < -tol:
+                    if not dropped_once:
+                        side[r], sig[r], yp[r] = 0, 0.0, 0.0
+                        changed = True
+                    elif side[r] * yp[r] < worst:
+                        worst, drop = side[r] * yp[r], r
+            if drop >= 0:
+                side[drop], sig[drop], yp[drop] = 0, 0.0, 0.0
+                changed = True
+            if not changed:
+                return POLISHED
+            dropped_once = True
+            outcome = POLISH_SIGN
+            continue
         alpha, block, bside = 1.0, -1, 0  # the ratio test on the rows left out, from the current point
         for r in range(nr):
             if side[r] != 0:

@@ -103,6 +103,11 @@ T0, MU0 = 0.03, 0.01
 them (``t lam = MU0``; none on free sides). Tuned on the fast move's QPs at several horizons: fewer iterations
 than uncentred multipliers or larger slack floors (which took up to several times as many)."""
 ROUNDS = 10
+WARM_GREEDY = True
+"""The warm start's active-set steps add every violated row at once and, the first time, drop every
+wrong-signed one (:func:`mpcarm.solvers._riccati.polish`, ``greedy``): fewer sets, so fewer
+factorisations, on the steps where many rows change from one step to the next (the horizon sweep of
+``solvers_bench run`` measures the step)."""
 GUESSES = (0.0, 1.0)
 """The polish's first active sets, in turn while the last one was inconsistent (its KKT residual not
 reached): 0 the Tapia indicators, r > 0 the rows with ``lam > r t``."""
@@ -491,7 +496,7 @@ class RiccatiBackend(Backend):
                       it["tl"], it["tu"], it["laml"], it["lamu"])
         outcome = _k.polish(d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr, mp.e_var,
                             d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, self._eq, eps, RHO, REFINE,
-                            ROUNDS, 1.0, **it, **self._polish, **self._polish_work)
+                            ROUNDS, 1.0, **it, **self._polish, **self._polish_work, greedy=WARM_GREEDY)
         if outcome != _k.POLISHED:
             return None
         pol = self._polish
