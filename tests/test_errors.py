@@ -111,6 +111,9 @@ BAD: dict[str, tuple[Callable[[], object], type, str | None]] = {
     "dynamics q NaN": (lambda: ARM.dynamics([NAN] * 5, np.zeros(5)), ParameterError, "q"),
     "dynamics qd inf": (lambda: ARM.dynamics(Q0, [INF] * 5), ParameterError, "qd"),
     "dynamics qd shape": (lambda: ARM.dynamics(Q0, np.zeros(4)), ParameterError, "qd"),
+    # (found by tests/test_fuzz.py::test_arm_api: the Coriolis terms overflowed to inf, unreported)
+    "dynamics overflow": (lambda: ARM.dynamics([0.0, 1.0, 0.0, 0.0, 0.0], [0.0, 8.579769173227254e307, 0.0, 0.0,
+                                                                          0.0]), ParameterError, "qd"),
     "forward_dynamics tau NaN": (lambda: ARM.forward_dynamics(Q0, np.zeros(5), [NAN] * 5), ParameterError, "tau"),
     "forward_dynamics tau shape": (lambda: ARM.forward_dynamics(Q0, np.zeros(5), np.zeros(6)), ParameterError,
                                    "tau"),

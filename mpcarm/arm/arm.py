@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from mpcarm import _validate
 from mpcarm.arm._kernel import inverse_dynamics_many
 from mpcarm.arm.dynamics import RigidBodyModel
 from mpcarm.arm.inverse_kinematics import inverse_kinematics
@@ -169,8 +170,18 @@ class Arm:
             centrifugal torque (N m) and ``dM/dt - 2 N`` is skew-symmetric.
         g : numpy.ndarray, shape (5,)
             Gravity torque (N m).
+
+        Raises
+        ------
+        ParameterError
+            ``q`` or ``qd`` not 5 finite numbers, or values so large that the terms overflow
+            (``field`` names the largest input).
         """
-        return self._rb.terms(_vector(q, "q"), _vector(qd, "qd"))
+        q, qd = _vector(q, "q"), _vector(qd, "qd")
+        M, N, g = self._rb.terms(q, qd)
+        if not _validate.all_finite(M, N, g):
+            _finite_result(np.concatenate([M.ravel(), N.ravel(), g]), {"q": q, "qd": qd})
+        return M, N, g
 
     def terms(self, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(M, N, g) of eq. (11) at one state, without input checks: the controller's hot path.
