@@ -17,6 +17,15 @@ from mpcarm.exceptions import ParameterError
 from mpcarm.qp import QP, Builder, Layout, StageProblem, make_builder
 
 
+def model_blocks(arm: object, x: np.ndarray, Ts: float) -> tuple[np.ndarray, ...]:
+    """``(E, Phi1, Phi2, M, g)`` of the arm's model (16) at the state x (10,), sampling period Ts (s)."""
+    from mpcarm.control import _kernel
+
+    M, N, g = arm.dynamics(x[:5], x[5:])
+    E, p1, p2 = _kernel.zoh_blocks(-np.linalg.solve(M, N), Ts)
+    return E, p1, p2, M, g
+
+
 @dataclass
 class StepModel:
     """A step's state, references, frozen model blocks, previous move and affine term."""

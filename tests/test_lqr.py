@@ -18,9 +18,10 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from qp_support import model_blocks
 
 from mpcarm import Arm
-from mpcarm.control import MPC, _kernel
+from mpcarm.control import MPC
 from mpcarm.exceptions import ParameterError
 from mpcarm.problem import load_problem
 from mpcarm.qp import Layout, StageProblem, make_builder
@@ -35,9 +36,7 @@ RTOL = 1e-9
 
 
 def _blocks(x: np.ndarray) -> tuple[np.ndarray, ...]:
-    M, Nm, g = ARM.dynamics(x[:5], x[5:])
-    E, p1, p2 = _kernel.zoh_blocks(-np.linalg.solve(M, Nm), TS)
-    return E, p1, p2, M, g
+    return model_blocks(ARM, x, TS)
 
 
 def _state(rng: np.random.Generator) -> np.ndarray:

@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from qp_support import model_blocks
 
 from mpcarm import Arm
-from mpcarm.control import _kernel, safeguard
+from mpcarm.control import safeguard
 from mpcarm.exceptions import ParameterError
 from mpcarm.problem import load_problem
 from mpcarm.qp import QP, Layout, StageProblem, make_builder
@@ -32,9 +33,7 @@ TOL = 1e-6
 
 
 def _blocks(x: np.ndarray) -> tuple[np.ndarray, ...]:
-    M, Nm, g = ARM.dynamics(x[:5], x[5:])
-    E, p1, p2 = _kernel.zoh_blocks(-np.linalg.solve(M, Nm), TS)
-    return E, p1, p2, M, g
+    return model_blocks(ARM, x, TS)
 
 
 def _groups(rng: np.random.Generator, x0: np.ndarray, g: np.ndarray, width: float,

@@ -329,6 +329,36 @@ def _step_to_boundary(v: np.ndarray, dv: np.ndarray, has: np.ndarray, alpha: flo
 
 # -- the interior point method --------------------------------------------------------------------------------
 @njit(cache=True)
+def _residuals(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.ndarray, b: np.ndarray,
+               r_stage: np.ndarray, r_ptr: np.ndarray, e_var: np.ndarray, e_val: np.ndarray, w: np.ndarray,
+               s: np.ndarray, pi: np.ndarray, y: np.ndarray, cz: np.ndarray, rd: np.ndarray, rds: np.ndarray,
+               re: np.ndarray) -> float:
+    """The KKT residuals of the point ``(w, s, pi)`` with row multipliers ``y``, in place; ``max |re|``.
+
+    The rows' values ``cz``, the stationarity residuals ``rd, rds`` and the dynamics residuals ``re``.
+    """
+    N = G.shape[0]
+    ns = len(s)
+    _rows_dot(w, s, r_stage, r_ptr, e_var, e_val, cz)
+    _stage_gradient(H, g, G, w, pi, rd)
+    for j in range(ns):
+        v = gs[j]
+        for i in range(ns):
+            v += Hss[j, i] * s[i]
+        rds[j] = v
+    _rows_transpose_add(y, r_stage, r_ptr, e_var, e_val, rd, rds)
+    res = 0.0
+    for k in range(N):
+        for i in range(NXA):
+            v = b[k, i] - w[k + 1, i]
+            for j in range(NV):
+                v += G[k, i, j] * w[k, j]
+            re[k, i] = v
+            res = max(res, abs(v))
+    return res
+
+
+@njit(cache=True)
 def ipm(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.ndarray, b: np.ndarray,
         r_stage: np.ndarray, r_ptr: np.ndarray, e_var: np.ndarray, e_val: np.ndarray,
         lo: np.ndarray, hi: np.ndarray, has_l: np.ndarray, has_u: np.ndarray, eqr: np.ndarray, rho_eq: float,
@@ -387,24 +417,9 @@ def ipm(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.nda
     res_p = res_d = mu = np.inf
     while True:
         # -- residuals -----------------------------------------------------------------------
-        _rows_dot(w, s, r_stage, r_ptr, e_var, e_val, cz)
-        _stage_gradient(H, g, G, w, pi, rd)
-        for j in range(ns):
-            v = gs[j]
-            for i in range(ns):
-                v += Hss[j, i] * s[i]
-            rds[j] = v
         for r in range(nr):
             yr[r] = lamu[r] - laml[r]
-        _rows_transpose_add(yr, r_stage, r_ptr, e_var, e_val, rd, rds)
-        res_p = 0.0
-        for k in range(N):
-            for i in range(NXA):
-                v = b[k, i] - w[k + 1, i]
-                for j in range(NV):
-                    v += G[k, i, j] * w[k, j]
-                re[k, i] = v
-                res_p = max(res_p, abs(v))
+        res_p = _residuals(H, g, Hss, gs, G, b, r_stage, r_ptr, e_var, e_val, w, s, pi, yr, cz, rd, rds, re)
         gap = 0.0
         for r in range(nr):
             rl[r] = cz[r] - lo[r] - tl[r] if has_l[r] else 0.0
@@ -930,22 +945,7 @@ def _polish_on(H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G:
         return POLISH_SINGULAR
     res = np.inf
     for _ in range(refine + 1):
-        _rows_dot(wp, sp, r_stage, r_ptr, e_var, e_val, cz)
-        _stage_gradient(H, g, G, wp, pip, rd)
-        for j in range(ns):
-            v = gs[j]
-            for i in range(ns):
-                v += Hss[j, i] * sp[i]
-            rds[j] = v
-        _rows_transpose_add(yp, r_stage, r_ptr, e_var, e_val, rd, rds)
-        res = 0.0
-        for k in range(N):
-            for i in range(NXA):
-                v = b[k, i] - wp[k + 1, i]
-                for j in range(NV):
-                    v += G[k, i, j] * wp[k, j]
-                re[k, i] = v
-                res = max(res, abs(v))
+        res = _residuals(H, g, Hss, gs, G, b, r_stage, r_ptr, e_var, e_val, wp, sp, pip, yp, cz, rd, rds, re)
         for k in range(N + 1):
             for i in range(NV):
                 res = max(res, abs(rd[k, i]))
