@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -43,12 +44,6 @@ def _run_micro(tree: Path, repeats: int, rounds: int) -> dict:
                         str(rounds), "--json", str(out)], cwd=tree, env=env, check=True, capture_output=True,
                        text=True)
         return json.loads(out.read_text())
-
-
-def _median(v: list[float]) -> float:
-    s = sorted(v)
-    n = len(s)
-    return s[n // 2] if n % 2 else 0.5 * (s[n // 2 - 1] + s[n // 2])
 
 
 def compare(baseline: Path, pairs: int, repeats: int, rounds: int) -> dict:
@@ -79,7 +74,8 @@ def markdown(res: dict, baseline: str) -> str:
              "| baseline median | this median | ratio (median) | runs (baseline; this) |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
-        bb, tb, bm, tm = min(r["baseline"]), min(r["this"]), _median(r["baseline"]), _median(r["this"])
+        bb, tb = min(r["baseline"]), min(r["this"])
+        bm, tm = statistics.median(r["baseline"]), statistics.median(r["this"])
         runs = ", ".join(f"{v:.1f}" for v in r["baseline"]) + "; " + ", ".join(f"{v:.1f}" for v in r["this"])
         lines.append(f"| {r['what']} | {r['N']} | `{r['baseline_row']}` | `{r['this_row']}` | {bb:.1f} | {tb:.1f} | "
                      f"{tb / bb:.3f} | {bm:.1f} | {tm:.1f} | {tm / bm:.3f} | {runs} |")
