@@ -4,6 +4,7 @@ from mpcarm.arm import Arm, ArmParameters
 from mpcarm.exceptions import (
     FormulationWarning,
     InfeasibleError,
+    ModelError,
     MpcarmError,
     ParameterError,
     PathError,
@@ -21,6 +22,7 @@ __all__ = [
     "ArmParameters",
     "FormulationWarning",
     "InfeasibleError",
+    "ModelError",
     "MpcarmError",
     "ParameterError",
     "PathError",

@@ -64,6 +64,24 @@ class ParameterError(MpcarmError, ValueError):
         super().__init__(f"{field}: {message}")
 
 
+class ModelError(ParameterError):
+    """A robot model cannot be built or asked what it was asked (:mod:`mpcarm.model`).
+
+    A URDF that does not parse, a joint the model layer does not support (only revolute and
+    prismatic joints, ``nq == nv``; a continuous joint must be locked or read as revolute), a joint
+    to lock or a frame that the model does not have. A :class:`ParameterError`, so a ``ValueError``.
+
+    Attributes
+    ----------
+    field : str
+        What is wrong, e.g. ``"urdf"``, ``"frame"``, ``"locked_joints"`` or ``"joint 'finger'"``.
+    value : Any
+        The offending name or value.
+    message : str
+        What is wrong, without the field; names the robot and, for a missing name, the names known.
+    """
+
+
 class ProblemFileError(MpcarmError, ValueError):
     """A problem file is invalid.
 
