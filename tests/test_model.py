@@ -487,6 +487,9 @@ def test_other_bad_arguments():
         PinocchioModel(paper_arm_urdf(), continuous="wrap")
     with pytest.raises(ParameterError, match="locked_joints"):
         PinocchioModel(paper_arm_urdf(), locked_joints={"joint5": "up"})
+    with pytest.raises(ParameterError, match="gravity"):
+        PinocchioModel(paper_arm_urdf(), gravity=float("nan"))
+    np.testing.assert_array_equal(PinocchioModel(paper_arm_urdf(), gravity=9.81).gravity_vector, [0.0, 0.0, -9.81])
     # overflowing dynamics: the Arm's error, naming the input
     with pytest.raises(ParameterError) as info:
         MODELS["paper"].nonlinear_effects(np.zeros(5), np.full(5, 1e200))

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+from mpcarm import _validate
 from mpcarm.arm.dynamics import GRAVITY
 from mpcarm.exceptions import ModelError, ParameterError
 from mpcarm.model.base import RobotModel
@@ -103,6 +104,7 @@ class PinocchioModel(RobotModel):
                  continuous: str = "refuse", gravity: float = GRAVITY) -> None:
         if continuous not in ("refuse", "revolute"):
             raise ParameterError("continuous", f"must be 'refuse' or 'revolute', got {continuous!r}", continuous)
+        g0 = _validate.number("gravity", gravity)
         xml, where = self._read(urdf)
         root = _parse(xml, where)
         unbounded = _continuous_as_revolute(root) if continuous == "revolute" else {}
@@ -122,9 +124,6 @@ class PinocchioModel(RobotModel):
                 full.effortLimit[i] = math.inf
         model = self._lock(full, dict(locked_joints or {}), where)
         self._check_joints(model, where)
-        g0 = float(gravity)
-        if not math.isfinite(g0):
-            raise ParameterError("gravity", f"must be a finite number (m/s^2), got {gravity!r}", gravity)
         model.gravity.linear = np.array([0.0, 0.0, -g0])
         self.model = model
         self.data = model.createData()
@@ -170,12 +169,7 @@ class PinocchioModel(RobotModel):
                 known = ", ".join(model.names[1:])
                 raise ModelError("locked_joints", f"{model.name} ({where}) has no joint {name!r} to lock; its joints "
                                  f"are: {known}", name)
-            try:
-                value = float(value)
-            except (TypeError, ValueError) as exc:
-                raise ParameterError(f"locked_joints[{name!r}]", "must be a number (rad or m)", value) from exc
-            if not math.isfinite(value):
-                raise ParameterError(f"locked_joints[{name!r}]", "must be finite", value)
+            value = _validate.number(f"locked_joints[{name!r}]", value)
             jid = model.getJointId(name)
             joint = model.joints[jid]
             if joint.nq == 1:
