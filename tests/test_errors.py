@@ -67,7 +67,8 @@ def _params(**kw: object) -> ArmParameters:
     ("cls", "builtin"),
     [(ParameterError, ValueError), (ProblemFileError, ValueError), (UnreachableError, ValueError),
      (PathError, ValueError), (SolverNotFound, LookupError), (SolverError, RuntimeError),
-     (InfeasibleError, RuntimeError), (InfeasibleError, ValueError), (InfeasibleError, SolverError)],
+     (InfeasibleError, RuntimeError), (InfeasibleError, ValueError), (InfeasibleError, SolverError),
+     (mpcarm.ModelError, ValueError), (mpcarm.ModelError, ParameterError)],
 )
 def test_hierarchy(cls: type, builtin: type) -> None:
     assert issubclass(cls, MpcarmError) and issubclass(cls, builtin)

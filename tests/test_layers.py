@@ -2,9 +2,12 @@
 
 Walks every module's imports with :mod:`ast` (module-level and function-local alike):
 
-* ``mpcarm.qp`` (the optimal-control problem and its QPs) imports neither ``mpcarm.control``,
-  ``mpcarm.solvers`` nor ``mpcarm.simulation``;
-* ``mpcarm.solvers`` imports neither ``mpcarm.control`` nor ``mpcarm.simulation``;
+* every package of mpcarm sits in a layer (:data:`LAYERS`: the exceptions, the arm and the
+  optimal-control problem, the robot models and the solvers, the controller and the references,
+  the problem files, the simulation, the reports, the command line) and imports only lower layers:
+  ``mpcarm.qp`` never imports ``mpcarm.control`` or ``mpcarm.solvers``, ``mpcarm.references``
+  never imports ``mpcarm.control``;
+* every module of mpcarm is in the table (a new package must be placed in it);
 * nothing outside ``mpcarm/arm/`` reads ``._rb``, ``._chain`` or imports ``mpcarm.arm._kernel``.
 
 (That the plant's RK4, moved to ``mpcarm/simulation/``, is RK4 of ``Plant.derivative``:
@@ -20,10 +23,25 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PKG = ROOT / "mpcarm"
+LAYERS: tuple[tuple[str, ...], ...] = (
+    ("exceptions", "_validate"),
+    ("arm", "qp"),
+    ("model", "solvers"),
+    ("control", "references"),
+    ("problem",),
+    ("simulation",),
+    ("report",),
+    ("cli", "demo", "__main__", "__init__"),
+)
+"""Every module of mpcarm by layer, lowest first: a module imports only its own package and lower layers."""
+
+LAYER = {name: i for i, names in enumerate(LAYERS) for name in names}
+
 FORBIDDEN = {
-    "mpcarm/qp": ("mpcarm.control", "mpcarm.solvers", "mpcarm.simulation"),
-    "mpcarm/solvers": ("mpcarm.control", "mpcarm.simulation"),
+    f"mpcarm/{name}": tuple(f"mpcarm.{other}" for other, j in LAYER.items() if j >= LAYER[name] and other != name)
+    for name in LAYER if (PKG / name).is_dir()
 }
+"""Per package folder, the packages it must not import (its own layer and every layer above)."""
 
 
 def _imports(path: Path, source: str | None = None) -> list[tuple[int, str]]:
@@ -51,6 +69,25 @@ def test_lower_layers_never_import_upper_ones(folder):
     bad = [f"{p.relative_to(ROOT)}:{line} imports {name}"
            for p in _modules(folder) for line, name in _imports(p)
            if any(name == f or name.startswith(f + ".") for f in FORBIDDEN[folder])]
+    assert not bad, "\n".join(bad)
+
+
+def test_every_module_has_a_layer():
+    names = {p.relative_to(PKG).parts[0].removesuffix(".py") for p in PKG.iterdir()
+             if (p.suffix == ".py") or (p.is_dir() and (p / "__init__.py").exists())}
+    assert names <= set(LAYER), f"not in LAYERS: {sorted(names - set(LAYER))}"
+
+
+def test_top_level_modules_import_only_lower_layers():
+    bad = []
+    for name in LAYER:
+        p = PKG / f"{name}.py"
+        if not p.exists():
+            continue
+        for line, mod in _imports(p):
+            parts = mod.split(".")
+            if parts[0] == "mpcarm" and len(parts) > 1 and parts[1] in LAYER and LAYER[parts[1]] > LAYER[name]:
+                bad.append(f"{p.relative_to(ROOT)}:{line} imports {mod}")
     assert not bad, "\n".join(bad)
 
 
