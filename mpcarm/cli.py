@@ -22,7 +22,9 @@ Exit codes
 130
     Interrupted (Ctrl-C).
 
-Errors never print a traceback unless ``--debug`` is given, which re-raises them.
+Errors never print a traceback unless ``--debug`` is given, which re-raises them. mpcarm's
+warnings (:class:`mpcarm.MpcarmWarning`: a poor QP formulation, a reference segment planned with
+less than its torque margin) print one line ``warning: <message>`` each; the run goes on.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ from typing import Any, NoReturn, TextIO
 
 from mpcarm import __version__
 from mpcarm._validate import HORIZON_MAX, horizon
-from mpcarm.exceptions import FormulationWarning, MpcarmError
+from mpcarm.exceptions import MpcarmError, MpcarmWarning
 
 PROG = "mpcarm"
 
@@ -317,10 +319,10 @@ def _error(message: str) -> None:
 
 
 def _one_line_warnings(show: Any) -> Any:
-    """``warnings.showwarning`` that prints mpcarm's FormulationWarning as one line (others as before)."""
+    """``warnings.showwarning`` that prints mpcarm's warnings (MpcarmWarning) as one line (others as before)."""
 
     def showwarning(message, category, filename, lineno, file=None, line=None) -> None:  # noqa: ANN001
-        if issubclass(category, FormulationWarning):
+        if issubclass(category, MpcarmWarning):
             print(f"warning: {message}", file=sys.stderr)
         else:
             show(message, category, filename, lineno, file, line)
@@ -353,6 +355,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command is None:
             raise UsageError(f"missing command, e.g. '{PROG} run PROBLEM' (see '{PROG} --help')")
         with warnings.catch_warnings():
+            warnings.simplefilter("always", MpcarmWarning)  # each of this run's, even if an earlier run issued it
             warnings.showwarning = _one_line_warnings(warnings.showwarning)
             files = run_command(args.problem, solver=args.solver, horizon=args.horizon,
                                 formulation=args.formulation, out=args.out, force=args.force, formats=args.formats)

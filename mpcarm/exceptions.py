@@ -228,12 +228,31 @@ class InfeasibleError(SolverError, ValueError):
     """
 
 
-class FormulationWarning(UserWarning):
+class MpcarmWarning(UserWarning):
+    """Base class of the warnings mpcarm issues: the work goes on, but something is worth knowing.
+
+    The command line (:mod:`mpcarm.cli`) prints each as one line ``warning: <message>``.
+    """
+
+
+class FormulationWarning(MpcarmWarning):
     """A backend was asked for a QP formulation on which its solver is known to fail often.
 
     Issued by :class:`mpcarm.control.mpc.MPC` when ``formulation`` overrides the backend's
     preference with one listed in its ``poor_formulations`` (measured in docs/constrained.md):
     the run goes on, but many steps will fall back.
+    """
+
+
+class PlannerWarning(MpcarmWarning):
+    """The limit-aware time law planned a segment with less than the planning margin of a joint.
+
+    Issued by :func:`mpcarm.references.make_reference` (``time_law="limits"``), once per segment and
+    joint, when the gravity torque of a joint on a segment leaves less than ``1 - fraction`` of its
+    ``tau_max`` (or when no timing fits within ``fraction tau_max``), but the arm can still follow
+    the segment within ``tau_max`` itself. The segment is planned at the margin that is left; the
+    message names the segment, the joint and that margin, and the reference keeps the details in
+    ``JointReference.planner_notes`` (:class:`mpcarm.references.MarginNote`).
     """
 
 
