@@ -36,6 +36,8 @@ from mpcarm.references.limit_aware import (
     JointLimits,
     LimitAwareProfile,
     LimitUsage,
+    MarginNote,
+    reduced_fraction,
     segment_usage,
 )
 from mpcarm.references.path import Arc, Line, Path, SegmentGeometry, paper_demo_path
@@ -56,6 +58,7 @@ __all__ = [
     "LimitAwareProfile",
     "LimitUsage",
     "Line",
+    "MarginNote",
     "Path",
     "PathLimits",
     "SegmentGeometry",
@@ -67,5 +70,6 @@ __all__ = [
     "paper_demo_limits",
     "paper_demo_path",
     "plan_segment",
+    "reduced_fraction",
     "segment_usage",
 ]

@@ -44,14 +44,21 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
 
 from mpcarm._validate import number
 from mpcarm.arm.arm import Arm
-from mpcarm.exceptions import MpcarmError, ParameterError, PathError, UnreachableError
-from mpcarm.references.limit_aware import TIME_LAWS, JointLimits, LimitUsage, plan_limit_aware_segment
+from mpcarm.exceptions import MpcarmError, ParameterError, PathError, PlannerWarning, UnreachableError
+from mpcarm.references.limit_aware import (
+    TIME_LAWS,
+    JointLimits,
+    LimitUsage,
+    MarginNote,
+    plan_limit_aware_segment,
+)
 from mpcarm.references.path import Path, SegmentGeometry, _fmt
 from mpcarm.references.timing import (
     PathLimits,
@@ -271,6 +278,11 @@ class JointReference:
     segment_law : tuple of str
         Per segment, ``"path"`` (the path law's Ruckig profile already kept every limit) or
         ``"limits"`` (re-timed by TOPP-RA).
+    planner_notes : tuple of MarginNote
+        ``"limits"`` law: the segments and joints planned with less than the torque margin
+        ``1 - fraction`` because gravity (or the timing) needs more, each with the bound it was
+        planned within (:class:`~mpcarm.references.MarginNote`); empty when every joint kept the
+        margin. :func:`make_reference` issues one :class:`mpcarm.PlannerWarning` per note.
     """
 
     Ts: float
@@ -301,6 +313,7 @@ class JointReference:
     joint_limits: JointLimits | None = None
     limit_usage: tuple[LimitUsage, ...] | None = None
     segment_law: tuple[str, ...] = ()
+    planner_notes: tuple[MarginNote, ...] = ()
 
     def __post_init__(self) -> None:
         for name in ("t", "y", "yd", "ydd", "yddd", "q", "qd", "qdd", "segment", "sigma",
@@ -468,10 +481,17 @@ def make_reference(
         :func:`check_path`), or, with ``respect_joint_speed=False``, exceeds a joint speed
         limit (``reason == "joint speed"``; the message names the segment, the time and
         the joint). With ``time_law="limits"``: no timing keeps the joint limits (a joint
-        that must move has ``qd_max = 0``, a gravity torque above the usable torque, ...;
-        the message names the segment and the joint).
+        that must move has ``qd_max = 0``, a gravity torque above ``tau_max``, no timing within
+        ``tau_max``, ...; the message names the segment and the joint, and how to proceed).
     ParameterError
         Malformed arguments.
+
+    Warns
+    -----
+    PlannerWarning
+        With ``time_law="limits"``, once per segment and joint planned with less than the
+        torque margin ``1 - fraction`` (gravity leaves less, but not more than ``tau_max``):
+        the message names the segment, the joint and the margin left (``ref.planner_notes``).
     """
     if time_law == "limits":  # one-off costs, not planning: toppra's import, the dynamics kernels' load
         import toppra  # noqa: F401
@@ -554,6 +574,7 @@ def make_reference(
 
     path_duration = float(sum(p.duration for p in profiles))
     usage: tuple[LimitUsage, ...] | None = None
+    notes: tuple[MarginNote, ...] = ()
     laws: tuple[str, ...] = ("path",) * len(path)
     if time_law == "limits":
         assert joint_limits is not None
@@ -567,8 +588,9 @@ def make_reference(
                          if v > 0.0 else None)
             timed.append(plan_limit_aware_segment(arm, path, geo, limits, joint_limits, Ts, T_f, elbow,
                                                   candidate=candidate))
-        profiles = [p for p, _ in timed]
-        usage = tuple(u for _, u in timed)
+        profiles = [p for p, _, _ in timed]
+        usage = tuple(u for _, u, _ in timed)
+        notes = tuple(n for _, _, seg_notes in timed for n in seg_notes)
         laws = tuple("path" if isinstance(p, SegmentProfile) else "limits" for p in profiles)
         v_seg = np.array([p.v_max for p in profiles])
         data = _sample(path, profiles, Ts, n_start, n_end)
@@ -579,9 +601,13 @@ def make_reference(
 
     rhs = data["ydd"] - _jdot_qd(arm, q, qd, path.point, path.s)
     qdd = np.linalg.solve(J, rhs[..., None])[..., 0]
-    return JointReference(
+    ref = JointReference(
         Ts=Ts, q=q, qd=qd, qdd=qdd, segment_v_max=v_seg.copy(), point=path.point, s=path.s,
         elbow=elbow, path=path, limits=limits, smoothing=T_f, time_law=time_law,
         path_limits_duration=path_duration, planning_time=time.perf_counter() - t_start,
-        joint_limits=joint_limits if time_law == "limits" else None, limit_usage=usage, segment_law=laws, **data,
+        joint_limits=joint_limits if time_law == "limits" else None, limit_usage=usage, segment_law=laws,
+        planner_notes=notes, **data,
     )
+    for note in notes:  # once the whole path is planned: a refused path warns of nothing
+        warnings.warn(note.message(), PlannerWarning, stacklevel=2)
+    return ref

@@ -43,12 +43,30 @@ Per segment:
    ``tau = M qdd + N qd + g``. Where a limit is exceeded, the limit given to TOPP-RA for
    that joint is lowered by the ratio and step 3 is repeated (at most 12 times, else
    :class:`mpcarm.PathError`). The reference returned keeps ``fraction`` of every limit on
-   that grid.
+   that grid (a torque within its bound ``b_j`` where gravity leaves less, below).
 
-Infeasible paths raise :class:`mpcarm.PathError` with the segment, ``s`` and the joint: a
-joint that must move but has a zero speed limit, a gravity torque above ``fraction
-tau_max`` somewhere on the segment (no speed is slow enough), or a segment TOPP-RA finds
-infeasible (the joint found by checking each joint's torque rows alone).
+**Where gravity leaves less than the margin.** A joint whose gravity torque ``g_j(q(sigma))``
+exceeds ``fraction tau_max_j`` somewhere on a segment, but nowhere ``tau_max_j``, can still hold
+every pose and follow the path slowly. Its torque rows get the bound
+``b_j = g_peak_j + fraction (tau_max_j - g_peak_j)`` instead (:func:`reduced_fraction`;
+``g_peak_j = max |g_j|`` on TOPP-RA's grid): the reference uses ``fraction`` of the torque that
+gravity leaves free, the controller keeps the rest, ``(1 - fraction)(tau_max_j - g_peak_j)``.
+The verification (step 5) then holds that joint's torque within ``b_j``. A segment that TOPP-RA
+cannot time (no parameterization, or the path speed drops to 0: a joint whose bound leaves no
+torque to accelerate with at rest) gets, for the joint found by checking each joint's torque rows
+alone, the next larger bound of ``fraction tau_max``, ``b_j``, ``tau_max``, and is planned again.
+Each joint planned above ``fraction tau_max`` gets a :class:`MarginNote` (segment, joint, bound,
+margin left), which :func:`~mpcarm.references.make_reference` issues as a
+:class:`mpcarm.PlannerWarning` and the run summary lists under ``planner_warnings``. A segment
+that keeps ``fraction`` of every limit is planned exactly as without this rule.
+
+Infeasible paths raise :class:`mpcarm.PathError` with the segment, ``s``, the joint and how to
+proceed, only where no timing keeps the true limits: a joint that must move but has a zero speed
+limit (``"joint speed"``), a gravity torque above ``tau_max`` itself somewhere on the segment (the
+arm cannot hold the pose at any speed: ``"torque"``), a segment TOPP-RA cannot time with the joint
+found by checking each joint's torque rows alone already at its full ``tau_max``, one no single
+joint's torque blocks but the limits together (at their planning shares) leave without a timing,
+or one whose re-plans of step 5 run out (``"limits"``).
 """
 
 from __future__ import annotations
@@ -98,7 +116,9 @@ class JointLimits:
         Joint acceleration limits (rad/s^2), > 0; ``None`` (default): none.
     fraction : float
         Share of each limit the reference may use, in (0, 1] (default 0.9); the rest is the
-        controller's margin.
+        controller's margin. A joint whose gravity torque needs more than ``fraction tau_max``
+        on a segment (but not more than ``tau_max``) uses ``fraction`` of the torque gravity
+        leaves free there instead (see the module).
 
     Raises
     ------
@@ -399,19 +419,142 @@ def segment_usage(arm: Arm, path: Path, geo: SegmentGeometry, profile: object, l
 
 
 # -- planning ---------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class MarginNote:
+    """A joint whose torque a segment was planned with less than the planning margin.
+
+    The limit-aware law gives TOPP-RA ``fraction tau_max`` of a joint's torque; when gravity alone
+    needs more somewhere on the segment (or no timing fits within it) but not more than
+    ``tau_max``, the segment is planned within :attr:`bound` instead (see the module). Each note
+    becomes one :class:`mpcarm.PlannerWarning` and one entry of the run summary's
+    ``planner_warnings``.
+
+    Attributes
+    ----------
+    segment : int
+        0-based segment index.
+    joint : int
+        1-based joint.
+    reason : {"gravity", "timing"}
+        ``"gravity"``: the gravity torque exceeds ``fraction tau_max`` on the segment;
+        ``"timing"``: TOPP-RA found no timing within the smaller bound tried before.
+    gravity : float
+        Largest ``|g_j(q(sigma))|`` on the segment (N m), the controller's model.
+    tau_max : float
+        The joint's torque limit (N m).
+    fraction : float
+        The planning share asked for (``JointLimits.fraction``, ``[reference] limit_fraction``).
+    bound : float
+        The torque bound the segment was planned and verified within (N m),
+        ``fraction tau_max < bound <= tau_max``.
+    torque : float
+        Largest ``|tau_j|`` of the planned segment on the verification grid (N m), ``<= bound``.
+    """
+
+    segment: int
+    joint: int
+    reason: str
+    gravity: float
+    tau_max: float
+    fraction: float
+    bound: float
+    torque: float
+
+    @property
+    def margin(self) -> float:
+        """``tau_max - bound`` (N m): the share of the torque left to the controller."""
+        return self.tau_max - self.bound
+
+    def message(self) -> str:
+        """One line: the segment, the joint, the margin it was planned with, and how to keep the full one."""
+        j, f, tm = self.joint, self.fraction, self.tau_max
+        stronger = f"a tau_max above {self.gravity / f:.4g} N m" if self.reason == "gravity" else "a larger tau_max"
+        if self.reason == "gravity":
+            why = (f"gravity needs up to {self.gravity:.4g} N m of its tau_max = {tm:.4g} N m, more than "
+                   f"limit_fraction {f:g} allows ({f * tm:.4g} N m)")
+        else:
+            why = (f"no timing keeps its torque within limit_fraction {f:g} of tau_max = {tm:.4g} N m "
+                   f"({f * tm:.4g} N m; gravity needs up to {self.gravity:.4g} N m)")
+        return (f"path segment {self.segment}, joint {j}: {why}; planned within {self.bound:.4g} N m (uses up to "
+                f"{self.torque:.4g} N m), a torque margin of {self.margin:.3g} N m for the controller instead of "
+                f"{(1.0 - f) * tm:.3g} N m. To keep the full margin give joint {j} {stronger} ([limits] tau_max); "
+                "a lower [reference] limit_fraction leaves the controller more of the torque above gravity")
+
+    def as_dict(self) -> dict:
+        """The note as plain numbers and strings (JSON-serialisable), its message included."""
+        return {"segment": int(self.segment), "joint": int(self.joint), "reason": str(self.reason),
+                "gravity_Nm": float(self.gravity), "tau_max_Nm": float(self.tau_max),
+                "bound_Nm": float(self.bound), "margin_Nm": float(self.margin), "torque_Nm": float(self.torque),
+                "message": self.message()}
+
+
+def reduced_fraction(gravity: np.ndarray, tau_max: np.ndarray, fraction: float) -> np.ndarray:
+    """Share of ``tau_max`` a joint is planned within when gravity leaves less than the margin.
+
+    The reference may use ``fraction`` of the torque that gravity leaves free, on top of
+    gravity: ``bound = g_peak + fraction (tau_max - g_peak)``; the controller keeps the rest,
+    ``(1 - fraction)(tau_max - g_peak)``. The bound lies strictly between ``g_peak`` and
+    ``tau_max`` (for ``g_peak < tau_max`` and ``fraction < 1``), so the path keeps some torque to
+    accelerate with, and ``limit_fraction`` stays the one knob: lower, the controller keeps more
+    and the motion is slower.
+
+    Parameters
+    ----------
+    gravity : numpy.ndarray, shape (5,)
+        Largest ``|g_j|`` on the segment (N m), ``<= tau_max``.
+    tau_max : numpy.ndarray, shape (5,)
+        Torque limits (N m), > 0.
+    fraction : float
+        The planning share, in (0, 1].
+
+    Returns
+    -------
+    numpy.ndarray, shape (5,)
+        ``bound / tau_max``, in ``[fraction, 1]``.
+    """
+    return (gravity + fraction * (tau_max - gravity)) / tau_max
+
+
+def _stalls(x: np.ndarray | None) -> bool:
+    """TOPP-RA found no parameterization, or one that stops inside the segment."""
+    return x is None or bool(x[1:-1].size and np.min(x[1:-1]) <= 0.0)
+
+
 def _infeasible_joint(arm: Arm, tpath: object, grid: np.ndarray, tau_lim: np.ndarray, a_max: float) -> int | None:
-    """The joint whose torque rows alone leave TOPP-RA without a parameterization, if one does."""
+    """The joint whose torque rows alone leave TOPP-RA without a parameterization (or stopped), if one does."""
     for j in range(NJ):
-        if _run_toppra([_second_order(arm, tau_lim, a_max, None, joints=(j,))], tpath, grid) is None:
+        if _stalls(_run_toppra([_second_order(arm, tau_lim, a_max, None, joints=(j,))], tpath, grid)):
             return j
     return None
+
+
+def _fits(usage: LimitUsage, f: float, tau_frac: np.ndarray) -> bool:
+    """The verified shares keep ``f`` of the speed and acceleration limits and ``tau_frac`` of the torques."""
+    tol = 1.0 + 1e-9
+    return bool(np.all(usage.qd <= f * tol) and np.all(usage.qdd <= f * tol) and np.all(usage.tau <= tau_frac * tol))
+
+
+@dataclass(frozen=True)
+class _Failure:
+    """Why one TOPP-RA plan at given torque bounds failed: a stall, or the re-plans ran out."""
+
+    kind: str  # "stall" or "retries"
+    joint: int | None  # 0-based torque joint to blame, if one is
+    s: float | None = None
+    target: np.ndarray | None = None
+    detail: str = ""
 
 
 def plan_limit_aware_segment(
     arm: Arm, path: Path, geo: SegmentGeometry, path_limits: PathLimits, limits: JointLimits, Ts: float,
     smoothing: float, elbow: str = "up", candidate: SegmentProfile | None = None,
-) -> tuple[SegmentProfile | LimitAwareProfile, LimitUsage]:
+) -> tuple[SegmentProfile | LimitAwareProfile, LimitUsage, tuple[MarginNote, ...]]:
     """Time one segment within the path-parameter limits and ``fraction`` of the joint limits.
+
+    A joint whose gravity torque leaves less than the planning margin is planned within
+    :func:`reduced_fraction` of its ``tau_max`` instead, and one that TOPP-RA cannot time within
+    its bound gets the next larger one (``fraction tau_max``, the reduced bound, ``tau_max``);
+    each such joint gets a :class:`MarginNote`.
 
     Parameters
     ----------
@@ -439,19 +582,25 @@ def plan_limit_aware_segment(
     profile : SegmentProfile or LimitAwareProfile
         ``candidate`` if it keeps the limits, else the TOPP-RA profile.
     usage : LimitUsage
-        Its verified use of the full limits (each share at most ``fraction``).
+        Its verified use of the full limits (each share at most ``fraction``, a torque share at
+        most the note's ``bound / tau_max`` where there is a note).
+    notes : tuple of MarginNote
+        The joints planned with less than the planning margin (empty in the usual case).
 
     Raises
     ------
     PathError
-        No timing keeps the limits (``reason`` ``"joint speed"``, ``"torque"`` or
-        ``"limits"``); the message names the joint (1-based) and where.
+        No timing keeps the limits: a joint that must move has ``qd_max = 0`` (``reason`` ``"joint
+        speed"``), a gravity torque above ``tau_max`` itself (``"torque"``), no timing within
+        ``tau_max`` or within the shares of the other limits (``"limits"``); the message names
+        the joint (1-based), where, and how to proceed.
     """
     f = limits.fraction
+    cand_usage = None
     if candidate is not None:
-        usage = segment_usage(arm, path, geo, candidate, limits, Ts, elbow, stop_above=f * (1.0 + 1e-9))
-        if usage.worst() <= f * (1.0 + 1e-9):
-            return candidate, usage
+        cand_usage = segment_usage(arm, path, geo, candidate, limits, Ts, elbow, stop_above=f * (1.0 + 1e-9))
+        if cand_usage.worst() <= f * (1.0 + 1e-9):
+            return candidate, cand_usage, ()
 
     n = int(np.clip(math.ceil(geo.length / GRID_STEP) + 1, 101, 3001))
     grid = np.linspace(0.0, geo.length, n)
@@ -464,56 +613,116 @@ def plan_limit_aware_segment(
         raise PathError(geo.index, f"joint {j + 1} must move (|dq/dsigma| up to {abs(q1[k, j]):.3g} rad/m) "
                                    "but its speed limit qd_max is 0: no speed can follow this segment",
                         s=float(grid[k]), target=g[k].copy(), reason="joint speed", joint=j + 1)
-    tau_lim = None if limits.tau_max is None else f * limits.tau_max
-    if tau_lim is not None:
+    tau_max = limits.tau_max
+    grav = g_peak = None
+    ladder: list[np.ndarray] = []  # torque shares a joint may be planned within, smallest first
+    level = np.zeros(NJ, dtype=int)
+    if tau_max is not None:
         grav = arm.inverse_dynamics_many(q, np.zeros_like(q), np.zeros_like(q))
-        over = np.abs(grav) > tau_lim
-        if np.any(over):
-            k, j = np.argwhere(over)[0]
+        g_peak = np.abs(grav).max(axis=0)
+        share = g_peak / tau_max
+        if np.any(share > 1.0):
+            j = int(np.argmax(share))
+            k = int(np.argmax(np.abs(grav[:, j])))
             raise PathError(
                 geo.index,
-                f"the gravity torque of joint {j + 1}, {grav[k, j]:.6g} N m at q = {_fmt(q[k])}, exceeds "
-                f"{f:g} x tau_max = {tau_lim[j]:.6g} N m (tau_max = {limits.tau_max[j]:.6g} N m, limit fraction "
-                f"{f:g}): the arm cannot hold this pose at any speed", s=float(grid[k]), target=g[k].copy(),
-                reason="torque", joint=int(j) + 1)
+                f"the gravity torque of joint {j + 1} reaches {grav[k, j]:.6g} N m at q = {_fmt(q[k])}, more than "
+                f"its tau_max = {tau_max[j]:.6g} N m: the arm cannot hold this pose, so no speed keeps joint {j + 1} "
+                f"within its torque limit. Give joint {j + 1} a stronger drive (a [limits] tau_max above "
+                f"{g_peak[j]:.6g} N m; {g_peak[j] / f:.6g} N m keeps the full planning margin of limit_fraction "
+                f"{f:g}), move the segment away from this pose, or plan without the torque limits ([reference] "
+                "time_law = \"path\"; the actuators then saturate here)",
+                s=float(grid[k]), target=g[k].copy(), reason="torque", joint=j + 1)
+        ladder = [np.full(NJ, f), reduced_fraction(g_peak, tau_max, f), np.ones(NJ)]
+        level = np.where(g_peak > f * tau_max, 1, 0)  # gravity leaves less than the margin: start reduced
+    tpath = _toppra_path(arm, geo, path, elbow)
+    reasons = np.array(["gravity" if lv else "" for lv in level], dtype=object)
+    while True:
+        tau_frac = np.full(NJ, f) if tau_max is None else np.array([ladder[lv][j] for j, lv in enumerate(level)])
+        if cand_usage is not None and np.any(level) and _fits(cand_usage, f, tau_frac):
+            prof, usage = candidate, cand_usage
+            break
+        out = _plan_at(arm, path, geo, path_limits, limits, Ts, smoothing, elbow, tpath, grid, g, moving,
+                       tau_frac, g_peak)
+        if not isinstance(out, _Failure):
+            prof, usage = out
+            break
+        j = out.joint
+        if j is not None and tau_max is not None:
+            nxt = next((lv for lv in range(level[j] + 1, len(ladder)) if ladder[lv][j] > tau_frac[j]), None)
+            if nxt is not None:  # give this joint the next larger bound and plan again
+                level[j] = nxt
+                reasons[j] = reasons[j] or "timing"
+                continue
+        raise _refusal(geo, limits, out, tau_frac, g_peak)
+    notes = tuple(
+        MarginNote(segment=geo.index, joint=j + 1, reason=str(reasons[j]), gravity=float(g_peak[j]),
+                   tau_max=float(tau_max[j]), fraction=f, bound=float(tau_frac[j] * tau_max[j]),
+                   torque=float(usage.tau[j] * tau_max[j]))
+        for j in range(NJ) if level[j] > 0 and tau_frac[j] > f)
+    return prof, usage, notes
+
+
+def _plan_at(arm: Arm, path: Path, geo: SegmentGeometry, path_limits: PathLimits, limits: JointLimits, Ts: float,
+             smoothing: float, elbow: str, tpath: object, grid: np.ndarray, g: np.ndarray, moving: np.ndarray,
+             tau_frac: np.ndarray, g_peak: np.ndarray | None) -> tuple[LimitAwareProfile, LimitUsage] | _Failure:
+    """TOPP-RA, the filters and the verification (steps 3-5) with the torques within ``tau_frac tau_max``."""
+    import toppra
+
+    f = limits.fraction
+    tau_lim = None if limits.tau_max is None else tau_frac * limits.tau_max
     qd_lim = np.where(moving, f * limits.qd_max, 1.0)
     qdd_lim = None if limits.qdd_max is None else f * limits.qdd_max
     v_cap = path_limits.v_max
     if geo.kind == "arc":
         v_cap = min(v_cap, math.sqrt(path_limits.a_max * geo.radius))
-    tpath = _toppra_path(arm, geo, path, elbow)
-    import toppra
-
     T2 = smoothing if smoothing > 0.0 else Ts
     for _ in range(_RETRIES):
         cons = [toppra.constraint.JointVelocityConstraint(np.concatenate([qd_lim, [v_cap]])),
                 _second_order(arm, tau_lim, path_limits.a_max, qdd_lim)]
         x = _run_toppra(cons, tpath, grid)
-        if x is None:
+        if _stalls(x):
             j = None if tau_lim is None else _infeasible_joint(arm, tpath, grid, tau_lim, path_limits.a_max)
-            who = (f"the torque limit of joint {j + 1} ({f:g} x tau_max = {tau_lim[j]:.6g} N m)" if j is not None
-                   else "the joint limits together")
-            raise PathError(geo.index, f"{who} cannot be kept at any speed along this segment "
-                                       "(TOPP-RA finds no parameterization)", reason="limits",
-                            joint=None if j is None else j + 1)
-        if x[1:-1].size and np.min(x[1:-1]) <= 0.0:
+            if x is None:
+                return _Failure("stall", j, detail="TOPP-RA finds no parameterization")
             k = 1 + int(np.argmin(x[1:-1]))
-            raise PathError(geo.index, "the joint limits allow no motion here (path speed 0): "
-                                       "raise tau_max or qd_max", s=float(grid[k]), target=g[k].copy(),
-                            reason="limits")
+            return _Failure("stall", j, s=float(grid[k]), target=g[k].copy(), detail="the path speed drops to 0")
         prof = LimitAwareProfile(grid, x, Ts, path_limits.j_max, T2)
         usage = segment_usage(arm, path, geo, prof, limits, Ts, elbow)
-        if usage.worst() <= f * (1.0 + 1e-9):
+        if _fits(usage, f, tau_frac):
             return prof, usage
         # lower the limits TOPP-RA sees where the filtered profile asked for more
         qd_lim = qd_lim * np.minimum(1.0, f / np.maximum(usage.qd, 1e-300) * 0.995)
         if tau_lim is not None:
-            tau_lim = np.maximum(tau_lim * np.minimum(1.0, f / np.maximum(usage.tau, 1e-300) * 0.995),
-                                 np.abs(grav).max(axis=0) * 1.0001 + 1e-9)
+            tau_lim = np.maximum(tau_lim * np.minimum(1.0, tau_frac / np.maximum(usage.tau, 1e-300) * 0.995),
+                                 g_peak * 1.0001 + 1e-9)
         if qdd_lim is not None:
             qdd_lim = qdd_lim * np.minimum(1.0, f / np.maximum(usage.qdd, 1e-300) * 0.995)
-    key = max(("qd", "tau", "qdd"), key=lambda k: float(getattr(usage, k).max()))
+    targets = {"qd": np.full(NJ, f), "tau": tau_frac, "qdd": np.full(NJ, f)}
+    key = max(("qd", "tau", "qdd"), key=lambda k: float(np.max(getattr(usage, k) / targets[k])))
     sig, j = usage.at[key]
-    raise PathError(geo.index, f"could not keep joint {j + 1}'s {key} within {f:g} of its limit (uses "
-                               f"{float(getattr(usage, key).max()):.4g}) after {_RETRIES} re-plans",
-                    s=sig, reason="limits", joint=j + 1)
+    return _Failure("retries", j if key == "tau" else None, s=sig,
+                    detail=f"could not keep joint {j + 1}'s {key} within {targets[key][j]:.4g} of its limit (uses "
+                           f"{float(getattr(usage, key)[j]):.4g}) after {_RETRIES} re-plans")
+
+
+def _refusal(geo: SegmentGeometry, limits: JointLimits, out: _Failure, tau_frac: np.ndarray,
+             g_peak: np.ndarray | None) -> PathError:
+    """The PathError of a segment no timing keeps within the limits (after every larger torque bound)."""
+    f, j = limits.fraction, out.joint
+    if j is not None and limits.tau_max is not None:  # a torque joint already at its full tau_max
+        tm = limits.tau_max[j]
+        msg = (f"no timing keeps joint {j + 1} within its tau_max = {tm:.6g} N m along this segment ({out.detail} "
+               f"with that joint's torque within {tau_frac[j] * tm:.6g} N m; its gravity torque peaks at "
+               f"{g_peak[j]:.6g} N m): give joint {j + 1} a stronger drive (a larger [limits] tau_max), change the "
+               "segment, or plan without the torque limits ([reference] time_law = \"path\"; the actuators then "
+               "saturate)")
+        return PathError(geo.index, msg, s=out.s, target=out.target, reason="limits", joint=j + 1)
+    shares = f"limit_fraction {f:g} of qd_max" + ("" if limits.qdd_max is None else " and qdd_max")
+    if limits.tau_max is not None:
+        shares += ", the torques within " + _fmt(tau_frac * limits.tau_max) + " N m"
+    what = (out.detail if out.kind == "retries"
+            else f"the joint limits together ({shares}) allow no timing: {out.detail}")
+    msg = (f"{what}. Raise [reference] limit_fraction, loosen [limits] qd_max or tau_max (or [reference] qdd_max), "
+           "or plan by the path limits alone ([reference] time_law = \"path\")")
+    return PathError(geo.index, msg, s=out.s, target=out.target, reason="limits", joint=None)
