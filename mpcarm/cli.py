@@ -205,6 +205,10 @@ def format_summary(summary: dict[str, Any], files: dict[str, Path] | None = None
         rows.append(("diverged", divergence_text(s["diverged"])))
     add("reference timing", "time_law", "planned_duration_s", "path_limits_duration_s", "planning_s",
         fmt=lambda law, d, d0, t: f"{law} law: {_g(d)} s (path limits alone: {_g(d0)} s; planned in {_g(t)} s)")
+    for note in s.get("planner_warnings") or ():
+        rows.append(("reduced torque margin", f"segment {note['segment']}, joint {note['joint']}: "
+                     f"{_g(note['margin_Nm'])} N m (planned within {_g(note['bound_Nm'], 4)} of "
+                     f"tau_max {_g(note['tau_max_Nm'], 4)} N m; gravity {_g(note['gravity_Nm'], 4)} N m)"))
     add("Cartesian error RMS", "cartesian_rms_mm", fmt=lambda v: f"{_g(v)} mm")
     add("Cartesian error max", "cartesian_max_mm", fmt=lambda v: f"{_g(v)} mm")
     add("path deviation", "path_deviation_max_mm", "path_deviation_rms_mm",

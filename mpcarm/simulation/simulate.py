@@ -143,6 +143,7 @@ class SimulationResult:
             "planned_duration_s": ref.planned_duration,
             "path_limits_duration_s": float(ref.path_limits_duration),
             "planning_s": float(ref.planning_time),
+            "planner_warnings": [note.as_dict() for note in ref.planner_notes],
             "joint_rms_rad": float(np.sqrt(np.mean(e_joint**2))),
             "joint_max_rad": float(np.max(np.abs(e_joint))),
             "max_abs_tau": np.max(np.abs(self.tau_planned), axis=0).tolist(),
