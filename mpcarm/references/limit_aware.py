@@ -52,9 +52,10 @@ every pose and follow the path slowly. Its torque rows get the bound
 ``g_peak_j = max |g_j|`` on TOPP-RA's grid): the reference uses ``fraction`` of the torque that
 gravity leaves free, the controller keeps the rest, ``(1 - fraction)(tau_max_j - g_peak_j)``.
 The verification (step 5) then holds that joint's torque within ``b_j``. A segment that TOPP-RA
-cannot time (no parameterization, or the path speed drops to 0: a joint whose bound leaves no
-torque to accelerate with at rest) gets, for the joint found by checking each joint's torque rows
-alone, the next larger bound of ``fraction tau_max``, ``b_j``, ``tau_max``, and is planned again.
+cannot time (no parameterization, the path speed drops to 0, or the timing would last more than
+``MAX_SEGMENT_DURATION``: a joint whose bound leaves (almost) no torque above gravity) gets, for
+the joint found by checking each joint's torque rows alone, the next larger bound of
+``fraction tau_max``, ``b_j``, ``tau_max``, and is planned again.
 Each joint planned above ``fraction tau_max`` gets a :class:`MarginNote` (segment, joint, bound,
 margin left), which :func:`~mpcarm.references.make_reference` issues as a
 :class:`mpcarm.PlannerWarning` and the run summary lists under ``planner_warnings``. A segment
@@ -96,6 +97,12 @@ GRID_STEP = 0.002
 
 FINE = 2
 """The verification grid is ``FINE`` times finer than the sample period."""
+
+MAX_SEGMENT_DURATION = 600.0
+"""Longest TOPP-RA timing of one segment (s) the law accepts; a slower one counts as no timing.
+
+A torque bound that leaves almost nothing above gravity makes TOPP-RA crawl (a 0.1 m segment
+lasting days); its verification grid alone would not fit in memory."""
 
 _RETRIES = 12
 _TINY_SPEED = 1e-9  # rad/m: a joint whose dq/dsigma stays below this does not move
@@ -437,7 +444,8 @@ class MarginNote:
         1-based joint.
     reason : {"gravity", "timing"}
         ``"gravity"``: the gravity torque exceeds ``fraction tau_max`` on the segment;
-        ``"timing"``: TOPP-RA found no timing within the smaller bound tried before.
+        ``"timing"``: TOPP-RA found no usable timing (one that does not stop and lasts at most
+        ``MAX_SEGMENT_DURATION``) within the smaller bound tried before.
     gravity : float
         Largest ``|g_j(q(sigma))|`` on the segment (N m), the controller's model.
     tau_max : float
@@ -473,8 +481,8 @@ class MarginNote:
             why = (f"gravity needs up to {self.gravity:.4g} N m of its tau_max = {tm:.4g} N m, more than "
                    f"limit_fraction {f:g} allows ({f * tm:.4g} N m)")
         else:
-            why = (f"no timing keeps its torque within limit_fraction {f:g} of tau_max = {tm:.4g} N m "
-                   f"({f * tm:.4g} N m; gravity needs up to {self.gravity:.4g} N m)")
+            why = (f"TOPP-RA finds no usable timing with its torque within limit_fraction {f:g} of tau_max = "
+                   f"{tm:.4g} N m ({f * tm:.4g} N m; gravity needs up to {self.gravity:.4g} N m)")
         return (f"path segment {self.segment}, joint {j}: {why}; planned within {self.bound:.4g} N m (uses up to "
                 f"{self.torque:.4g} N m), a torque margin of {self.margin:.3g} N m for the controller instead of "
                 f"{(1.0 - f) * tm:.3g} N m. To keep the full margin give joint {j} {stronger} ([limits] tau_max); "
@@ -515,15 +523,23 @@ def reduced_fraction(gravity: np.ndarray, tau_max: np.ndarray, fraction: float) 
     return (gravity + fraction * (tau_max - gravity)) / tau_max
 
 
-def _stalls(x: np.ndarray | None) -> bool:
-    """TOPP-RA found no parameterization, or one that stops inside the segment."""
-    return x is None or bool(x[1:-1].size and np.min(x[1:-1]) <= 0.0)
+def _toppra_duration(grid: np.ndarray, x: np.ndarray) -> float:
+    """Duration (s) of the TOPP-RA profile with squared path speeds ``x`` at ``grid``."""
+    sd = np.sqrt(np.maximum(x, 0.0))
+    with np.errstate(divide="ignore"):
+        return float(np.sum(2.0 * np.diff(grid) / (sd[:-1] + sd[1:])))
+
+
+def _stalls(x: np.ndarray | None, grid: np.ndarray) -> bool:
+    """TOPP-RA found no parameterization, one that stops inside the segment, or one too slow to use."""
+    return (x is None or bool(x[1:-1].size and np.min(x[1:-1]) <= 0.0)
+            or _toppra_duration(grid, x) > MAX_SEGMENT_DURATION)
 
 
 def _infeasible_joint(arm: Arm, tpath: object, grid: np.ndarray, tau_lim: np.ndarray, a_max: float) -> int | None:
     """The joint whose torque rows alone leave TOPP-RA without a parameterization (or stopped), if one does."""
     for j in range(NJ):
-        if _stalls(_run_toppra([_second_order(arm, tau_lim, a_max, None, joints=(j,))], tpath, grid)):
+        if _stalls(_run_toppra([_second_order(arm, tau_lim, a_max, None, joints=(j,))], tpath, grid), grid):
             return j
     return None
 
@@ -681,12 +697,16 @@ def _plan_at(arm: Arm, path: Path, geo: SegmentGeometry, path_limits: PathLimits
         cons = [toppra.constraint.JointVelocityConstraint(np.concatenate([qd_lim, [v_cap]])),
                 _second_order(arm, tau_lim, path_limits.a_max, qdd_lim)]
         x = _run_toppra(cons, tpath, grid)
-        if _stalls(x):
+        if _stalls(x, grid):
             j = None if tau_lim is None else _infeasible_joint(arm, tpath, grid, tau_lim, path_limits.a_max)
             if x is None:
                 return _Failure("stall", j, detail="TOPP-RA finds no parameterization")
             k = 1 + int(np.argmin(x[1:-1]))
-            return _Failure("stall", j, s=float(grid[k]), target=g[k].copy(), detail="the path speed drops to 0")
+            if x[k] <= 0.0:
+                return _Failure("stall", j, s=float(grid[k]), target=g[k].copy(), detail="the path speed drops to 0")
+            return _Failure("stall", j, s=float(grid[k]), target=g[k].copy(),
+                            detail=f"TOPP-RA's timing would last {_toppra_duration(grid, x):.3g} s, more than "
+                                   f"{MAX_SEGMENT_DURATION:g} s")
         prof = LimitAwareProfile(grid, x, Ts, path_limits.j_max, T2)
         usage = segment_usage(arm, path, geo, prof, limits, Ts, elbow)
         if _fits(usage, f, tau_frac):
