@@ -277,3 +277,45 @@ def test_bad_format_is_a_user_error(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert main(["run", str(tiny_problem(tmp_path)), "--out", str(tmp_path / "x"), "--format", "png,jpg"]) == 2
     assert "--format" in error_lines(capsys.readouterr().err)[0]
     assert not (tmp_path / "x").exists()
+
+
+def _weak_joint2_problem(folder: Path, share: float) -> Path:
+    """TINY with [limits] tau_max of joint 2 set so that its gravity peak on the line is ``share`` of it.
+
+    The peak comes from the controller's model along the path (dense samples through the IK).
+    """
+    import numpy as np
+
+    from mpcarm import Arm
+    from mpcarm.problem import load_problem
+
+    plain = tiny_problem(folder)
+    problem = load_problem(plain)
+    arm, geo = Arm(problem.controller_arm()), problem.path.geometry[0]
+    q = arm.ik(geo.evaluate(np.linspace(0.0, geo.length, 501))[0], point=problem.path.point, s=problem.path.s)
+    peak = np.abs(arm.inverse_dynamics_many(q, np.zeros_like(q), np.zeros_like(q))[:, 1]).max()
+    tau = problem.arm.tau_max.copy()
+    tau[1] = peak / share
+    return tiny_problem(folder, extra="\n[limits]\ntau_max = [" + ", ".join(repr(float(x)) for x in tau) + "]\n")
+
+
+def test_gravity_within_tau_max_but_above_the_margin_is_one_warning_line(tmp_path, capsys):
+    problem = _weak_joint2_problem(tmp_path, 0.95)  # above limit_fraction 0.9 of tau_max, below tau_max
+    code = main(["run", str(problem), "--out", str(tmp_path / "w")])
+    captured = capsys.readouterr()
+    assert code == 0  # a warning, not an error: the run goes on
+    lines = [line for line in captured.err.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("warning: path segment 0, joint 2: "), captured.err
+    assert "torque margin" in lines[0] and "Traceback" not in captured.err and "PlannerWarning" not in captured.err
+    (entry,) = json.loads((tmp_path / "w" / "summary.json").read_text())["planner_warnings"]
+    assert (entry["segment"], entry["joint"]) == (0, 2) and lines[0] == f"warning: {entry['message']}"
+    assert "reduced torque margin" in captured.out  # the summary table shows it too
+
+
+def test_gravity_above_tau_max_is_one_error_line(tmp_path, capsys):
+    problem = _weak_joint2_problem(tmp_path, 1.05)  # gravity 5 % above tau_max: no speed can follow
+    code = main(["run", str(problem), "--out", str(tmp_path / "e")])
+    (line,) = error_lines(capsys.readouterr().err)
+    assert code == 2 and not (tmp_path / "e").exists()
+    assert line.startswith(f"error: {problem}: path.segments[0]: path segment 0") and "joint 2" in line
+    assert "cannot hold this pose" in line and "[limits] tau_max" in line and 'time_law = "path"' in line

@@ -1,5 +1,7 @@
 """Limit-aware references (issue 14): TOPP-RA within the joint limits, jerk-limited, verified."""
 
+import json
+import warnings
 from dataclasses import replace
 from pathlib import Path as FsPath
 
@@ -9,7 +11,7 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
-from mpcarm import Arm
+from mpcarm import Arm, PlannerWarning
 from mpcarm.exceptions import ParameterError, PathError, ProblemFileError
 from mpcarm.problem import load_problem, problem_from_dict
 from mpcarm.references import (
@@ -19,7 +21,9 @@ from mpcarm.references import (
     Path,
     PathLimits,
     make_reference,
+    paper_demo_limits,
     paper_demo_path,
+    reduced_fraction,
 )
 from mpcarm.simulation import simulate
 from mpcarm.solvers import available
@@ -48,19 +52,36 @@ def _independent_shares(arm: Arm, ref, lim: JointLimits) -> tuple[np.ndarray, np
     return np.max(np.abs(qd), axis=0) / lim.qd_max, np.max(np.abs(tau), axis=0) / lim.tau_max
 
 
+def _torque_bounds(ref, lim: JointLimits) -> np.ndarray:
+    """Per sample and joint, the torque bound (N m) the reference was planned within: ``fraction tau_max``,
+    or the bound of a MarginNote on that sample's segment (the holds count as the first and last segment)."""
+    bound = np.tile(lim.fraction * lim.tau_max, (len(ref), 1))
+    seg = np.where(ref.segment >= 0, ref.segment, np.where(np.arange(len(ref)) < np.argmax(ref.segment >= 0), 0,
+                                                          len(ref.segment_times) - 1))
+    for note in ref.planner_notes:
+        bound[seg == note.segment, note.joint - 1] = note.bound
+    return bound
+
+
 def _check_reference(arm: Arm, path: Path, pl: PathLimits, lim: JointLimits, ref) -> None:
     f = lim.fraction
     # the reference's own (exact) speeds, accelerations and torques keep the fraction of each limit
+    # (a torque the bound of its MarginNote, where gravity left less than the margin)
     assert np.all(np.abs(ref.qd) <= f * lim.qd_max * (1 + 1e-9) + 1e-12)
     tau = np.array([arm.inverse_dynamics(q, v, a) for q, v, a in zip(ref.q, ref.qd, ref.qdd, strict=True)])
     if lim.tau_max is not None:
-        assert np.all(np.abs(tau) <= f * lim.tau_max * (1 + 1e-9))
+        assert np.all(np.abs(tau) <= _torque_bounds(ref, lim) * (1 + 1e-9))
+        for note in ref.planner_notes:  # a note only where the margin is given up, and never beyond tau_max
+            assert lim.fraction * note.tau_max < note.bound <= note.tau_max == lim.tau_max[note.joint - 1]
+            assert ref.limit_usage[note.segment].tau[note.joint - 1] <= note.bound / note.tau_max * (1 + 1e-9)
     if lim.qdd_max is not None:
         assert np.all(np.abs(ref.qdd) <= f * lim.qdd_max * (1 + 1e-9) + 1e-12)
     # independent truth: finite differences of the joint angles, within the full limits
-    # (the margin 1 - f covers the differencing error)
+    # (the margin 1 - f covers the differencing error; a joint with a reduced margin gets 1 % of tau_max for it)
     qd_share, tau_share = _independent_shares(arm, ref, lim)
-    assert np.all(qd_share <= 1.0) and np.all(tau_share <= 1.0)
+    reduced = np.zeros(5, dtype=bool)
+    reduced[[n.joint - 1 for n in ref.planner_notes]] = True
+    assert np.all(qd_share <= 1.0) and np.all(tau_share <= np.where(reduced, 1.01, 1.0))
     # the path parameter keeps its own limits exactly
     assert np.all(ref.sigmad >= -1e-12) and np.all(ref.sigmad <= pl.v_max * (1 + 1e-9))
     assert np.all(np.abs(ref.sigmadd) <= pl.a_max * (1 + 1e-9))
@@ -69,6 +90,23 @@ def _check_reference(arm: Arm, path: Path, pl: PathLimits, lim: JointLimits, ref
     assert np.max(path.distance(ref.y[:, :3])) <= 1e-9
     assert np.allclose(ref.y[-1], path.end, atol=1e-12) and np.allclose(ref.y[0], path.start, atol=1e-12)
     assert ref.sigma[-1] == pytest.approx(path.length, abs=1e-12)
+
+
+def _gravity_peaks(arm: Arm, path: Path, joint: int) -> np.ndarray:
+    """Largest |gravity torque| (N m) of a 0-based joint on each segment, densely sampled through the IK."""
+    peaks = []
+    for geo in path.geometry:
+        q = arm.ik(geo.evaluate(np.linspace(0.0, geo.length, 2001))[0], point=path.point, s=path.s)
+        peaks.append(np.abs(arm.inverse_dynamics_many(q, np.zeros_like(q), np.zeros_like(q))[:, joint]).max())
+    return np.array(peaks)
+
+
+def _planned(path: Path, pl: PathLimits, lim: JointLimits):
+    """``make_reference`` with the limits law, and the PlannerWarnings it issued."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        ref = make_reference(ARM, path, pl, time_law="limits", joint_limits=lim)
+    return ref, [w for w in caught if issubclass(w.category, PlannerWarning)]
 
 
 # -- the geometric distance -------------------------------------------------------------
@@ -89,6 +127,7 @@ def test_fast_move_reference_keeps_every_limit(fast_move, fast_ref):
     arm = Arm(fast_move.controller_arm())
     _check_reference(arm, fast_move.path, fast_move.path_limits, fast_move.joint_limits(), fast_ref)
     assert fast_ref.segment_law == ("limits",)
+    assert fast_ref.planner_notes == ()  # the shipped problem keeps every margin
     # the path law alone asks for more than the limits allow; the limit-aware law costs time
     path_ref = fast_move.make_reference(time_law="path")
     lim = fast_move.joint_limits()
@@ -148,21 +187,105 @@ def test_limit_fraction_is_the_share_used(fast_move):
 
 
 # -- infeasible requests -------------------------------------------------------------------
-def test_torque_below_gravity_names_segment_and_joint():
+def test_gravity_above_tau_max_names_segment_joint_and_the_way_out():
     path = Path(START, [Line(to=[0.45, -0.07, 0.45, -0.3, 0.0]), Line(to=[0.55, -0.05, 0.40, -0.3, 0.0])])
-    q = ARM.ik(path.geometry[1].evaluate(np.linspace(0, path.geometry[1].length, 50))[0])
-    q0 = ARM.ik(path.geometry[0].evaluate(np.linspace(0, path.geometry[0].length, 50))[0])
-    grav = np.array([ARM.inverse_dynamics(x, np.zeros(5), np.zeros(5)) for x in q])
-    grav0 = np.array([ARM.inverse_dynamics(x, np.zeros(5), np.zeros(5)) for x in q0])
-    # joint 2 can hold segment 0 everywhere but not all of segment 1
+    peaks = _gravity_peaks(ARM, path, 1)
+    # joint 2 can hold segment 0 everywhere (at a reduced margin) but not all of segment 1, even at tau_max
     tau = ARM.params.tau_max.copy()
-    tau[1] = (np.abs(grav0[:, 1]).max() + np.abs(grav[:, 1]).max()) / 2 / 0.9
-    assert np.abs(grav[:, 1]).max() > 0.9 * tau[1] > np.abs(grav0[:, 1]).max()
-    with pytest.raises(PathError, match="joint 2") as exc:
-        make_reference(ARM, path, PathLimits(0.1, 0.5, 5.0), time_law="limits",
-                       joint_limits=JointLimits(qd_max=ARM.params.qd_max, tau_max=tau))
+    tau[1] = peaks[0] / 0.95  # segment 0's gravity peak at 95 % of tau_max, segment 1's above it
+    assert peaks[1] > tau[1] > peaks[0] > 0.9 * tau[1]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        with pytest.raises(PathError, match="joint 2") as exc:
+            make_reference(ARM, path, PathLimits(0.1, 0.5, 5.0), time_law="limits",
+                           joint_limits=JointLimits(qd_max=ARM.params.qd_max, tau_max=tau))
     assert exc.value.segment == 1 and exc.value.joint == 2 and exc.value.reason == "torque"
-    assert "gravity" in str(exc.value)
+    msg = str(exc.value)
+    assert "gravity" in msg and f"tau_max = {tau[1]:.6g} N m" in msg and "cannot hold this pose" in msg
+    # how to proceed: a stronger drive (the problem file's key), or the path law
+    assert "[limits] tau_max" in msg and 'time_law = "path"' in msg and "limit_fraction" in msg
+    # the gravity really exceeds tau_max where the error says
+    q = ARM.ik(path.geometry[1].evaluate(exc.value.s)[0])
+    assert abs(ARM.inverse_dynamics(q, np.zeros(5), np.zeros(5))[1]) > tau[1]
+    assert not [w for w in caught if issubclass(w.category, PlannerWarning)]  # a refused path warns of nothing
+
+
+@pytest.mark.parametrize("limits", ["paper", "fast"])
+def test_gravity_between_the_margin_and_tau_max_plans_at_the_margin_left(limits):
+    """Joint 2's gravity takes more than limit_fraction of tau_max on segment 0 only, less than tau_max."""
+    path, f = paper_demo_path(), 0.9
+    peaks = _gravity_peaks(ARM, path, 1)
+    tau = ARM.params.tau_max.copy()
+    tau[1] = (peaks[0] + peaks[1:].max()) / 2 / f
+    assert tau[1] > peaks[0] > f * tau[1] > peaks[1:].max()
+    pl = paper_demo_limits() if limits == "paper" else PathLimits(0.5, 5.0, 50.0)
+    lim = JointLimits(qd_max=ARM.params.qd_max, tau_max=tau, fraction=f)
+    ref, caught = _planned(path, pl, lim)
+    _check_reference(ARM, path, pl, lim, ref)  # within the note's bound (so within tau_max), on the grid Ts/2 too
+    (note,) = ref.planner_notes
+    assert (note.segment, note.joint, note.reason) == (0, 2, "gravity")
+    assert note.gravity == pytest.approx(peaks[0], rel=1e-3) and note.tau_max == tau[1]
+    assert note.bound == pytest.approx(reduced_fraction(note.gravity, tau[1], f) * tau[1])
+    assert note.gravity < note.bound < tau[1] and note.margin == pytest.approx(tau[1] - note.bound)
+    assert note.torque <= note.bound * (1 + 1e-9)
+    # one warning, naming the segment, the joint and the margin
+    assert len(caught) == 1
+    text = str(caught[0].message)
+    assert text == note.message() and text.startswith("path segment 0, joint 2: ")
+    assert f"margin of {note.margin:.3g} N m" in text and "[limits] tau_max" in text and "limit_fraction" in text
+
+
+def test_a_retimed_segment_in_the_gravity_band_keeps_its_bound():
+    """Faster limits: segment 0 (joint 2 in the band) is re-timed by TOPP-RA within the reduced bound."""
+    path = paper_demo_path()
+    peaks = _gravity_peaks(ARM, path, 1)
+    tau = ARM.params.tau_max.copy()
+    tau[1] = peaks.max() / 0.97  # every segment in the band of limit_fraction 0.9
+    pl, lim = PathLimits(0.5, 5.0, 50.0), JointLimits(qd_max=ARM.params.qd_max, tau_max=tau)
+    ref, caught = _planned(path, pl, lim)
+    assert ref.segment_law[0] == "limits"
+    _check_reference(ARM, path, pl, lim, ref)
+    assert [(n.segment, n.joint) for n in ref.planner_notes] == [(i, 2) for i in range(3)]
+    assert [str(w.message) for w in caught] == [n.message() for n in ref.planner_notes]
+    # the bound binds: the re-timed segment uses more than limit_fraction of tau_max (faster than at 0.9)
+    assert ref.limit_usage[0].tau[1] > lim.fraction
+
+
+def test_a_joint_with_no_torque_above_gravity_at_the_margin_takes_the_next_bound():
+    """Joint 4's gravity (constant on the paper path) equals limit_fraction x tau_max, give or take 1e-12:
+    TOPP-RA cannot start at that bound (it used to be refused), so the joint gets the reduced one."""
+    path, f = paper_demo_path(), 0.9
+    peaks = _gravity_peaks(ARM, path, 3)
+    tau = ARM.params.tau_max.copy()
+    tau[3] = peaks.max() / f * (1 + 1e-12)
+    lim = JointLimits(qd_max=ARM.params.qd_max, tau_max=tau, fraction=f)
+    ref, caught = _planned(path, paper_demo_limits(), lim)
+    _check_reference(ARM, path, paper_demo_limits(), lim, ref)
+    assert [(n.segment, n.joint, n.reason) for n in ref.planner_notes] == [(i, 4, "timing") for i in range(3)]
+    assert len(caught) == 3 and all("no usable timing" in str(w.message) for w in caught)
+
+
+def test_planner_warnings_in_the_summary_and_summary_json(tmp_path):
+    p = load_problem(PROBLEMS / "paper_demo.toml")
+    arm = Arm(p.controller_arm())
+    peaks = _gravity_peaks(arm, p.path, 1)
+    f = p.reference.limit_fraction
+    tau = p.limits.resolved(p.arm).tau_max.copy()
+    tau[1] = (peaks[0] + peaks[1:].max()) / 2 / f
+    p = replace(p, limits=replace(p.limits, tau_max=tau))
+    with pytest.warns(PlannerWarning, match="path segment 0, joint 2") as caught:
+        r = simulate(p, solver="qr", horizon=5)
+    assert len([w for w in caught if issubclass(w.category, PlannerWarning)]) == 1
+    (entry,) = r.summary()["planner_warnings"]
+    (note,) = r.reference.planner_notes
+    assert entry == note.as_dict() and entry["message"] == str(caught[0].message)
+    assert (entry["segment"], entry["joint"], entry["reason"]) == (0, 2, "gravity")
+    assert entry["margin_Nm"] == pytest.approx(tau[1] - entry["bound_Nm"])
+    _, summ = r.save(tmp_path)
+    assert json.loads(summ.read_text())["planner_warnings"] == [entry]
+    # the closed loop follows the path to its end within the weak drive (the actuators saturate at tau_max)
+    s = r.summary()
+    assert s["diverged"] is None and s["end_error_mm"] <= 1.0 and np.all(np.abs(r.tau_applied) <= tau)
 
 
 def test_zero_speed_limit_on_a_moving_joint_names_it():
@@ -230,18 +353,19 @@ def test_random_paths_under_random_limits_keep_them(case):
     except PathError:
         assume(False)
     try:
-        ref = make_reference(ARM, path, pl, time_law="limits", joint_limits=lim)
+        ref, caught = _planned(path, pl, lim)
     except PathError as exc:
         if exc.reason not in ("torque", "limits", "joint speed"):
             assume(False)  # unreachable or singular: not this test's concern
-        # a limit-infeasible path: it must really be one (the gravity torque exceeds the usable torque)
+        # a limit-infeasible path: it must really be one (the gravity torque exceeds tau_max itself)
         assert exc.reason == "torque" and exc.joint is not None
         geo = path.geometry[exc.segment]
         q = ARM.ik(geo.evaluate(exc.s)[0])
         g = ARM.inverse_dynamics(q, np.zeros(5), np.zeros(5))
-        assert abs(g[exc.joint - 1]) > lim.fraction * lim.tau_max[exc.joint - 1]
+        assert abs(g[exc.joint - 1]) > lim.tau_max[exc.joint - 1]
         return
     _check_reference(ARM, path, pl, lim, ref)
+    assert [str(w.message) for w in caught] == [n.message() for n in ref.planner_notes]
 
 
 # -- problem files ---------------------------------------------------------------------------
@@ -284,7 +408,7 @@ def _closed_loop_targets(s: dict, limits) -> None:
 def test_summary_reports_durations_and_path_deviation(fast_move, fast_ref):
     r = simulate(fast_move, solver="qr", reference=fast_ref)
     s = r.summary()
-    assert s["time_law"] == "limits"
+    assert s["time_law"] == "limits" and s["planner_warnings"] == []
     assert s["planned_duration_s"] == pytest.approx(fast_ref.segment_times[-1, 1] - fast_ref.segment_times[0, 0])
     assert s["path_limits_duration_s"] == pytest.approx(fast_move.make_reference(time_law="path").planned_duration)
     # independent truth: the distance to densely sampled points of the path
