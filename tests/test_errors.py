@@ -75,6 +75,14 @@ def test_hierarchy(cls: type, builtin: type) -> None:
     assert cls.__name__ in mpcarm.__all__
 
 
+@pytest.mark.parametrize("cls", [mpcarm.FormulationWarning, mpcarm.PlannerWarning])
+def test_warning_hierarchy(cls: type) -> None:
+    """mpcarm's warnings share a base the command line prints as one line; none is an error."""
+    assert issubclass(cls, mpcarm.MpcarmWarning) and issubclass(cls, UserWarning)
+    assert not issubclass(cls, MpcarmError)
+    assert cls.__name__ in mpcarm.__all__ and "MpcarmWarning" in mpcarm.__all__
+
+
 def test_exception_attributes_and_messages() -> None:
     e = ParameterError("masses[2]", "must be > 0 kg", -1.0)
     assert (e.field, e.value) == ("masses[2]", -1.0) and str(e).startswith("masses[2]: ")
