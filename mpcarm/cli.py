@@ -22,7 +22,9 @@ Exit codes
 130
     Interrupted (Ctrl-C).
 
-Errors never print a traceback unless ``--debug`` is given, which re-raises them.
+Errors never print a traceback unless ``--debug`` is given, which re-raises them. mpcarm's
+warnings (:class:`mpcarm.MpcarmWarning`: a poor QP formulation, a reference segment planned with
+less than its torque margin) print one line ``warning: <message>`` each; the run goes on.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ from typing import Any, NoReturn, TextIO
 
 from mpcarm import __version__
 from mpcarm._validate import HORIZON_MAX, horizon
-from mpcarm.exceptions import FormulationWarning, MpcarmError
+from mpcarm.exceptions import MpcarmError, MpcarmWarning
 
 PROG = "mpcarm"
 
@@ -203,6 +205,10 @@ def format_summary(summary: dict[str, Any], files: dict[str, Path] | None = None
         rows.append(("diverged", divergence_text(s["diverged"])))
     add("reference timing", "time_law", "planned_duration_s", "path_limits_duration_s", "planning_s",
         fmt=lambda law, d, d0, t: f"{law} law: {_g(d)} s (path limits alone: {_g(d0)} s; planned in {_g(t)} s)")
+    for note in s.get("planner_warnings") or ():
+        rows.append(("reduced torque margin", f"segment {note['segment']}, joint {note['joint']}: "
+                     f"{_g(note['margin_Nm'])} N m (planned within {_g(note['bound_Nm'], 4)} of "
+                     f"tau_max {_g(note['tau_max_Nm'], 4)} N m; gravity {_g(note['gravity_Nm'], 4)} N m)"))
     add("Cartesian error RMS", "cartesian_rms_mm", fmt=lambda v: f"{_g(v)} mm")
     add("Cartesian error max", "cartesian_max_mm", fmt=lambda v: f"{_g(v)} mm")
     add("path deviation", "path_deviation_max_mm", "path_deviation_rms_mm",
@@ -317,10 +323,10 @@ def _error(message: str) -> None:
 
 
 def _one_line_warnings(show: Any) -> Any:
-    """``warnings.showwarning`` that prints mpcarm's FormulationWarning as one line (others as before)."""
+    """``warnings.showwarning`` that prints mpcarm's warnings (MpcarmWarning) as one line (others as before)."""
 
     def showwarning(message, category, filename, lineno, file=None, line=None) -> None:  # noqa: ANN001
-        if issubclass(category, FormulationWarning):
+        if issubclass(category, MpcarmWarning):
             print(f"warning: {message}", file=sys.stderr)
         else:
             show(message, category, filename, lineno, file, line)
@@ -353,6 +359,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command is None:
             raise UsageError(f"missing command, e.g. '{PROG} run PROBLEM' (see '{PROG} --help')")
         with warnings.catch_warnings():
+            warnings.simplefilter("always", MpcarmWarning)  # each of this run's, even if an earlier run issued it
             warnings.showwarning = _one_line_warnings(warnings.showwarning)
             files = run_command(args.problem, solver=args.solver, horizon=args.horizon,
                                 formulation=args.formulation, out=args.out, force=args.force, formats=args.formats)
