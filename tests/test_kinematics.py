@@ -366,3 +366,24 @@ def test_bad_stroke_raises(arm, method, s):
 def test_arm_requires_parameters():
     with pytest.raises(ParameterError):
         Arm({"l1": 0.2})
+
+
+@pytest.mark.parametrize("point", ["E", "F", "T", "P"])
+def test_jacobian_dot_qd_is_the_time_derivative_of_J_qd(point):
+    # d/dt (J(q(t)) qd) at qdd = 0 along q(t) = q + t qd, by a central difference in time of the
+    # Jacobian itself (an independent step from the method's own), and the second derivative of y.
+    arm = Arm.default()
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        q = arm.params.q_min + (arm.params.q_max - arm.params.q_min) * rng.uniform(0.2, 0.8, 5)
+        qd = rng.normal(0.0, 0.5, 5)
+        h = 1e-4
+        Jp = arm.jacobian(q + h * qd, point=point)
+        Jm = arm.jacobian(q - h * qd, point=point)
+        fd = (Jp - Jm) @ qd / (2 * h)
+        ydd = (arm.operation_coordinates(q + h * qd, point=point) - 2 * arm.operation_coordinates(q, point=point)
+               + arm.operation_coordinates(q - h * qd, point=point)) / h**2
+        got = arm.jacobian_dot_qd(q, qd, point=point)
+        np.testing.assert_allclose(got, fd, atol=1e-6 * max(1.0, np.abs(fd).max()))
+        np.testing.assert_allclose(got, ydd, atol=1e-4 * max(1.0, np.abs(ydd).max()))
+    assert np.array_equal(arm.jacobian_dot_qd(q, np.zeros(5), point=point), np.zeros(5))

@@ -35,6 +35,10 @@ def _finite_result(out: np.ndarray, inputs: dict[str, np.ndarray]) -> np.ndarray
                          "check the units (rad, rad/s, N m)", inputs[name])
 
 
+JDOT_STEP = 1e-5
+"""Central-difference step (rad) of :meth:`Arm.jacobian_dot_qd`."""
+
+
 class Arm:
     """The 5-DOF articulated arm of the paper.
 
@@ -141,6 +145,22 @@ class Arm:
         J[..., 3, 1:4] = self.dh.theta_gain[1:4]
         J[..., 4, :] = self.dh.alpha_gain
         return J
+
+    def jacobian_dot_qd(self, q: object, qd: object, point: str = "T", s: float = 0.0) -> np.ndarray:
+        """``Jdot(q, qd) qd`` of the operation coordinates, shape (..., 5): ``ydd = J qdd + Jdot qd``.
+
+        A central difference of :meth:`jacobian` along ``qd`` (step :data:`JDOT_STEP` rad),
+        exact to O(step^2). Units as :meth:`jacobian` times rad^2/s^2: m/s^2 for x, y, z and
+        rad/s^2 for b_y, c_x. ``q``, ``qd`` (..., 5) in rad and rad/s.
+        """
+        q = np.asarray(q, dtype=float)
+        qd = np.asarray(qd, dtype=float)
+        nq = np.linalg.norm(qd, axis=-1, keepdims=True)
+        u = qd / np.where(nq > 0.0, nq, 1.0)
+        Jp = self.jacobian(q + JDOT_STEP * u, point=point, s=s)
+        Jm = self.jacobian(q - JDOT_STEP * u, point=point, s=s)
+        Jdot = nq[..., None] * (Jp - Jm) / (2.0 * JDOT_STEP)
+        return (Jdot @ qd[..., None])[..., 0]
 
     # -- inverse kinematics (eq. 4-9) ---------------------------------------------------
     def ik(self, y: object, point: str = "T", s: float = 0.0, elbow: str = "up") -> np.ndarray:

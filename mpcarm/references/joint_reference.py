@@ -80,7 +80,6 @@ MAX_COND = 1e8
 SPEED_MARGIN = 0.98
 """Fraction of ``qd_max`` the velocity caps aim at."""
 
-_JDOT_STEP = 1e-5  # rad, central-difference step of Jdot qd
 _REPLANS = 5
 
 
@@ -368,16 +367,6 @@ class JointReference:
                 f"point={self.point!r}, segments={len(self.segment_times)})")
 
 
-def _jdot_qd(arm: Arm, q: np.ndarray, qd: np.ndarray, point: str, s: float) -> np.ndarray:
-    """``Jdot qd`` (..., 5) by a central difference of J along ``qd``."""
-    nq = np.linalg.norm(qd, axis=-1, keepdims=True)
-    u = qd / np.where(nq > 0.0, nq, 1.0)
-    Jp = arm.jacobian(q + _JDOT_STEP * u, point=point, s=s)
-    Jm = arm.jacobian(q - _JDOT_STEP * u, point=point, s=s)
-    Jdot = nq[..., None] * (Jp - Jm) / (2.0 * _JDOT_STEP)
-    return (Jdot @ qd[..., None])[..., 0]
-
-
 def _sample(path: Path, profiles: list[SegmentProfile], Ts: float, n_start: int, n_end: int
             ) -> dict[str, np.ndarray]:
     """Operation-space samples of the timed path."""
@@ -599,7 +588,7 @@ def make_reference(
         J = arm.jacobian(q, point=path.point, s=path.s)
         qd = np.linalg.solve(J, data["yd"][..., None])[..., 0]
 
-    rhs = data["ydd"] - _jdot_qd(arm, q, qd, path.point, path.s)
+    rhs = data["ydd"] - arm.jacobian_dot_qd(q, qd, path.point, path.s)
     qdd = np.linalg.solve(J, rhs[..., None])[..., 0]
     ref = JointReference(
         Ts=Ts, q=q, qd=qd, qdd=qdd, segment_v_max=v_seg.copy(), point=path.point, s=path.s,

@@ -255,13 +255,11 @@ class LimitAwareProfile:
 def _joint_path_terms(arm: Arm, geo: SegmentGeometry, path: Path, elbow: str, sigma: np.ndarray
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``q, q', q''`` (exact) and ``g, g', g''`` at ``sigma``."""
-    from mpcarm.references.joint_reference import _jdot_qd
-
     g, g1, g2, _ = geo.evaluate(sigma)
     q = arm.ik(g, point=path.point, s=path.s, elbow=elbow)
     J = arm.jacobian(q, point=path.point, s=path.s)
     q1 = np.linalg.solve(J, g1[..., None])[..., 0]
-    q2 = np.linalg.solve(J, (g2 - _jdot_qd(arm, q, q1, path.point, path.s))[..., None])[..., 0]
+    q2 = np.linalg.solve(J, (g2 - arm.jacobian_dot_qd(q, q1, path.point, path.s))[..., None])[..., 0]
     return q, q1, q2, g, g1, g2
 
 
@@ -391,8 +389,6 @@ def segment_usage(arm: Arm, path: Path, geo: SegmentGeometry, profile: object, l
     -------
     LimitUsage
     """
-    from mpcarm.references.joint_reference import _jdot_qd
-
     n = int(round(profile.duration / Ts)) * FINE
     tau = np.arange(n + 1) * (Ts / FINE)
     s0, s1, s2, _ = profile.evaluate(tau)
@@ -400,7 +396,7 @@ def segment_usage(arm: Arm, path: Path, geo: SegmentGeometry, profile: object, l
     del g
     qd = q1 * s1[:, None]
     J = arm.jacobian(q, point=path.point, s=path.s)
-    rhs = g2 * (s1**2)[:, None] + g1 * s2[:, None] - _jdot_qd(arm, q, qd, path.point, path.s)
+    rhs = g2 * (s1**2)[:, None] + g1 * s2[:, None] - arm.jacobian_dot_qd(q, qd, path.point, path.s)
     qdd = np.linalg.solve(J, rhs[..., None])[..., 0]
     at: dict = {}
 
