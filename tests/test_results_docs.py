@@ -7,14 +7,17 @@ from pathlib import Path
 
 import pytest
 
-from solvers_bench import micro
+from solvers_bench import micro, paper_demo
 from solvers_bench.results_md import GENERATED, from_report, write_result
 
 ROOT = Path(__file__).resolve().parents[1]
 
 #: A typed timing ("13 ms", "0.4 µs", "60 us") or a typed count of steps or QPs ("246 of 265 steps").
 FIGURE = re.compile(r"\b\d+(\.\d+)?\s?(ms|µs|us)\b|\b\d+ of (the )?\d+\b")
-#: Directories the lead and another helper are still cleaning (their figures are listed, not failed).
+#: An issue number in prose ("issue 4", "issues #15", "(#12.5)"): development history, which goes in CHANGELOG.md.
+ISSUE = re.compile(r"\bissues? #?\d+|\(#\d+[).]")
+#: Docs being rewritten elsewhere; they join the issue-number check once rewritten.
+ISSUE_CHECK_PENDING = ("mpc.md", "constrained.md")
 
 
 def test_micro_bench_writes_a_generated_results_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -82,3 +85,31 @@ def test_results_links_in_docs_resolve() -> None:
             if not (md.parent / target).resolve().exists():
                 missing.append(f"{md.relative_to(ROOT)} -> {target}")
     assert not missing, "links to docs/results/ files that do not exist:\n" + "\n".join(missing)
+
+
+@pytest.mark.parametrize("path", [p for p in sorted((ROOT / "docs").glob("*.md")) if p.name not in ISSUE_CHECK_PENDING]
+                         + [ROOT / "README.md"], ids=lambda p: p.name)
+def test_docs_cite_no_issue_numbers(path: Path) -> None:
+    """The user's guide states facts; which issue asked for them is history, kept in CHANGELOG.md."""
+    hits = [f"{i}: {line.strip()}" for i, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1)
+            if ISSUE.search(line)]
+    where = path.relative_to(ROOT)
+    assert not hits, f"issue numbers in {where} (move the history to CHANGELOG.md):\n" + "\n".join(hits)
+
+
+def test_issue_pattern_catches_the_forms_used() -> None:
+    for text in ("fallback count (issue 4)", "issue #13's criterion", "issues #15, #13", "(#15)", "(#12.5)"):
+        assert ISSUE.search(text), text
+    for text in ("a similar open report: ERGO-Code/HiGHS#2973", "the issue's target", "tissue 3"):
+        assert not ISSUE.search(text), text
+
+
+def test_paper_demo_table_states_the_targets_and_the_verdict() -> None:
+    summary = {"solver": "qr", "horizon": 20, "estimator": "input", "time_law": "limits", "planned_duration_s": 4.98,
+               "cartesian_rms_mm": 0.1, "cartesian_max_mm": 3.0, "joint_max_rad": 1e-4, "tau_limit_excess": -1.0,
+               "qd_limit_excess": -0.1, "q_limit_excess": -0.5, "integration_error_max": 1e-12}
+    md = paper_demo.markdown([("paper_demo", summary), ("paper_demo_payload", summary)])
+    rows = {line.split(" | ")[0].lstrip("| "): line for line in md.splitlines() if line.startswith("| paper_demo")}
+    assert "RMS <= 0.5 mm, max <= 2 mm | **missed**" in rows["paper_demo"]  # 3 mm over the 2 mm target
+    assert "max <= 5 mm | **met**" in rows["paper_demo_payload"]
+    assert set(paper_demo.PROBLEMS) == set(paper_demo.TARGETS)
