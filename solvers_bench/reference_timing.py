@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
                          f"{t * 1e3:.0f} | {sum(law_ == 'limits' for law_ in ref.segment_law)} of "
                          f"{len(ref.segment_law)} | {share} |")
     lines += ["", "The planner time excludes the one-off import of toppra and the load of the compiled dynamics. "
-              "The target (issue #14): under a second for a 20 s path; the last row is a long path on which "
+              "The target: under a second for a 20 s path; the last row is a long path on which "
               "TOPP-RA re-times every segment.",
               "", "## Closed loop on `limits_fast_move.toml`", "",
               "| law | solver | path deviation max / RMS (mm) | tracking RMS / max (mm) | torque excess (N m) "

@@ -73,7 +73,7 @@ def run_case(case: dict) -> dict[str, Any]:
     row = {k: case[k] for k in FIELDS if k in case}
     try:
         # the path-parameter time law (grid.BENCH_TIME_LAW), under which the fast move's limits bind;
-        # the comparison with the limit-aware law is a case of its own still to come (issue #14)
+        # (the two laws compared in the closed loop: solvers_bench.reference_timing)
         p = bench_problem(case["problem"])
         p = dataclasses.replace(p, simulation=dataclasses.replace(
             p.simulation, payload=case["payload"], mass_scale=case["mass_scale"], seed=case["seed"],
@@ -231,8 +231,10 @@ def write_study_report(out: Path) -> Path:
            "`limits_fast_move`), the error comes from the reference, not from the solvers: the reference is timed "
            "by the path-parameter limits of `[path.limits]` (`v_max`, `a_max`, `j_max` of the path), which ignore "
            "the arm's joint limits of `[limits]`, so the limited arm falls behind it and the error is that lag. "
-           "It stays until the references are timed with the joint limits (limit-aware references, not yet in "
-           "mpcarm), and says nothing of how a constrained controller tracks a feasible reference.",
+           "This study keeps the path law on purpose, so that the limits bind; it says nothing of how a "
+           "constrained controller tracks a feasible reference. The limit-aware law (`time_law = \"limits\"`, "
+           "docs/references.md) times the reference within the joint limits; "
+           "[reference_timing.md](reference_timing.md) compares the two laws in the closed loop.",
            "", "## Monte Carlo", "",
            "Payload uniform in [0, 0.25] kg (unknown to the controller), plant masses and inertias scaled by a "
            "factor uniform in [0.9, 1.1], measurement noise 1e-4 rad and 1e-3 rad/s with one seed per sample. "
