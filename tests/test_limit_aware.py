@@ -5,6 +5,7 @@ import warnings
 from dataclasses import replace
 from pathlib import Path as FsPath
 
+import closed_loops
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
@@ -26,12 +27,10 @@ from mpcarm.references import (
     reduced_fraction,
 )
 from mpcarm.simulation import simulate
-from mpcarm.solvers import available
 
 PROBLEMS = FsPath(__file__).resolve().parents[1] / "problems"
 ARM = Arm.default()
 START = np.array([0.45, -0.15, 0.45, -0.3, 0.0])
-CONSTRAINED = [b for b in available() if b not in ("qr", "lqr")]  # the unconstrained ones out
 
 
 @pytest.fixture(scope="module")
@@ -421,11 +420,16 @@ def test_summary_reports_durations_and_path_deviation(fast_move, fast_ref):
     _closed_loop_targets(s, r.limits)  # the qr baseline keeps the limits on the re-timed reference
 
 
+def _fast_move_run(fast_move, fast_ref, backend: str):  # noqa: ANN001, ANN202
+    return closed_loops.run("limits_fast_move", lambda: fast_move, backend, reference=fast_ref)
+
+
 def test_fast_move_closed_loop_daqp(fast_move, fast_ref):
-    _closed_loop_targets(simulate(fast_move, solver="daqp", reference=fast_ref).summary(), None)
+    _closed_loop_targets(_fast_move_run(fast_move, fast_ref, "daqp").summary(), None)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("backend", CONSTRAINED)
+@pytest.mark.parametrize("backend", closed_loops.closed_loop_backends())
 def test_fast_move_closed_loop_every_constrained_backend(fast_move, fast_ref, backend):
-    _closed_loop_targets(simulate(fast_move, solver=backend, reference=fast_ref).summary(), None)
+    # one route per solver (closed_loops.closed_loop_backends: the other routes solve the same QPs)
+    _closed_loop_targets(_fast_move_run(fast_move, fast_ref, backend).summary(), None)

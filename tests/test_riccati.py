@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
+import closed_loops
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -266,8 +267,8 @@ def test_it_agrees_with_daqp_on_captured_qps_of_every_shipped_problem(fast_move)
 
 def test_the_closed_loop_gives_daqps_torques_and_keeps_the_limits(fast_move):
     problem, ref = fast_move
-    r_daqp = simulate(problem, solver="daqp", reference=ref)
-    r = simulate(problem, solver="riccati", reference=ref)
+    r_daqp = closed_loops.run("limits_fast_move/60 steps", lambda: problem, "daqp", reference=ref)
+    r = closed_loops.run("limits_fast_move/60 steps", lambda: problem, "riccati", reference=ref)
     assert r.fallbacks == 0 and set(r.status) == {"solved"}
     assert r.formulation == "sparse"
     np.testing.assert_allclose(r.tau_planned, r_daqp.tau_planned, rtol=0,
@@ -333,7 +334,7 @@ def test_warm_start_inputs(consecutive):
 
 def test_the_warm_closed_loop_equals_the_cold_one(fast_move):
     problem, ref = fast_move
-    warm = simulate(problem, solver="riccati", reference=ref)  # the controller's default: warm
+    warm = closed_loops.run("limits_fast_move/60 steps", lambda: problem, "riccati", reference=ref)  # default: warm
     cold = simulate(problem, solver="riccati", reference=ref, warm_start=False)
     assert warm.fallbacks == cold.fallbacks == 0
     np.testing.assert_allclose(warm.tau_planned, cold.tau_planned, rtol=0,
