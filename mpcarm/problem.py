@@ -390,6 +390,8 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
     est_kw = {name: et.number(name, lo=0.0, strict_lo=True)
               for name in ("noise_q", "noise_qd", "process_x", "process_d", "process_dy")
               if et.get(name, None) is not None}
+    if et.get("initial_d", None) is not None:
+        est_kw["initial_d"] = et.number("initial_d", lo=0.0)
     et.finish()
 
     st = top.table("simulation")

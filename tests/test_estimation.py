@@ -36,7 +36,7 @@ def riccati_residual(est, A, B):
     else:
         Am, _, Cm = est.augmented(A, B)
         s = est.settings
-        Q = np.diag([s.process_x**2] * 10 + [s.process_d**2] * est.nd)
+        Q = np.diag([s.process_x**2] * 10 + [est.process_d**2] * est.nd)
     R = np.diag([s.noise_q**2] * 5 + [s.noise_qd**2] * 5)
     P = est.covariance
     S = Cm @ P @ Cm.T + R
@@ -105,10 +105,11 @@ def test_input_disturbance_converges_without_noise(model):
     assert est.solves == 1  # one model: the gain is solved once
 
 
-def test_the_filter_filters_noise(model):
+@pytest.mark.parametrize("process_d", [None, 1e-3])  # the default (from the noise), a slower disturbance
+def test_the_filter_filters_noise(model, process_d):
     A, B = model
     rng = np.random.default_rng(2)
-    s = EstimatorSettings()
+    s = EstimatorSettings(process_d=process_d)
     d = np.array([0.5, -0.5, 0.3, -0.2, 0.4])
     x = np.concatenate([Q0, QD0])
     est = KalmanEstimator(TS, s)
@@ -126,7 +127,8 @@ def test_the_filter_filters_noise(model):
         est.predict(u, A, B)
         x = A @ x + B @ (u + d)
     rms = lambda e: np.sqrt(np.mean(e[burn:] ** 2, axis=0))  # noqa: E731
-    assert np.all(rms(err) < 0.7 * rms(meas))  # below the raw measurement noise, angles and speeds
+    # below the raw measurement noise, angles and speeds (the slower disturbance filters more)
+    assert np.all(rms(err) < (0.7 if process_d else 0.9) * rms(meas))
     # the errors are as large as the gain predicts: with a constant d (no process noise in the
     # truth) the a posteriori error obeys e = F e_prev - L v, F = (I - L C) A_a, of covariance
     # S = F S F' + L R L'

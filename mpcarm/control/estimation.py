@@ -1,4 +1,4 @@
-"""State and disturbance estimation: a steady-state Kalman filter on the linear-like model.
+"""State and disturbance estimation: a Kalman filter on the linear-like model.
 
 The controller of :mod:`mpcarm.control.mpc` plans on the linear-like model (13)-(16) of the
 nominal arm. A payload it does not know about, a mass mismatch or a friction torque make the
@@ -21,6 +21,54 @@ state and let the plan compensate it. :class:`KalmanEstimator` estimates, from t
 model (16) at ``Ts`` (:func:`step_model`), the model noise is white (``process_x`` on every state,
 ``process_d`` on the random walk of ``d``, ``process_dy`` on that of ``d_y``, all per step) and so
 is the measurement noise (``noise_q``, ``noise_qd``).
+
+**The model's step.** Model (16) holds the ``M``, ``N`` and ``g`` of the step's start over the
+whole step, while the arm moves under the held torque ``tau_k``; the controller's own model of
+the arm then accelerates by ``f(x) = M(q)^-1 (tau_k - g(q)) - K(x) qd`` (``K = M^-1 N``), not by
+the frozen ``u_k - K_k qd``. A filter that predicts with the frozen model reads that difference,
+which grows with the speed of the motion, as a disturbance, and the plan then compensates an
+error of its own discretisation (with the nominal arm, too). So the controller's path
+(:meth:`KalmanEstimator.correct_step` with ``K``, after :meth:`KalmanEstimator.predict_applied`)
+corrects each prediction for it: the difference is zero at the step's start and
+``da = f(x_{k+1}) - (u_k - K_k qd_{k+1})`` at its end, where the new step's ``M``, ``g`` and ``K``
+(the controller evaluates them at the measured state anyway) give ``f``; taken linear over the
+step, it adds ``Ts da / 2`` to the predicted speeds and ``Ts^2 da / 6`` to the angles. The
+prediction is then the controller's model of the arm to second order in ``Ts`` (a trapezoidal
+step), and ``d`` is what that model misses, ``d = M^-1 tau_dist``, during the motion as at rest:
+with the nominal arm it stays at the size of the second-order remainder. The plan keeps
+model (16) (the paper's), so the compensation is only of the disturbance. The public
+:meth:`KalmanEstimator.correct` and :meth:`KalmanEstimator.predict` take the step model alone
+and predict with it.
+
+**The start** (``disturbance="input"``). A steady-state filter started at ``d = 0`` is tuned for
+a disturbance that changes by ``process_d`` per step, and takes many steps to reach one that is
+there from the first sample: the unknown payload pulls the arm from the start, while the
+estimate converges, and the state estimate, which follows the model, lags the measured sag. So
+the filter starts time-varying: from the prior covariance ``diag(R, initial_d^2 I)`` (the first
+state is the measured one, the disturbance unknown), each step's gain is
+``L_k = P_k C' (C P_k C' + R)^-1`` with ``P_k`` propagated by the model,
+``P_{k+1} = A_a (I - L_k C) P_k A_a' + Q``. The disturbance is then set by the first samples as
+fast as their noise allows (the optimal estimate from that prior) and its estimate settles as
+the samples add up; once ``L_k`` is within ``gain_tol`` (relative, largest entry) of the
+steady-state gain of the step's model, the filter takes that gain for good
+(:attr:`KalmanEstimator.starting`). Each step of the start costs a 15 x 15 covariance update in
+the same compiled calls. ``initial_d = 0`` skips the start (the steady-state gain from the
+first step, ``d`` from zero).
+
+**Tuning.** The process noise ``process_x`` of the states is small: with the step corrected as
+above, the model misses only the disturbance, and the disturbance has a state of its own. The
+disturbance's random walk ``process_d`` sets how fast its estimate follows it against how much
+of the measurement noise it passes to the plan (one to one into ``u``). An unknown payload's
+disturbance changes as the arm moves (its gravity with the configuration, its inertia with the
+acceleration), so the estimate must follow it within a few steps, and it can when the speeds are
+measured well; but a disturbance estimate is a filtered sum of speed innovations, and with
+noisy speeds a fast one adds more noise to the plan than the feedback of the raw measurement
+does. The default therefore falls in proportion to the speed noise the filter assumes,
+``process_d = s_d^2 Ts / noise_qd`` with ``s_d = DISTURBANCE_SCALE`` (:func:`default_process_d`):
+at the default noise and ``Ts = 0.01`` s it is ``s_d`` per step (error dynamics of a few steps),
+with ten times the noise a tenth (a filter ten times slower). Its measured effect over a class
+of payloads, mass errors and noise levels, against the controller without the estimator:
+``docs/results/estimator_class.md`` (``python -m solvers_bench study estimator-class``).
 
 **Detectability.** The input-disturbance model is detectable: with the state measured, ``d`` is
 seen through ``qd+ = E qd + Phi1 (u + d)`` and ``Phi1 ~ Ts I`` is invertible (the rank test of
@@ -46,26 +94,26 @@ without bound while their sum stays right: use the sum, not ``q_hat``, for the a
 :func:`detectable` is the rank (PBH) test of these claims; the gain computation itself checks
 that the error dynamics of its solution are stable.
 
-**Steady state, and when the gain is re-solved.** A time-varying Kalman filter would propagate
-a 15 x 15 covariance every step; the steady-state gain ``L`` of the filter Riccati equation
-(:func:`mpcarm.control.terminal.dare`, the compiled doubling algorithm) makes a step two small
-products (:meth:`correct`,
-:meth:`predict`). The model changes every step, but slowly and little: ``A`` differs from the
-double integrator's by ``K Ts`` with ``K = M^-1 N`` proportional to the joint speeds, and the
-gain's relative change is about six times the largest change of ``A`` (measured on the paper's
-demo path). The gain is solved at the first :meth:`correct` after construction or
-:meth:`reset` and again only when the step's model has moved from the one the gain was solved
-for by more than ``gain_tol`` (relative, largest entry):
+**Steady state, and when the gain is re-solved.** After the start, the steady-state gain ``L``
+of the filter Riccati equation (:func:`mpcarm.control.terminal.dare`, the compiled doubling
+algorithm) makes a step two small products (:meth:`KalmanEstimator.correct`,
+:meth:`KalmanEstimator.predict`) instead of a covariance update. The model changes every step,
+but slowly and little: ``A`` differs from the double integrator's by ``K Ts`` with
+``K = M^-1 N`` proportional to the joint speeds, and the gain's relative change is about six times the
+largest change of ``A`` (measured on the paper's demo path). The gain is solved at the first
+:meth:`correct` after construction or :meth:`reset` and again only when the step's model has
+moved from the one the gain was solved for by more than ``gain_tol`` (relative, largest entry):
 ``max(||A - A_g||_max / ||A_g||_max, ||B - B_g||_max / ||B_g||_max) > gain_tol``. On the shipped
 runs the model moves by a few tenths of a per cent over a whole run, and the default
-``gain_tol = 1e-3`` (the gain within a fraction of a per cent of the model's own) solves the gain
-at a few per cent of the steps; :attr:`KalmanEstimator.solves` counts the solves and the summary
-of a run reports them. A solve costs far more than a step of the filter, so a run that cannot
-afford one inside a period should raise ``gain_tol``.
+``gain_tol = 1e-3`` (the gain within a fraction of a per cent of the model's own) solves the gain at a few
+per cent of the steps; :attr:`KalmanEstimator.solves` counts the solves. A solve costs far more
+than a step of the filter, so a run that cannot afford one inside a period should raise
+``gain_tol``.
 
 **Use in the controller.** At step k, with the model ``(A, B)`` evaluated at the measured state:
 
-1. ``x_hat, d_hat = est.correct(y_k, A, B)``;
+1. ``x_hat, d_hat = est.correct(y_k, A, B)`` (the controller: :meth:`KalmanEstimator.correct_step`
+   with the model's blocks, ``M``, ``g`` and ``K``, one compiled call);
 2. plan from ``x0 = x_hat`` with, in every stage of the prediction, the affine term
    ``c = B d_hat`` (``x_{i+1} = A x_i + B u_i + c``; input variant) and the input target
    ``u_ref = -d_hat`` in the input penalty, ``|Q_u (u_i - u_ref)|^2``, so that the penalty on u
@@ -74,7 +122,8 @@ afford one inside a period should raise ``gain_tol``.
    solves this problem in ``v = u + d``, where it is the paper's problem without ``c`` and
    ``u_ref``: :class:`mpcarm.control.MPC`, Notes.) For the output
    variant the predicted outputs are ``q_i + d_y``: shift the reference by ``-d_y``;
-3. ``est.predict(u_k, A, B)`` with the applied move ``u_k``.
+3. ``est.predict(u_k, A, B)`` with the applied move ``u_k`` (the controller:
+   :meth:`KalmanEstimator.predict_applied`, which also keeps the step for the next correction).
 
 :meth:`predict` takes the controller's planned move; when the actuators saturate the torque,
 the move that was really applied is ``M^-1 (tau_applied - g)``; passing the planned one
@@ -109,6 +158,27 @@ NY = NX
 NOISE_MAX = 1e6
 """Largest standard deviation the settings accept (its square must stay a finite float)."""
 
+DISTURBANCE_SCALE = 1e-2
+"""``s_d`` (rad/s^2) of the default random walk of the input disturbance, ``s_d^2 Ts / noise_qd``
+(:func:`default_process_d`)."""
+
+
+def default_process_d(noise_qd: float, Ts: float) -> float:
+    """The default ``process_d`` (rad/s^2 per step): ``DISTURBANCE_SCALE^2 Ts / noise_qd``.
+
+    Inversely proportional to the speed noise the filter assumes (module docstring, "Tuning"):
+    with the default ``noise_qd`` at ``Ts = 0.01`` s it is ``DISTURBANCE_SCALE`` itself, ten times
+    the noise gives a tenth.
+
+    Parameters
+    ----------
+    noise_qd : float
+        Standard deviation of the speed measurement noise (rad/s), > 0.
+    Ts : float
+        Sampling period (s), > 0.
+    """
+    return DISTURBANCE_SCALE**2 * Ts / noise_qd
+
 
 @dataclass(frozen=True)
 class EstimatorSettings:
@@ -126,39 +196,56 @@ class EstimatorSettings:
     process_x : float
         Standard deviation of the model noise of every state per step (rad for ``q``, rad/s for
         ``qd``), > 0: how far the filter lets the state wander from the model's prediction.
-    process_d : float
+    process_d : float or None
         Standard deviation of the random walk of the input disturbance per step (rad/s^2), > 0
-        (``disturbance="input"``). It sets the estimate's bandwidth against its noise: the
-        disturbance is seen through the speeds, about ``noise_qd / Ts = 1e-2`` rad/s^2 per step
-        at the defaults, and the default 1e-3 (a tenth of that) gives error dynamics of
-        spectral radius 0.87 at Ts = 0.01 s (a time constant of about 7 steps).
+        (``disturbance="input"``). It sets how fast the estimate follows the disturbance against
+        how much of the measurement noise it passes on. ``None`` (default): from the speed noise,
+        :func:`default_process_d` (``DISTURBANCE_SCALE^2 Ts / noise_qd``; module docstring,
+        "Tuning"); the estimator's :attr:`KalmanEstimator.process_d` is the value used.
     process_dy : float
         Standard deviation of the random walk of the angle offset per step (rad), > 0
         (``disturbance="output"``). The default equals ``noise_q``.
     gain_tol : float
         Relative change of the step's model (largest entry, module docstring) beyond which the
-        gain is solved again, >= 0 (0: whenever the model changes at all).
+        gain is solved again, >= 0 (0: whenever the model changes at all). It also ends the
+        start: the time-varying gain gives way to the steady-state one once they agree within
+        ``gain_tol`` (relative, largest entry; 0: the filter stays time-varying).
+    initial_d : float
+        Standard deviation of the input disturbance before the first measurement (rad/s^2),
+        >= 0 (``disturbance="input"``). The filter starts time-varying from this prior (and the
+        measurement noise on the first state), so that the first samples set the disturbance,
+        as fast as their noise allows (module docstring, "The start"). The default is vague
+        against any disturbance the speeds resolve in a step; 0 starts from the steady-state
+        gain, with the disturbance's estimate at zero.
     """
 
     disturbance: str = "input"
     noise_q: float = 1e-5
     noise_qd: float = 1e-4
     process_x: float = 1e-6
-    process_d: float = 1e-3
+    process_d: float | None = None
     process_dy: float = 1e-5
     gain_tol: float = 1e-3
+    initial_d: float = 10.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.disturbance, str) or self.disturbance not in DISTURBANCES:
             raise ParameterError("disturbance", f"must be 'input', 'output' or 'none', got {self.disturbance!r}",
                                  self.disturbance)
         for name in ("noise_q", "noise_qd", "process_x", "process_d", "process_dy"):
+            if name == "process_d" and self.process_d is None:
+                continue
             v = _validate.number(name, getattr(self, name), lower=0.0, strict=True)
             if v > NOISE_MAX:
                 raise ParameterError(name, f"must be at most {NOISE_MAX:g} (a standard deviation in rad, rad/s or "
                                      f"rad/s^2 per step), got {v:g}", v)
             object.__setattr__(self, name, v)
         object.__setattr__(self, "gain_tol", _validate.number("gain_tol", self.gain_tol, lower=0.0))
+        v = _validate.number("initial_d", self.initial_d, lower=0.0)
+        if v > NOISE_MAX:
+            raise ParameterError("initial_d", f"must be at most {NOISE_MAX:g} (a standard deviation in rad/s^2), "
+                                 f"got {v:g}", v)
+        object.__setattr__(self, "initial_d", v)
 
 
 def step_model(M: np.ndarray, N: np.ndarray, Ts: float) -> tuple[np.ndarray, np.ndarray]:
@@ -269,24 +356,168 @@ def _blocks_change(E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray, Eg: np.nda
 
 
 @njit(cache=True)
+def _within_step(z_pred: np.ndarray, M: np.ndarray, g: np.ndarray, K: np.ndarray, mem: np.ndarray,
+                 Ts: float) -> np.ndarray:
+    """The prediction ``z_pred`` with the change of the model's own dynamics within the last step.
+
+    The step's model (16) holds the ``M``, ``N`` and ``g`` of the step's start; under the held
+    torque ``tau_k`` the controller's model of the arm accelerates by
+    ``f(x) = M(q)^-1 (tau_k - g(q)) - K(x) qd``, which leaves the frozen model's ``u_k - K_k qd`` by
+    ``e(t)``: zero at the start, ``da = f(x_{k+1}) - (u_k - K_k qd_{k+1})`` at the end (``M``, ``g``
+    and ``K = M^-1 N`` of the new step give ``f(x_{k+1})``; ``qd_{k+1}`` is the predicted speed).
+    With e linear over the step, it adds ``Ts da / 2`` to the speeds and ``Ts^2 da / 6`` to the
+    angles. ``mem`` (n + 2, n): the last step's ``K_k`` (rows 0..n-1), its applied torque (row n)
+    and applied move (row n + 1).
+    """
+    n = M.shape[0]
+    rhs = np.empty(n)
+    for i in range(n):
+        rhs[i] = mem[n, i] - g[i]
+    a = np.linalg.solve(M, rhs)  # M^-1 (tau_k - g)
+    z = z_pred.copy()
+    for i in range(n):
+        s = a[i] - mem[n + 1, i]
+        for j in range(n):
+            s += (mem[i, j] - K[i, j]) * z_pred[n + j]
+        z[i] += Ts * Ts / 6.0 * s
+        z[n + i] += 0.5 * Ts * s
+    return z
+
+
+@njit(cache=True)
+def _start_correct(z_pred: np.ndarray, y: np.ndarray, P: np.ndarray, r: np.ndarray, L: np.ndarray,
+                   tol: float) -> tuple[np.ndarray, bool]:
+    """The time-varying measurement update of the start: ``(z, done)``, ``P`` updated in place.
+
+    ``C = [I, 0]``: the gain is ``L_k = P[:, :m] (P[:m, :m] + diag(r))^-1`` of the a priori
+    covariance ``P`` (nz, nz), the estimate ``z = z_pred + L_k (y - z_pred[:m])`` and ``P``
+    becomes the a posteriori ``P - L_k P[:m, :]``. ``done`` when ``L_k`` is within ``tol``
+    (relative, largest entry) of the steady-state gain ``L``. NaN in z's first entry when y is
+    not finite (P unchanged).
+    """
+    m = r.shape[0]
+    nz = P.shape[0]
+    for i in range(m):
+        if not math.isfinite(y[i]):
+            out = z_pred.copy()
+            out[0] = math.nan
+            return out, False
+    S = np.empty((m, m))
+    for i in range(m):
+        for j in range(m):
+            S[i, j] = 0.5 * (P[i, j] + P[j, i])
+        S[i, i] += r[i]
+    PC = np.empty((m, nz))  # P[:m, :] = (P C')'
+    for i in range(m):
+        for j in range(nz):
+            PC[i, j] = P[i, j]
+    X = np.linalg.solve(S, PC)  # (m, nz): L_k' (P is symmetric)
+    z = z_pred.copy()
+    dmax = 0.0
+    lmax = 0.0
+    for i in range(nz):
+        v = 0.0
+        for k in range(m):
+            v += X[k, i] * (y[k] - z_pred[k])
+            dmax = max(dmax, abs(X[k, i] - L[i, k]))
+            lmax = max(lmax, abs(L[i, k]))
+        z[i] += v
+    for i in range(nz):
+        for j in range(nz):
+            v = 0.0
+            for k in range(m):
+                v += X[k, i] * PC[k, j]
+            P[i, j] -= v
+    for i in range(nz):  # keep it symmetric
+        for j in range(i + 1, nz):
+            v = 0.5 * (P[i, j] + P[j, i])
+            P[i, j] = v
+            P[j, i] = v
+    return z, dmax <= tol * lmax
+
+
+@njit(cache=True)
+def _propagate(P: np.ndarray, Aa: np.ndarray, q: np.ndarray) -> None:
+    """The start's covariance time update in place: ``P = A_a P A_a' + diag(q)``."""
+    nz = P.shape[0]
+    T = np.zeros((nz, nz))
+    for i in range(nz):
+        for k in range(nz):
+            a = Aa[i, k]
+            if a != 0.0:
+                for j in range(nz):
+                    T[i, j] += a * P[k, j]
+    for i in range(nz):
+        for j in range(i, nz):
+            v = 0.0
+            for k in range(nz):
+                v += T[i, k] * Aa[j, k]
+            P[i, j] = v
+            P[j, i] = v
+        P[i, i] += q[i]
+
+
+@njit(cache=True)
+def _augmented_blocks(E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray, nd: int) -> np.ndarray:
+    """``A_a`` of the estimator's model from the blocks of eq. (16): ``[[A, B], [0, I]]`` (nd = n) or ``A`` (0)."""
+    n = E.shape[0]
+    nz = 2 * n + nd
+    Aa = np.eye(nz)
+    for i in range(n):
+        for j in range(n):
+            Aa[i, n + j] = phi1[i, j]
+            Aa[n + i, n + j] = E[i, j]
+            if nd:
+                Aa[i, 2 * n + j] = phi2[i, j]
+                Aa[n + i, 2 * n + j] = phi1[i, j]
+    return Aa
+
+
+@njit(cache=True)
+def _update(z_pred: np.ndarray, y: np.ndarray, L: np.ndarray, C: np.ndarray, M: np.ndarray, g: np.ndarray,
+            shift: bool, K: np.ndarray, mem: np.ndarray, within: bool, Ts: float, P: np.ndarray, r: np.ndarray,
+            start: bool, tol: float) -> tuple[np.ndarray, np.ndarray, bool]:
+    """The measurement update of one step: ``(z, g_plan, starting)``.
+
+    The prediction is first corrected by :func:`_within_step` (``within``: the last step was the
+    controller's, ``mem`` holds it); a ``K`` (5, 5) of this step is kept in ``mem`` for the next.
+    Then the start's time-varying update (:func:`_start_correct`, while ``start``; ``starting`` is
+    False once it has met the steady-state gain) or :func:`_correct` with ``L``. ``g_plan`` is
+    ``g - M d`` of the corrected input disturbance with ``shift``, else ``g``.
+    """
+    n = g.shape[0]
+    zp = _within_step(z_pred, M, g, K, mem, Ts) if within else z_pred
+    if K.shape[0] == n:
+        for i in range(n):
+            for j in range(n):
+                mem[i, j] = K[i, j]
+    starting = start
+    if start:
+        z, met = _start_correct(zp, y, P, r, L, tol)
+        starting = not met
+    else:
+        z = _correct(zp, y, L, C)
+    if shift and math.isfinite(z[0]):
+        return z, _kernel.shifted_gravity(M, g, z[2 * n:]), starting
+    return z, g, starting
+
+
+@njit(cache=True)
 def _measurement_step(E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray, y: np.ndarray, z_pred: np.ndarray,
                       L: np.ndarray, C: np.ndarray, Eg: np.ndarray, phi1g: np.ndarray, phi2g: np.ndarray,
-                      tol: float, M: np.ndarray, g: np.ndarray,
-                      shift: bool) -> tuple[np.ndarray, np.ndarray, bool]:
-    """``(z, g_plan, done)`` in one call: :func:`_correct` when the gain fits the step's model.
+                      tol: float, M: np.ndarray, g: np.ndarray, shift: bool, K: np.ndarray, mem: np.ndarray,
+                      within: bool, Ts: float, P: np.ndarray, r: np.ndarray,
+                      start: bool) -> tuple[np.ndarray, np.ndarray, bool, bool]:
+    """``(z, g_plan, starting, done)`` in one call: :func:`_update` when the gain fits the step's model.
 
-    ``done`` is False (and ``z`` is ``z_pred``) when the model of eq. (16) has moved from the
+    ``done`` is False (and nothing is updated) when the model of eq. (16) has moved from the
     gain's ``(Eg, phi1g, phi2g)`` by more than ``tol`` (:func:`_blocks_change`) or is not finite:
-    the gain must be solved again first. ``g_plan`` is the torque rows' offset ``g - M d`` of
-    the corrected ``d`` with ``shift`` (the input disturbance, when done and finite;
-    :func:`mpcarm.control._kernel.shifted_gravity`), else ``g`` itself.
+    the gain must be solved again first.
     """
     if not _blocks_change(E, phi1, phi2, Eg, phi1g, phi2g) <= tol:
-        return z_pred, g, False
-    z = _correct(z_pred, y, L, C)
-    if shift and math.isfinite(z[0]):
-        return z, _kernel.shifted_gravity(M, g, z[NX:]), True
-    return z, g, True
+        return z_pred, g, start, False
+    z, g_plan, starting = _update(z_pred, y, L, C, M, g, shift, K, mem, within, Ts, P, r, start, tol)
+    return z, g_plan, starting, True
 
 
 @njit(cache=True)
@@ -346,9 +577,22 @@ def _predict_blocks(z: np.ndarray, v: np.ndarray, E: np.ndarray, phi1: np.ndarra
 @njit(cache=True)
 def _predict_applied(z: np.ndarray, u: np.ndarray, tau: np.ndarray, M: np.ndarray, g: np.ndarray,
                      tau_max: np.ndarray, shift: np.ndarray, E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray,
-                     input_disturbance: bool) -> np.ndarray:
-    """:func:`_predict_blocks` with the move the actuators apply (:func:`mpcarm.control._kernel.applied_move`)."""
-    return _predict_blocks(z, _kernel.applied_move(u, tau, M, g, tau_max, shift), E, phi1, phi2, input_disturbance)
+                     input_disturbance: bool, mem: np.ndarray, P: np.ndarray, q: np.ndarray,
+                     start: bool) -> np.ndarray:
+    """:func:`_predict_blocks` with the move the actuators apply (:func:`mpcarm.control._kernel.applied_move`).
+
+    Keeps the applied torque ``clip(tau, +-tau_max)`` and move in rows n and n + 1 of ``mem``
+    (:func:`_within_step`) and, while ``start``, propagates the start's covariance ``P``.
+    """
+    n = u.shape[0]
+    v = _kernel.applied_move(u, tau, M, g, tau_max, shift)
+    for j in range(n):
+        mem[n, j] = min(max(tau[j], -tau_max[j]), tau_max[j])
+        mem[n + 1, j] = v[j]
+    out = _predict_blocks(z, v, E, phi1, phi2, input_disturbance)
+    if start and math.isfinite(out[0]):
+        _propagate(P, _augmented_blocks(E, phi1, phi2, z.shape[0] - 2 * n), q)
+    return out
 
 
 class KalmanEstimator:
@@ -366,6 +610,9 @@ class KalmanEstimator:
     ----------
     nd : int
         Disturbance states: 5 (input, output) or 0 (none).
+    process_d : float
+        The random walk of the input disturbance per step (rad/s^2): the settings' own, or
+        :func:`default_process_d` of their ``noise_qd`` at this ``Ts``.
     solves : int
         Riccati solves since construction (the gain re-solves, module docstring).
 
@@ -377,7 +624,9 @@ class KalmanEstimator:
     previous step, ``z = z_pred + L (y - C z_pred)``, ``L = P C' (C P C' + R)^-1``, ``P`` the
     (a priori) stabilising solution of ``P = A_a P A_a' - A_a P C' (C P C' + R)^-1 C P A_a' + Q``,
     and ``z_pred+ = A_a z + B_a u``. The a priori estimation error evolves by
-    ``A_a (I - L C)`` (:attr:`error_dynamics`).
+    ``A_a (I - L C)`` (:attr:`error_dynamics`). The input disturbance's filter starts
+    time-varying, with ``P`` propagated, until its gain meets ``L`` (:attr:`starting`; module
+    docstring, "The start").
     """
 
     def __init__(self, Ts: float, settings: EstimatorSettings | None = None) -> None:
@@ -392,7 +641,12 @@ class KalmanEstimator:
         self.nz = NX + self.nd
         self._input = self.disturbance == "input"
         s = settings
-        self._R = np.diag(np.concatenate([np.full(NJ, s.noise_q**2), np.full(NJ, s.noise_qd**2)]))
+        self.process_d = s.process_d if s.process_d is not None else default_process_d(s.noise_qd, self.Ts)
+        self._r = np.concatenate([np.full(NJ, s.noise_q**2), np.full(NJ, s.noise_qd**2)])
+        self._R = np.diag(self._r)
+        self._q = np.concatenate([np.full(NX, s.process_x**2), np.full(self.nd, self.process_d**2)])
+        self._start_prior = (np.concatenate([self._r, np.full(NJ, s.initial_d**2)])
+                             if self._input and s.initial_d > 0 else None)
         C = np.zeros((NY, self.nz))
         C[:, :NX] = np.eye(NX)
         if self.disturbance == "output":
@@ -401,6 +655,11 @@ class KalmanEstimator:
         self._zero_d = np.zeros(NJ)
         self._zero_d.flags.writeable = False
         self._zero_M = np.zeros((NJ, NJ))
+        self._no_K = np.zeros((0, 0))
+        self._mem = np.zeros((NJ + 2, NJ))  # the last step's K, applied torque and move (_within_step)
+        self._K_kept = False  # mem holds the K of the step being updated
+        self._within = False  # mem holds the whole last step: the next update corrects for it
+        self._P_start: np.ndarray | None = None  # the start's covariance (None: the steady-state gain)
         self._blocks_g: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # the gain's E, Phi1, Phi2
         self.solves = 0
         self._L: np.ndarray | None = None
@@ -437,8 +696,19 @@ class KalmanEstimator:
 
     # -- the gain -----------------------------------------------------------------------------
     @property
+    def starting(self) -> bool:
+        """True while the input disturbance's filter is time-varying (the start, module docstring).
+
+        From :meth:`reset` (or the first :meth:`correct`) until its gain has met the steady-state
+        one; always False for ``initial_d = 0`` and the other disturbance models.
+        """
+        return self._P_start is not None if self._z_pred is not None else self._start_prior is not None
+
+    @property
     def gain(self) -> np.ndarray | None:
         """The steady-state gain ``L`` (nz, 10), or ``None`` before the first :meth:`correct`.
+
+        During the start (:attr:`starting`) the filter uses the time-varying gain instead.
 
         Units: the rows of ``q`` (and ``d_y``) are per rad or rad/s of innovation as the columns
         are ``[q, qd]``. For "output" the ``q`` rows are zero (module docstring).
@@ -475,7 +745,7 @@ class KalmanEstimator:
             Q = np.diag(np.concatenate([np.full(NJ, s.process_x**2 + s.process_dy**2), np.full(NJ, s.process_x**2)]))
         else:
             Am, _, Cm = self.augmented(A, B)
-            Q = np.diag(np.concatenate([np.full(NX, s.process_x**2), np.full(self.nd, s.process_d**2)]))
+            Q = np.diag(self._q)
         try:
             P = dare(Am.T, Cm.T, Q, self._R)  # the compiled doubling algorithm (tested against SciPy's)
             P = 0.5 * (P + P.T)
@@ -507,7 +777,8 @@ class KalmanEstimator:
     def reset(self, x0: np.ndarray) -> None:
         """Start from the state ``x0 = [q, qd]`` (10,) (rad, rad/s) and a zero disturbance.
 
-        The gain is solved again at the next :meth:`correct`.
+        The gain is solved again at the next :meth:`correct`, and the input disturbance's
+        filter starts time-varying again from its prior (``initial_d``; module docstring).
 
         Raises
         ------
@@ -520,6 +791,8 @@ class KalmanEstimator:
         self._z_pred = z
         self._z = None
         self._L = None
+        self._P_start = None if self._start_prior is None else np.diag(self._start_prior)
+        self._K_kept = self._within = False
 
     def correct(self, y: np.ndarray, A: np.ndarray, B: np.ndarray,
                 trusted: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -563,7 +836,11 @@ class KalmanEstimator:
         self._start(y)
         if self._L is None or not _model_change(A, B, self._Ag, self._Bg) <= self.settings.gain_tol:
             self._solve_gain(A, B)
-        return self._corrected(_correct(self._z_pred, y, self._L, self._C), y)
+        self._K_kept = False
+        z, _, starting = _update(self._z_pred, y, self._L, self._C, self._zero_M, self._zero_d, False, self._no_K,
+                                 self._mem, False, self.Ts, self._start_cov(), self._r, self._P_start is not None,
+                                 self.settings.gain_tol)
+        return self._corrected(z, y, starting)
 
     def _start(self, y: np.ndarray) -> None:
         """Before any state: start from the measurement ``y`` (a ParameterError if it is not finite)."""
@@ -572,10 +849,16 @@ class KalmanEstimator:
                 raise ParameterError("y", "must be 10 finite numbers [q, qd]", y)
             self.reset(y)
 
-    def _corrected(self, z: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _start_cov(self) -> np.ndarray:
+        """The start's covariance, or an empty placeholder for the compiled calls."""
+        return self._no_K if self._P_start is None else self._P_start
+
+    def _corrected(self, z: np.ndarray, y: np.ndarray, starting: bool) -> tuple[np.ndarray, np.ndarray]:
         """Keep the corrected estimate z (read-only) and return ``(x_hat, d_hat)``; NaN: y was not finite."""
         if math.isnan(z[0]):
             raise ParameterError("y", "must be 10 finite numbers [q, qd]", y)
+        if not starting:
+            self._P_start = None
         z.flags.writeable = False
         self._z = z
         return z[:NX], (z[NX:] if self.nd else self._zero_d)
@@ -598,13 +881,21 @@ class KalmanEstimator:
         return (x, d, *_kernel.model_matrices(E, phi1, phi2))
 
     def correct_step(self, y: np.ndarray, E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray, M: np.ndarray,
-                     g: np.ndarray, shift: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                     g: np.ndarray, shift: bool = True,
+                     K: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`correct` with the model's blocks of eq. (16), and the gravity of the plan's variables.
 
         The controller's path, one compiled call (trusted float64 arrays; finiteness is still
         checked). ``A = [[I, Phi1], [0, E]]``, ``B = [[Phi2], [Phi1]]`` (5x5 blocks) are formed only
         when the gain is solved again. ``M`` (5, 5) and ``g`` (5,) (N m) are the step's mass matrix
         and gravity.
+
+        With ``K = M^-1 N`` (5, 5) (1/s) of the step, the prediction is first corrected for how
+        the model's own dynamics changed within the last step (module docstring, "The model's
+        step"), when that step was :meth:`predict_applied` after a ``correct_step`` with its K:
+        the estimated disturbance is then what the controller's model of the arm misses, not the
+        frozen step model's own error. Without K (or after :meth:`correct`, :meth:`predict`) the
+        prediction is the step model's.
 
         Returns
         -------
@@ -615,16 +906,22 @@ class KalmanEstimator:
             ``tau = M v + g_plan`` in the plan's variables ``v = u + d``), else ``g`` itself.
         """
         shift = shift and self._input
+        Kk = self._no_K if K is None else K
+        within = self._within and K is not None
+        tol = self.settings.gain_tol
         done = False
         if self._L is not None and self._z_pred is not None and self._blocks_g is not None:
-            z, g_plan, done = _measurement_step(E, phi1, phi2, y, self._z_pred, self._L, self._C, *self._blocks_g,
-                                                self.settings.gain_tol, M, g, shift)
+            z, g_plan, starting, done = _measurement_step(
+                E, phi1, phi2, y, self._z_pred, self._L, self._C, *self._blocks_g, tol, M, g, shift, Kk, self._mem,
+                within, self.Ts, self._start_cov(), self._r, self._P_start is not None)
         if not done:
             self._start(y)
             self._solve_gain(*_kernel.model_matrices(E, phi1, phi2))
-            z = _correct(self._z_pred, y, self._L, self._C)
-            g_plan = _kernel.shifted_gravity(M, g, z[NX:]) if shift and math.isfinite(z[0]) else g
-        return (*self._corrected(z, y), g_plan)
+            z, g_plan, starting = _update(self._z_pred, y, self._L, self._C, M, g, shift, Kk, self._mem, within,
+                                          self.Ts, self._start_cov(), self._r, self._P_start is not None, tol)
+        self._K_kept = K is not None
+        self._within = False
+        return (*self._corrected(z, y, starting), g_plan)
 
     def predict(self, u: np.ndarray, A: np.ndarray, B: np.ndarray, trusted: bool = False) -> None:
         """Time update to the next step with the applied move.
@@ -659,8 +956,11 @@ class KalmanEstimator:
                 if not _validate.all_finite(a):
                     raise ParameterError(name, "must be finite", a)
             raise ParameterError("x0", "the prediction overflowed (the state or disturbance estimate diverged)")
+        if self._P_start is not None:
+            _propagate(self._P_start, self.augmented(A, B)[0], self._q)
         self._z_pred = z_pred
         self._z = None
+        self._K_kept = self._within = False
 
     def predict_applied(self, u: np.ndarray, tau: np.ndarray, M: np.ndarray, g: np.ndarray, tau_max: np.ndarray,
                         shift: np.ndarray, E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray) -> None:
@@ -672,7 +972,8 @@ class KalmanEstimator:
         ``M^-1 (clip(tau, +-tau_max) - g) - shift`` instead of ``u`` (anti-windup: with the
         planned move the saturation looks like a disturbance). Vectors (5,), M (5, 5).
         """
-        z_pred = _predict_applied(self._last_state(), u, tau, M, g, tau_max, shift, E, phi1, phi2, self._input)
+        z_pred = _predict_applied(self._last_state(), u, tau, M, g, tau_max, shift, E, phi1, phi2, self._input,
+                                  self._mem, self._start_cov(), self._q, self._P_start is not None)
         if math.isnan(z_pred[0]):
             for name, a in (("u", u), ("tau", tau), ("M", M), ("g", g), ("E", E), ("phi1", phi1), ("phi2", phi2)):
                 if not _validate.all_finite(a):
@@ -680,6 +981,8 @@ class KalmanEstimator:
             raise ParameterError("x0", "the prediction overflowed (the state or disturbance estimate diverged)")
         self._z_pred = z_pred
         self._z = None
+        self._within = self._K_kept  # the next correct_step corrects for this step (its K, torque and move)
+        self._K_kept = False
 
     def _last_state(self) -> np.ndarray:
         """What a time update starts from: the corrected estimate, else the last prediction."""
