@@ -362,3 +362,190 @@ def test_the_controllers_fused_calls_equal_correct_and_predict():
     with pytest.raises(ParameterError) as info:
         b.predict_applied(u, np.full(5, np.nan), M, g, tau_max, shift, E, p1, p2)
     assert info.value.field == "tau"
+
+
+# -- the start, the model's step, the default random walk ---------------------------------------
+def _blocks(arm, x):
+    """The controller's model of a state: M, g, K = M^-1 N and the blocks of eq. (16)."""
+    from mpcarm.control import _kernel
+
+    M, N, g = arm.terms(x[:5].copy(), x[5:].copy())
+    K = np.linalg.solve(M, N)
+    E, p1, p2 = _kernel.zoh_blocks(-K, TS)
+    return M, g, K, E, p1, p2
+
+
+def test_the_start_is_the_time_varying_filter_from_its_prior(model):
+    # Truth: the Kalman filter of the augmented model written out in numpy, from the prior
+    # diag(R, initial_d^2 I), its covariance propagated every step, until its gain meets the
+    # steady-state one within gain_tol; then the steady-state filter.
+    A, B = model
+    s = EstimatorSettings(noise_q=1e-4, noise_qd=1e-3)
+    est = KalmanEstimator(TS, s)
+    Aa, Ba, C = est.augmented(A, B)
+    R = np.diag([s.noise_q**2] * 5 + [s.noise_qd**2] * 5)
+    Q = np.diag([s.process_x**2] * 10 + [est.process_d**2] * 5)
+    rng = np.random.default_rng(4)
+    d = np.array([0.5, -2.0, 3.0, -10.0, 0.1])
+    x = np.concatenate([Q0, QD0])
+    y = x + np.sqrt(np.diag(R)) * rng.standard_normal(10)
+    est.reset(y)
+    z_pred, P = np.concatenate([y, np.zeros(5)]), np.diag(np.concatenate([np.diag(R), np.full(5, s.initial_d**2)]))
+    assert est.starting
+    steps = 0
+    for k in range(200):
+        y = x + np.sqrt(np.diag(R)) * rng.standard_normal(10)
+        starting = est.starting
+        x_hat, d_hat = est.correct(y, A, B)
+        if starting:
+            L = P @ C.T @ np.linalg.inv(C @ P @ C.T + R)
+            P = (np.eye(15) - L @ C) @ P
+            steps += 1
+            met = np.abs(L - est.gain).max() <= s.gain_tol * np.abs(est.gain).max()
+            assert est.starting == (not met)
+        else:
+            L = est.gain
+        z = z_pred + L @ (y - C @ z_pred)
+        np.testing.assert_allclose(np.concatenate([x_hat, d_hat]), z, rtol=1e-9, atol=1e-12)
+        u = 0.5 * np.sin(0.03 * k + np.arange(5))
+        est.predict(u, A, B)
+        z_pred = Aa @ z + Ba @ u
+        P = Aa @ P @ Aa.T + Q
+        x = A @ x + B @ (u + d)
+    assert 1 < steps < 200 and not est.starting  # it started time-varying and ended
+    np.testing.assert_allclose(d_hat, d, atol=0.2)
+
+
+@pytest.mark.parametrize("path", ["correct", "correct_step"])
+def test_the_start_sets_a_payload_disturbance_from_the_first_samples(arm, path):
+    # A 0.25 kg payload the model does not know, held exactly at rest by the torque g_true: the
+    # model's move is u = M^-1 (g_true - g_model), its acceleration u, the arm's zero, so the
+    # disturbance is d = M^-1 (g_model - g_true) from the first step. One sample after the
+    # first, the start has it (and the state estimate is the measured state); the steady-state
+    # filter from d = 0 (initial_d = 0) has not.
+    plant = Plant(Arm(ArmParameters.default().replace(payload=0.25)), TS)
+    x = np.concatenate([Q0, np.zeros(5)])
+    M, g, K, E, p1, p2 = _blocks(arm, x)
+    g_true = plant.arm.dynamics(Q0, np.zeros(5))[2]
+    truth = np.linalg.solve(M, g - g_true)
+    assert np.abs(truth).max() > 1.0  # a real disturbance (rad/s^2)
+    u = -truth
+    errors = {}
+    for initial_d in (10.0, 0.0):
+        est = KalmanEstimator(TS, EstimatorSettings(initial_d=initial_d))
+        for _ in range(1):  # the first sample (no news of d), then the first that has some
+            if path == "correct":
+                A, B = step_model(M, arm.terms(Q0, np.zeros(5))[1], TS)
+                x_hat, d_hat = est.correct(x, A, B)
+                est.predict(u, A, B)
+            else:  # the controller's fused calls (the model's step correction vanishes at rest)
+                x_hat, d_hat, g_plan = est.correct_step(x, E, p1, p2, M, g, K=K)
+                est.predict_applied(u, M @ u + g, M, g, np.full(5, 1e9), np.zeros(5), E, p1, p2)
+        x_next, _ = plant.step(x, g_true)
+        np.testing.assert_allclose(x_next, x, atol=1e-12)  # held at rest
+        x_hat, d_hat = (est.correct(x, A, B) if path == "correct" else est.correct_step(x, E, p1, p2, M, g, K=K)[:2])
+        errors[initial_d] = np.abs(d_hat - truth).max() / np.abs(truth).max()
+        if initial_d:
+            np.testing.assert_allclose(x_hat, x, atol=1e-6)  # within a hundredth of the noise
+    assert errors[10.0] < 1e-3 < 0.1 < errors[0.0], errors
+
+
+def test_the_model_step_correction_against_a_direct_computation(arm):
+    # One controller step at a moving state, then the next one's update: the prediction corrected
+    # by Ts^2 da / 6 (angles) and Ts da / 2 (speeds), da = M1^-1 (tau - g1) - K1 qd - (u - K0 qd)
+    # at the predicted speed qd, then corrected by the steady-state gain (initial_d = 0).
+    plant = Plant(arm, TS)
+    x0 = np.concatenate([Q0, QD0])
+    M0, g0, K0, E0, a0, b0 = _blocks(arm, x0)
+    est = KalmanEstimator(TS, EstimatorSettings(initial_d=0.0))
+    est.correct_step(x0, E0, a0, b0, M0, g0, K=K0)
+    d0 = est.state[10:].copy()
+    u = np.array([0.3, -0.2, 0.5, 1.0, -0.4])
+    tau = M0 @ u + g0
+    tau_max = np.abs(tau) + 1.0
+    est.predict_applied(u, tau, M0, g0 - M0 @ d0, tau_max, d0, E0, a0, b0)
+    z_pred = est.state
+    x1, _ = plant.step(x0, tau)
+    M1, g1, K1, E1, a1, b1 = _blocks(arm, x1)
+    qd = z_pred[5:10]
+    da = np.linalg.solve(M1, tau - g1) - K1 @ qd - (u - K0 @ qd)
+    zc = z_pred + np.concatenate([TS**2 / 6 * da, TS / 2 * da, np.zeros(5)])
+    L = est.gain
+    expected = zc + L @ (x1 - zc[:10])
+    x_hat, d_hat, _ = est.correct_step(x1, E1, a1, b1, M1, g1, K=K1)
+    np.testing.assert_allclose(np.concatenate([x_hat, d_hat]), expected, rtol=1e-10, atol=1e-12)
+    # without K (and after correct/predict) no correction: the step model's prediction
+    est2 = KalmanEstimator(TS, EstimatorSettings(initial_d=0.0))
+    est2.correct_step(x0, E0, a0, b0, M0, g0, K=K0)
+    est2.predict_applied(u, tau, M0, g0 - M0 @ d0, tau_max, d0, E0, a0, b0)
+    z2 = np.concatenate(est2.correct_step(x1, E1, a1, b1, M1, g1)[:2])
+    np.testing.assert_allclose(z2, z_pred + L @ (x1 - z_pred[:10]), rtol=1e-10, atol=1e-12)
+    assert np.abs(da).max() > 1e-3  # the correction is not nothing here
+
+
+def test_with_the_nominal_arm_the_disturbance_is_the_model_step_remainder():
+    # The controller's arm is the plant: the only "disturbance" is the frozen step model's own
+    # error (measured here along the run, against the plant's next state). The controller's
+    # estimate, whose prediction is corrected for the model's step, stays far below it.
+    from pathlib import Path
+
+    from mpcarm.control import MPC
+    from mpcarm.problem import load_problem
+
+    p = load_problem(Path(__file__).resolve().parents[1] / "problems" / "paper_demo.toml")
+    arm = Arm(p.controller_arm())
+    plant = Plant(arm, p.Ts, p.simulation.substeps)
+    ref = p.make_reference(arm)
+    ctrl = MPC(arm, horizon=p.horizon, Ts=p.Ts, weights=p.weights, estimator=EstimatorSettings())
+    x = ref.x0.copy()
+    frozen, estimated = [], []
+    for k in range(len(ref) - 1):
+        r = ctrl.step(x, ref.window(k, p.horizon))
+        x1, _ = plant.step(x, r.tau)
+        M, g, K, E, p1, _ = _blocks(arm, x)
+        frozen.append(np.linalg.solve(p1, x1[5:] - E @ x[5:] - p1 @ r.u))
+        estimated.append(ctrl.d_hat.copy())
+        x = x1
+    frozen, estimated = np.abs(np.array(frozen)).max(), np.abs(np.array(estimated)[5:]).max()
+    assert frozen > 1e-2  # the step model's error under the motion (rad/s^2)
+    assert estimated < 0.02 * frozen, (estimated, frozen)
+
+
+def test_the_default_random_walk_follows_the_noise():
+    from mpcarm.control.estimation import DISTURBANCE_SCALE, default_process_d
+
+    assert EstimatorSettings().process_d is None
+    assert KalmanEstimator(TS).process_d == pytest.approx(DISTURBANCE_SCALE**2 * TS / 1e-4)
+    est = KalmanEstimator(TS, EstimatorSettings(noise_q=1e-4, noise_qd=1e-3))
+    assert est.process_d == pytest.approx(default_process_d(1e-3, TS)) and est.process_d < KalmanEstimator(TS).process_d
+    assert KalmanEstimator(TS, EstimatorSettings(process_d=2e-3)).process_d == 2e-3  # a value of one's own
+    assert not KalmanEstimator(TS, EstimatorSettings(initial_d=0.0)).starting
+    assert not KalmanEstimator(TS, EstimatorSettings(disturbance="none")).starting
+    assert KalmanEstimator(TS).starting
+    for name, value in [("initial_d", -1.0), ("initial_d", np.inf), ("initial_d", 1e7), ("initial_d", "1"),
+                        ("process_d", 0.0)]:
+        with pytest.raises(ParameterError) as info:
+            EstimatorSettings(**{name: value})
+        assert info.value.field == name
+
+
+def test_problem_file_keys_of_the_start_and_the_random_walk(tmp_path):
+    from pathlib import Path
+
+    from mpcarm import ProblemFileError
+    from mpcarm.problem import load_problem
+
+    root = Path(__file__).resolve().parents[1]
+    text = (root / "problems" / "paper_demo.toml").read_text().replace("arms/default.toml", "default")
+    f = tmp_path / "p.toml"
+    f.write_text(text)
+    assert load_problem(f).estimator == EstimatorSettings()  # process_d from the noise, the start on
+    f.write_text(text + "\n[estimator]\ninitial_d = 0\nprocess_d = 0.002\n")
+    est = load_problem(f).estimator
+    assert est.initial_d == 0.0 and est.process_d == 0.002
+    f.write_text(text.replace("\npayload = 0.0", "\npayload = 0.0\nnoise_q = 1e-4\nnoise_qd = 1e-3"))
+    est = load_problem(f).estimator
+    assert est.noise_qd == 1e-3 and est.process_d is None  # the default follows the simulation's noise
+    f.write_text(text + "\n[estimator]\ninitial_d = -1.0\n")
+    with pytest.raises(ProblemFileError, match="estimator.initial_d"):
+        load_problem(f)
