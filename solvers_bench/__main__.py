@@ -54,7 +54,7 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("results_dir", metavar="results")
     add_results_options(rp, "bench")
     s = sub.add_parser("study", help="parallel studies (no timing)")
-    s.add_argument("name", choices=["constrained-vs-unconstrained"])
+    s.add_argument("name", choices=["constrained-vs-unconstrained", "estimator-class"])
     s.add_argument("--quick", action="store_true")
     s.add_argument("--scheduler", help="address of a Dask distributed scheduler (default: a local process pool)")
     s.add_argument("--out", default="study_results")
@@ -172,6 +172,25 @@ def _realtime(args: argparse.Namespace, command: str) -> int:
     return 0
 
 
+def _estimator_class(args: argparse.Namespace, command: str) -> int:
+    from solvers_bench.study_estimator import main_estimator_class
+
+    if args.scheduler or args.backends or args.mc_samples is not None:
+        raise UserError("study estimator-class takes --quick, --out, --problems, --max-steps and --results only")
+    out = Path("estimator_class_results" if args.out == "study_results" else args.out)  # not the other study's
+    report = main_estimator_class(out, args.quick, args.problems, args.max_steps, command)
+    print(report)
+    if args.results:  # the report under the run's command and machine
+        from solvers_bench.micro import machine_info
+        from solvers_bench.results_md import from_report, write_result
+
+        name = "estimator_class" if args.results_name == "study" else args.results_name  # not the other study's
+        path = write_result(name, "The disturbance estimator over a class of plants", command,
+                            from_report(report.read_text()), machine_info(), args.results)
+        print(f"written {path}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit status."""
     argv = sys.argv[1:] if argv is None else argv
@@ -197,6 +216,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(report)
                 _write_results(args, res, report, "Solver benchmark: closed loop and open loop", ("Plots",))
             return 0
+        if args.cmd == "study" and args.name == "estimator-class":
+            return _estimator_class(args, command)
         if args.cmd == "study":
             from solvers_bench.study import main_study
 

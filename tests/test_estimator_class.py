@@ -1,0 +1,58 @@
+"""The default estimator does not make tracking worse: members of the class of docs/results/estimator_class.md.
+
+Each member is a shipped problem file with its ``[simulation]`` changed (an unknown payload, a
+plant mass scale, measurement noise), run with the estimator a problem file gives by default and
+with ``disturbance = "off"`` (the paper's controller), through the study's own run
+(:func:`solvers_bench.study_estimator.run_one`). The comparison is of the two runs, no figure is
+written here: the estimator's worst error of the whole run (the first hold counting like any other
+part) is at most the one without it, and without noise its after-motion offset (0.3 s after the
+motion) is within the target of the offset-free tests (:data:`AFTER_TARGET_MM`).
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from solvers_bench.study_estimator import AFTER_TARGET_MM, run_one
+
+MEMBERS = {
+    "issue": ("paper_demo", 0.25, 1.1, 1e-4),  # the payload and mass error with noise, the filter told the noise
+    "heavy": ("paper_demo", 0.5, 1.2, 0.0),  # the heaviest payload and mass error, no noise
+    "mass": ("paper_demo", 0.0, 0.9, 1e-4),  # a mass error alone, with noise
+    "shipped": ("paper_demo_payload", 0.25, 1.0, 0.0),  # the shipped payload demo as it stands
+}
+
+
+def _run(problem: str, payload: float, scale: float, noise: float, estimator: str) -> dict:
+    row = run_one({"run": f"{problem}-{estimator}", "problem": problem, "solver": "", "payload": payload,
+                   "mass_scale": scale, "noise_q": noise, "seed": 1, "estimator": estimator})
+    assert row["status"] == "ok", row
+    return row
+
+
+@pytest.fixture(scope="module")
+def runs() -> dict[str, dict[str, dict]]:
+    """Every member's two runs (on, off), run once for the module."""
+    return {name: {est: _run(*member, est) for est in ("on", "off")} for name, member in MEMBERS.items()}
+
+
+@pytest.mark.parametrize("name", sorted(MEMBERS))
+def test_the_estimator_does_not_make_the_worst_error_larger(runs: dict, name: str) -> None:
+    on, off = runs[name]["on"], runs[name]["off"]
+    assert on["cartesian_max_mm"] <= off["cartesian_max_mm"], (name, on, off)
+    assert on["cartesian_rms_mm"] <= off["cartesian_rms_mm"], (name, on, off)
+
+
+@pytest.mark.parametrize("name", sorted(n for n, m in MEMBERS.items() if m[3] == 0.0))
+def test_without_noise_the_after_motion_offset_is_removed(runs: dict, name: str) -> None:
+    on, off = runs[name]["on"], runs[name]["off"]
+    assert on["after_motion_mm"] <= AFTER_TARGET_MM < off["after_motion_mm"], (name, on, off)
+
+
+@pytest.mark.slow
+def test_the_fast_move_with_the_heaviest_member_and_its_constrained_solver() -> None:
+    """limits_fast_move (clarabel, torque-limited base) with 0.5 kg and masses x1.2: the member whose
+    offset settles last after the motion."""
+    on, off = (_run("limits_fast_move", 0.5, 1.2, 0.0, est) for est in ("on", "off"))
+    assert on["cartesian_max_mm"] <= off["cartesian_max_mm"], (on, off)
+    assert on["after_motion_mm"] <= AFTER_TARGET_MM, on
