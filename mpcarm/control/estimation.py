@@ -356,6 +356,35 @@ def _blocks_change(E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray, Eg: np.nda
 
 
 @njit(cache=True)
+def _spd_solve(M: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``M^-1 b`` for a small symmetric positive definite M (Cholesky, no allocation beyond the factor)."""
+    n = b.shape[0]
+    Lc = np.zeros((n, n))
+    for j in range(n):
+        v = M[j, j]
+        for k in range(j):
+            v -= Lc[j, k] * Lc[j, k]
+        if not v > 0.0:  # not positive definite (or NaN): the general solve says so
+            return np.linalg.solve(M, b)
+        Lc[j, j] = math.sqrt(v)
+        for i in range(j + 1, n):
+            w = M[i, j]
+            for k in range(j):
+                w -= Lc[i, k] * Lc[j, k]
+            Lc[i, j] = w / Lc[j, j]
+    x = b.copy()
+    for i in range(n):
+        for k in range(i):
+            x[i] -= Lc[i, k] * x[k]
+        x[i] /= Lc[i, i]
+    for i in range(n - 1, -1, -1):
+        for k in range(i + 1, n):
+            x[i] -= Lc[k, i] * x[k]
+        x[i] /= Lc[i, i]
+    return x
+
+
+@njit(cache=True)
 def _within_step(z_pred: np.ndarray, M: np.ndarray, g: np.ndarray, K: np.ndarray, mem: np.ndarray,
                  Ts: float) -> np.ndarray:
     """The prediction ``z_pred`` with the change of the model's own dynamics within the last step.
@@ -373,7 +402,7 @@ def _within_step(z_pred: np.ndarray, M: np.ndarray, g: np.ndarray, K: np.ndarray
     rhs = np.empty(n)
     for i in range(n):
         rhs[i] = mem[n, i] - g[i]
-    a = np.linalg.solve(M, rhs)  # M^-1 (tau_k - g)
+    a = _spd_solve(M, rhs)  # M^-1 (tau_k - g)
     z = z_pred.copy()
     for i in range(n):
         s = a[i] - mem[n + 1, i]
@@ -906,19 +935,23 @@ class KalmanEstimator:
             ``tau = M v + g_plan`` in the plan's variables ``v = u + d``), else ``g`` itself.
         """
         shift = shift and self._input
-        Kk = self._no_K if K is None else K
-        within = self._within and K is not None
+        if K is None:
+            Kk, within = self._no_K, False
+        else:
+            Kk, within = K, self._within
         tol = self.settings.gain_tol
+        P = self._P_start
         done = False
         if self._L is not None and self._z_pred is not None and self._blocks_g is not None:
             z, g_plan, starting, done = _measurement_step(
                 E, phi1, phi2, y, self._z_pred, self._L, self._C, *self._blocks_g, tol, M, g, shift, Kk, self._mem,
-                within, self.Ts, self._start_cov(), self._r, self._P_start is not None)
+                within, self.Ts, self._no_K if P is None else P, self._r, P is not None)
         if not done:
             self._start(y)
             self._solve_gain(*_kernel.model_matrices(E, phi1, phi2))
+            P = self._P_start
             z, g_plan, starting = _update(self._z_pred, y, self._L, self._C, M, g, shift, Kk, self._mem, within,
-                                          self.Ts, self._start_cov(), self._r, self._P_start is not None, tol)
+                                          self.Ts, self._no_K if P is None else P, self._r, P is not None, tol)
         self._K_kept = K is not None
         self._within = False
         return (*self._corrected(z, y, starting), g_plan)
@@ -972,8 +1005,9 @@ class KalmanEstimator:
         ``M^-1 (clip(tau, +-tau_max) - g) - shift`` instead of ``u`` (anti-windup: with the
         planned move the saturation looks like a disturbance). Vectors (5,), M (5, 5).
         """
+        P = self._P_start
         z_pred = _predict_applied(self._last_state(), u, tau, M, g, tau_max, shift, E, phi1, phi2, self._input,
-                                  self._mem, self._start_cov(), self._q, self._P_start is not None)
+                                  self._mem, self._no_K if P is None else P, self._q, P is not None)
         if math.isnan(z_pred[0]):
             for name, a in (("u", u), ("tau", tau), ("M", M), ("g", g), ("E", E), ("phi1", phi1), ("phi2", phi2)):
                 if not _validate.all_finite(a):
