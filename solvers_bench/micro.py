@@ -216,7 +216,7 @@ def markdown(results: dict) -> str:
                            for n, r in results.get("qr_step_estimator", {}).items())
         + ". *On a run*: along the states of a closed-loop run of the paper demo, in order (the plain rows: "
         "random states near a pose). *With the estimator*: the problem files' default `[estimator]` (a "
-        "steady-state Kalman filter with an input disturbance, docs/mpc.md), whose gain is solved again "
+        "Kalman filter with an input disturbance, docs/mpc.md), whose steady-state gain is solved again "
         "when the model has moved (at random states it would be solved at every step); compare it with "
         "the row on the same run.",
         "",

@@ -254,7 +254,7 @@ def write_study_report(out: Path) -> Path:
     if est:
         md += ["", "## What estimation buys", "",
                "Each controller with the disturbance estimator off (the paper's: the raw measurement) and on "
-               "(`[estimator] disturbance = \"input\"`, the default: a steady-state Kalman filter with an input "
+               "(`[estimator] disturbance = \"input\"`, the default: a Kalman filter with an input "
                f"disturbance, docs/mpc.md). *payload*: 0.25 kg unknown to the controller; *noise*: {NOISE_Q:g} rad "
                f"and {10 * NOISE_Q:g} rad/s of measurement noise, which the filter is told. After-motion error: the "
                "largest Cartesian error from 0.3 s after the motion to the end of the run. Chatter: RMS over the "

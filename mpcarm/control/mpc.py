@@ -147,10 +147,11 @@ class MPC:
         (relative) from the one it was solved for (:class:`~mpcarm.control.terminal.TerminalWeight`);
         0 solves the step's own DARE at every step.
     estimator : EstimatorSettings, optional
-        Estimate the state and a disturbance from the measurements with a steady-state Kalman
-        filter (:mod:`mpcarm.control.estimation`) and plan from the estimate, offset-free: an
-        input disturbance ``d`` enters every stage as ``c = B d`` with the input target
-        ``u_ref = -d``; an output offset ``d_y`` shifts the references by ``-d_y``. None (default):
+        Estimate the state and a disturbance from the measurements with a Kalman filter
+        (:mod:`mpcarm.control.estimation`: time-varying at the start, then steady-state; its
+        prediction corrected for the model's change within the step) and plan from the estimate,
+        offset-free: an input disturbance ``d`` enters every stage as ``c = B d`` with the input
+        target ``u_ref = -d``; an output offset ``d_y`` shifts the references by ``-d_y``. None (default):
         the measured state, as in the paper. The input variant is solved in the variables
         ``v = u + d`` (Notes).
     prediction : {"frozen", "ltv"}
