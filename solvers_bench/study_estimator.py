@@ -184,7 +184,7 @@ def write_report(out: Path, grid: Grid) -> Path:
     after_ok = [p for p in quiet if _f(p["on"], "after_motion_mm") <= AFTER_TARGET_MM]
     mm = lambda v: f"{v:.4f}"  # noqa: E731
     md = ["# The disturbance estimator over a class of plants", "",
-          "The class: payload {', '.join(f'{x:g}' for x in grid.payloads)} kg unknown to the "
+          f"The class: payload {', '.join(f'{x:g}' for x in grid.payloads)} kg unknown to the "
           f"controller; plant masses and inertias scaled by {', '.join(f'{x:g}' for x in grid.mass_scales)}; "
           f"measurement noise {', '.join(f'{x:g}' for x in grid.noises)} rad on the angles and ten times that in "
           f"rad/s on the speeds ({grid.seeds} noise seed(s) per noisy member on the qr paths, "
