@@ -99,16 +99,16 @@ of the filter Riccati equation (:func:`mpcarm.control.terminal.dare`, the compil
 algorithm) makes a step two small products (:meth:`KalmanEstimator.correct`,
 :meth:`KalmanEstimator.predict`) instead of a covariance update. The model changes every step,
 but slowly and little: ``A`` differs from the double integrator's by ``K Ts`` with
-``K = M^-1 N`` proportional to the joint speeds, and the gain's relative change is about six times the
-largest change of ``A`` (measured on the paper's demo path). The gain is solved at the first
-:meth:`correct` after construction or :meth:`reset` and again only when the step's model has
-moved from the one the gain was solved for by more than ``gain_tol`` (relative, largest entry):
-``max(||A - A_g||_max / ||A_g||_max, ||B - B_g||_max / ||B_g||_max) > gain_tol``. On the shipped
-runs the model moves by a few tenths of a per cent over a whole run, and the default
-``gain_tol = 1e-3`` (the gain within a fraction of a per cent of the model's own) solves the gain at a few
-per cent of the steps; :attr:`KalmanEstimator.solves` counts the solves. A solve costs far more
-than a step of the filter, so a run that cannot afford one inside a period should raise
-``gain_tol``.
+``K = M^-1 N`` proportional to the joint speeds, and the gain's relative change is about six
+times the largest change of ``A`` (measured on the paper's demo path). The gain is solved at
+the first :meth:`correct` after construction or :meth:`reset` and again only when the step's
+model has moved from the one the gain was solved for by more than ``gain_tol`` (relative,
+largest entry): ``max(||A - A_g||_max / ||A_g||_max, ||B - B_g||_max / ||B_g||_max) > gain_tol``.
+On the shipped runs the model moves by a few tenths of a per cent over a whole run, and the
+default ``gain_tol = 1e-3`` (the gain within a fraction of a per cent of the model's own) solves
+the gain at a few per cent of the steps; :attr:`KalmanEstimator.solves` counts the solves. A
+solve costs far more than a step of the filter, so a run that cannot afford one inside a period
+should raise ``gain_tol``.
 
 **Use in the controller.** At step k, with the model ``(A, B)`` evaluated at the measured state:
 
