@@ -215,6 +215,16 @@ def format_summary(summary: dict[str, Any], files: dict[str, Path] | None = None
     add("torque limit", "tau_limit_excess", fmt=lambda v: _limit(v, "N m", "planned, saturated"))
     add("speed limit", "qd_limit_excess", fmt=lambda v: _limit(v, "rad/s", "plant"))
     add("position limit", "q_limit_excess", fmt=lambda v: _limit(v, "rad", "plant"))
+    if s.get("du_limit_excess") is not None:
+        add("rate limit", "du_limit_excess", fmt=lambda v: _limit(v, "rad/s^2 per step", "applied moves"))
+    if isinstance(s.get("soft_limit_bends"), list):
+        bends = s["soft_limit_bends"]
+        text = "; ".join(f"{b['group']} joint {b['joint']} by {_g(b['max_excess'])} {b['unit']} for "
+                         f"{_g(b['duration_s'])} s from {_g(b['first_s'])} s" for b in bends) or "none"
+        if isinstance(s.get("soft_steps"), dict) and s.get("soft_mode") == "exact":
+            st = s["soft_steps"]
+            text += f" (steps held by the hard version {st['held']}, bent {st['bent']})"
+        rows.append(("soft limits bent", text))
     if isinstance(s.get("step_ms"), dict):
         st = s["step_ms"]
         text = ", ".join(f"{k} {_g(st[k])}" for k in ("median", "p99", "max") if k in st) + " ms"

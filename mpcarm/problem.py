@@ -19,7 +19,7 @@ from mpcarm.arm.arm import Arm
 from mpcarm.arm.parameters import NJ, ArmParameters
 from mpcarm.control.estimation import DISTURBANCES, NOISE_MAX, EstimatorSettings
 from mpcarm.control.ltv import PREDICTIONS
-from mpcarm.control.settings import GROUPS, LimitSettings, Weights
+from mpcarm.control.settings import GROUPS, SOFT_MODES, LimitSettings, Weights
 from mpcarm.control.terminal import TERMINALS
 from mpcarm.exceptions import MpcarmError, ParameterError, PathError, ProblemFileError
 from mpcarm.references import (
@@ -370,6 +370,7 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
             soft_l1=lt.number("soft_l1", 10.0, lo=0.0, strict_lo=True),
             soft_l2=lt.number("soft_l2", 0.1, lo=0.0, strict_lo=True),
             margin=lt.number("margin", 0.005, lo=0.0, hi=0.49),
+            soft_mode=lt.string("soft_mode", "exact", choices=SOFT_MODES),
         )
         limits.resolved(arm)
     except ParameterError as exc:  # not expected after the checks above; named all the same

@@ -26,7 +26,7 @@ from scipy.linalg import lapack
 from mpcarm import _validate
 from mpcarm.arm.arm import Arm
 from mpcarm.arm.parameters import NJ
-from mpcarm.control import _kernel, safeguard
+from mpcarm.control import _kernel, safeguard, soft
 from mpcarm.control.constraints import limit_groups
 from mpcarm.control.estimation import EstimatorSettings, KalmanEstimator
 from mpcarm.control.linear_like import NX
@@ -38,7 +38,7 @@ from mpcarm.exceptions import FormulationWarning, ParameterError
 from mpcarm.qp import FORMULATIONS, QP, Layout, StageProblem, make_builder
 from mpcarm.qp import _kernel as qp_kernel
 from mpcarm.solvers import get_backend
-from mpcarm.solvers.base import Backend, SolverSettings
+from mpcarm.solvers.base import Backend, Solution, SolverSettings
 from mpcarm.solvers.qr_ import QRBackend
 
 __all__ = ["FALLBACK_CLIPPED", "FALLBACK_SHIFTED", "MPC", "StepResult", "Weights"]
@@ -80,6 +80,13 @@ class StepResult:
         Set when the step used a solve that a deadline stopped early (the backend's best feasible
         iterate, status ``"solved_inaccurate"``; ``MPC(time_budget=...)`` on a backend with
         deadlines): what stopped it and what was used. Empty otherwise.
+    soft_limits : str
+        What the step did with its soft limit groups (:mod:`mpcarm.control.soft`): ``""`` no slack
+        came out positive (or there are none); ``"held"`` the soft solve bent a limit that the
+        step's hard version keeps, and its plan was used (``soft_mode = "exact"``); ``"bent"``
+        the plan bends a soft limit (the hard version infeasible or failed, or ``"penalty"``).
+    soft_detail : str
+        For ``"bent"`` in the exact mode: why the hard version's plan was not used.
     """
 
     tau: np.ndarray
@@ -94,6 +101,8 @@ class StepResult:
     iterations: int | None = None
     fallback_reason: str = ""
     deadline_reason: str = ""
+    soft_limits: str = ""
+    soft_detail: str = ""
 
     @property
     def fallback(self) -> bool:
@@ -272,6 +281,13 @@ class MPC:
             self.builder = make_builder(self.formulation, self.layout, time_varying=ltv)
             self.builder.want_ls = self.backend.needs_square_root_form
             self.builder.want_dense = self.backend.uses_dense_form
+        self._hard: soft.HardVersion | None = None  # the exact soft mode's hard version
+        self._slack_tol = None
+        if self.builder is not None and self.builder.ns:
+            self._slack_tol = soft.slack_tolerance(self.builder)
+            if self.limits.soft_mode == "exact":
+                self._hard = soft.HardVersion(self.builder, solver, settings, self.builder.want_ls,
+                                              self.builder.want_dense)
         self.reset()
 
     def reset(self) -> None:
@@ -292,6 +308,9 @@ class MPC:
         if self.layout.terminal_cost:
             self._terminal = TerminalWeight(self.weights.qy, self.weights.qu, self._r_du, self._terminal_tol)
         self._x_lin: np.ndarray | None = None  # "ltv": the states x_{k+1..k+N-1} the last plan predicted
+        if self._hard is not None:
+            self._hard.reset()
+        self._hard_last = False  # the last step used the hard version's plan
 
     def check_inputs(self, x: object, w: object) -> tuple[np.ndarray, np.ndarray]:
         """Validate a state (10,) and a reference window (N, 5)."""
@@ -473,11 +492,47 @@ class MPC:
             self._set_up = False  # set up again at the next step
             return None, safeguard.exception_rejection(exc)  # whatever the backend returned is not used
 
+    def _exact_soft(self, pb: StageProblem, qp: QP, sol: Solution, t_solve: float) -> tuple[Solution, str, str]:
+        """The exact soft mode on an accepted soft solution: ``(solution used, soft_limits, soft_detail)``."""
+        hv = self._hard
+        if not hv.bends(qp, sol.x):
+            self._hard_last = False
+            return sol, "", ""
+        left = None
+        if self.time_budget is not None:
+            left = self.time_budget - (time.perf_counter() - t_solve)
+            if left <= 0:
+                self._hard_last = False
+                return sol, soft.BENT, "no time left for the hard version"
+        if self._hard_last and hv.last is not None and self.use_warm_start:
+            warm = (self._shifted(hv.last[0]), hv.last[1])  # the shifted previous hard plan
+        else:
+            warm = hv.warm_from_soft(sol.x, sol.y) if self.use_warm_start else None
+        hqp, hsol, rej = hv.solve(pb, warm, left, self.check_kkt)
+        if rej is not None:  # the limits cannot all be kept: the soft plan, and the base weights from now on
+            self._hard_last = False
+            hv.lower_weights()
+            return sol, soft.BENT, f"hard version: {rej.detail}"
+        self._hard_last = True
+        hv.raise_weights(hsol.y, qp)  # the soft QP's optimum is now the hard plan
+        z, y = hv.lift(qp, hsol.x, hsol.y)
+        it = None if sol.iterations is None and hsol.iterations is None else \
+            (sol.iterations or 0) + (hsol.iterations or 0)
+        used = Solution(status=hsol.status, x=z, y=y, obj=hsol.obj, iterations=it,
+                        setup_time=sol.setup_time + hsol.setup_time, solve_time=sol.solve_time + hsol.solve_time,
+                        raw={"soft": sol.raw, "hard": hsol.raw}, deadline=hsol.deadline)
+        return used, soft.HELD, ""
+
     def _step_qp(self, pb: StageProblem, t0: float, t1: float) -> StepResult:
         qp = self.builder.update(pb)
         self.last_qp = qp
         t2 = time.perf_counter()
         sol, rejection = self._solve(qp)
+        soft_limits, soft_detail = "", ""
+        if rejection is None and self._hard is not None:
+            sol, soft_limits, soft_detail = self._exact_soft(pb, qp, sol, t2)
+        elif rejection is None and self._slack_tol is not None and np.any(soft.slacks(qp, sol.x) > self._slack_tol):
+            soft_limits = soft.BENT
         t3 = time.perf_counter()
         if rejection is not None and self.strict:
             safeguard.raise_for(rejection, self.solver, self.k)
@@ -495,6 +550,7 @@ class MPC:
         else:
             status, V = self._fallback(pb)
             self._z, self._y = None, None
+            self._hard_last = False
             self._x_lin = None  # the frozen model at the next step
         tau = pb.M[0] @ V[:NJ] + pb.g[0]
         if self.prediction != "ltv" or rejection is not None:
@@ -513,6 +569,7 @@ class MPC:
             iterations=sol.iterations if sol is not None else None,
             fallback_reason="" if rejection is None else rejection.detail,
             deadline_reason=sol.deadline if rejection is None else "",
+            soft_limits=soft_limits, soft_detail=soft_detail,
         )
 
     def _fallback(self, pb: StageProblem) -> tuple[str, np.ndarray]:

@@ -19,6 +19,10 @@ from mpcarm.exceptions import ParameterError
 GROUPS = ("torque", "velocity", "position", "du")
 """Constraint groups, in the order their rows appear in the QP."""
 
+SOFT_MODES = ("exact", "penalty")
+"""How soft groups are solved (:mod:`mpcarm.control.constraints`): ``"exact"`` keeps them whenever their hard
+version can be kept; ``"penalty"`` is the slack penalty alone."""
+
 
 @dataclass(frozen=True)
 class Weights:
@@ -67,7 +71,12 @@ class LimitSettings:
     soft : dict
         Group name -> soft (True) or hard (False).
     soft_l1, soft_l2 : float
-        Penalty weights ``rho1`` (linear) and ``rho2`` (quadratic) of the slacks.
+        Penalty weights ``rho1`` (linear) and ``rho2`` (quadratic) of the slacks (``rho1``: the
+        starting value of the exact mode, which raises it where needed).
+    soft_mode : {"exact", "penalty"}
+        ``"exact"`` (default): a soft group is kept exactly whenever its hard version is feasible
+        (the penalty made exact by the multipliers, :mod:`mpcarm.control.soft`); ``"penalty"``: the
+        slack penalty alone, at the fixed ``rho1`` (bends where the multipliers exceed it).
     margin : float
         Back-off of the state limits in the QP, a fraction (0 <= margin < 0.5).
     """
@@ -84,6 +93,7 @@ class LimitSettings:
     soft_l1: float = 10.0
     soft_l2: float = 0.1
     margin: float = 0.005
+    soft_mode: str = "exact"
 
     def __post_init__(self) -> None:
         for name in ("torque", "velocity", "position"):
@@ -119,6 +129,9 @@ class LimitSettings:
         if not 0.0 <= margin < 0.5:
             raise ParameterError("limits.margin", f"must lie in [0, 0.5), got {margin}", margin)
         object.__setattr__(self, "margin", margin)
+        if not isinstance(self.soft_mode, str) or self.soft_mode not in SOFT_MODES:
+            raise ParameterError("limits.soft_mode", f"must be one of {SOFT_MODES}, got {self.soft_mode!r}",
+                                 self.soft_mode)
         for name in ("soft_l1", "soft_l2"):
             v = number(f"limits.{name}", getattr(self, name))
             if not np.isfinite(v) or v <= 0:

@@ -24,11 +24,11 @@ BUILDERS: dict[str, type[Builder]] = {"condensed": CondensedBuilder, "sparse": S
 """One builder per formulation."""
 
 
-def make_builder(formulation: str, layout: Layout, time_varying: bool = False) -> Builder:
-    """The builder of ``formulation`` (``"condensed"`` or ``"sparse"``) for ``layout``."""
+def make_builder(formulation: str, layout: Layout, time_varying: bool = False, hard: bool = False) -> Builder:
+    """The builder of ``formulation`` (``"condensed"`` or ``"sparse"``) for ``layout`` (``hard``: every group hard)."""
     if formulation not in BUILDERS:
         raise ParameterError("formulation", f"must be one of {FORMULATIONS}, got {formulation!r}", formulation)
-    return BUILDERS[formulation](layout, time_varying=time_varying)
+    return BUILDERS[formulation](layout, time_varying=time_varying, hard=hard)
 
 
 __all__ = [

@@ -74,6 +74,10 @@ class Builder:
         Horizon, weights and limit groups.
     time_varying : bool
         Accept problems whose stages differ (the sparse form only).
+    hard : bool
+        Build every limit group of the layout as hard (no slacks): the *hard version* of the layout's
+        problem, which the controller solves when a soft group's slack comes out positive
+        (:mod:`mpcarm.control.soft`).
 
     Attributes
     ----------
@@ -90,7 +94,7 @@ class Builder:
     formulation: ClassVar[str] = ""
     supports_time_varying: ClassVar[bool] = False
 
-    def __init__(self, layout: Layout, time_varying: bool = False) -> None:
+    def __init__(self, layout: Layout, time_varying: bool = False, hard: bool = False) -> None:
         if not isinstance(layout, Layout):
             raise ParameterError("layout", f"must be a Layout, got {type(layout).__name__}", layout)
         if time_varying and not self.supports_time_varying:
@@ -101,8 +105,10 @@ class Builder:
         self.N = N = layout.horizon
         self.qy2 = layout.qy**2
         self.qu2 = layout.qu**2
-        self.groups = layout.groups
-        self.soft_groups = layout.soft_groups
+        self.hard = bool(hard)
+        self.groups = tuple(type(g)(g.lower, g.upper, soft=False, l1=g.l1, l2=g.l2) for g in layout.groups) \
+            if self.hard else layout.groups
+        self.soft_groups = tuple(g for g in self.groups if g.soft)
         self.u_scale = self._input_scale(layout)
         nX = self._n_states()
         self.x_off, self.u_off = 0, nX
@@ -117,6 +123,28 @@ class Builder:
         self._off = self._buffer_offsets()
         self._one = np.ones(1)
         self._build_patterns()
+
+    # -- the slacks' linear weights --------------------------------------------------------
+    @property
+    def slack_l1(self) -> np.ndarray:
+        """The linear penalty of each slack (``ns``,; J per unit of violation), a copy.
+
+        The groups' ``l1`` unless :meth:`set_slack_l1` raised them.
+        """
+        return self._slack_l1.copy()
+
+    def set_slack_l1(self, l1: np.ndarray, qp: QP | None = None) -> None:
+        """New linear penalties of the slacks (``ns``,), for the next :meth:`update`; only q changes.
+
+        With ``qp`` (the QP this builder's last update returned) its q is changed in place too, so
+        that it is the QP of the new penalties.
+        """
+        l1 = np.asarray(l1, dtype=float)
+        if l1.shape != (self.ns,) or not np.all(np.isfinite(l1)) or np.any(l1 <= 0):
+            raise ParameterError("l1", f"must be {self.ns} finite penalties > 0", l1)
+        self._slack_l1[:] = l1
+        if qp is not None and self.ns:
+            qp.q[self.s_off:] = l1 / qp.scale
 
     # -- what a formulation defines --------------------------------------------------------
     def _input_scale(self, layout: Layout) -> float:
@@ -236,6 +264,9 @@ class Builder:
         self._P_buffer = np.empty(n_head + len(self.soft_groups))
         self._slack_l1 = np.repeat([g.l1 for g in self.soft_groups], NJ).astype(float)
         self._slack_l2 = np.array([g.l2 for g in self.soft_groups], dtype=float)
+        self.row_blocks = tuple(self._row_blocks)
+        """``(group or "dynamics" or "slack", first row, rows, soft)`` of the QP's row blocks, in order (a soft
+        group's block has twice its rows: ``a z - s <= hi``, then ``a z + s >= lo``)."""
         self.l = np.empty(self.m)
         self.u = np.empty(self.m)
         self.q = np.zeros(n)

@@ -23,6 +23,11 @@ from mpcarm.simulation import divergence
 from mpcarm.simulation.plant import Plant
 from mpcarm.solvers import Status
 
+BEND_TOLERANCE = {"velocity": 1e-3, "position": 1e-3, "du": 1e-6}
+"""What counts as a bent soft limit in :meth:`SimulationResult.soft_limit_bends`: rad/s, rad, rad/s^2 per step
+past the limit the QP enforces."""
+BEND_UNITS = {"velocity": "rad/s", "position": "rad", "du": "rad/s^2 per step"}
+
 
 def _atomic_write(path: FsPath, write: Any) -> None:
     """Write through a temporary file in the same folder, then rename over ``path``."""
@@ -63,6 +68,10 @@ class SimulationResult:
     integration_error : numpy.ndarray, shape (K,)
         Estimated local RK4 error per step (inf-norm of the state).
     reference : JointReference
+    u : numpy.ndarray, shape (K, 5)
+        The applied moves (the first move of each step's plan, rad/s^2), which the rate limit bounds.
+    soft_limits : numpy.ndarray of str, shape (K,)
+        Per step ``StepResult.soft_limits``: ``""``, ``"held"`` or ``"bent"`` (:mod:`mpcarm.control.soft`).
     """
 
     problem: Problem
@@ -91,6 +100,8 @@ class SimulationResult:
     qps: list = field(default_factory=list)
     extra: dict[str, Any] = field(default_factory=dict)
     diverged: dict[str, Any] | None = None
+    u: np.ndarray | None = None
+    soft_limits: np.ndarray | None = None
 
     TIMING_PARTS = ("model", "build", "solve", "total")
 
@@ -107,6 +118,42 @@ class SimulationResult:
         lags its reference but stays on the path has a small deviation.
         """
         return self.problem.path.distance(self.y[:, :3])
+
+    def limit_excess(self) -> dict[str, np.ndarray]:
+        """Per step and joint, how far each soft-capable quantity is past the limit the QP enforces.
+
+        ``velocity``, ``position`` (K + 1, 5): the plant's speeds and angles against the QP's backed-off
+        bounds (:meth:`LimitSettings.qp_state_bounds`); ``du`` (K - 1, 5), when a rate limit is set: the
+        applied moves' change per step against ``du_max`` (the first move of a run has no bound).
+        Positive means past it, rad/s, rad, rad/s^2 per step.
+        """
+        lim = self.limits
+        qd_max, q_min, q_max = lim.qp_state_bounds()
+        out = {"velocity": np.abs(self.qd) - qd_max, "position": np.maximum(self.q - q_max, q_min - self.q)}
+        if lim.du_max is not None and self.u is not None:
+            out["du"] = np.abs(np.diff(self.u, axis=0)) - lim.du_max
+        return out
+
+    def soft_limit_bends(self) -> list[dict[str, Any]]:
+        """The soft limits the run bent: per soft group and joint past :data:`BEND_TOLERANCE` (:meth:`limit_excess`).
+
+        Each entry: ``group``, ``joint`` (1..5), ``max_excess`` and its ``unit``, ``duration_s`` (the
+        steps past the tolerance times Ts), ``first_s`` (the time of the first).
+        """
+        lim = self.limits
+        out = []
+        for group, exc in self.limit_excess().items():
+            if not lim.soft.get(group, False) or group not in lim.enabled():
+                continue
+            tol = BEND_TOLERANCE[group]
+            t = self.t[:len(exc)] if group != "du" else self.t[1:len(exc) + 1]
+            for j in range(NJ):
+                over = exc[:, j] > tol
+                if np.any(over):
+                    out.append({"group": group, "joint": j + 1, "max_excess": float(np.max(exc[:, j])),
+                                "unit": BEND_UNITS[group], "duration_s": float(np.sum(over) * self.problem.Ts),
+                                "first_s": float(t[np.argmax(over)])})
+        return out
 
     def summary(self) -> dict[str, Any]:
         """The run in numbers; the keys are documented in ``docs/simulation.md``."""
@@ -158,6 +205,12 @@ class SimulationResult:
             "step_ms_parts": parts,
             "deadline_misses": int(np.sum(self.step_times[:, 3] > self.problem.Ts)),
             "fallbacks": int(self.fallbacks),
+            "du_limit_excess": (float(np.max(np.abs(np.diff(self.u, axis=0)) - lim.du_max))
+                                if lim.du_max is not None and self.u is not None and len(self.u) > 1 else None),
+            "soft_mode": lim.soft_mode,
+            "soft_limit_bends": self.soft_limit_bends(),
+            "soft_steps": ({k: int(np.sum(self.soft_limits == k)) for k in ("held", "bent")}
+                           if self.soft_limits is not None else None),
             "inaccurate": int(np.sum(self.status == Status.SOLVED_INACCURATE.value)),
             "deadline_stops": int(self.deadline_stops),
             "iterations": ({"median": float(np.median(self.iterations)), "max": int(np.max(self.iterations))}
@@ -181,9 +234,12 @@ class SimulationResult:
         arrays = {
             name: getattr(self, name)
             for name in ("t", "q", "qd", "q_ref", "qd_ref", "y", "y_ref", "tau_planned", "tau_applied",
-                         "step_times", "cost", "integration_error", "iterations")
+                         "step_times", "cost", "integration_error", "iterations", "u")
+            if getattr(self, name) is not None
         }
         arrays["status"] = self.status.astype("U32")
+        if self.soft_limits is not None:
+            arrays["soft_limits"] = self.soft_limits.astype("U8")
         npz, summ = out / "result.npz", out / "summary.json"
 
         def _npz(tmp: FsPath) -> None:
@@ -275,6 +331,8 @@ def simulate(
     cost = np.empty(K)
     err = np.empty(K)
     status = np.empty(K, dtype="U32")
+    moves = np.empty((K, NJ))
+    soft_limits = np.empty(K, dtype="U8")
     iterations = np.full(K, -1, dtype=np.int64)
     deadline_stops = 0
     t_wall = time.perf_counter()
@@ -295,6 +353,8 @@ def simulate(
         step_times[k] = [res.timings[p] for p in SimulationResult.TIMING_PARTS]
         cost[k] = res.cost
         status[k] = res.status
+        moves[k] = res.u
+        soft_limits[k] = res.soft_limits
         iterations[k] = -1 if res.iterations is None else res.iterations
         deadline_stops += bool(res.deadline_reason)
         if why:  # stop cleanly (docs/simulation.md): keep the step if its state is finite, else the ones before
@@ -305,6 +365,7 @@ def simulate(
             X, tau_planned, tau_applied = X[: K + 1], tau_planned[:K], tau_applied[:K]
             step_times, cost, status, iterations, err = (step_times[:K], cost[:K], status[:K], iterations[:K],
                                                          err[:K])
+            moves, soft_limits = moves[:K], soft_limits[:K]
             break
     wall = time.perf_counter() - t_wall
 
@@ -317,4 +378,5 @@ def simulate(
         step_times=step_times, status=status, cost=cost, integration_error=err, reference=reference,
         limits=limits, wall_time=wall, fallbacks=int(np.sum(np.char.startswith(status, "fallback"))),
         deadline_stops=deadline_stops, iterations=iterations, formulation=ctrl.formulation, qps=qps, diverged=diverged,
+        u=moves, soft_limits=soft_limits,
     )
