@@ -54,7 +54,7 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("results_dir", metavar="results")
     add_results_options(rp, "bench")
     s = sub.add_parser("study", help="parallel studies (no timing)")
-    s.add_argument("name", choices=["constrained-vs-unconstrained"])
+    s.add_argument("name", choices=["constrained-vs-unconstrained", "soft-limits"])
     s.add_argument("--quick", action="store_true")
     s.add_argument("--scheduler", help="address of a Dask distributed scheduler (default: a local process pool)")
     s.add_argument("--out", default="study_results")
@@ -196,6 +196,20 @@ def main(argv: list[str] | None = None) -> int:
                 report = write_report(res)
                 print(report)
                 _write_results(args, res, report, "Solver benchmark: closed loop and open loop", ("Plots",))
+            return 0
+        if args.cmd == "study" and args.name == "soft-limits":
+            from solvers_bench.study_soft import main_soft
+
+            report = main_soft(Path(args.out), args.quick, args.max_steps, command)
+            print(report)
+            if args.results:
+                from solvers_bench.micro import machine_info
+                from solvers_bench.results_md import from_report, write_result
+
+                name = "soft_limits" if args.results_name == "study" else args.results_name
+                path = write_result(name, "Soft limits: bend with the penalty alone and exact", command,
+                                    from_report(report.read_text()), machine_info(), args.results)
+                print(f"written {path}")
             return 0
         if args.cmd == "study":
             from solvers_bench.study import main_study

@@ -153,6 +153,7 @@ def _jobs(quick: bool) -> list[tuple[str, list[str]]]:
             ("solvers_bench", ["realtime", "--quick", "--out", "realtime_results_quick"]),
             ("solvers_bench", ["study", "constrained-vs-unconstrained", "--quick",
                                "--mc-samples", "1", "--out", "study_results_quick"]),
+            ("solvers_bench", ["study", "soft-limits", "--quick", "--out", "soft_results_quick"]),
             ("solvers_bench", ["run", "--quick", "--max-steps", "40", "--horizons", "5,10",
                                "--out", "bench_results_quick"]),
         ]
@@ -168,6 +169,7 @@ def _jobs(quick: bool) -> list[tuple[str, list[str]]]:
         ("solvers_bench.conditioning", []),
         ("solvers_bench", ["realtime", "--out", "realtime_results"]),
         ("solvers_bench", ["study", "constrained-vs-unconstrained", "--out", "study_results"]),
+        ("solvers_bench", ["study", "soft-limits", "--out", "soft_results"]),
         ("solvers_bench", ["run", "--out", "bench_results"]),
     ]
 
