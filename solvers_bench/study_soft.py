@@ -70,7 +70,7 @@ def _limits(p: Any, du: np.ndarray, mode: str) -> Any:
     return dc.replace(p.limits, du_max=du, soft=soft, soft_mode="penalty" if mode == "penalty" else "exact")
 
 
-def _diagnose(p: Any, ref: Any, N: int, solver: str, du: np.ndarray) -> dict[str, Any]:
+def _diagnose(p: Any, ref: Any, N: int, solver: str, du: np.ndarray, terminal: str) -> dict[str, Any]:
     """The penalty run again, the hard version solved at each step whose slacks are positive."""
     from mpcarm.arm.arm import Arm
     from mpcarm.control import MPC, soft
@@ -79,7 +79,7 @@ def _diagnose(p: Any, ref: Any, N: int, solver: str, du: np.ndarray) -> dict[str
     lim = _limits(p, du, "penalty")
     arm = Arm(p.controller_arm())
     ctrl = MPC(arm, horizon=N, Ts=p.Ts, weights=p.weights, solver=solver, limits=lim, estimator=p.estimator,
-               terminal=p.terminal)
+               terminal=terminal)
     plant = Plant(Arm(p.plant_arm()), p.Ts, p.simulation.substeps)
     hv = soft.HardVersion(ctrl.builder, solver, None, ctrl.builder.want_ls, ctrl.builder.want_dense)
     names = [f"{g.name} joint {a + 1}" for g in ctrl.builder.soft_groups for a in range(5)]
@@ -123,7 +123,8 @@ def run_case(case: dict[str, Any], max_steps: int | None) -> dict[str, Any]:
             row[mode] = {"fallbacks": s["fallbacks"], "excess": exc, "soft_steps": s["soft_steps"],
                          "cartesian_max_mm": s["cartesian_max_mm"], "step_median_ms": float(np.median(step)),
                          "step_p99_ms": float(np.percentile(step, 99)), "bends": s["soft_limit_bends"]}
-        row["diagnosis"] = _diagnose(p, ref, case["N"], case["solver"], du)
+        row["diagnosis"] = _diagnose(p, ref, case["N"], case["solver"], du, p.terminal)
+        row["diagnosis_no_terminal"] = _diagnose(p, ref, case["N"], case["solver"], du, "none")
     return row
 
 
@@ -176,16 +177,19 @@ def report(rows: list[dict[str, Any]]) -> str:
            "tolerance). *Sum / l1*: at the first such step with a feasible hard version, the sum over the horizon "
            "of the hard version's multipliers of the bent slack's rows, against the slack's `l1` (the penalty is "
            "exact only when `l1` exceeds it); *max / l1*: the largest single multiplier against `l1` (what one slack "
-           "per stage would have to exceed); *stages*: how many rows of that joint carry a multiplier.", "",
-           "| part | problem | N | du_max | steps bent | of them hard-feasible | first: step, slack | sum / l1 "
-           "| max / l1 | stages |", "|" + "---|" * 10]
+           "per stage would have to exceed); *stages*: how many rows of that joint carry a multiplier. The same "
+           "without the terminal cost (`terminal = \"none\"`, the paper's criterion) tells whether the terminal "
+           "cost's pull is what bends the limits.", "",
+           "| part | problem | N | du_max | terminal cost | steps bent | of them hard-feasible | first: step, slack "
+           "| sum / l1 | max / l1 | stages |", "|" + "---|" * 11]
     for r in rows:
-        d = r["diagnosis"]
-        f = d["first"]
-        first = ("-", "-", "-", "-") if f is None else (f"{f['step']}, {f['slack']}", f"{f['sum_over_l1']:.3g}",
-                                                        f"{f['max_over_l1']:.3g}", str(f["stages"]))
-        md.append(f"| {r['part']} | {r['problem']} | {r['N']} | {_du_text(r)} | {d['bent']} | {d['feasible']} | "
-                  + " | ".join(first) + " |")
+        for label, key in (("on", "diagnosis"), ("none", "diagnosis_no_terminal")):
+            d = r[key]
+            f = d["first"]
+            first = ("-", "-", "-", "-") if f is None else (f"{f['step']}, {f['slack']}", f"{f['sum_over_l1']:.3g}",
+                                                            f"{f['max_over_l1']:.3g}", str(f["stages"]))
+            md.append(f"| {r['part']} | {r['problem']} | {r['N']} | {_du_text(r)} | {label} | {d['bent']} | "
+                      f"{d['feasible']} | " + " | ".join(first) + " |")
     md += ["", "## What it costs", "",
            "The controller's full step (model, build, solve, the acceptance check), median and p99 over the run, "
            "one BLAS thread, the runs one after the other; the exact mode's steps held by the hard version pay a "

@@ -10,12 +10,16 @@ Groups (each per joint, each switchable):
 
 **Soft constraints.** A soft group gets one slack per joint, ``s >= 0``, shared by all the
 rows of that joint over the horizon (so it bounds the worst violation), relaxing both sides:
-``l - s <= a z <= u + s``. Its cost is the exact L1 penalty ``rho1 s`` plus a small quadratic
-``rho2 s^2 / 2`` that keeps the QP strictly convex in s. An L1 penalty is exact: when the hard
-problem is feasible and ``rho1`` exceeds the sum of the group's multipliers for that joint,
-the soft problem has the same solution with ``s = 0``; when it is not (the state starts
-outside a limit, a disturbance pushed it out), the QP stays feasible and the violation is the
-smallest the penalty allows.
+``l - s <= a z <= u + s``. Its cost is the L1 penalty ``rho1 s`` plus a small quadratic
+``rho2 s^2 / 2`` that keeps the QP strictly convex in s. The penalty alone is exact (the soft
+problem has the hard one's solution, ``s = 0``) only when ``rho1`` exceeds the *sum* of the hard
+problem's multipliers of that joint's rows over the horizon, which grows with N and with how hard
+the limit binds. So by default (``soft_mode = "exact"``, :mod:`mpcarm.control.soft`) a step whose
+slacks come out positive solves its hard version; where that is feasible its plan is used and the
+slacks' ``rho1`` are raised above its multipliers (q only), which makes the penalty exact for that
+step and the next. Where the hard version is infeasible (the state starts outside a limit, a
+disturbance pushed it there) the soft plan is used: the QP stays feasible and the violation is the
+smallest the penalty allows. ``soft_mode = "penalty"`` is the penalty alone.
 
 **Back-off.** The predictions freeze A over the horizon, so the plant's state after a step
 differs slightly from the predicted one. The state groups are therefore enforced with a
@@ -23,14 +27,12 @@ small margin inside the limits (``margin``: 0.5 % of ``qd_max`` and of the joint
 default), so that the *plant* stays within the true limits; torques need none, they are
 applied as planned. Summaries always report excesses against the true limits.
 
-Defaults: torque hard, the state groups and ``du`` soft,
-``rho1 = 10``, ``rho2 = 0.1``, in units of the criterion J per rad, rad/s or rad/s^2 of
-violation. For the penalty to be exact, ``rho1`` must exceed the constraints' multipliers,
-which scale with the output weights: with ``qy`` about 1 they stay below a few units (a
-tracking error of 0.1 rad over a 20-step horizon gives about 4); scale ``rho1`` with ``qy^2``.
-A much larger ``rho1`` is not safer: it makes the QP badly conditioned, and first-order
-solvers (OSQP) then converge slowly and inaccurately on the fast-move QPs (CHANGELOG.md has
-the measurement that chose 10).
+Defaults: torque hard, the state groups and ``du`` soft, the exact mode,
+``rho1 = 10`` (the starting weight), ``rho2 = 0.1``, in units of the criterion J per rad, rad/s
+or rad/s^2 of violation. The multipliers scale with the output weights (``qy^2``); the exact mode
+raises ``rho1`` where they need it. A much larger fixed ``rho1`` is no substitute: the sum it must
+exceed has no bound, and it makes the QP badly conditioned (first-order solvers, OSQP, then
+converge slowly and inaccurately on the fast-move QPs). Measured: docs/results/soft_limits.md.
 """
 
 from __future__ import annotations

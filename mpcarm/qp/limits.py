@@ -16,7 +16,8 @@ Groups, in the order their rows appear in the QP (:data:`GROUP_ORDER`):
 
 A **soft** group gets one slack per joint, ``s >= 0``, shared by all the rows of that joint over
 the horizon, relaxing both sides (``lo - s <= a z <= hi + s``), at the cost ``l1 s + l2 s^2 / 2``
-(see :mod:`mpcarm.control.constraints` for why and how the penalties are chosen).
+(see :mod:`mpcarm.control.constraints` for why and how the penalties are chosen, and
+:mod:`mpcarm.control.soft` for how the controller makes them exact).
 """
 
 from __future__ import annotations
