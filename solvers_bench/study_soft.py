@@ -48,6 +48,9 @@ def cases(quick: bool) -> list[dict[str, Any]]:
     for frac in fractions:
         out.append({"part": "rate limit", "problem": "paper_demo", "N": 10, "du_fraction": frac, "payload": 0.0,
                     "solver": "daqp"})
+    for N in (10,) if quick else (5, 10, 20):  # the same under an unknown payload: the arm sags at the start
+        out.append({"part": "rate limit, payload", "problem": "paper_demo", "N": N, "du_fraction": 1 / 6,
+                    "payload": 0.2, "solver": "daqp"})
     return out
 
 

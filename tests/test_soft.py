@@ -213,23 +213,93 @@ def test_soft_mode_is_checked_and_read_from_problem_files(tmp_path: Path) -> Non
 
 # -- closed loop: the soft groups hold wherever the hard version is feasible --------------------------
 TOL = {"velocity": 1e-3, "position": 1e-3, "du": 1e-6}
+"""What counts as bent: rad/s, rad, rad/s^2 per step past the limit the QP enforces (SimulationResult.limit_excess)."""
+
+# (problem, N, rate limit: a fraction of the ramps or rad/s^2 per step, unknown payload kg, solver), path time law.
+# Under a rate limit that binds, an unknown payload makes the hard version infeasible at the start of a run
+# (the arm sags faster than the rate limit lets the moves compensate): the members with a payload are those
+# whose speed limit binds (the fast move at long horizons), the rate-limit members carry none.
+HOLDS = {
+    "demo-N5-rate1/12": ("paper_demo", 5, 1 / 12, 0.0, "daqp"),
+    "demo-N10-rate1/6": ("paper_demo", 10, 1 / 6, 0.0, "daqp"),
+    "demo-N20-rate1/6": ("paper_demo", 20, 1 / 6, 0.0, "daqp"),
+    "fast-N80-payload": pytest.param(("limits_fast_move", 80, 20.0, 0.2, "riccati"), marks=pytest.mark.slow),
+    "fast-N160-payload": pytest.param(("limits_fast_move", 160, 20.0, 0.2, "riccati"), marks=pytest.mark.slow),
+}
+INFEASIBLE = ("paper_demo", 10, 1 / 6, 0.2, "daqp")  # a rate limit a sixth of the ramps, 0.2 kg unknown
+_RUNS: dict[tuple, dict] = {}
 
 
-def _loop_problem(name: str, du: float, payload: float):  # noqa: ANN202
+def _member_runs(member: tuple) -> dict:
+    """The member's closed loop with the groups hard, soft exact and soft with the penalty alone (run once)."""
+    if member in _RUNS:
+        return _RUNS[member]
+    name, N, du, payload, solver = member
     p = load_problem(PROBLEMS / f"{name}.toml")
-    return dc.replace(p, reference=dc.replace(p.reference, time_law="path"),
-                      limits=dc.replace(p.limits, du_max=np.full(5, du), soft={**p.limits.soft, "du": True}),
-                      simulation=dc.replace(p.simulation, payload=payload))
-
-
-def _runs(name: str, N: int, du: float, payload: float, solver: str) -> dict:
-    p = _loop_problem(name, du, payload)
+    p = dc.replace(p, reference=dc.replace(p.reference, time_law="path"),
+                   simulation=dc.replace(p.simulation, payload=payload))
     ref = p.make_reference(Arm(p.controller_arm()))
+    need = np.abs(np.diff(np.diff(ref.qd, axis=0), axis=0)).max(axis=0) / p.Ts
+    du_max = np.maximum(need * du, 1e-3) if du < 1 else np.full(5, du)
     out = {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         for mode in ("hard", "exact", "penalty"):
-            lim = dc.replace(p.limits, soft_mode="penalty" if mode == "penalty" else "exact",
-                             soft={g: (v and mode != "hard") for g, v in p.limits.soft.items()})
+            lim = dc.replace(p.limits, du_max=du_max, soft_mode="penalty" if mode == "penalty" else "exact",
+                             soft={g: (v or g == "du") and mode != "hard" for g, v in p.limits.soft.items()})
             out[mode] = simulate(dc.replace(p, limits=lim), solver=solver, horizon=N, reference=ref)
+    _RUNS[member] = out
     return out
+
+
+@pytest.fixture(scope="module")
+def member_runs():
+    """The closed loops of the members, each run once for the module's tests."""
+    yield _member_runs
+    _RUNS.clear()
+
+
+def _excess(r) -> dict[str, float]:  # noqa: ANN001
+    return {g: float(np.max(v)) for g, v in r.limit_excess().items()}
+
+
+@pytest.mark.parametrize("member", list(HOLDS.values()), ids=list(HOLDS))
+def test_soft_limits_hold_wherever_the_hard_version_is_feasible(member_runs, member) -> None:  # noqa: ANN001
+    runs = member_runs(member)
+    hard, exact = runs["hard"], runs["exact"]
+    assert hard.fallbacks == 0 and hard.diverged is None  # the hard version was feasible at every step
+    assert exact.fallbacks == 0 and not np.any(exact.soft_limits == soft_mod.BENT)
+    e_hard, e_exact = _excess(hard), _excess(exact)
+    for g, tol in TOL.items():  # past the QP's limit by no more than the hard run's own (model) error
+        assert e_exact[g] <= max(e_hard[g], 0.0) + tol, (g, e_exact[g], e_hard[g])
+    s = exact.summary()
+    assert s["soft_mode"] == "exact" and s["soft_steps"]["bent"] == 0
+    assert s["du_limit_excess"] <= TOL["du"]  # the rate limit, against du_max itself
+
+
+@pytest.mark.parametrize("member", list(HOLDS.values()), ids=list(HOLDS))
+def test_the_penalty_alone_bends_them_there(member_runs, member) -> None:  # noqa: ANN001
+    # (the members are cases where the fixed penalty is not exact: the test above has something to hold)
+    runs = member_runs(member)
+    e_hard, e_pen = _excess(runs["hard"]), _excess(runs["penalty"])
+    assert any(e_pen[g] > max(e_hard[g], 0.0) + tol for g, tol in TOL.items())
+    assert np.any(runs["penalty"].soft_limits == soft_mod.BENT) and runs["exact"].summary()["soft_steps"]["held"] > 0
+
+
+def test_where_the_hard_version_is_infeasible_the_summary_says_what_bent(member_runs) -> None:  # noqa: ANN001
+    import json
+
+    runs = member_runs(INFEASIBLE)
+    assert runs["hard"].fallbacks > 0  # the limits cannot all be kept
+    r = runs["exact"]
+    s = json.loads(json.dumps(r.summary()))  # summary.json stays serialisable
+    assert r.fallbacks == 0 and s["soft_steps"]["bent"] > 0
+    bends = s["soft_limit_bends"]
+    assert bends and {b["group"] for b in bends} <= {"velocity", "position", "du"}
+    exc = r.limit_excess()
+    for b in bends:  # each entry is what the trajectories show
+        col = exc[b["group"]][:, b["joint"] - 1]
+        assert b["max_excess"] == pytest.approx(float(col.max()))
+        assert b["duration_s"] == pytest.approx(np.sum(col > TOL[b["group"]]) * r.problem.Ts)
+        assert b["unit"] in ("rad/s", "rad", "rad/s^2 per step")
+    assert s["du_limit_excess"] == pytest.approx(float(exc["du"].max()))
