@@ -89,6 +89,7 @@ def _diagnose(p: Any, ref: Any, N: int, solver: str, du: np.ndarray, terminal: s
     x = ref.x0.copy()
     bent = feasible = 0
     first: dict[str, Any] | None = None
+    worst = 0.0  # the largest sum / l1 over the bent steps with a feasible hard version
     for k in range(len(ref) - 1):
         r = ctrl.step(x, ref.window(k, N))
         if r.soft_limits == soft.BENT:
@@ -97,15 +98,16 @@ def _diagnose(p: Any, ref: Any, N: int, solver: str, du: np.ndarray, terminal: s
             hqp, hsol, rej = hv.solve(ctrl.last_problem, None, None, True)
             if rej is None and hsol.y is not None:
                 feasible += 1
+                s = soft.slacks(qp, ctrl._z)
+                j = int(np.argmax(s / hv.tolerance))
+                y = np.abs(hsol.y[hv._slack_rows[j]]) * hqp.scale
+                worst = max(worst, float(y.sum() / hv.base_l1[j]))
                 if first is None:
-                    s = soft.slacks(qp, ctrl._z)
-                    j = int(np.argmax(s / hv.tolerance))
-                    y = np.abs(hsol.y[hv._slack_rows[j]]) * hqp.scale
                     first = {"step": k, "slack": names[j], "sum_over_l1": float(y.sum() / hv.base_l1[j]),
                              "max_over_l1": float(y.max() / hv.base_l1[j]),
                              "stages": int(np.sum(y > 1e-9 * max(y.max(), 1e-300)))}
         x, _ = plant.step(x, np.clip(r.tau, -ctrl.limits.tau_max, ctrl.limits.tau_max))
-    return {"bent": bent, "feasible": feasible, "first": first}
+    return {"bent": bent, "feasible": feasible, "first": first, "worst_sum_over_l1": worst if feasible else None}
 
 
 def run_case(case: dict[str, Any], max_steps: int | None) -> dict[str, Any]:
@@ -180,19 +182,21 @@ def report(rows: list[dict[str, Any]]) -> str:
            "tolerance). *Sum / l1*: at the first such step with a feasible hard version, the sum over the horizon "
            "of the hard version's multipliers of the bent slack's rows, against the slack's `l1` (the penalty is "
            "exact only when `l1` exceeds it); *max / l1*: the largest single multiplier against `l1` (what one slack "
-           "per stage would have to exceed); *stages*: how many rows of that joint carry a multiplier. The same "
+           "per stage would have to exceed); *stages*: how many rows of that joint carry a multiplier; *largest sum "
+           "/ l1*: the largest sum against `l1` over all the bent steps with a feasible hard version. The same "
            "without the terminal cost (`terminal = \"none\"`, the paper's criterion) tells whether the terminal "
            "cost's pull is what bends the limits.", "",
            "| part | problem | N | du_max | terminal cost | steps bent | of them hard-feasible | first: step, slack "
-           "| sum / l1 | max / l1 | stages |", "|" + "---|" * 11]
+           "| sum / l1 | max / l1 | stages | largest sum / l1 |", "|" + "---|" * 12]
     for r in rows:
         for label, key in (("on", "diagnosis"), ("none", "diagnosis_no_terminal")):
             d = r[key]
             f = d["first"]
             first = ("-", "-", "-", "-") if f is None else (f"{f['step']}, {f['slack']}", f"{f['sum_over_l1']:.3g}",
                                                             f"{f['max_over_l1']:.3g}", str(f["stages"]))
+            worst = "-" if d["worst_sum_over_l1"] is None else f"{d['worst_sum_over_l1']:.3g}"
             md.append(f"| {r['part']} | {r['problem']} | {r['N']} | {_du_text(r)} | {label} | {d['bent']} | "
-                      f"{d['feasible']} | " + " | ".join(first) + " |")
+                      f"{d['feasible']} | " + " | ".join(first) + f" | {worst} |")
     md += ["", "## What it costs", "",
            "The controller's full step (model, build, solve, the acceptance check), median and p99 over the run, "
            "one BLAS thread, the runs one after the other; the exact mode's steps held by the hard version pay a "

@@ -143,6 +143,23 @@ def test_study_dask_local_cluster(tmp_path: Path) -> None:
     assert (tmp_path / "study.html").exists()
 
 
+def test_study_soft_limits_quick(tmp_path: Path) -> None:
+    from solvers_bench.results_md import GENERATED
+
+    out, res = tmp_path / "out", tmp_path / "results"
+    assert main(["study", "soft-limits", "--quick", "--max-steps", "60", "--out", str(out), "--results", str(res)]) == 0
+    text = (res / "soft_limits.md").read_text()
+    assert text.splitlines()[0] == GENERATED and "python -m solvers_bench study soft-limits --quick" in text
+    for section in ("## Bend by horizon and by rate limit", "## Why the penalty alone bends", "## What it costs"):
+        assert section in text
+    rows = json.loads((out / "soft_limits.json").read_text())["rows"]
+    assert {r["N"] for r in rows if r["part"] == "horizon"} == {5, 10} and all("diagnosis" in r for r in rows)
+    for r in rows:  # the exact mode's excess is the hard run's wherever the hard run never fell back
+        if r["hard"]["fallbacks"] == 0:
+            for g, tol in (("velocity", 1e-3), ("position", 1e-3), ("du", 1e-6)):
+                assert r["exact"]["excess"][g] <= max(r["hard"]["excess"][g], 0.0) + tol
+
+
 def test_breakdown_times_each_call_of_a_step():
     from collections import Counter
 

@@ -179,6 +179,13 @@ class MPC:
     limits (``"fallback_clipped"``). The step's ``status`` records which; a simulation
     counts them in ``fallbacks``.
 
+    **Soft limits.** With ``limits.soft_mode = "exact"`` (the default) a step whose soft groups'
+    slacks come out positive solves its hard version too (:mod:`mpcarm.control.soft`, a second
+    builder and backend instance): where that is feasible and accepted its plan is used and the
+    slacks' weights are raised above its multipliers (``StepResult.soft_limits == "held"``);
+    otherwise the soft plan bends the limit (``"bent"``). The step's ``solve`` time includes both
+    solves; the time budget covers both.
+
     **The input disturbance as a change of variables.** With ``c = B d`` and ``u_ref = -d`` the
     problem in ``v = u + d`` is the paper's problem without an affine term or an input target:
     ``x_{i+1} = A_i x_i + B_i v_i``, ``|Q_u v_i|^2``, the terminal cost on ``v_{N-1}``, torque
