@@ -171,7 +171,7 @@ def test_the_controller_holds_what_the_hard_controller_plans(bent_step, solver: 
                    settings=SolverSettings.tight(solver))
         out[mode] = [ctrl.step(x, w) for x, w in states]
         if mode == "exact":
-            qp, z, y = ctrl.last_qp, ctrl._z, ctrl._y
+            qp, z, y, tol = ctrl.last_qp, ctrl._z, ctrl._y, soft_mod.slack_tolerance(ctrl.builder)
     assert out["exact"][1].soft_limits == soft_mod.HELD and out["exact"][1].status == "solved"
     # (Clarabel: its first plans differ in U within U_TOL, which moves the second step's problem: J to 1e-4)
     j_tol = 1e-4 if solver == "clarabel" else J_TOL
@@ -179,7 +179,7 @@ def test_the_controller_holds_what_the_hard_controller_plans(bent_step, solver: 
         assert _err(a.U.ravel(), b.U.ravel()) <= U_TOL
         assert a.cost == pytest.approx(b.cost, rel=j_tol, abs=1e-8)  # (at rest J = 0: an interior point gap)
     # the step's soft QP (its weights raised) has that plan, zero slacks, as a KKT point
-    assert np.all(soft_mod.slacks(qp, z) == 0.0)
+    assert np.all(np.abs(soft_mod.slacks(qp, z)) <= tol)
     res = qp.residuals(z, y)
     assert res["dual"] <= 1e-6 * (1 + np.max(np.abs(qp.q))) and res["dual_sign"] <= 1e-9 * (1 + np.max(np.abs(qp.q)))
 

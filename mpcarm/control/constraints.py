@@ -15,11 +15,11 @@ rows of that joint over the horizon (so it bounds the worst violation), relaxing
 problem has the hard one's solution, ``s = 0``) only when ``rho1`` exceeds the *sum* of the hard
 problem's multipliers of that joint's rows over the horizon, which grows with N and with how hard
 the limit binds. So by default (``soft_mode = "exact"``, :mod:`mpcarm.control.soft`) a step whose
-slacks come out positive solves its hard version; where that is feasible its plan is used and the
-slacks' ``rho1`` are raised above its multipliers (q only), which makes the penalty exact for that
-step and the next. Where the hard version is infeasible (the state starts outside a limit, a
-disturbance pushed it there) the soft plan is used: the QP stays feasible and the violation is the
-smallest the penalty allows. ``soft_mode = "penalty"`` is the penalty alone.
+slacks come out positive solves its hard version; where that is feasible the slacks' ``rho1`` are
+raised above its multipliers (q only), which makes the penalty exact for that step and the next,
+and the soft QP is solved again from the hard plan. Where the hard version is infeasible (the state
+starts outside a limit, a disturbance pushed it there) the soft plan is used: the QP stays feasible
+and the violation is the smallest the penalty allows. ``soft_mode = "penalty"`` is the penalty alone.
 
 **Back-off.** The predictions freeze A over the horizon, so the plant's state after a step
 differs slightly from the predicted one. The state groups are therefore enforced with a

@@ -181,10 +181,10 @@ class MPC:
 
     **Soft limits.** With ``limits.soft_mode = "exact"`` (the default) a step whose soft groups'
     slacks come out positive solves its hard version too (:mod:`mpcarm.control.soft`, a second
-    builder and backend instance): where that is feasible and accepted its plan is used and the
-    slacks' weights are raised above its multipliers (``StepResult.soft_limits == "held"``);
-    otherwise the soft plan bends the limit (``"bent"``). The step's ``solve`` time includes both
-    solves; the time budget covers both.
+    builder and backend instance): where that is feasible and accepted the slacks' weights are
+    raised above its multipliers, which makes its plan the soft QP's optimum, and the soft QP is
+    solved again from it (``StepResult.soft_limits == "held"``); otherwise the soft plan bends the
+    limit (``"bent"``). The step's ``solve`` time includes every solve; the time budget covers them.
 
     **The input disturbance as a change of variables.** With ``c = B d`` and ``u_ref = -d`` the
     problem in ``v = u + d`` is the paper's problem without an affine term or an input target:
@@ -474,8 +474,13 @@ class MPC:
             out[b.x_off:b.u_off] = np.concatenate([X[1:], X[-1:]]).ravel()
         return out
 
-    def _solve(self, qp: QP) -> tuple[object, Rejection | None]:
-        """Set up or update the backend, warm-start it, solve, and check the answer."""
+    def _solve(self, qp: QP, warm: tuple[np.ndarray, np.ndarray | None] | None = None,
+               budget: float | None = None) -> tuple[object, Rejection | None]:
+        """Set up or update the backend, warm-start it (from ``warm``, else the shifted last solution), solve, check.
+
+        ``budget``: the seconds this solve may take (default ``time_budget``).
+        """
+        budget = self.time_budget if budget is None else budget
         backend = self.backend
         try:
             if not self._set_up:
@@ -484,17 +489,19 @@ class MPC:
             else:
                 backend.update(qp)
                 if backend.supports_warm_start:
-                    if self.use_warm_start and self._z is not None:
+                    if warm is not None and self.use_warm_start:
+                        backend.warm_start(*warm)
+                    elif self.use_warm_start and self._z is not None:
                         backend.warm_start(self._shifted(self._z), self._y)
                     elif not self.use_warm_start:  # a true cold start (solvers keep their last iterate)
                         backend.warm_start(np.zeros(qp.n), np.zeros(qp.m))
             deadline = backend.supports_deadline
             if deadline:  # the budget of the solve itself (what the acceptance check measures)
-                backend.set_deadline(self.time_budget)
+                backend.set_deadline(budget)
             ts = time.perf_counter()
             sol = backend.solve()
             solve_wall = time.perf_counter() - ts
-            return sol, safeguard.check(qp, sol, solve_wall, self.time_budget, self.check_kkt, deadline=deadline)
+            return sol, safeguard.check(qp, sol, solve_wall, budget, self.check_kkt, deadline=deadline)
         except Exception as exc:  # noqa: BLE001 - any solver failure falls back, never stops the run
             self._set_up = False  # set up again at the next step
             return None, safeguard.exception_rejection(exc)  # whatever the backend returned is not used
@@ -523,11 +530,20 @@ class MPC:
         self._hard_last = True
         hv.raise_weights(hsol.y, qp)  # the soft QP's optimum is now the hard plan
         z, y = hv.lift(qp, hsol.x, hsol.y)
-        it = None if sol.iterations is None and hsol.iterations is None else \
-            (sol.iterations or 0) + (hsol.iterations or 0)
-        used = Solution(status=hsol.status, x=z, y=y, obj=hsol.obj, iterations=it,
-                        setup_time=sol.setup_time + hsol.setup_time, solve_time=sol.solve_time + hsol.solve_time,
-                        raw={"soft": sol.raw, "hard": hsol.raw}, deadline=hsol.deadline)
+        parts = [sol, hsol]
+        left = None if self.time_budget is None else self.time_budget - (time.perf_counter() - t_solve)
+        if hsol.y is not None and (left is None or left > 0):
+            # the soft QP at the raised weights, from the lifted point: the step's plan by the step's own solver
+            again, rej2 = self._solve(qp, warm=(z, y), budget=left)
+            if rej2 is None:
+                parts.append(again)
+                z, y = again.x, again.y
+        it = None if all(p.iterations is None for p in parts) else sum(p.iterations or 0 for p in parts)
+        used = Solution(status=parts[-1].status, x=z, y=y, obj=float(0.5 * z @ qp.hess_dot(z) + qp.q @ z),
+                        iterations=it, setup_time=sum(p.setup_time for p in parts),
+                        solve_time=sum(p.solve_time for p in parts),
+                        raw={"soft": sol.raw, "hard": hsol.raw, "again": parts[2].raw if len(parts) > 2 else None},
+                        deadline=parts[-1].deadline)
         return used, soft.HELD, ""
 
     def _step_qp(self, pb: StageProblem, t0: float, t1: float) -> StepResult:

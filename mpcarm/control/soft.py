@@ -11,12 +11,13 @@ constraints"). In the ``"exact"`` soft mode (``LimitSettings.soft_mode``) the co
    (:func:`slack_tolerance`) the plan is used as it is;
 2. otherwise solves the **hard version** of the step (:class:`HardVersion`: the same problem with
    every group hard, its own builder and backend, set up at the first such step). If it is
-   feasible and accepted, its plan is the step's plan, and the slacks' ``l1`` are raised to
-   :data:`MARGIN` times the sums of its multipliers (:meth:`HardVersion.raise_weights`, a change of
-   q only). The soft QP with the raised weights has that plan, with zero slacks, as its optimum:
-   the hard solution lifted to it (:meth:`HardVersion.lift`, the slacks' multipliers from
-   stationarity) satisfies its KKT conditions. The raised weights stay for the following steps
-   (until :meth:`HardVersion.reset`), so that a limit that keeps binding is held by the first solve;
+   feasible and accepted, the slacks' ``l1`` are raised to :data:`MARGIN` times the sums of its
+   multipliers (:meth:`HardVersion.raise_weights`, a change of q only). The soft QP with the raised
+   weights has the hard plan, with zero slacks, as its optimum: the hard solution lifted to it
+   (:meth:`HardVersion.lift`, the slacks' multipliers from stationarity) satisfies its KKT
+   conditions. The controller solves that QP again from the lifted point and uses its solution
+   (the lifted point if that solve fails). The raised weights stay for the following steps (until
+   :meth:`HardVersion.reset`), so that a limit that keeps binding is held by the first solve;
 3. if the hard version is infeasible (or its solve fails), the soft plan of step 1 is used: the
    limit is bent, as little as the penalty allows.
 """
