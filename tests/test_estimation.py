@@ -315,7 +315,9 @@ def test_the_plan_in_u_plus_d_equals_the_affine_form(solver, formulation):
         qr.setup(old)
         U_old = qr.solve().x
     else:
-        qp = make_builder(ctrl.formulation, pb.layout).update(old)
+        builder = make_builder(ctrl.formulation, pb.layout)
+        builder.set_slack_l1(ctrl.builder.slack_l1)  # the soft penalties the controller's last QP had (mpc soft.py)
+        qp = builder.update(old)
         backend = get_backend(solver, SolverSettings.tight(solver))
         backend.setup(qp)
         sol = backend.solve()

@@ -512,6 +512,9 @@ class MPC:
         if not hv.bends(qp, sol.x):
             self._hard_last = False
             return sol, "", ""
+        if sol.deadline:  # a deadline's best iterate is used as it is (its slacks are those of an unconverged point)
+            self._hard_last = False
+            return sol, soft.BENT, "a deadline stopped the solve: the hard version not tried"
         left = None
         if self.time_budget is not None:
             left = self.time_budget - (time.perf_counter() - t_solve)

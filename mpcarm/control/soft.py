@@ -84,7 +84,8 @@ class HardVersion:
         self.hard = make_builder(soft.formulation, soft.layout, time_varying=soft.time_varying, hard=True)
         self.hard.want_ls, self.hard.want_dense = want_ls, want_dense
         self.solver = solver
-        self.backend: Backend = get_backend(solver, settings)
+        self._settings = settings
+        self._backend: Backend | None = None  # made at the first hard solve: a run that never bends needs none
         self.base_l1 = soft.slack_l1
         self.tolerance = slack_tolerance(soft)
         self._set_up = False
@@ -113,6 +114,13 @@ class HardVersion:
                 k += NJ
         self._to_hard, self._side, self._slack_rows = to_hard, side, slack_rows
         self._mapped = np.flatnonzero(to_hard >= 0)
+
+    @property
+    def backend(self) -> Backend:
+        """The hard version's backend (a second instance of the controller's), made at first use."""
+        if self._backend is None:
+            self._backend = get_backend(self.solver, self._settings)
+        return self._backend
 
     def reset(self) -> None:
         """A new run: the base weights back in the soft builder, the hard backend's state forgotten."""
