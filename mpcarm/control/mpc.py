@@ -26,7 +26,7 @@ from scipy.linalg import lapack
 from mpcarm import _validate
 from mpcarm.arm.arm import Arm
 from mpcarm.arm.parameters import NJ
-from mpcarm.control import _kernel, safeguard
+from mpcarm.control import _kernel, safeguard, soft
 from mpcarm.control.constraints import limit_groups
 from mpcarm.control.estimation import EstimatorSettings, KalmanEstimator
 from mpcarm.control.linear_like import NX
@@ -38,7 +38,7 @@ from mpcarm.exceptions import FormulationWarning, ParameterError
 from mpcarm.qp import FORMULATIONS, QP, Layout, StageProblem, make_builder
 from mpcarm.qp import _kernel as qp_kernel
 from mpcarm.solvers import get_backend
-from mpcarm.solvers.base import Backend, SolverSettings
+from mpcarm.solvers.base import Backend, Solution, SolverSettings
 from mpcarm.solvers.qr_ import QRBackend
 
 __all__ = ["FALLBACK_CLIPPED", "FALLBACK_SHIFTED", "MPC", "StepResult", "Weights"]
@@ -80,6 +80,13 @@ class StepResult:
         Set when the step used a solve that a deadline stopped early (the backend's best feasible
         iterate, status ``"solved_inaccurate"``; ``MPC(time_budget=...)`` on a backend with
         deadlines): what stopped it and what was used. Empty otherwise.
+    soft_limits : str
+        What the step did with its soft limit groups (:mod:`mpcarm.control.soft`): ``""`` no slack
+        came out positive (or there are none); ``"held"`` the soft solve bent a limit that the
+        step's hard version keeps, and its plan was used (``soft_mode = "exact"``); ``"bent"``
+        the plan bends a soft limit (the hard version infeasible or failed, or ``"penalty"``).
+    soft_detail : str
+        For ``"bent"`` in the exact mode: why the hard version's plan was not used.
     """
 
     tau: np.ndarray
@@ -94,6 +101,8 @@ class StepResult:
     iterations: int | None = None
     fallback_reason: str = ""
     deadline_reason: str = ""
+    soft_limits: str = ""
+    soft_detail: str = ""
 
     @property
     def fallback(self) -> bool:
@@ -170,6 +179,13 @@ class MPC:
     one is left; (2) the unconstrained square-root solution with its torque clipped to the
     limits (``"fallback_clipped"``). The step's ``status`` records which; a simulation
     counts them in ``fallbacks``.
+
+    **Soft limits.** With ``limits.soft_mode = "exact"`` (the default) a step whose soft groups'
+    slacks come out positive solves its hard version too (:mod:`mpcarm.control.soft`, a second
+    builder and backend instance): where that is feasible and accepted the slacks' weights are
+    raised above its multipliers, which makes its plan the soft QP's optimum, and the soft QP is
+    solved again from it (``StepResult.soft_limits == "held"``); otherwise the soft plan bends the
+    limit (``"bent"``). The step's ``solve`` time includes every solve; the time budget covers them.
 
     **The input disturbance as a change of variables.** With ``c = B d`` and ``u_ref = -d`` the
     problem in ``v = u + d`` is the paper's problem without an affine term or an input target:
@@ -273,6 +289,13 @@ class MPC:
             self.builder = make_builder(self.formulation, self.layout, time_varying=ltv)
             self.builder.want_ls = self.backend.needs_square_root_form
             self.builder.want_dense = self.backend.uses_dense_form
+        self._hard: soft.HardVersion | None = None  # the exact soft mode's hard version
+        self._slack_tol = None
+        if self.builder is not None and self.builder.ns:
+            self._slack_tol = soft.slack_tolerance(self.builder)
+            if self.limits.soft_mode == "exact":
+                self._hard = soft.HardVersion(self.builder, solver, settings, self.builder.want_ls,
+                                              self.builder.want_dense)
         self.reset()
 
     def reset(self) -> None:
@@ -293,6 +316,9 @@ class MPC:
         if self.layout.terminal_cost:
             self._terminal = TerminalWeight(self.weights.qy, self.weights.qu, self._r_du, self._terminal_tol)
         self._x_lin: np.ndarray | None = None  # "ltv": the states x_{k+1..k+N-1} the last plan predicted
+        if self._hard is not None:
+            self._hard.reset()
+        self._hard_last = False  # the last step used the hard version's plan
 
     def check_inputs(self, x: object, w: object) -> tuple[np.ndarray, np.ndarray]:
         """Validate a state (10,) and a reference window (N, 5)."""
@@ -449,8 +475,13 @@ class MPC:
             out[b.x_off:b.u_off] = np.concatenate([X[1:], X[-1:]]).ravel()
         return out
 
-    def _solve(self, qp: QP) -> tuple[object, Rejection | None]:
-        """Set up or update the backend, warm-start it, solve, and check the answer."""
+    def _solve(self, qp: QP, warm: tuple[np.ndarray, np.ndarray | None] | None = None,
+               budget: float | None = None) -> tuple[object, Rejection | None]:
+        """Set up or update the backend, warm-start it (from ``warm``, else the shifted last solution), solve, check.
+
+        ``budget``: the seconds this solve may take (default ``time_budget``).
+        """
+        budget = self.time_budget if budget is None else budget
         backend = self.backend
         try:
             if not self._set_up:
@@ -459,26 +490,76 @@ class MPC:
             else:
                 backend.update(qp)
                 if backend.supports_warm_start:
-                    if self.use_warm_start and self._z is not None:
+                    if warm is not None and self.use_warm_start:
+                        backend.warm_start(*warm)
+                    elif self.use_warm_start and self._z is not None:
                         backend.warm_start(self._shifted(self._z), self._y)
                     elif not self.use_warm_start:  # a true cold start (solvers keep their last iterate)
                         backend.warm_start(np.zeros(qp.n), np.zeros(qp.m))
             deadline = backend.supports_deadline
             if deadline:  # the budget of the solve itself (what the acceptance check measures)
-                backend.set_deadline(self.time_budget)
+                backend.set_deadline(budget)
             ts = time.perf_counter()
             sol = backend.solve()
             solve_wall = time.perf_counter() - ts
-            return sol, safeguard.check(qp, sol, solve_wall, self.time_budget, self.check_kkt, deadline=deadline)
+            return sol, safeguard.check(qp, sol, solve_wall, budget, self.check_kkt, deadline=deadline)
         except Exception as exc:  # noqa: BLE001 - any solver failure falls back, never stops the run
             self._set_up = False  # set up again at the next step
             return None, safeguard.exception_rejection(exc)  # whatever the backend returned is not used
+
+    def _exact_soft(self, pb: StageProblem, qp: QP, sol: Solution, t_solve: float) -> tuple[Solution, str, str]:
+        """The exact soft mode on an accepted soft solution: ``(solution used, soft_limits, soft_detail)``."""
+        hv = self._hard
+        if not hv.bends(qp, sol.x):
+            self._hard_last = False
+            return sol, "", ""
+        if sol.deadline:  # a deadline's best iterate is used as it is (its slacks are those of an unconverged point)
+            self._hard_last = False
+            return sol, soft.BENT, "a deadline stopped the solve: the hard version not tried"
+        left = None
+        if self.time_budget is not None:
+            left = self.time_budget - (time.perf_counter() - t_solve)
+            if left <= 0:
+                self._hard_last = False
+                return sol, soft.BENT, "no time left for the hard version"
+        if self._hard_last and hv.last is not None and self.use_warm_start:
+            warm = (self._shifted(hv.last[0]), hv.last[1])  # the shifted previous hard plan
+        else:
+            warm = hv.warm_from_soft(sol.x, sol.y) if self.use_warm_start else None
+        hqp, hsol, rej = hv.solve(pb, warm, left, self.check_kkt)
+        if rej is not None:  # the limits cannot all be kept: the soft plan, and the base weights from now on
+            self._hard_last = False
+            hv.lower_weights()
+            return sol, soft.BENT, f"hard version: {rej.detail}"
+        self._hard_last = True
+        hv.raise_weights(hsol.y, qp)  # the soft QP's optimum is now the hard plan
+        z, y = hv.lift(qp, hsol.x, hsol.y)
+        parts = [sol, hsol]
+        left = None if self.time_budget is None else self.time_budget - (time.perf_counter() - t_solve)
+        if hsol.y is not None and (left is None or left > 0):
+            # the soft QP at the raised weights, from the lifted point: the step's plan by the step's own solver
+            again, rej2 = self._solve(qp, warm=(z, y), budget=left)
+            if rej2 is None:
+                parts.append(again)
+                z, y = again.x, again.y
+        it = None if all(p.iterations is None for p in parts) else sum(p.iterations or 0 for p in parts)
+        used = Solution(status=parts[-1].status, x=z, y=y, obj=float(0.5 * z @ qp.hess_dot(z) + qp.q @ z),
+                        iterations=it, setup_time=sum(p.setup_time for p in parts),
+                        solve_time=sum(p.solve_time for p in parts),
+                        raw={"soft": sol.raw, "hard": hsol.raw, "again": parts[2].raw if len(parts) > 2 else None},
+                        deadline=parts[-1].deadline)
+        return used, soft.HELD, ""
 
     def _step_qp(self, pb: StageProblem, t0: float, t1: float) -> StepResult:
         qp = self.builder.update(pb)
         self.last_qp = qp
         t2 = time.perf_counter()
         sol, rejection = self._solve(qp)
+        soft_limits, soft_detail = "", ""
+        if rejection is None and self._hard is not None:
+            sol, soft_limits, soft_detail = self._exact_soft(pb, qp, sol, t2)
+        elif rejection is None and self._slack_tol is not None and np.any(soft.slacks(qp, sol.x) > self._slack_tol):
+            soft_limits = soft.BENT
         t3 = time.perf_counter()
         if rejection is not None and self.strict:
             safeguard.raise_for(rejection, self.solver, self.k)
@@ -496,6 +577,7 @@ class MPC:
         else:
             status, V = self._fallback(pb)
             self._z, self._y = None, None
+            self._hard_last = False
             self._x_lin = None  # the frozen model at the next step
         tau = pb.M[0] @ V[:NJ] + pb.g[0]
         if self.prediction != "ltv" or rejection is not None:
@@ -514,6 +596,7 @@ class MPC:
             iterations=sol.iterations if sol is not None else None,
             fallback_reason="" if rejection is None else rejection.detail,
             deadline_reason=sol.deadline if rejection is None else "",
+            soft_limits=soft_limits, soft_detail=soft_detail,
         )
 
     def _fallback(self, pb: StageProblem) -> tuple[str, np.ndarray]:
