@@ -16,8 +16,8 @@ ROOT = Path(__file__).resolve().parents[1]
 FIGURE = re.compile(r"\b\d+(\.\d+)?\s?(ms|µs|us)\b|\b\d+ of (the )?\d+\b")
 #: An issue number in prose ("issue 4", "issues #15", "(#12.5)"): development history, which goes in CHANGELOG.md.
 ISSUE = re.compile(r"\bissues? #?\d+|\(#\d+[).]")
-#: Docs being rewritten elsewhere; they join the issue-number check once rewritten.
-ISSUE_CHECK_PENDING = ("mpc.md", "constrained.md")
+#: Docs exempt from the issue-number check (none: every doc is a user's guide).
+ISSUE_CHECK_PENDING: tuple[str, ...] = ()
 
 
 def test_micro_bench_writes_a_generated_results_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
