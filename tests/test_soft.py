@@ -17,6 +17,7 @@ from mpcarm import Arm
 from mpcarm.control import MPC
 from mpcarm.control import soft as soft_mod
 from mpcarm.control.constraints import LimitSettings, limit_groups
+from mpcarm.control.estimation import EstimatorSettings
 from mpcarm.exceptions import ParameterError
 from mpcarm.problem import load_problem
 from mpcarm.qp import Layout, make_builder
@@ -54,6 +55,12 @@ def _demo_rate_limited(payload: float = 0.2, frac: float = 1 / 6, mode: str = "p
     return dc.replace(p, limits=lim, simulation=dc.replace(p.simulation, payload=payload)), ref
 
 
+#: The estimator of the bent step: the steady-state filter started at d = 0 (``initial_d = 0``) with a slow
+#: random walk, so that at the second step the payload's disturbance is not yet compensated
+#: (the default start estimates it from the first samples, and then the hard version is infeasible).
+SLOW_ESTIMATOR = EstimatorSettings(initial_d=0.0, process_d=1e-3)
+
+
 @pytest.fixture(scope="module")
 def bent_step():
     """A step whose soft solve bends the rate limit although the hard version is feasible.
@@ -62,6 +69,7 @@ def bent_step():
     step the hard version's multipliers of joint 4's rate rows sum to several times the base ``l1``.
     """
     p, ref = _demo_rate_limited()
+    p = dc.replace(p, estimator=SLOW_ESTIMATOR)
     arm = Arm(p.controller_arm())
     ctrl = MPC(arm, horizon=10, Ts=p.Ts, weights=p.weights, solver="daqp", limits=p.limits, estimator=p.estimator,
                settings=SolverSettings.tight("daqp"))
@@ -221,7 +229,7 @@ TOL = {"velocity": 1e-3, "position": 1e-3, "du": 1e-6}
 # whose speed limit binds (the fast move at long horizons), the rate-limit members carry none.
 HOLDS = {
     "demo-N5-rate1/12": ("paper_demo", 5, 1 / 12, 0.0, "daqp"),
-    "demo-N10-rate1/6": ("paper_demo", 10, 1 / 6, 0.0, "daqp"),
+    "demo-N10-rate1/10": ("paper_demo", 10, 1 / 10, 0.0, "daqp"),
     "demo-N20-rate1/6": ("paper_demo", 20, 1 / 6, 0.0, "daqp"),
     "fast-N80-payload": pytest.param(("limits_fast_move", 80, 20.0, 0.2, "riccati"), marks=pytest.mark.slow),
     "fast-N160-payload": pytest.param(("limits_fast_move", 160, 20.0, 0.2, "riccati"), marks=pytest.mark.slow),
