@@ -496,13 +496,7 @@ class MPC:
                         backend.warm_start(self._shifted(self._z), self._y)
                     elif not self.use_warm_start:  # a true cold start (solvers keep their last iterate)
                         backend.warm_start(np.zeros(qp.n), np.zeros(qp.m))
-            deadline = backend.supports_deadline
-            if deadline:  # the budget of the solve itself (what the acceptance check measures)
-                backend.set_deadline(budget)
-            ts = time.perf_counter()
-            sol = backend.solve()
-            solve_wall = time.perf_counter() - ts
-            return sol, safeguard.check(qp, sol, solve_wall, budget, self.check_kkt, deadline=deadline)
+            return safeguard.timed_solve(backend, qp, budget, self.check_kkt)
         except Exception as exc:  # noqa: BLE001 - any solver failure falls back, never stops the run
             self._set_up = False  # set up again at the next step
             return None, safeguard.exception_rejection(exc)  # whatever the backend returned is not used

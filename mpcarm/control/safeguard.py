@@ -12,6 +12,7 @@ Strict mode maps a rejection's :class:`Kind` to an exception (:func:`raise_for`)
 from __future__ import annotations
 
 import enum
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,7 +20,7 @@ import numpy as np
 from mpcarm.exceptions import InfeasibleError, SolverError
 from mpcarm.qp import _kernel
 from mpcarm.qp.qp import QP
-from mpcarm.solvers.base import Solution
+from mpcarm.solvers.base import Backend, Solution
 
 FALLBACK_SHIFTED = "fallback_shifted"
 FALLBACK_CLIPPED = "fallback_clipped"
@@ -84,6 +85,22 @@ def check(qp: QP, sol: Solution, solve_wall: float, time_budget: float | None, c
         if with_dual and not dual <= KKT_TOLERANCE * q_scale:
             return Rejection(Kind.KKT, f"KKT check: dual residual {dual:.3g}", sol.status.value)
     return None
+
+
+def timed_solve(backend: Backend, qp: QP, budget: float | None, check_kkt: bool) -> tuple[Solution, Rejection | None]:
+    """Solve the set-up backend on ``qp`` within ``budget`` (s) and :func:`check` its answer.
+
+    The backend's deadline (where it has one) is the budget; the acceptance check measures the
+    solve's own wall time. Solver exceptions propagate (the callers turn them into
+    :func:`exception_rejection`).
+    """
+    deadline = backend.supports_deadline
+    if deadline:
+        backend.set_deadline(budget)
+    ts = time.perf_counter()
+    sol = backend.solve()
+    wall = time.perf_counter() - ts
+    return sol, check(qp, sol, wall, budget, check_kkt, deadline=deadline)
 
 
 def kkt_residuals(qp: QP, sol: Solution) -> tuple[float, float, float, float, bool]:

@@ -24,8 +24,6 @@ constraints"). In the ``"exact"`` soft mode (``LimitSettings.soft_mode``) the co
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
 from mpcarm.control import safeguard
@@ -157,13 +155,7 @@ class HardVersion:
                 backend.update(qp)
             if backend.supports_warm_start and warm is not None:
                 backend.warm_start(*warm)
-            deadline = backend.supports_deadline
-            if deadline:
-                backend.set_deadline(time_budget)
-            ts = time.perf_counter()
-            sol = backend.solve()
-            wall = time.perf_counter() - ts
-            rej = safeguard.check(qp, sol, wall, time_budget, check_kkt, deadline=deadline)
+            sol, rej = safeguard.timed_solve(backend, qp, time_budget, check_kkt)
         except Exception as exc:  # noqa: BLE001 - a failed hard version leaves the soft plan
             self._set_up = False
             return qp, None, safeguard.exception_rejection(exc)
