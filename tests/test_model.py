@@ -144,6 +144,32 @@ def test_urdf_payload_argument_and_writer(tmp_path):
     assert root.tag == "robot" and len(root.findall("joint[@type='revolute']")) == NJ
 
 
+@pytest.mark.parametrize("payload, scale", [(0.25, 1.0), (0.0, 1.1), (0.4, 0.9)])
+def test_modified_model_is_the_paper_arm_with_that_payload_and_mass_scale(payload, scale):
+    """PinocchioModel.modified (the plant of a URDF arm) against the hand-written arm with the same change."""
+    params = ArmParameters.default()
+    base = PinocchioModel(paper_arm_urdf(params))
+    mod = base.modified(payload=payload, frame="P", mass_scale=scale)
+    want = PaperArmModel(Arm(params.replace(masses=params.masses * scale, inertias=params.inertias * scale,
+                                            payload=payload)))
+    rng = np.random.default_rng(7)
+    for _ in range(10):
+        q, qd = rng.uniform(params.q_min, params.q_max), rng.uniform(-1.0, 1.0, NJ)
+        _close(mod.mass_matrix(q), want.mass_matrix(q), what="M")
+        _close(mod.gravity(q), want.gravity(q), what="g")
+        _close(mod.nonlinear_effects(q, qd), want.nonlinear_effects(q, qd), what="N qd + g")
+    q = np.array([0.3, -0.2, 0.5, 0.1, -0.7])
+    assert not np.allclose(mod.gravity(q), base.gravity(q))  # the base model is left as it was
+    _close(base.gravity(q), PaperArmModel(Arm(params)).gravity(q), what="base g")
+    assert mod.joint_names == base.joint_names and np.array_equal(mod.tau_max, base.tau_max)
+    with pytest.raises(ParameterError, match="frame"):
+        base.modified(payload=0.1)
+    with pytest.raises(ModelError, match="no frame 'nowhere'"):
+        base.modified(payload=0.1, frame="nowhere")
+    with pytest.raises(ParameterError, match="mass_scale"):
+        base.modified(mass_scale=0.0)
+
+
 def _rk4(model, x, tau, Ts, n):
     """The plant's scheme (mpcarm/simulation/_kernel.py): n RK4 steps over Ts, the torque held."""
     h = Ts / n

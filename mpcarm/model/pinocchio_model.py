@@ -126,6 +126,10 @@ class PinocchioModel(RobotModel):
         model = self._lock(full, dict(locked_joints or {}), where)
         self._check_joints(model, where)
         model.gravity.linear = np.array([0.0, 0.0, -g0])
+        self._setup(model)
+
+    def _setup(self, model: pin.Model) -> None:
+        """Attributes and work space of a checked Pinocchio model."""
         self.model = model
         self.data = model.createData()
         self.name = model.name
@@ -144,6 +148,50 @@ class PinocchioModel(RobotModel):
         self._lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
     # -- construction ---------------------------------------------------------------------
+    def modified(self, payload: float = 0.0, frame: str | None = None, mass_scale: float = 1.0) -> PinocchioModel:
+        """A copy of this arm with its link masses scaled and a point payload added.
+
+        Parameters
+        ----------
+        payload : float
+            A point mass (kg) rigidly fixed at the origin of ``frame``, >= 0, merged into the
+            inertia of the joint that carries the frame (no rotational inertia of its own).
+        frame : str, optional
+            Where the payload sits; required when ``payload > 0``.
+        mass_scale : float
+            Every link's mass and rotational inertia times this, > 0 (the centres of mass stay):
+            a model mismatch. Applied before the payload is added.
+
+        Returns
+        -------
+        PinocchioModel
+            A new model (this one is unchanged), with the same joints, frames and limits.
+
+        Raises
+        ------
+        ParameterError
+            ``payload < 0``, ``mass_scale <= 0``, or either not finite; a payload without a frame.
+        ModelError
+            ``frame`` is not a frame of the model.
+        """
+        m = _validate.number("payload", payload, lower=0.0)
+        s = _validate.number("mass_scale", mass_scale, lower=0.0, strict=True)
+        model = pin.Model(self.model)
+        if s != 1.0:
+            for i in range(1, model.njoints):
+                body = model.inertias[i]
+                model.inertias[i] = pin.Inertia(body.mass * s, body.lever.copy(), body.inertia * s)
+        if m > 0.0:
+            if frame is None:
+                raise ParameterError("frame", "a payload needs the frame it sits at", frame)
+            f = model.frames[self._frame_ids[self._frame(frame)]]
+            point = pin.Inertia(m, np.zeros(3), np.zeros((3, 3)))
+            model.inertias[f.parentJoint] = model.inertias[f.parentJoint] + f.placement.act(point)
+        out = object.__new__(type(self))
+        out._setup(model)
+        out.name = self.name
+        return out
+
     @staticmethod
     def _read(urdf: str | Path) -> tuple[str, str]:
         """(the URDF text, how to name it in a message)."""
