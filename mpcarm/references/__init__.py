@@ -12,6 +12,16 @@
   joint speed, torque and acceleration limits, made jerk-limited by two moving averages
   and verified (:class:`JointLimits`, ``time_law="limits"`` of :func:`make_reference`).
 
+Any arm (a :class:`mpcarm.model.RobotModel`):
+
+* :mod:`mpcarm.references.pose_path` -- pose paths of a frame, lines and arcs of the position
+  with the orientation held or slerped (:class:`PosePath`, :class:`PoseLine`, :class:`PoseArc`,
+  :class:`Pose`), and joint-space waypoints (:class:`JointPath`).
+* :mod:`mpcarm.references.diff_ik` -- the differential IK along a pose path, with pink, refined
+  to the exact pose (:class:`DiffIK`).
+* :mod:`mpcarm.references.general` -- the joint reference of either, timed by the same law
+  (:func:`make_pose_reference`).
+
 Examples
 --------
 >>> from mpcarm import Arm
@@ -24,6 +34,8 @@ Examples
 0.1
 """
 
+from mpcarm.references.diff_ik import DiffIK, SegmentIK
+from mpcarm.references.general import make_pose_reference
 from mpcarm.references.joint_reference import (
     JointReference,
     SegmentSamples,
@@ -41,6 +53,15 @@ from mpcarm.references.limit_aware import (
     segment_usage,
 )
 from mpcarm.references.path import Arc, Line, Path, SegmentGeometry, paper_demo_path
+from mpcarm.references.pose_path import (
+    JointPath,
+    JointSegmentGeometry,
+    Pose,
+    PoseArc,
+    PoseLine,
+    PosePath,
+    PoseSegmentGeometry,
+)
 from mpcarm.references.timing import (
     PathLimits,
     SegmentProfile,
@@ -53,19 +74,29 @@ __all__ = [
     "DEFAULT_FRACTION",
     "TIME_LAWS",
     "Arc",
+    "DiffIK",
     "JointLimits",
+    "JointPath",
     "JointReference",
+    "JointSegmentGeometry",
     "LimitAwareProfile",
     "LimitUsage",
     "Line",
     "MarginNote",
     "Path",
     "PathLimits",
+    "Pose",
+    "PoseArc",
+    "PoseLine",
+    "PosePath",
+    "PoseSegmentGeometry",
     "SegmentGeometry",
+    "SegmentIK",
     "SegmentProfile",
     "SegmentSamples",
     "check_path",
     "default_smoothing",
+    "make_pose_reference",
     "make_reference",
     "paper_demo_limits",
     "paper_demo_path",

@@ -228,11 +228,13 @@ class JointReference:
         Sample period (s).
     t : numpy.ndarray, shape (K,)
         Sample times (s), ``t[k] = k Ts``.
-    y, yd, ydd, yddd : numpy.ndarray, shape (K, 5)
+    y, yd, ydd, yddd : numpy.ndarray, shape (K, 5) or (K, 3)
         Operation coordinates ``[x, y, z, b_y, c_x]`` (m, rad) and their first three
         time derivatives (per s, s^2, s^3). ``yddd`` is continuous when
         ``smoothing > 0`` (piecewise continuous, jumping where Ruckig's jerk switches,
-        when ``smoothing == 0``).
+        when ``smoothing == 0``). For a general arm
+        (:func:`~mpcarm.references.make_pose_reference`) the position of the frame
+        ``point`` (K, 3) (m) and its derivatives; its orientation is :attr:`rotation`.
     q, qd, qdd : numpy.ndarray, shape (K, nj)
         Joint references (rad, rad/s, rad/s^2).
     segment : numpy.ndarray of int, shape (K,)
@@ -248,12 +250,12 @@ class JointReference:
         Velocity limit each segment was planned with (m/s), after the arc and joint
         speed caps.
     point : str
-        Operating point of ``y``.
+        Operating point of ``y`` (for a general arm: the name of the frame).
     s : float
-        Gripper stroke (m).
+        Gripper stroke (m); 0 for a general arm.
     elbow : str
-        IK branch of ``q``.
-    path : Path
+        IK branch of ``q``; ``""`` for a general arm.
+    path : Path, PosePath or JointPath
         The path.
     limits : PathLimits
         The limits it was timed with.
@@ -282,6 +284,10 @@ class JointReference:
         ``1 - fraction`` because gravity (or the timing) needs more, each with the bound it was
         planned within (:class:`~mpcarm.references.MarginNote`); empty when every joint kept the
         margin. :func:`make_reference` issues one :class:`mpcarm.PlannerWarning` per note.
+    rotation : numpy.ndarray or None, shape (K, 3, 3)
+        Orientation of the frame ``point`` at the samples (its axes as columns, base frame), for a
+        general arm (:func:`~mpcarm.references.make_pose_reference`); ``None`` for the paper's arm,
+        whose orientation is in ``y``.
     """
 
     Ts: float
@@ -313,11 +319,14 @@ class JointReference:
     limit_usage: tuple[LimitUsage, ...] | None = None
     segment_law: tuple[str, ...] = ()
     planner_notes: tuple[MarginNote, ...] = ()
+    rotation: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         for name in ("t", "y", "yd", "ydd", "yddd", "q", "qd", "qdd", "segment", "sigma",
                      "sigmad", "sigmadd", "sigmaddd", "segment_times", "segment_v_max"):
             object.__setattr__(self, name, _readonly(getattr(self, name)))
+        if self.rotation is not None:
+            object.__setattr__(self, "rotation", _readonly(self.rotation))
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -338,7 +347,7 @@ class JointReference:
         return np.concatenate([self.q[0], self.qd[0]])
 
     def window(self, k: int, N: int, which: str = "q") -> np.ndarray:
-        """Return the references at samples ``k+1 .. k+N``, shape (N, nj) (N, 5 for the poses).
+        """Return the references at samples ``k+1 .. k+N``, shape (N, nj) (N, 5 or N, 3 for the poses).
 
         Parameters
         ----------
@@ -351,7 +360,7 @@ class JointReference:
 
         Returns
         -------
-        numpy.ndarray, shape (N, nj) or (N, 5)
+        numpy.ndarray, shape (N, nj), or (N, 5) (the paper's arm) or (N, 3) (a general arm's frame position)
             A copy. Samples past the end repeat the last sample.
         """
         for name, val, low in (("k", k, 0), ("N", N, 1)):
