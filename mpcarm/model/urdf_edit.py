@@ -160,7 +160,7 @@ def matrix_rpy(R: np.ndarray) -> np.ndarray:
     R = np.asarray(R, dtype=float)
     cp = math.hypot(R[0, 0], R[1, 0])
     pitch = math.atan2(-R[2, 0], cp)
-    yaw = math.atan2(R[1, 0], R[0, 0]) if cp > 1e-12 else 0.0
+    yaw = math.atan2(R[1, 0], R[0, 0])
     rest = rpy_matrix((0.0, pitch, yaw)).T @ R  # = Rx(roll)
     roll = math.atan2(rest[2, 1], rest[1, 1])
     return np.array([roll, pitch, yaw])

@@ -301,7 +301,9 @@ class MujocoPlant:
             raise ModelError("payload_frame", f"{source} has no body {frame!r} to carry the payload; its bodies are: "
                              f"{known}", frame)
         p = _validate.joint_vector("payload xyz", xyz, 3, scalar_ok=False)
-        child = body.add_body(name=f"{frame}_payload", pos=list(p), mass=mass, inertia=[0.0, 0.0, 0.0])
+        child = body.add_body(name=f"{frame}_payload", pos=list(p), quat=[1.0, 0.0, 0.0, 0.0])
+        child.mass, child.inertia = mass, [0.0, 0.0, 0.0]
+        child.ipos, child.iquat = [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]  # undefined (NaN) unless set
         child.explicitinertial = True
 
     def _check_joints(self, spec: Any, urdf_joints: tuple[str, ...], where: str, source: str) -> None:
@@ -397,7 +399,10 @@ class MujocoPlant:
         q = self._vector(q, self.nj, "q")
         self._load(q, np.zeros(self.nj))
         self._mj.mj_forward(self.model, self.data)
-        self._mj.mj_fullM(self.model, self.data, self._Mfull)
+        try:
+            self._mj.mj_fullM(self.model, self.data, self._Mfull)  # MuJoCo >= 3.4: (m, d, dst)
+        except TypeError:
+            self._mj.mj_fullM(self.model, self._Mfull, self.data.qM)  # older: (m, dst, M)
         return self._Mfull[self._grid].copy()
 
     def gravity(self, q: object) -> np.ndarray:
