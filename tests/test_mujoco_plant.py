@@ -327,6 +327,11 @@ def test_an_mjcf_whose_joints_are_not_the_urdfs_is_refused(tmp_path):
     # a joint the URDF locks is still a joint of the MJCF
     with pytest.raises(ModelError, match="j3"):
         MujocoPlant(TWO_LINK_URDF, 0.02, mjcf=mjcf_file(tmp_path), locked_joints={"j3": 0.1})
+    slide = mjcf_file(tmp_path).replace("two_link.xml", "slide.xml")
+    with open(slide, "w") as f:
+        f.write(TWO_LINK_MJCF.replace('"J3" type="hinge"', '"j3" type="slide"').replace("EXTRA", ""))
+    with pytest.raises(ModelError, match=r"another kind: j3 \(slide in MuJoCo, hinge in the URDF\)"):
+        MujocoPlant(TWO_LINK_URDF, 0.02, mjcf=slide)
     free = '<body name="ball" pos="1 0 0"><freejoint name="float"/><inertial pos="0 0 0" mass="1" ' \
            'diaginertia="1 1 1"/></body>'
     with pytest.raises(ModelError, match="neither hinge nor slide"):
@@ -403,3 +408,25 @@ def test_import_mpcarm_loads_neither_mujoco_nor_pinocchio():
             "print(sorted(m for m in ('mujoco', 'pinocchio') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_a_closed_loop_on_mujoco_equals_the_loop_on_the_rk4_plant():
+    """The paper's arm (no damping) under MPC: MuJoCo's plant and the RK4 plant over aba give the same run."""
+    from mpcarm.control import MPC
+    from mpcarm.simulation import Plant
+
+    model = PinocchioModel(paper_arm_urdf())
+    Ts, N, steps = 0.01, 10, 60
+    q0 = np.array([0.2, -0.4, 1.0, 0.3, 0.1])
+    w = np.tile(q0 + 0.05, (N, 1))
+    runs = []
+    for plant in (MujocoPlant(paper_arm_urdf(), Ts, 10, joint_names=model.joint_names), Plant(model, Ts, 10)):
+        ctrl = MPC(model, horizon=N, Ts=Ts, solver="qr")
+        x = np.concatenate([q0, np.zeros(model.nq)])
+        for _ in range(steps):
+            tau = np.clip(ctrl.step(x, w).tau, -model.tau_max, model.tau_max)
+            x, err = plant.step(x, tau)
+            assert err < 1e-8
+        runs.append(x)
+    assert np.max(np.abs(runs[0][:model.nq] - (q0 + 0.05))) < 0.025  # more than halfway to the target
+    assert np.max(np.abs(runs[0] - runs[1])) < 1e-8

@@ -236,7 +236,9 @@ class MujocoPlant:
             spec = self._spec(lambda: mujoco.MjSpec.from_file(source), "mjcf", source)
             if mass > 0.0:
                 self._mjcf_payload(spec, str(payload_frame), mass, payload_xyz, source)
-        self._check_joints(spec, urdf_joints, where, source)
+        kinds = {j.get("name", ""): ("slide" if j.get("type") == "prismatic" else "hinge")
+                 for j in urdf_edit.parse_urdf(xml).findall("joint") if j.get("name") in urdf_joints}
+        self._check_joints(spec, kinds, where, source)
         for actuator in list(spec.actuators):
             spec.delete(actuator)
         for name, limit in zip(self.joint_names, self.tau_max, strict=True):
@@ -306,8 +308,11 @@ class MujocoPlant:
         child.ipos, child.iquat = [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]  # undefined (NaN) unless set
         child.explicitinertial = True
 
-    def _check_joints(self, spec: Any, urdf_joints: tuple[str, ...], where: str, source: str) -> None:
-        """The spec's hinge and slide joints are the URDF's movable joints (a ModelError naming the difference)."""
+    def _check_joints(self, spec: Any, urdf_joints: Mapping[str, str], where: str, source: str) -> None:
+        """The spec's hinge and slide joints are the URDF's movable joints ({name: "hinge" or "slide"}).
+
+        A ModelError names the difference: joints missing, extra, or of another kind.
+        """
         mj = self._mj
         kinds = {mj.mjtJoint.mjJNT_HINGE: "hinge", mj.mjtJoint.mjJNT_SLIDE: "slide",
                  mj.mjtJoint.mjJNT_BALL: "ball", mj.mjtJoint.mjJNT_FREE: "free"}
@@ -324,6 +329,10 @@ class MujocoPlant:
                              f"the URDF's {', '.join(missing) or 'none'} missing from it; its "
                              f"{', '.join(extra) or 'none'} not movable joints of the URDF", {"missing": missing,
                                                                                                "extra": extra})
+        wrong = [f"{n} ({k} in MuJoCo, {urdf_joints[n]} in the URDF)" for n, k in found if urdf_joints[n] != k]
+        if wrong:
+            raise ModelError("mjcf", f"the joints of the MuJoCo model ({source}) do not match the URDF's ({where}): "
+                             f"of another kind: {', '.join(wrong)}", wrong)
 
     # -- stepping -------------------------------------------------------------------------
     def _vector(self, v: object, n: int, name: str) -> np.ndarray:
