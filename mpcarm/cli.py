@@ -193,11 +193,14 @@ def format_summary(summary: dict[str, Any], files: dict[str, Path] | None = None
             values = [s[k] for k in keys]
             rows.append((label, fmt(*values) if fmt else " ".join(str(v) for v in values)))
 
+    add("robot", "robot", "joints", fmt=lambda r, n: f"{r} ({n} joints)")
+    add("plant", "plant", fmt=lambda p: {"rk4": "the model's dynamics, RK4",
+                                          "mujoco": "MuJoCo (its own physics and integrator)"}.get(p, p))
     add("solver", "solver")
     add("formulation", "formulation")
     add("horizon N", "horizon")
     add("Ts", "Ts", fmt=lambda v: f"{v:g} s")
-    add("operating point", "point")
+    add("controlled point", "point")
     add("payload", "payload_kg", "controller_payload_kg",
         fmt=lambda p, c: f"{p:g} kg (controller model {c:g} kg)")
     add("steps", "steps", "duration_s", fmt=lambda k, d: f"{k} ({d:g} s simulated)")
@@ -211,6 +214,9 @@ def format_summary(summary: dict[str, Any], files: dict[str, Path] | None = None
                      f"tau_max {_g(note['tau_max_Nm'], 4)} N m; gravity {_g(note['gravity_Nm'], 4)} N m)"))
     add("Cartesian error RMS", "cartesian_rms_mm", fmt=lambda v: f"{_g(v)} mm")
     add("Cartesian error max", "cartesian_max_mm", fmt=lambda v: f"{_g(v)} mm")
+    if s.get("orientation_rms_mrad") is not None:
+        add("orientation error", "orientation_rms_mrad", "orientation_max_mrad",
+            fmt=lambda r, m: f"RMS {_g(r)} mrad, max {_g(m)} mrad")
     add("path deviation", "path_deviation_max_mm", "path_deviation_rms_mm",
         fmt=lambda m, r: f"max {_g(m)} mm, RMS {_g(r)} mm (from the geometric path)")
     add("end error", "end_error_mm", fmt=lambda v: f"{_g(v)} mm (from the path's end)")

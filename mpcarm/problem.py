@@ -21,20 +21,30 @@ from mpcarm.control.estimation import DISTURBANCES, NOISE_MAX, EstimatorSettings
 from mpcarm.control.ltv import PREDICTIONS
 from mpcarm.control.settings import GROUPS, SOFT_MODES, LimitSettings, Weights
 from mpcarm.control.terminal import TERMINALS
-from mpcarm.exceptions import MpcarmError, ParameterError, PathError, ProblemFileError
+from mpcarm.exceptions import ModelError, MpcarmError, ParameterError, PathError, ProblemFileError
+from mpcarm.model.base import RobotModel
+from mpcarm.model.description import RobotDescription
 from mpcarm.references import (
     DEFAULT_FRACTION,
     TIME_LAWS,
     Arc,
     JointLimits,
+    JointPath,
     JointReference,
     Line,
     Path,
     PathLimits,
+    PoseArc,
+    PoseLine,
+    PosePath,
+    make_pose_reference,
     make_reference,
 )
 
 _MISSING = object()
+
+PLANTS = ("rk4", "mujoco")
+"""The simulated arms of ``[simulation] plant``: RK4 over the model's dynamics, or MuJoCo's physics."""
 
 
 @dataclass(frozen=True)
@@ -54,7 +64,15 @@ class SimulationSettings:
     seed : int
         Seed of the noise generator.
     substeps : int
-        RK4 substeps per sampling period.
+        Integrator substeps per sampling period (RK4's, or MuJoCo's time steps).
+    plant : {"rk4", "mujoco"}
+        ``"rk4"``: the controller's own model (with the payload and mass mismatch) integrated by
+        RK4 (:class:`mpcarm.simulation.Plant`); ``"mujoco"``: MuJoCo's physics of the same URDF,
+        or of :attr:`mjcf` (:class:`mpcarm.simulation.MujocoPlant`, URDF arms only).
+    mjcf : pathlib.Path or None
+        An MJCF model for the MuJoCo plant, in place of the URDF.
+    contacts : bool
+        Let MuJoCo compute contacts (off by default: the arm moves in free space).
     """
 
     payload: float = 0.0
@@ -64,6 +82,9 @@ class SimulationSettings:
     noise_qd: float = 0.0
     seed: int = 0
     substeps: int = 4
+    plant: str = "rk4"
+    mjcf: FsPath | None = None
+    contacts: bool = False
 
 
 @dataclass(frozen=True)
@@ -90,11 +111,17 @@ class ReferenceSettings:
 
 @dataclass(frozen=True)
 class Problem:
-    """A closed-loop run: arm, path, references, controller, limits and plant options."""
+    """A closed-loop run: arm, path, references, controller, limits and plant options.
+
+    The arm is the paper's (:attr:`arm`, its parameters; :attr:`robot` None) or a URDF arm
+    (:attr:`robot`; :attr:`arm` None). The path is the paper's operation-space :class:`Path`
+    for the paper's arm, a pose or joint path (:class:`~mpcarm.references.PosePath`,
+    :class:`~mpcarm.references.JointPath`) for a URDF arm.
+    """
 
     name: str
-    arm: ArmParameters
-    path: Path
+    arm: ArmParameters | None
+    path: Any
     path_limits: PathLimits
     Ts: float = 0.01
     horizon: int = 20
@@ -112,9 +139,66 @@ class Problem:
     description: str = ""
     source: str | None = None
     reference: ReferenceSettings = field(default_factory=ReferenceSettings)
+    robot: RobotDescription | None = None
+
+    # -- the arm -----------------------------------------------------------------------
+    @property
+    def point(self) -> str:
+        """The controlled point: the paper's operating point (E, F, T, P, U, V) or the URDF arm's frame."""
+        return self.path.point if self.robot is None else self.robot.frame
+
+    def limit_model(self) -> ArmParameters | RobotModel:
+        """What the joint limits left out of ``[limits]`` come from: the paper's parameters or the URDF."""
+        return self.arm if self.robot is None else self.robot.base_model
+
+    def controller_model(self) -> Arm | RobotModel:
+        """The controller's model: the paper's :class:`Arm` (its payload), or the URDF arm's with its payload."""
+        if self.robot is None:
+            return Arm(self.controller_arm())
+        return self.robot.model(payload=self.simulation.controller_payload)
+
+    def plant_model(self) -> Arm | RobotModel:
+        """The simulated arm as a model: the controller's with the plant's payload and mass mismatch."""
+        if self.robot is None:
+            return Arm(self.plant_arm())
+        s = self.simulation
+        return self.robot.model(payload=s.payload, mass_scale=s.mass_scale)
+
+    def make_plant(self) -> Any:
+        """The simulated arm: :class:`~mpcarm.simulation.Plant` (RK4) or :class:`~mpcarm.simulation.MujocoPlant`."""
+        s = self.simulation
+        if s.plant == "rk4":
+            from mpcarm.simulation.plant import Plant
+
+            return Plant(self.plant_model(), self.Ts, s.substeps)
+        from mpcarm.simulation.mujoco_plant import MujocoPlant
+
+        assert self.robot is not None  # the reader refuses a MuJoCo plant for the paper's arm
+        if s.mass_scale != 1.0:
+            raise ParameterError("simulation.mass_scale", "scales the RK4 plant's masses; the MuJoCo plant takes "
+                                 "its masses from its model", s.mass_scale)
+        return MujocoPlant(self.robot.urdf, self.Ts, s.substeps, locked_joints=dict(self.robot.locked_joints),
+                           payload=s.payload, payload_frame=self.robot.frame, mjcf=s.mjcf, contacts=s.contacts,
+                           joint_names=self.robot.base_model.joint_names)
+
+    def tool_poses(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """The controlled point's pose along joint angles ``q`` of shape (K, nj).
+
+        The paper's arm: its operation coordinates (K, 5) and None; a URDF arm: its frame's
+        positions (K, 3, m) and rotations (K, 3, 3).
+        """
+        if self.robot is None:
+            return Arm(self.arm).operation_coordinates(q, point=self.path.point, s=self.path.s), None
+        model = self.robot.base_model
+        pos = np.empty((len(q), 3))
+        rot = np.empty((len(q), 3, 3))
+        for k, qk in enumerate(q):
+            pos[k], rot[k] = model.frame_placement(np.ascontiguousarray(qk, dtype=float), self.robot.frame)
+        return pos, rot
 
     def plant_arm(self) -> ArmParameters:
-        """Parameters of the simulated arm (payload and mass mismatch applied)."""
+        """Parameters of the simulated arm (payload and mass mismatch applied); the paper's arm only."""
+        self._paper_only("plant_arm")
         s = self.simulation
         return self.arm.replace(
             masses=self.arm.masses * s.mass_scale,
@@ -123,12 +207,18 @@ class Problem:
         )
 
     def controller_arm(self) -> ArmParameters:
-        """Parameters of the controller's model of the arm."""
+        """Parameters of the controller's model of the arm; the paper's arm only."""
+        self._paper_only("controller_arm")
         return self.arm.replace(payload=self.simulation.controller_payload)
+
+    def _paper_only(self, what: str) -> None:
+        if self.robot is not None:
+            raise ParameterError("problem", f"{what}() is the paper's arm's parameters; {self.name} is a URDF arm "
+                                 "(use controller_model(), plant_model())", self.name)
 
     def joint_limits(self) -> JointLimits:
         """The joint limits the ``"limits"`` time law keeps: ``[limits]`` resolved, ``limit_fraction``."""
-        lim = self.limits.resolved(self.arm)
+        lim = self.limits.resolved(self.limit_model())
         return JointLimits(qd_max=lim.qd_max, tau_max=lim.tau_max, qdd_max=self.reference.qdd_max,
                            fraction=self.reference.limit_fraction)
 
@@ -137,9 +227,9 @@ class Problem:
 
         Parameters
         ----------
-        arm : Arm, optional
+        arm : Arm or RobotModel, optional
             The arm whose dynamics the ``"limits"`` law uses; default the controller's
-            model, ``Arm(self.controller_arm())``.
+            model, :meth:`controller_model`.
         time_law : {"path", "limits"}, optional
             Overrides ``self.reference.time_law``.
 
@@ -147,8 +237,12 @@ class Problem:
         -------
         JointReference
         """
-        arm = Arm(self.controller_arm()) if arm is None else arm
+        arm = self.controller_model() if arm is None else arm
         law = self.reference.time_law if time_law is None else time_law
+        if self.robot is not None:
+            return make_pose_reference(arm, self.path, self.path_limits, Ts=self.Ts, hold_start=self.hold_start,
+                                       hold_end=self.hold_end, time_law=law,
+                                       joint_limits=self.joint_limits() if law == "limits" else None)
         return make_reference(arm, self.path, self.path_limits, Ts=self.Ts, hold_start=self.hold_start,
                               hold_end=self.hold_end, time_law=law,
                               joint_limits=self.joint_limits() if law == "limits" else None)
@@ -158,10 +252,11 @@ class Problem:
 class _Table:
     """A TOML table that records which keys were read, to reject unknown ones."""
 
-    def __init__(self, data: Any, key: str, src: str | None) -> None:
+    def __init__(self, data: Any, key: str, src: str | None, nj: int = NJ) -> None:
         if not isinstance(data, dict):
             raise ProblemFileError(key or "(top level)", f"must be a table, got {type(data).__name__}", src)
         self.data, self.key, self.src, self.used = data, key, src, set()
+        self.nj = nj  # the arm's joints: the length of per-joint vectors (set once the arm is read)
 
     def _k(self, name: str) -> str:
         return f"{self.key}.{name}" if self.key else name
@@ -178,7 +273,7 @@ class _Table:
         return self.data[name]
 
     def table(self, name: str, required: bool = False) -> _Table:
-        return _Table(self.get(name, _MISSING if required else {}), self._k(name), self.src)
+        return _Table(self.get(name, _MISSING if required else {}), self._k(name), self.src, self.nj)
 
     def number(
         self,
@@ -212,10 +307,10 @@ class _Table:
             raise ProblemFileError(exc.field, exc.message, self.src) from exc
 
     def joints(self, name: str, default: Any = _MISSING, **kw: Any) -> np.ndarray | None:
-        """A per-joint vector of the arm (NJ entries, :func:`mpcarm._validate.joint_vector`); None if absent."""
+        """A per-joint vector of the arm (nj entries, :func:`mpcarm._validate.joint_vector`); None if absent."""
         if self.get(name, default) is None:
             return None
-        return self.checked(name, _validate.joint_vector, default, n=NJ, **kw)
+        return self.checked(name, _validate.joint_vector, default, n=self.nj, **kw)
 
     def integer(self, name: str, default: Any = _MISSING, lo: int | None = None, hi: int | None = None) -> int:
         value = self.get(name, default)
@@ -268,6 +363,77 @@ class _Table:
             raise self.error(unknown[0], f"unknown key (known here: {', '.join(sorted(self.used))})")
 
 
+def _read_robot(t: _Table, base_dir: FsPath | None) -> RobotDescription:
+    """The ``[arm]`` table of a URDF arm: ``urdf`` or ``robot``, ``frame``, ``locked_joints``.
+
+    The model is built here, so a URDF that does not parse, a frame or a joint to lock that it
+    lacks, or an unknown robot name is an error of the problem file, naming the key.
+    """
+    from mpcarm.model import robots
+
+    if "file" in t.data:
+        raise t.error("file", "is the paper's arm's parameter file; a URDF arm takes urdf or robot, not both")
+    if "urdf" in t.data and "robot" in t.data:
+        raise t.error("robot", "give either urdf (a file) or robot (a name of example-robot-data), not both")
+    spec = None
+    if "robot" in t.data:
+        name = t.string("robot")
+        try:
+            spec = robots.robot_spec(name)
+            urdf = robots.robot_urdf(name)
+        except ModelError as exc:
+            raise t.error("robot", exc.message) from exc
+        key = "robot"
+    else:
+        urdf = FsPath(t.string("urdf"))
+        if not urdf.is_absolute() and base_dir is not None:
+            urdf = base_dir / urdf
+        if not urdf.is_file():
+            raise t.error("urdf", f"no such URDF file: {urdf}")
+        key = "urdf"
+    frame = t.string("frame", _MISSING if spec is None else spec.frame)
+    raw_locked = t.get("locked_joints", None)
+    if raw_locked is None:
+        locked = dict(spec.locked_joints) if spec is not None else {}
+    else:
+        if not isinstance(raw_locked, dict):  # {joint name: value}: the names are the URDF's, not keys of a schema
+            raise t.error("locked_joints", f"must be a table of joint names and values, got {raw_locked!r}")
+        locked = {}
+        for j, v in raw_locked.items():
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+                raise t.error("locked_joints", f"joint {j!r}: the value must be a finite number (rad or m), got {v!r}")
+            locked[j] = float(v)
+    t.finish()
+    robot = RobotDescription(urdf=urdf, frame=frame, locked_joints=locked, robot=spec.name if spec else None,
+                             continuous=spec.continuous if spec else "revolute")
+    try:
+        model = robot.base_model
+    except ModelError as exc:
+        where = {"locked_joints": "locked_joints"}.get(exc.field, key)
+        raise t.error(where, exc.message) from exc
+    if frame not in model.frame_names:
+        known = ", ".join(f for f in model.frame_names if f not in ("universe", "root_joint"))
+        raise t.error("frame", f"{model.name} ({urdf}) has no frame {frame!r}; its frames are: {known}")
+    return robot
+
+
+def _check_joint_limits(limits: LimitSettings, model: RobotModel, t: _Table) -> None:
+    """Every enabled limit group has a finite limit on every joint (a URDF may lack some)."""
+    lim = limits.resolved(model)
+    wanted = {"torque": (("tau_max",), "effort (torque)"), "velocity": (("qd_max",), "velocity"),
+              "position": (("q_min", "q_max"), "position")}
+    for group, (names, what) in wanted.items():
+        if group not in limits.enabled():
+            continue
+        for name in names:
+            values = getattr(lim, name)
+            bad = np.flatnonzero(~np.isfinite(values) | ((values <= 0) if name in ("tau_max", "qd_max") else False))
+            if len(bad):
+                joint = model.joint_names[bad[0]]
+                raise t.error(group, f"joint {joint!r} of {model.name} has no {what} limit in its URDF; give "
+                              f"limits.{name}, or set limits.{group} = false")
+
+
 def _read_path(t: _Table) -> tuple[Path, PathLimits, float, float]:
     point = t.string("point", "T", choices=("F", "T", "P", "U", "V"))
     s = t.number("s", 0.0, lo=0.0)
@@ -301,15 +467,85 @@ def _read_path(t: _Table) -> tuple[Path, PathLimits, float, float]:
     return path, limits, hold_start, hold_end
 
 
+def _read_robot_path(t: _Table, robot: RobotDescription) -> tuple[Any, PathLimits, float, float]:
+    """The ``[path]`` of a URDF arm: a pose path of its frame (lines, arcs) or joint waypoints.
+
+    ``start`` is the joint configuration the arm starts in (its frame's pose there starts a pose
+    path); each ``[[path.segments]]`` is a ``line`` or an ``arc`` of the frame's position, to
+    ``to`` (and through ``via``), with the orientation held, or turned by slerp to ``rpy``
+    (roll, pitch, yaw about the base's fixed x, y, z axes, the URDF's convention); or a
+    ``joints`` segment to the joint vector ``to``. A path is of one kind or the other.
+    """
+    from scipy.spatial.transform import Rotation
+
+    model = robot.base_model
+    nj = model.nq
+    start = t.vector("start", nj)
+    raw = t.get("segments")
+    if not isinstance(raw, list) or not raw:
+        raise t.error("segments", "must be a non-empty array of tables [[path.segments]]")
+    pose_segments: list[PoseLine | PoseArc] = []
+    waypoints = [start]
+    kinds = []
+    for i, item in enumerate(raw):
+        seg = _Table(item, f"{t.key}.segments[{i}]", t.src, nj)
+        kind = seg.string("type", choices=("line", "arc", "joints"))
+        if kinds and (kind == "joints") != (kinds[0] == "joints"):
+            raise seg.error("type", f"is {kind!r}, but segment 0 is {kinds[0]!r}: a path is pose segments (line, "
+                            "arc) or joint segments (joints), not both")
+        kinds.append(kind)
+        if kind == "joints":
+            waypoints.append(seg.vector("to", nj))
+        else:
+            to = seg.vector("to", 3)
+            rpy = seg.vector("rpy", 3, None)
+            rot = None if rpy is None else Rotation.from_euler("xyz", rpy).as_matrix()
+            pose_segments.append(PoseLine(to=to, rotation=rot) if kind == "line"
+                                 else PoseArc(via=seg.vector("via", 3), to=to, rotation=rot))
+        seg.finish()
+    lim = t.table("limits", required=True)
+    limits = PathLimits(
+        v_max=lim.number("v_max", lo=0.0, strict_lo=True),
+        a_max=lim.number("a_max", lo=0.0, strict_lo=True),
+        j_max=lim.number("j_max", lo=0.0, strict_lo=True),
+    )
+    lim.finish()
+    hold_start = t.checked("hold_start", _validate.seconds, 0.2, lo=0.0, hi=60.0)
+    hold_end = t.checked("hold_end", _validate.seconds, 0.5, lo=0.0, hi=60.0)
+    t.finish()
+    outside = np.flatnonzero((start < model.q_min) | (start > model.q_max))
+    if len(outside):
+        j = outside[0]
+        raise t.error("start", f"joint {model.joint_names[j]!r} starts at {start[j]:.6g}, outside its range "
+                      f"[{model.q_min[j]:.6g}, {model.q_max[j]:.6g}]")
+    try:
+        if kinds[0] == "joints":
+            path: Any = JointPath(np.array(waypoints), frame=robot.frame)
+        else:
+            path = PosePath(start, pose_segments, robot.frame, model=model)
+    except PathError as exc:  # a degenerate segment (no motion, an arc through collinear points)
+        raise t.error(f"segments[{exc.segment}]", str(exc)) from exc
+    except ParameterError as exc:
+        raise t.error(exc.field, exc.message) from exc
+    return path, limits, hold_start, hold_end
+
+
 def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir: FsPath | None = None) -> Problem:
     """Build a :class:`Problem` from parsed TOML (see ``docs/problem_files.md``)."""
     top = _Table(data, "", source)
     name = top.string("name")
     description = top.string("description", "")
     arm_t = top.table("arm")
-    arm_file = arm_t.string("file", "default")
-    arm_t.finish()
-    if arm_file == "default":
+    robot = None
+    if "urdf" in arm_t.data or "robot" in arm_t.data:
+        arm, robot = None, _read_robot(arm_t, base_dir)
+        top.nj = robot.base_model.nq
+    else:
+        arm_file = arm_t.string("file", "default")
+        arm_t.finish()
+    if robot is not None:
+        pass  # read above
+    elif arm_file == "default":
         arm = ArmParameters.default()
     else:
         arm_path = FsPath(arm_file)
@@ -323,7 +559,11 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
         except MpcarmError as exc:
             raise ProblemFileError("arm.file", f"{arm_path}: {exc}", source) from exc
 
-    path, path_limits, hold_start, hold_end = _read_path(top.table("path", required=True))
+    if robot is None:
+        path, path_limits, hold_start, hold_end = _read_path(top.table("path", required=True))
+    else:
+        path, path_limits, hold_start, hold_end = _read_robot_path(top.table("path", required=True), robot)
+    own = arm if robot is None else robot.base_model  # the limits [limits] leaves out
 
     mpc = top.table("mpc", required=True)
     Ts = mpc.checked("Ts", _validate.sampling_period, 0.01)
@@ -351,9 +591,9 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
     if q_min is not None or q_max is not None:  # the range against the other end (the arm's if not set)
         try:
             _validate.joint_order("limits.q_min" if q_min is not None else "the arm's q_min",
-                                  arm.q_min if q_min is None else q_min,
+                                  own.q_min if q_min is None else q_min,
                                   "limits.q_max" if q_max is not None else "the arm's q_max",
-                                  arm.q_max if q_max is None else q_max, blame="lo" if q_min is not None else "hi")
+                                  own.q_max if q_max is None else q_max, blame="lo" if q_min is not None else "hi")
         except ParameterError as exc:
             raise ProblemFileError(exc.field, exc.message, source) from exc
     try:
@@ -372,13 +612,15 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
             margin=lt.number("margin", 0.005, lo=0.0, hi=0.49),
             soft_mode=lt.string("soft_mode", "exact", choices=SOFT_MODES),
         )
-        limits.resolved(arm)
+        limits.resolved(own)
     except ParameterError as exc:  # not expected after the checks above; named all the same
         raise ProblemFileError(exc.field, exc.message, source) from exc
+    if robot is not None:
+        _check_joint_limits(limits, robot.base_model, lt)
     lt.finish()
 
     rt = top.table("reference")
-    qdd_max = rt.vector("qdd_max", len(arm.qd_max), None, scalar_ok=True, positive=True)
+    qdd_max = rt.vector("qdd_max", top.nj, None, scalar_ok=True, positive=True)
     reference = ReferenceSettings(
         time_law=rt.string("time_law", "limits" if "limits" in data else "path", choices=TIME_LAWS),
         limit_fraction=rt.number("limit_fraction", DEFAULT_FRACTION, lo=0.0, hi=1.0, strict_lo=True),
@@ -407,7 +649,17 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
         noise_qd=st.number("noise_qd", 0.0, lo=0.0),
         seed=st.integer("seed", 0, lo=0),
         substeps=st.integer("substeps", 4, lo=1, hi=1000),
+        plant=st.string("plant", "rk4", choices=PLANTS),
+        mjcf=_file(st, "mjcf", base_dir),
+        contacts=st.boolean("contacts", False),
     )
+    if sim.plant == "mujoco" and robot is None:
+        raise st.error("plant", "the MuJoCo plant needs a URDF arm ([arm] urdf or robot); the paper's arm is "
+                       "simulated by RK4")
+    if (sim.mjcf is not None or sim.contacts) and sim.plant != "mujoco":
+        raise st.error("mjcf" if sim.mjcf is not None else "contacts", 'applies to plant = "mujoco" only')
+    if sim.plant == "mujoco" and sim.mass_scale != 1.0:
+        raise st.error("mass_scale", "scales the RK4 plant's masses; the MuJoCo plant's come from its model")
     st.finish()
     estimator = None
     if disturbance != "off":  # on by default; the filter assumes the simulation's noise unless told
@@ -440,7 +692,21 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
         description=description,
         source=source,
         reference=reference,
+        robot=robot,
     )
+
+
+def _file(t: _Table, name: str, base_dir: FsPath | None) -> FsPath | None:
+    """An optional file name, relative to the problem file; it must exist."""
+    value = t.get(name, None)
+    if value is None:
+        return None
+    path = FsPath(t.string(name))
+    if not path.is_absolute() and base_dir is not None:
+        path = base_dir / path
+    if not path.is_file():
+        raise t.error(name, f"no such file: {path}")
+    return path
 
 
 def load_problem(path: str | FsPath) -> Problem:

@@ -252,14 +252,25 @@ def figure6(result: SimulationResult, path: str | os.PathLike[str] | None = None
         What the title starts with (default ``"Fig. 6"``); None or ``""`` leaves it out, for a
         paper that numbers its own figures.
 
+    For a URDF arm (``result.rotation`` not None) the figure is
+    :func:`mpcarm.report.arm_figure.arm_figure`: the frame's position and orientation errors and
+    the joints against their limits.
+
     Returns
     -------
     matplotlib.figure.Figure
-        A 12 x 14 inch figure with a 6 x 2 grid of axes (the bottom-right one holds the
+        The paper's arm: a 12 x 14 inch figure with a 6 x 2 grid of axes (the bottom-right one holds the
         parameter text and has its frame turned off) and one more axes, the right-hand
         (Cartesian error, mm) axis twinned with the tracking-error panel; the caption is a
         figure text under the axes, the title the figure's suptitle.
     """
+    if result.rotation is not None:  # a URDF arm: its frame's pose errors, its joints against their limits
+        from mpcarm.report.arm_figure import arm_figure
+
+        fig = arm_figure(result, label=label)
+        if path is not None:
+            save_figure6(result, path, figure=fig)
+        return fig
     fig = Figure(figsize=FIGSIZE, dpi=DPI)
     FigureCanvasAgg(fig)
     grid = fig.add_gridspec(6, 2, left=0.075, right=0.93, top=0.925, bottom=0.075,

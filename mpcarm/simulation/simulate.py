@@ -12,14 +12,12 @@ from typing import Any
 
 import numpy as np
 
-from mpcarm.arm.arm import Arm
 from mpcarm.control.mpc import MPC
 from mpcarm.control.settings import LimitSettings
 from mpcarm.exceptions import ParameterError, PathError, SimulationError, SolverNotFound
 from mpcarm.problem import Problem
 from mpcarm.references import JointReference
 from mpcarm.simulation import divergence
-from mpcarm.simulation.plant import Plant
 from mpcarm.solvers import Status
 
 BEND_TOLERANCE = {"velocity": 1e-3, "position": 1e-3, "du": 1e-6}
@@ -72,6 +70,12 @@ class SimulationResult:
         The applied moves (the first move of each step's plan, rad/s^2), which the rate limit bounds.
     soft_limits : numpy.ndarray of str, shape (K,)
         Per step ``StepResult.soft_limits``: ``""``, ``"held"`` or ``"bent"`` (:mod:`mpcarm.control.soft`).
+    rotation, rotation_ref : numpy.ndarray or None, shape (K + 1, 3, 3)
+        A URDF arm's controlled frame: its orientation, actual and reference (None for the
+        paper's arm, whose ``y`` holds its two tool angles). For a URDF arm ``y`` and ``y_ref``
+        are the frame's position (K + 1, 3).
+    plant : str
+        The simulated arm: ``"rk4"`` (the model's dynamics by RK4) or ``"mujoco"``.
     """
 
     problem: Problem
@@ -102,6 +106,9 @@ class SimulationResult:
     diverged: dict[str, Any] | None = None
     u: np.ndarray | None = None
     soft_limits: np.ndarray | None = None
+    rotation: np.ndarray | None = None
+    rotation_ref: np.ndarray | None = None
+    plant: str = "rk4"
 
     TIMING_PARTS = ("model", "build", "solve", "total")
 
@@ -109,6 +116,19 @@ class SimulationResult:
     def cartesian_error(self) -> np.ndarray:
         """Distance of the operating point from its reference (m), shape (K + 1,)."""
         return np.linalg.norm(self.y[:, :3] - self.y_ref[:, :3], axis=1)
+
+    def orientation_error(self) -> np.ndarray | None:
+        """Angle between the controlled frame's orientation and its reference (rad), shape (K + 1,).
+
+        The angle of ``R_ref^T R`` (the geodesic distance on SO(3)); None for the paper's arm.
+        """
+        if self.rotation is None or self.rotation_ref is None:
+            return None
+        rel = np.einsum("kji,kjl->kil", self.rotation_ref, self.rotation)
+        cos = np.clip((np.trace(rel, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+        sin = np.linalg.norm(np.stack([rel[:, 2, 1] - rel[:, 1, 2], rel[:, 0, 2] - rel[:, 2, 0],
+                                       rel[:, 1, 0] - rel[:, 0, 1]], axis=1), axis=1) / 2.0
+        return np.arctan2(sin, cos)  # accurate at small angles, unlike arccos
 
     def path_deviation(self) -> np.ndarray:
         """Distance of the operating point from the geometric path (m), shape (K + 1,).
@@ -158,6 +178,7 @@ class SimulationResult:
     def summary(self) -> dict[str, Any]:
         """The run in numbers; the keys are documented in ``docs/simulation.md``."""
         e_cart = self.cartesian_error()
+        e_rot = self.orientation_error()
         e_path = self.path_deviation()
         ref = self.reference
         e_joint = self.q - self.q_ref
@@ -178,11 +199,16 @@ class SimulationResult:
             "formulation": {"qr": "square-root", "lqr": "riccati-recursion"}.get(self.solver, self.formulation),
             "horizon": self.horizon,
             "Ts": self.problem.Ts,
-            "point": self.problem.path.point,
+            "point": self.problem.point,
+            "robot": "paper arm" if self.problem.robot is None else self.problem.robot.name,
+            "joints": int(self.q.shape[1]),
+            "plant": self.plant,
             "steps": int(len(self.t) - 1),
             "duration_s": float(self.t[-1]),
             "cartesian_rms_mm": float(np.sqrt(np.mean(e_cart**2)) * 1e3),
             "cartesian_max_mm": float(np.max(e_cart) * 1e3),
+            "orientation_rms_mrad": None if e_rot is None else float(np.sqrt(np.mean(e_rot**2)) * 1e3),
+            "orientation_max_mrad": None if e_rot is None else float(np.max(e_rot) * 1e3),
             "path_deviation_max_mm": float(np.max(e_path) * 1e3),
             "path_deviation_rms_mm": float(np.sqrt(np.mean(e_path**2)) * 1e3),
             "end_error_mm": float(np.linalg.norm(self.y[-1, :3] - self.problem.path.end[:3]) * 1e3),
@@ -235,7 +261,7 @@ class SimulationResult:
         arrays = {
             name: getattr(self, name)
             for name in ("t", "q", "qd", "q_ref", "qd_ref", "y", "y_ref", "tau_planned", "tau_applied",
-                         "step_times", "cost", "integration_error", "iterations", "u")
+                         "step_times", "cost", "integration_error", "iterations", "u", "rotation", "rotation_ref")
             if getattr(self, name) is not None
         }
         arrays["status"] = self.status.astype("U32")
@@ -297,8 +323,8 @@ def simulate(
     solver = problem.solver if solver is None else solver
     horizon = problem.horizon if horizon is None else horizon
     sim = problem.simulation
-    ctrl_arm = Arm(problem.controller_arm())
-    plant = Plant(Arm(problem.plant_arm()), problem.Ts, sim.substeps)
+    ctrl_arm = problem.controller_model()
+    plant = problem.make_plant()
     try:
         ctrl = MPC(ctrl_arm, horizon=horizon, Ts=problem.Ts, weights=problem.weights, solver=solver,
                    formulation=problem.formulation if formulation is None else formulation, limits=problem.limits,
@@ -315,7 +341,7 @@ def simulate(
         except PathError as exc:  # the problem file's path
             exc.in_problem(problem.source, f"path.segments[{exc.segment}]")
             raise
-    limits = problem.limits.resolved(problem.arm)
+    limits = problem.limits.resolved(problem.limit_model())
     rng = np.random.default_rng(sim.seed)
     nj = ctrl.nj
     noise = np.concatenate([np.full(nj, sim.noise_q), np.full(nj, sim.noise_qd)])
@@ -372,7 +398,7 @@ def simulate(
     wall = time.perf_counter() - t_wall
 
     q = X[:, :nj]
-    y = plant.arm.operation_coordinates(q, point=problem.path.point, s=problem.path.s)
+    y, rotation = problem.tool_poses(q)
     return SimulationResult(
         problem=problem, solver=solver, horizon=horizon, t=reference.t[: K + 1].copy(), q=q.copy(),
         qd=X[:, nj:].copy(), q_ref=reference.q[: K + 1].copy(), qd_ref=reference.qd[: K + 1].copy(),
@@ -380,5 +406,7 @@ def simulate(
         step_times=step_times, status=status, cost=cost, integration_error=err, reference=reference,
         limits=limits, wall_time=wall, fallbacks=int(np.sum(np.char.startswith(status, "fallback"))),
         deadline_stops=deadline_stops, iterations=iterations, formulation=ctrl.formulation, qps=qps, diverged=diverged,
-        u=moves, soft_limits=soft_limits,
+        u=moves, soft_limits=soft_limits, rotation=rotation,
+        rotation_ref=None if getattr(reference, "rotation", None) is None else reference.rotation[: K + 1].copy(),
+        plant=sim.plant,
     )
