@@ -375,7 +375,8 @@ def test_an_inertia_mujoco_refuses_is_a_model_error_not_altered():
         MujocoPlant(bad, 0.01)
 
 
-def test_a_diverging_state_raises_instead_of_resetting():
+def test_a_diverging_state_raises_instead_of_resetting(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo appends its warnings to MUJOCO_LOG.TXT in the working directory
     plant = MujocoPlant(TWO_LINK_URDF, 0.01)
     with pytest.raises(SimulationError, match="diverged"):
         plant.step(np.array([0.0, 0.1, 0.0, 1e12, 0.0, 0.0]), np.zeros(3))
@@ -397,6 +398,8 @@ def test_contacts_load_the_collision_meshes():
     plant = MujocoPlant(xml, 0.01, locked_joints=locked, contacts=True, package_dirs=package_dirs())
     assert plant.model.ngeom > 0 and plant.model.nmesh > 0
     assert not plant.model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT
+    with pytest.raises(ModelError, match="package_dirs"):
+        MujocoPlant(xml, 0.01, contacts=True)  # the meshes' package:// names unresolved
     _, off = pair("ur5")
     q = random_q(PinocchioModel(xml), np.random.default_rng(19))
     assert rel(plant.mass_matrix(q), off.mass_matrix(q)) < TOL  # geometry adds no inertia

@@ -250,7 +250,11 @@ class MujocoPlant:
         try:
             model = spec.compile()
         except (ValueError, RuntimeError) as exc:
-            raise ModelError("mjcf" if mjcf is not None else "urdf", f"MuJoCo cannot compile {source}: {exc}",
+            hint = ""
+            if contacts and mjcf is None and "package:" in str(exc):
+                hint = ("; a package:// mesh was not found: give the folders that hold the packages as package_dirs "
+                        "(mpcarm.model.robots.package_dirs() for example-robot-data)")
+            raise ModelError("mjcf" if mjcf is not None else "urdf", f"MuJoCo cannot compile {source}: {exc}{hint}",
                              source) from exc
         model.opt.integrator = getattr(mujoco.mjtIntegrator, f"mjINT_{integrator.upper()}")
         model.opt.timestep = self.Ts / self.substeps
@@ -391,6 +395,8 @@ class MujocoPlant:
         SimulationError
             MuJoCo's integration diverged (a non-finite or unstable acceleration); a
             ``FloatingPointError``, which :func:`~mpcarm.simulation.simulate` reports as a divergence.
+            MuJoCo itself prints its warning and appends it to ``MUJOCO_LOG.TXT`` in the working
+            directory (its global log settings, left as they are).
         """
         x = self._vector(x, 2 * self.nj, "x")
         tau = self._vector(tau, self.nj, "tau")
