@@ -406,11 +406,15 @@ def test_contacts_load_the_collision_meshes():
 
 
 def test_import_mpcarm_loads_neither_mujoco_nor_pinocchio():
-    code = ("import sys, mpcarm, mpcarm.model, mpcarm.simulation; "
-            "from mpcarm.simulation import MujocoPlant; from mpcarm.model import load_robot, lock_joints; "
-            "print(sorted(m for m in ('mujoco', 'pinocchio') if m in sys.modules))")
+    """``import mpcarm`` and the names of this work load neither; only a MujocoPlant loads MuJoCo."""
+    code = ("import sys\n"
+            "def loaded(): return sorted(m for m in ('mujoco', 'pinocchio') if m in sys.modules)\n"
+            "import mpcarm; print(loaded())\n"
+            "import mpcarm.model; from mpcarm.model import ROBOTS, load_robot, urdf_edit; print(loaded())\n"
+            "import mpcarm.simulation; from mpcarm.simulation import MujocoPlant; print('mujoco' in sys.modules)\n"
+            "MujocoPlant(mpcarm.model.paper_arm_urdf(), 0.01); print('mujoco' in sys.modules)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]"
+    assert out.stdout.split("\n")[:4] == ["[]", "[]", "False", "True"]
 
 
 def test_a_closed_loop_on_mujoco_equals_the_loop_on_the_rk4_plant():
