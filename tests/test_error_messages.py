@@ -413,6 +413,13 @@ def test_the_test_extra_includes_the_bench_extra() -> None:
     assert {"tqdm", "threadpoolctl", "dask"} <= _req_names(extras["bench"])
 
 
+def test_the_test_extra_includes_the_robots_and_mujoco_extras() -> None:
+    extras = _pyproject()["project"]["optional-dependencies"]
+    assert set(extras["robots"]) | set(extras["mujoco"]) <= set(extras["test"])
+    assert {"example-robot-data", "pin-pink"} <= _req_names(extras["robots"])
+    assert {"mujoco"} <= _req_names(extras["mujoco"])
+
+
 def _without(modules: tuple[str, ...], module: str, *args: str) -> subprocess.CompletedProcess:
     """Run ``python -m module args`` with ``modules`` made unimportable (as if not installed)."""
     code = ("import runpy, sys\n"
