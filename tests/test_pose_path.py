@@ -144,6 +144,12 @@ def test_ur5_line_fk_equals_the_commanded_pose_held_orientation(ur5):
     np.testing.assert_allclose(d - np.outer(d @ u, u), 0.0, atol=1e-12)
     assert np.all(np.diff(d @ u) >= -1e-15)
     assert ref.point == TOOL and ref.elbow == "" and ref.s == 0.0 and ref.path is path
+    # the holds: at rest, outside every segment, at the path's ends
+    n_hold = round(0.1 / 0.01)
+    assert np.all(ref.segment[:n_hold] == -1) and np.all(ref.segment[-n_hold:] == -1)
+    assert ref.sigma[-1] == pytest.approx(path.length, abs=1e-15)
+    np.testing.assert_allclose(ref.y[-1], path.end, atol=1e-12)
+    assert ref.window(len(ref) - 2, 3, "y").shape == (3, 3)
 
 
 def test_ur5_arc_with_slerp_stays_on_the_circle(ur5):
@@ -199,6 +205,15 @@ def test_ur5_derivatives_integrate_and_speeds_within_qd_max(ur5):
     np.testing.assert_array_equal(ref.qd[[0, -1]], 0.0)
     ep, er = _fk_errors(ur5, ref)
     assert ep < 1e-6 and er < 1e-6
+
+
+def test_ur5_joint_speed_refused_when_asked(ur5):
+    p0, _ = ur5.frame_placement(Q_UR5, TOOL)
+    path = PosePath(Q_UR5, [PoseLine(p0 + [0.0, 0.3, 0.1])], TOOL, model=ur5)
+    with pytest.raises(PathError, match="exceeds qd_max") as err:
+        make_pose_reference(ur5, path, PathLimits(5.0, 20.0, 200.0), respect_joint_speed=False)
+    assert err.value.reason == "joint speed" and err.value.segment == 0 and err.value.joint is not None
+    assert ur5.joint_names[err.value.joint - 1] in str(err.value)
 
 
 def test_ur5_qdd_max_is_kept(ur5):

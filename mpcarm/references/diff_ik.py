@@ -12,7 +12,9 @@ along a :class:`~mpcarm.references.PoseSegmentGeometry`, on a dense grid of its 
    with ``daqp``) with a
    :class:`pink.tasks.FrameTask` on the frame (position cost 1 per m, orientation cost 1 per rad),
    and, for a redundant arm (``nq > 6``), a :class:`pink.tasks.PostureTask` of low weight
-   (:data:`POSTURE_COST`) towards ``posture`` (by default the start configuration). The QP keeps the
+   (:data:`POSTURE_COST`) towards a posture (by default the start configuration; a posture given
+   by the caller is blended in along the path, see :func:`mpcarm.references.make_pose_reference`,
+   so that the null space turns towards it smoothly rather than jumping at the start). The QP keeps the
    joint position limits of the URDF (:class:`pink.limits.ConfigurationLimit`) and bounds each
    iteration's joint step by :data:`STEP_BOUND` (a :class:`pink.limits.VelocityLimit` used as a trust
    region: the joint *speed* limits act later, in the time law, where there is time). With gain 1 an
@@ -43,6 +45,7 @@ Everything is deterministic (the same path gives the same joints, bit for bit).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -354,8 +357,21 @@ class DiffIK:
                             target=geo.end.transform)
         return np.linspace(0.0, geo.length, n)
 
-    def track(self, geo: PoseSegmentGeometry, q0: np.ndarray, ds: float = GRID_STEP) -> SegmentIK:
+    def track(self, geo: PoseSegmentGeometry, q0: np.ndarray, ds: float = GRID_STEP,
+              posture: Callable[[float], np.ndarray] | None = None) -> SegmentIK:
         """Track a segment from the configuration ``q0`` (at its start pose) on its grid.
+
+        Parameters
+        ----------
+        geo : PoseSegmentGeometry
+            The segment.
+        q0 : numpy.ndarray, shape (nq,)
+            The configuration at its start.
+        ds : float
+            Grid spacing (m).
+        posture : callable, optional
+            ``posture(sigma)``: the posture target at each grid point (a redundant arm); by default
+            the fixed :attr:`posture`.
 
         Raises
         ------
@@ -373,6 +389,8 @@ class DiffIK:
         iters = 0
         for k in range(1, len(sigma)):
             pred = qs[k - 1] if k == 1 else 2.0 * qs[k - 1] - qs[k - 2]
+            if posture is not None:
+                self.set_posture(posture(float(sigma[k])))
             q, err, n = self.pink(pred, p_all[k], R_all[k])
             iters += n
             ok = err <= REFINE_FROM
@@ -382,7 +400,7 @@ class DiffIK:
             if not ok:
                 raise self._diagnose(geo, sigma, p_all, R_all, k, qs[k - 1])
             step = float(np.max(np.abs(q - qs[k - 1])))
-            before = float(np.max(np.abs(qs[k - 1] - qs[k - 2]))) if k > 1 else step
+            before = float(np.max(np.abs(qs[k - 1] - qs[k - 2]))) if k > 1 else 0.0
             if step > JUMP + 10.0 * before:
                 raise PathError(geo.index, f"the inverse-kinematics solution jumps by {step:.3g} rad between s = "
                                 f"{sigma[k - 1]:.6g} m and {sigma[k]:.6g} m (from q = {_fmt(qs[k - 1])} to "

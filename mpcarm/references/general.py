@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -161,13 +162,25 @@ def _pose_curves(model: RobotModel, path: PosePath, q_seed: object, posture: obj
             raise PathError(0, f"the start pose {path.start!r} is out of reach of frame {path.frame!r} from q_seed "
                             f"{_fmt(seed)}: {ep:.3g} m and {er:.3g} rad of pose error remain; give another q_seed "
                             "or start at a joint vector", s=0.0, target=path.start.transform, reason="outside reach")
-    ik.set_posture(q0 if posture is None else posture)
+    ik.set_posture(q0)
+    blend = None
+    if posture is not None:  # from q0 to the posture along the whole path, by a smoothstep
+        target = np.array(model._vector(posture, "posture"), dtype=float)
+        total = path.length
+
+        def blend(offset: float) -> Callable[[float], np.ndarray]:
+            def at(sigma: float) -> np.ndarray:
+                lam = min(max((offset + sigma) / total, 0.0), 1.0)
+                return q0 + lam * lam * (3.0 - 2.0 * lam) * (target - q0)
+            return at
     curves = []
     q = q0
+    offset = 0.0
     for geo in path.geometry:
-        seg = ik.track(geo, q, ds)
+        seg = ik.track(geo, q, ds, posture=None if blend is None else blend(offset))
         curves.append(_Curve(geo, seg.sigma, CubicSpline(seg.sigma, seg.q, axis=0)))
         q = seg.q[-1]
+        offset += geo.length
     return curves, ik, q0
 
 
@@ -488,7 +501,9 @@ def make_pose_reference(
         joint limit (speed, torque by :meth:`RobotModel.terms`, acceleration; verified on a grid
         twice as fine as ``Ts``) is re-timed by TOPP-RA on ``[q(sigma), sigma]`` and the two moving
         averages of :class:`~mpcarm.references.LimitAwareProfile`, re-planned with lowered limits
-        until the verification passes (at most 12 times).
+        until the verification passes (at most 12 times). Unlike the paper arm's law, a segment on
+        which a joint's gravity torque alone needs more than ``fraction tau_max`` is refused
+        (``reason == "torque"``) rather than planned with a reduced margin.
     joint_limits : JointLimits, optional
         The limits of ``time_law="limits"``; by default the model's ``qd_max`` and ``tau_max`` (and
         ``qdd_max``) at :data:`~mpcarm.references.DEFAULT_FRACTION`.
@@ -503,7 +518,11 @@ def make_pose_reference(
         Seed of the start pose's IK when ``path`` starts at a pose (default: the middle of each
         joint's range, 0 where it has none).
     posture : array_like, shape (nq,), optional
-        Posture target of a redundant arm's null space (default: the start configuration).
+        Posture target of a redundant arm's null space. By default the start configuration (the
+        null space then stays as close to it as the path allows). A posture given here is blended
+        in along the path, ``q_start + b(lambda) (posture - q_start)`` with ``lambda`` the fraction
+        of the path's length travelled and ``b = 3 lambda^2 - 2 lambda^3``, so that the arm turns
+        its null space towards it smoothly and ends closest to it.
     posture_cost : float
         Weight of the posture task (see :mod:`mpcarm.references.diff_ik`).
     solver : str, optional
