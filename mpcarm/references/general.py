@@ -54,7 +54,15 @@ from scipy.interpolate import CubicSpline
 from mpcarm._validate import joint_vector, number
 from mpcarm.exceptions import MpcarmError, ParameterError, PathError
 from mpcarm.model.base import RobotModel
-from mpcarm.references.diff_ik import GRID_STEP, POSTURE_COST, START_ITERATIONS, DiffIK, reach
+from mpcarm.references.diff_ik import (
+    ACCEPT_TOL,
+    GRID_STEP,
+    POSTURE_COST,
+    REFINE_FROM,
+    START_ITERATIONS,
+    DiffIK,
+    reach,
+)
 from mpcarm.references.joint_reference import SPEED_MARGIN, JointReference
 from mpcarm.references.limit_aware import (
     FINE,
@@ -135,7 +143,7 @@ def _check_reach(model: RobotModel, path: PosePath) -> None:
 
 
 def _pose_curves(model: RobotModel, path: PosePath, q_seed: object, posture: object, posture_cost: float,
-                 solver: str | None, ds: float) -> tuple[list[_Curve], DiffIK, np.ndarray]:
+                 solver: str | None, ds: float) -> tuple[list[_Curve], DiffIK]:
     ik = DiffIK(model, path.frame, solver=solver, posture_cost=posture_cost)
     _check_reach(model, path)
     if path.q_start is not None:
@@ -151,7 +159,7 @@ def _pose_curves(model: RobotModel, path: PosePath, q_seed: object, posture: obj
         ik.set_posture(seed)
         q0, ep, er, _ = ik.solve(path.start, ik.clip(seed), iterations=START_ITERATIONS)
         if q0 is None:
-            free, ep_free, er_free, _ = _free_solve(ik, path.start, seed)
+            free = _free_solve(ik, path.start, seed)
             if free is not None and np.any(ik.outside(free) > 0.0):
                 out = ik.outside(free)
                 j = int(np.argmax(out))
@@ -181,16 +189,16 @@ def _pose_curves(model: RobotModel, path: PosePath, q_seed: object, posture: obj
         curves.append(_Curve(geo, seg.sigma, CubicSpline(seg.sigma, seg.q, axis=0)))
         q = seg.q[-1]
         offset += geo.length
-    return curves, ik, q0
+    return curves, ik
 
 
-def _free_solve(ik: DiffIK, pose: Pose, seed: np.ndarray) -> tuple[np.ndarray | None, float, float, int]:
-    """The start pose's IK without joint limits (to tell a limit from the reach)."""
-    q, err, n = ik.pink(seed, pose.position, pose.rotation, START_ITERATIONS, limits=False)
-    if err > 1e-4:
-        return None, err, err, n
+def _free_solve(ik: DiffIK, pose: Pose, seed: np.ndarray) -> np.ndarray | None:
+    """The start pose's IK without joint limits (to tell a limit from the reach), or None if it fails too."""
+    q, err, _ = ik.pink(seed, pose.position, pose.rotation, START_ITERATIONS, limits=False)
+    if err > REFINE_FROM:
+        return None
     q, ep, er = ik.refine(q, pose.position, pose.rotation)
-    return (q if max(ep, er) < 1e-8 else None), ep, er, n
+    return q if max(ep, er) <= ACCEPT_TOL else None
 
 
 def _joint_curves(model: RobotModel, path: JointPath) -> tuple[list[_Curve], str]:
@@ -580,7 +588,7 @@ def make_pose_reference(
 
     ik: DiffIK | None = None
     if isinstance(path, PosePath):
-        curves, ik, _ = _pose_curves(model, path, q_seed, posture, posture_cost, solver, ds)
+        curves, ik = _pose_curves(model, path, q_seed, posture, posture_cost, solver, ds)
         frame = path.frame
     else:
         if q_seed is not None:
