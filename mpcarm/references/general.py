@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,7 +54,15 @@ from scipy.interpolate import CubicSpline
 from mpcarm._validate import joint_vector, number
 from mpcarm.exceptions import MpcarmError, ParameterError, PathError
 from mpcarm.model.base import RobotModel
-from mpcarm.references.diff_ik import GRID_STEP, POSTURE_COST, START_ITERATIONS, DiffIK, reach
+from mpcarm.references.diff_ik import (
+    ACCEPT_TOL,
+    GRID_STEP,
+    POSTURE_COST,
+    REFINE_FROM,
+    START_ITERATIONS,
+    DiffIK,
+    reach,
+)
 from mpcarm.references.joint_reference import SPEED_MARGIN, JointReference
 from mpcarm.references.limit_aware import (
     FINE,
@@ -134,7 +143,7 @@ def _check_reach(model: RobotModel, path: PosePath) -> None:
 
 
 def _pose_curves(model: RobotModel, path: PosePath, q_seed: object, posture: object, posture_cost: float,
-                 solver: str | None, ds: float) -> tuple[list[_Curve], DiffIK, np.ndarray]:
+                 solver: str | None, ds: float) -> tuple[list[_Curve], DiffIK]:
     ik = DiffIK(model, path.frame, solver=solver, posture_cost=posture_cost)
     _check_reach(model, path)
     if path.q_start is not None:
@@ -150,7 +159,7 @@ def _pose_curves(model: RobotModel, path: PosePath, q_seed: object, posture: obj
         ik.set_posture(seed)
         q0, ep, er, _ = ik.solve(path.start, ik.clip(seed), iterations=START_ITERATIONS)
         if q0 is None:
-            free, ep_free, er_free, _ = _free_solve(ik, path.start, seed)
+            free = _free_solve(ik, path.start, seed)
             if free is not None and np.any(ik.outside(free) > 0.0):
                 out = ik.outside(free)
                 j = int(np.argmax(out))
@@ -161,23 +170,35 @@ def _pose_curves(model: RobotModel, path: PosePath, q_seed: object, posture: obj
             raise PathError(0, f"the start pose {path.start!r} is out of reach of frame {path.frame!r} from q_seed "
                             f"{_fmt(seed)}: {ep:.3g} m and {er:.3g} rad of pose error remain; give another q_seed "
                             "or start at a joint vector", s=0.0, target=path.start.transform, reason="outside reach")
-    ik.set_posture(q0 if posture is None else posture)
+    ik.set_posture(q0)
+    blend = None
+    if posture is not None:  # from q0 to the posture along the whole path, by a smoothstep
+        target = np.array(model._vector(posture, "posture"), dtype=float)
+        total = path.length
+
+        def blend(offset: float) -> Callable[[float], np.ndarray]:
+            def at(sigma: float) -> np.ndarray:
+                lam = min(max((offset + sigma) / total, 0.0), 1.0)
+                return q0 + lam * lam * (3.0 - 2.0 * lam) * (target - q0)
+            return at
     curves = []
     q = q0
+    offset = 0.0
     for geo in path.geometry:
-        seg = ik.track(geo, q, ds)
+        seg = ik.track(geo, q, ds, posture=None if blend is None else blend(offset))
         curves.append(_Curve(geo, seg.sigma, CubicSpline(seg.sigma, seg.q, axis=0)))
         q = seg.q[-1]
-    return curves, ik, q0
+        offset += geo.length
+    return curves, ik
 
 
-def _free_solve(ik: DiffIK, pose: Pose, seed: np.ndarray) -> tuple[np.ndarray | None, float, float, int]:
-    """The start pose's IK without joint limits (to tell a limit from the reach)."""
-    q, err, n = ik.pink(seed, pose.position, pose.rotation, START_ITERATIONS, limits=False)
-    if err > 1e-4:
-        return None, err, err, n
+def _free_solve(ik: DiffIK, pose: Pose, seed: np.ndarray) -> np.ndarray | None:
+    """The start pose's IK without joint limits (to tell a limit from the reach), or None if it fails too."""
+    q, err, _ = ik.pink(seed, pose.position, pose.rotation, START_ITERATIONS, limits=False)
+    if err > REFINE_FROM:
+        return None
     q, ep, er = ik.refine(q, pose.position, pose.rotation)
-    return (q if max(ep, er) < 1e-8 else None), ep, er, n
+    return q if max(ep, er) <= ACCEPT_TOL else None
 
 
 def _joint_curves(model: RobotModel, path: JointPath) -> tuple[list[_Curve], str]:
@@ -488,7 +509,9 @@ def make_pose_reference(
         joint limit (speed, torque by :meth:`RobotModel.terms`, acceleration; verified on a grid
         twice as fine as ``Ts``) is re-timed by TOPP-RA on ``[q(sigma), sigma]`` and the two moving
         averages of :class:`~mpcarm.references.LimitAwareProfile`, re-planned with lowered limits
-        until the verification passes (at most 12 times).
+        until the verification passes (at most 12 times). Unlike the paper arm's law, a segment on
+        which a joint's gravity torque alone needs more than ``fraction tau_max`` is refused
+        (``reason == "torque"``) rather than planned with a reduced margin.
     joint_limits : JointLimits, optional
         The limits of ``time_law="limits"``; by default the model's ``qd_max`` and ``tau_max`` (and
         ``qdd_max``) at :data:`~mpcarm.references.DEFAULT_FRACTION`.
@@ -503,7 +526,11 @@ def make_pose_reference(
         Seed of the start pose's IK when ``path`` starts at a pose (default: the middle of each
         joint's range, 0 where it has none).
     posture : array_like, shape (nq,), optional
-        Posture target of a redundant arm's null space (default: the start configuration).
+        Posture target of a redundant arm's null space. By default the start configuration (the
+        null space then stays as close to it as the path allows). A posture given here is blended
+        in along the path, ``q_start + b(lambda) (posture - q_start)`` with ``lambda`` the fraction
+        of the path's length travelled and ``b = 3 lambda^2 - 2 lambda^3``, so that the arm turns
+        its null space towards it smoothly and ends closest to it.
     posture_cost : float
         Weight of the posture task (see :mod:`mpcarm.references.diff_ik`).
     solver : str, optional
@@ -561,7 +588,7 @@ def make_pose_reference(
 
     ik: DiffIK | None = None
     if isinstance(path, PosePath):
-        curves, ik, _ = _pose_curves(model, path, q_seed, posture, posture_cost, solver, ds)
+        curves, ik = _pose_curves(model, path, q_seed, posture, posture_cost, solver, ds)
         frame = path.frame
     else:
         if q_seed is not None:
