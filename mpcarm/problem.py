@@ -660,6 +660,14 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
         raise st.error("mjcf" if sim.mjcf is not None else "contacts", 'applies to plant = "mujoco" only')
     if sim.plant == "mujoco" and sim.mass_scale != 1.0:
         raise st.error("mass_scale", "scales the RK4 plant's masses; the MuJoCo plant's come from its model")
+    if sim.plant == "mujoco":  # build it once: a MuJoCo model whose joints are not the URDF's fails here
+        from mpcarm.simulation.mujoco_plant import MujocoPlant
+
+        try:
+            MujocoPlant(robot.urdf, 0.01, 1, locked_joints=dict(robot.locked_joints), mjcf=sim.mjcf,
+                        contacts=sim.contacts, joint_names=robot.base_model.joint_names)
+        except ModelError as exc:
+            raise st.error("mjcf" if sim.mjcf is not None else "plant", exc.message) from exc
     st.finish()
     estimator = None
     if disturbance != "off":  # on by default; the filter assumes the simulation's noise unless told

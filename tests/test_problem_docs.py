@@ -74,11 +74,17 @@ def _uncommented(block: str, files: dict[str, str] | None = None) -> str:
 
 @pytest.fixture(scope="module")
 def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
-    """Existing files for the URDF block's file keys: a real URDF, and a stand-in for the MJCF (not read here)."""
-    from mpcarm.model.robots import robot_urdf
+    """Existing files for the URDF block's file keys: the Panda's URDF, and an MJCF that MuJoCo wrote of it."""
+    import mujoco
 
-    mjcf = tmp_path_factory.mktemp("doc") / "panda.xml"
-    mjcf.write_text("<mujoco/>")
+    from mpcarm.model.robots import ROBOTS, robot_urdf
+    from mpcarm.simulation.mujoco_plant import MujocoPlant
+
+    mjcf = tmp_path_factory.mktemp("doc") / "panda.xml"  # MuJoCo's own MJCF of the Panda's URDF
+    spec = mujoco.MjSpec.from_string(MujocoPlant(robot_urdf("panda"), 0.01, 1,
+                                                 locked_joints=dict(ROBOTS["panda"].locked_joints)).xml)
+    spec.compile()
+    mjcf.write_text(spec.to_xml())
     return {"urdf": str(robot_urdf("panda")), "mjcf": str(mjcf)}
 
 

@@ -26,6 +26,20 @@ past the limit the QP enforces."""
 BEND_UNITS = {"velocity": "rad/s", "position": "rad", "du": "rad/s^2 per step"}
 
 
+def _polyline_distance(points: np.ndarray, curve: np.ndarray) -> np.ndarray:
+    """Distance (m) of each point (K, 3) from the polyline through ``curve`` (M, 3), M >= 1."""
+    a, b = curve[:-1], curve[1:]
+    if len(a) == 0:
+        return np.linalg.norm(points - curve[0], axis=1)
+    ab = b - a
+    out = np.empty(len(points))
+    denom = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-300)
+    for k, p in enumerate(points):  # K x M: fine for runs of a few thousand samples
+        s = np.clip(np.einsum("ij,ij->i", p - a, ab) / denom, 0.0, 1.0)
+        out[k] = np.min(np.linalg.norm(a + s[:, None] * ab - p, axis=1))
+    return out
+
+
 def _atomic_write(path: FsPath, write: Any) -> None:
     """Write through a temporary file in the same folder, then rename over ``path``."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
@@ -137,7 +151,15 @@ class SimulationResult:
         (:meth:`mpcarm.references.Path.distance`), whatever the timing: a controller that
         lags its reference but stays on the path has a small deviation.
         """
-        return self.problem.path.distance(self.y[:, :3])
+        path = self.problem.path
+        if hasattr(path, "distance"):
+            return path.distance(self.y[:, :3])
+        return _polyline_distance(self.y[:, :3], self.reference.y[:, :3])  # a joint path: its tool curve
+
+    def _path_end(self) -> np.ndarray:
+        """Where the path ends (m): its last point, or for a joint path the reference's last tool position."""
+        end = getattr(self.problem.path, "end", None)
+        return np.asarray(end)[:3] if end is not None else self.reference.y[-1, :3]
 
     def limit_excess(self) -> dict[str, np.ndarray]:
         """Per step and joint, how far each soft-capable quantity is past the limit the QP enforces.
@@ -211,7 +233,7 @@ class SimulationResult:
             "orientation_max_mrad": None if e_rot is None else float(np.max(e_rot) * 1e3),
             "path_deviation_max_mm": float(np.max(e_path) * 1e3),
             "path_deviation_rms_mm": float(np.sqrt(np.mean(e_path**2)) * 1e3),
-            "end_error_mm": float(np.linalg.norm(self.y[-1, :3] - self.problem.path.end[:3]) * 1e3),
+            "end_error_mm": float(np.linalg.norm(self.y[-1, :3] - self._path_end()) * 1e3),
             "time_law": ref.time_law,
             "planned_duration_s": ref.planned_duration,
             "path_limits_duration_s": float(ref.path_limits_duration),
