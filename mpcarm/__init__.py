@@ -1,4 +1,4 @@
-"""mpcarm: model predictive control of a 5-DOF robot arm posed as convex optimisation."""
+"""mpcarm: model predictive control of robot arms (the paper's 5-DOF arm, or any URDF arm) as convex optimisation."""
 
 from mpcarm.arm import Arm, ArmParameters
 from mpcarm.exceptions import (

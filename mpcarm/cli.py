@@ -87,7 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
     """
     parser = _Parser(
         prog=PROG,
-        description="Model predictive control of a 5-DOF robot arm posed as convex optimisation.",
+        description="Model predictive control of robot arms (the paper's 5-DOF arm, or any URDF arm) posed as "
+                    "convex optimisation.",
     )
     parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")

@@ -41,7 +41,8 @@ def machine_info() -> dict[str, object]:
     except OSError:
         pass
     versions = {}
-    for pkg in ("mpcarm", "numpy", "scipy", "osqp", "clarabel", "qpsolvers", "cvxpy", "ruckig"):
+    for pkg in ("mpcarm", "numpy", "scipy", "osqp", "clarabel", "qpsolvers", "cvxpy", "ruckig", "pin", "pin-pink",
+                "mujoco"):
         try:
             versions[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:

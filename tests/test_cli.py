@@ -216,6 +216,8 @@ def test_demo_entry_points_at_the_shipped_problem() -> None:
     assert demo.DEMO_PROBLEM == DEMO
     assert demo.DEMO_PROBLEM.is_file()
     assert demo.DEMO_OUT == Path("runs") / "paper_demo"
+    assert demo.ROBOT_PROBLEM == ROOT / "problems" / "ur5_pick_place.toml" and demo.ROBOT_PROBLEM.is_file()
+    assert demo.ROBOT_OUT == Path("runs") / "ur5_pick_place"
 
 
 def test_module_entry_point_subprocess(tmp_path: Path) -> None:

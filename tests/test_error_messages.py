@@ -431,7 +431,8 @@ def _without(modules: tuple[str, ...], module: str, *args: str) -> subprocess.Co
 
 @pytest.mark.parametrize(("module", "args"), [("solvers_bench", ("report", "/nonexistent")),
                                               ("solvers_bench", ("study", "constrained-vs-unconstrained")),
-                                              ("solvers_bench.micro", ())])
+                                              ("solvers_bench.micro", ()),
+                                              ("solvers_bench.robots", ("--problems", "ur5_pick_place"))])
 def test_solvers_bench_without_the_bench_extra_says_so(module: str, args: tuple[str, ...]) -> None:
     res = _without(("tqdm", "threadpoolctl"), module, *args)
     assert res.returncode == 2, res.stderr

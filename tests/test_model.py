@@ -13,7 +13,6 @@
 """
 
 import ast
-import importlib
 import subprocess
 import sys
 import xml.etree.ElementTree as ET
@@ -199,8 +198,6 @@ def test_closed_loop_with_the_urdf_model_as_the_plant(monkeypatch):
     from mpcarm.simulation import plant as plant_module
     from mpcarm.simulation import simulate
 
-    simulate_module = importlib.import_module("mpcarm.simulation.simulate")  # the module, not the function
-
     problem = load_problem(ROOT / "problems" / "paper_demo.toml")
     res = simulate(problem)
     assert res.diverged is None and len(res.tau_applied) > 100
@@ -211,14 +208,18 @@ def test_closed_loop_with_the_urdf_model_as_the_plant(monkeypatch):
     one_step = np.array([_rk4(model, X[k], tau, problem.Ts, 2 * n) for k, tau in enumerate(res.tau_applied)])
     assert np.max(np.abs(one_step - X[1:])) < 1e-13
 
+    steps = []
+
     class URDFPlant(plant_module.Plant):
         def step(self, x, tau):
+            steps.append(1)
             fine = _rk4(model, np.asarray(x, dtype=float), tau, self.Ts, 2 * self.substeps)
             coarse = _rk4(model, np.asarray(x, dtype=float), tau, self.Ts, self.substeps)
             return fine, float(np.max(np.abs(fine - coarse)) / 15.0)
 
-    monkeypatch.setattr(simulate_module, "Plant", URDFPlant)
+    monkeypatch.setattr(plant_module, "Plant", URDFPlant)  # what Problem.make_plant builds
     urdf_run = simulate(problem)
+    assert len(steps) == len(res.tau_applied)  # the run's plant was the URDF's
     assert urdf_run.diverged is None and urdf_run.q.shape == res.q.shape
     assert np.max(np.abs(urdf_run.q - res.q)) < 1e-9, np.max(np.abs(urdf_run.q - res.q))
     assert np.max(np.abs(urdf_run.qd - res.qd)) < 1e-8

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from solvers_bench import micro, paper_demo
+from solvers_bench import micro, paper_demo, robots
 from solvers_bench.results_md import GENERATED, from_report, write_result
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -113,3 +113,18 @@ def test_paper_demo_table_states_the_targets_and_the_verdict() -> None:
     assert "RMS <= 0.5 mm, max <= 2 mm | **missed**" in rows["paper_demo"]  # 3 mm over the 2 mm target
     assert "max <= 5 mm | **met**" in rows["paper_demo_payload"]
     assert set(paper_demo.PROBLEMS) == set(paper_demo.TARGETS)
+
+
+def test_robots_table_verdict_keeps_hard_limits_and_tracking_targets() -> None:
+    base = {"robot": "ur5", "joints": 6, "plant": "rk4", "solver": "daqp", "horizon": 20, "estimator": "input",
+            "cartesian_rms_mm": 0.05, "cartesian_max_mm": 0.1, "orientation_rms_mrad": 0.1,
+            "orientation_max_mrad": 0.3, "end_error_mm": 1e-6, "tau_limit_excess": -1.0, "qd_limit_excess": -0.1,
+            "q_limit_excess": -0.5, "diverged": False, "step_ms": {"median": 1.0, "p99": 2.0}}
+    cases = {"ok": {}, "far": {"cartesian_max_mm": 3.0}, "past": {"qd_limit_excess": 1e-3},
+             "binds": {"qd_limit_excess": 0.0, "cartesian_max_mm": 3.0}, "diverged": {"diverged": True}}
+    md = robots.markdown([(name, {**base, **change}) for name, change in cases.items()])
+    rows = {line.split(" | ")[0].lstrip("| "): line for line in md.splitlines() if line.startswith("| ")}
+    verdicts = {name: "**met**" in rows[name] for name in cases}
+    # A limit that binds lets the tracking yield to it; a limit passed or a divergence never meets.
+    assert verdicts == {"ok": True, "far": False, "past": False, "binds": True, "diverged": False}
+    assert set(robots.robot_problems()) >= {"ur5_pick_place", "panda_line_arc", "panda_mujoco_payload"}

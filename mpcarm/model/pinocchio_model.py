@@ -82,6 +82,9 @@ class PinocchioModel(RobotModel):
         What to do with a ``continuous`` joint that is not locked: refuse it (Pinocchio gives it
         two position coordinates, cos and sin), or read it as a revolute joint without position
         limits (one angle, ``q_min = -inf``, ``q_max = inf``).
+
+        A joint's ``velocity`` or ``effort`` of 0 (or less) in the URDF, which URDF writers use for
+        a limit they do not know, is read as no limit (``inf``), as is a missing one.
     gravity : float
         Gravity (m/s^2), along ``-z`` of the URDF's root link; the paper's standard gravity by
         default (a URDF does not say).
@@ -123,6 +126,10 @@ class PinocchioModel(RobotModel):
                 full.velocityLimit[i] = math.inf
             if not has_effort:
                 full.effortLimit[i] = math.inf
+        for name in ("velocityLimit", "effortLimit"):  # 0: a limit the URDF does not state
+            values = np.array(getattr(full, name), dtype=float)
+            values[values <= 0] = math.inf
+            setattr(full, name, values)
         model = self._lock(full, dict(locked_joints or {}), where)
         self._check_joints(model, where)
         model.gravity.linear = np.array([0.0, 0.0, -g0])
