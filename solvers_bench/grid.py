@@ -173,6 +173,11 @@ def problem_name(name: str) -> str:
 
 def excluded(backend: str, formulation: str) -> str | None:
     """Why a (backend, formulation) pair is left out of the grids, or None."""
+    if backend not in UNCONSTRAINED:
+        from mpcarm.solvers import available, get_backend
+
+        if backend in available() and formulation not in get_backend(backend).formulations:
+            return f"{backend} solves the {' or '.join(get_backend(backend).formulations)} formulation only"
     if backend in ("osqp", "qpsolvers:osqp", "cvxpy:OSQP", "cvxpy") and formulation == "condensed":
         return ("OSQP on the condensed formulation: slower than the control period per step, many steps falling back "
                 "(docs/results/constrained.md)")

@@ -180,6 +180,17 @@ def test_the_condensed_formulation_is_refused():
         get_backend("riccati").setup(_condensed(pb))
 
 
+def test_a_controller_asking_riccati_for_the_condensed_formulation_is_refused_not_left_to_fall_back():
+    from mpcarm.control import MPC, Weights
+    from solvers_bench.grid import excluded
+
+    with pytest.raises(ParameterError, match="sparse formulation only") as err:
+        MPC(Arm.default(), horizon=5, Ts=0.01, weights=Weights(), solver="riccati", formulation="condensed")
+    assert err.value.field == "formulation"
+    assert MPC(Arm.default(), horizon=5, Ts=0.01, weights=Weights(), solver="riccati").formulation == "sparse"
+    assert excluded("riccati", "condensed") and not excluded("riccati", "sparse")
+
+
 def test_an_update_solves_the_new_qp_as_a_fresh_backend_does():
     rng = np.random.default_rng(8)
     pb1 = _random_problem(rng, 12, 15, False, 0.5, np.array([0, 1, 0, 1], bool))

@@ -308,6 +308,10 @@ class MPC:
                 self.formulation = "sparse"
             else:
                 self.formulation = self.backend.preferred_formulation if formulation == "auto" else formulation
+            if self.formulation not in self.backend.formulations:  # would fall back at every step
+                raise ParameterError("formulation", f"{solver} solves the {' or '.join(self.backend.formulations)} "
+                                     f"formulation only, not the {self.formulation} one; use formulation='auto'",
+                                     formulation)
             poor = self.backend.poor_formulations.get(self.formulation)
             if poor:
                 hint = ("prediction='ltv' needs it" if ltv else

@@ -135,6 +135,8 @@ class Backend(ABC):
 
     name: ClassVar[str] = ""
     preferred_formulation: ClassVar[str] = "sparse"
+    formulations: ClassVar[tuple[str, ...]] = ("condensed", "sparse")
+    """The QP formulations the backend can solve at all (asking for another is a ParameterError)."""
     supports_warm_start: ClassVar[bool] = False
     needs_square_root_form: ClassVar[bool] = False
     reads_problem: ClassVar[bool] = False

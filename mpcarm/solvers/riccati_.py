@@ -308,6 +308,7 @@ class RiccatiBackend(Backend):
 
     name = "riccati"
     preferred_formulation = _PROFILE.preferred_on("native")
+    formulations = ("sparse",)  # the stage structure: the condensed QP has none
     poor_formulations = _PROFILE.poor_on("native")
     supports_warm_start = True
     supports_deadline = True
