@@ -72,6 +72,18 @@ def test_run_writes_rows_machine_and_report(results: Path) -> None:
         assert (results / png).stat().st_size > 1000
 
 
+def test_run_takes_a_urdf_robot_problem(tmp_path: Path) -> None:
+    out = tmp_path / "robot"
+    assert main(["run", "--problems", "ur5_pick_place", "--backends", "qr,daqp", "--horizons", "5",
+                 "--formulations", "condensed", "--max-steps", "25", "--repeats", "1", "--no-open-loop",
+                 "--out", str(out)]) == 0
+    closed = read_rows(out / "closed_loop.csv")
+    assert {r["backend"] for r in closed} == {"qr", "daqp"} and all(r["status"] == "ok" for r in closed)
+    assert all(r["problem"] == "ur5_pick_place" and int(r["fallbacks"]) == 0 for r in closed)
+    assert "| ur5_pick_place |" in (out / "report.md").read_text()
+    assert (out / "steps_ur5_pick_place.png").stat().st_size > 1000
+
+
 def test_rerun_skips_done_rows_and_report_command(results: Path, capsys: pytest.CaptureFixture[str]) -> None:
     before = (results / "closed_loop.csv").read_text(), (results / "open_loop.csv").read_text()
     assert main(["run", *TINY, "--out", str(results)]) == 0
