@@ -164,23 +164,6 @@ class Problem:
         s = self.simulation
         return self.robot.model(payload=s.payload, mass_scale=s.mass_scale)
 
-    def make_plant(self) -> Any:
-        """The simulated arm: :class:`~mpcarm.simulation.Plant` (RK4) or :class:`~mpcarm.simulation.MujocoPlant`."""
-        s = self.simulation
-        if s.plant == "rk4":
-            from mpcarm.simulation.plant import Plant
-
-            return Plant(self.plant_model(), self.Ts, s.substeps)
-        from mpcarm.simulation.mujoco_plant import MujocoPlant
-
-        assert self.robot is not None  # the reader refuses a MuJoCo plant for the paper's arm
-        if s.mass_scale != 1.0:
-            raise ParameterError("simulation.mass_scale", "scales the RK4 plant's masses; the MuJoCo plant takes "
-                                 "its masses from its model", s.mass_scale)
-        return MujocoPlant(self.robot.urdf, self.Ts, s.substeps, locked_joints=dict(self.robot.locked_joints),
-                           payload=s.payload, payload_frame=self.robot.frame, mjcf=s.mjcf, contacts=s.contacts,
-                           joint_names=self.robot.base_model.joint_names)
-
     def tool_poses(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """The controlled point's pose along joint angles ``q`` of shape (K, nj).
 
@@ -660,14 +643,6 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
         raise st.error("mjcf" if sim.mjcf is not None else "contacts", 'applies to plant = "mujoco" only')
     if sim.plant == "mujoco" and sim.mass_scale != 1.0:
         raise st.error("mass_scale", "scales the RK4 plant's masses; the MuJoCo plant's come from its model")
-    if sim.plant == "mujoco":  # build it once: a MuJoCo model whose joints are not the URDF's fails here
-        from mpcarm.simulation.mujoco_plant import MujocoPlant
-
-        try:
-            MujocoPlant(robot.urdf, 0.01, 1, locked_joints=dict(robot.locked_joints), mjcf=sim.mjcf,
-                        contacts=sim.contacts, joint_names=robot.base_model.joint_names)
-        except ModelError as exc:
-            raise st.error("mjcf" if sim.mjcf is not None else "plant", exc.message) from exc
     st.finish()
     estimator = None
     if disturbance != "off":  # on by default; the filter assumes the simulation's noise unless told

@@ -217,7 +217,7 @@ def test_closed_loop_with_the_urdf_model_as_the_plant(monkeypatch):
             coarse = _rk4(model, np.asarray(x, dtype=float), tau, self.Ts, self.substeps)
             return fine, float(np.max(np.abs(fine - coarse)) / 15.0)
 
-    monkeypatch.setattr(plant_module, "Plant", URDFPlant)  # what Problem.make_plant builds
+    monkeypatch.setattr(plant_module, "Plant", URDFPlant)  # what make_plant builds
     urdf_run = simulate(problem)
     assert len(steps) == len(res.tau_applied)  # the run's plant was the URDF's
     assert urdf_run.diverged is None and urdf_run.q.shape == res.q.shape

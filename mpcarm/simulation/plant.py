@@ -12,6 +12,8 @@ other :class:`mpcarm.model.RobotModel` by the same RK4 in Python over its ``forw
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from mpcarm.arm.arm import Arm
@@ -92,3 +94,39 @@ class Plant:
         coarse = self._rk4(x, tau, self.substeps)
         fine = self._rk4(x, tau, 2 * self.substeps)
         return fine, float(np.max(np.abs(fine - coarse)) / 15.0)
+
+
+def make_plant(problem: Any) -> Any:
+    """The simulated arm of a problem: :class:`Plant` (RK4) or :class:`~mpcarm.simulation.MujocoPlant`.
+
+    Parameters
+    ----------
+    problem : mpcarm.problem.Problem
+        The run; its ``[simulation]`` table says which plant (``plant``), and with what payload,
+        mass mismatch (RK4 only), MJCF and contacts (MuJoCo only).
+
+    Raises
+    ------
+    mpcarm.ProblemFileError
+        The MuJoCo model cannot be built for the problem's URDF arm (its MJCF's joints are not the
+        URDF's, an inertia MuJoCo refuses, ...): the key ``simulation.mjcf`` (or ``simulation.plant``
+        without an MJCF) of the problem's file.
+    """
+    s = problem.simulation
+    if s.plant == "rk4":
+        return Plant(problem.plant_model(), problem.Ts, s.substeps)
+    from mpcarm.exceptions import ModelError, ProblemFileError
+    from mpcarm.simulation.mujoco_plant import MujocoPlant
+
+    robot = problem.robot
+    assert robot is not None  # the reader refuses a MuJoCo plant for the paper's arm
+    if s.mass_scale != 1.0:
+        raise ParameterError("simulation.mass_scale", "scales the RK4 plant's masses; the MuJoCo plant takes "
+                             "its masses from its model", s.mass_scale)
+    try:
+        return MujocoPlant(robot.urdf, problem.Ts, s.substeps, locked_joints=dict(robot.locked_joints),
+                           payload=s.payload, payload_frame=robot.frame, mjcf=s.mjcf, contacts=s.contacts,
+                           joint_names=robot.base_model.joint_names)
+    except ModelError as exc:  # a file's MuJoCo model: name the file and its key
+        raise ProblemFileError("simulation.mjcf" if s.mjcf is not None else "simulation.plant", exc.message,
+                               problem.source) from exc

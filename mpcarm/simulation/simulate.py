@@ -18,6 +18,7 @@ from mpcarm.exceptions import ParameterError, PathError, SimulationError, Solver
 from mpcarm.problem import Problem
 from mpcarm.references import JointReference
 from mpcarm.simulation import divergence
+from mpcarm.simulation.plant import make_plant
 from mpcarm.solvers import Status
 
 BEND_TOLERANCE = {"velocity": 1e-3, "position": 1e-3, "du": 1e-6}
@@ -346,7 +347,7 @@ def simulate(
     horizon = problem.horizon if horizon is None else horizon
     sim = problem.simulation
     ctrl_arm = problem.controller_model()
-    plant = problem.make_plant()
+    plant = make_plant(problem)
     try:
         ctrl = MPC(ctrl_arm, horizon=horizon, Ts=problem.Ts, weights=problem.weights, solver=solver,
                    formulation=problem.formulation if formulation is None else formulation, limits=problem.limits,
