@@ -1,4 +1,8 @@
-"""Closed-loop runs shared by the test files: each (problem, run options) is simulated once per session.
+"""Closed-loop runs shared by the tests: each (problem, run options) is simulated once per test process.
+
+``make test`` runs the suite on every core (pytest-xdist, ``--dist loadfile``): each worker process
+runs whole test files and has its own cache here, so the runs a file shares are made once, and a
+run shared by two files on two workers is made once by each.
 
 The expensive part of the suite is closed loops of the shipped problems. Several test files ask
 for the same run (the fast move with daqp, with riccati, ...); :func:`run` simulates it the first
