@@ -24,7 +24,7 @@ import pinocchio as pin
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
-from mpcarm import ParameterError, PathError
+from mpcarm import ParameterError, PathError, PlannerWarning
 from mpcarm.model import PinocchioModel
 from mpcarm.references import (
     JointLimits,
@@ -300,3 +300,32 @@ def test_limit_aware_law_keeps_the_joint_limits(ur5):
     assert np.all(np.abs(tau) <= 0.9 * ur5.tau_max * f)
     ep, er = _fk_errors(ur5, ref)
     assert ep < 1e-6 and er < 1e-6
+
+
+def _gravity_peak(ur5, ref_or_path_q: np.ndarray) -> np.ndarray:
+    return np.max(np.abs([ur5.gravity(q) for q in ref_or_path_q]), axis=0)
+
+
+def test_limit_aware_law_plans_within_a_reduced_margin_where_gravity_leaves_less(ur5):
+    p0, _ = ur5.frame_placement(Q_UR5, TOOL)
+    path = PosePath(Q_UR5, [PoseLine(p0 + [0.0, 0.3, 0.1])], TOOL, model=ur5)
+    slow = PathLimits(0.5, 2.0, 20.0)
+    g_peak = _gravity_peak(ur5, make_pose_reference(ur5, path, slow).q)
+    j = int(np.argmax(g_peak))
+    tau_max = ur5.tau_max.copy()
+    tau_max[j] = g_peak[j] / 0.95  # gravity needs 95 % of the limit: more than the 90 % planning share
+    jl = JointLimits(qd_max=ur5.qd_max, tau_max=tau_max, qdd_max=np.full(6, 5.0), fraction=0.9)
+    with pytest.warns(PlannerWarning, match=f"segment 0, joint {j + 1}: gravity") as rec:
+        ref = make_pose_reference(ur5, path, slow, time_law="limits", joint_limits=jl)
+    assert len(rec) == 1
+    (note,) = ref.planner_notes
+    assert note.joint == j + 1 and note.reason == "gravity" and 0.9 * tau_max[j] < note.bound < tau_max[j]
+    tau = np.array([ur5.inverse_dynamics(q, qd, qdd) for q, qd, qdd in zip(ref.q, ref.qd, ref.qdd, strict=True)])
+    assert np.max(np.abs(tau[:, j])) <= note.bound * (1.0 + 1e-3)  # the samples, by Pinocchio's RNEA
+    others = np.arange(6) != j
+    assert np.all(np.abs(tau[:, others]) <= 0.9 * tau_max[others] * (1.0 + 1e-3))
+    tau_max[j] = g_peak[j] * 0.99  # now the arm cannot hold the pose at all
+    jl = JointLimits(qd_max=ur5.qd_max, tau_max=tau_max, qdd_max=np.full(6, 5.0), fraction=0.9)
+    with pytest.raises(PathError, match="cannot hold this pose") as err:
+        make_pose_reference(ur5, path, slow, time_law="limits", joint_limits=jl)
+    assert err.value.reason == "torque" and err.value.joint == j + 1 and err.value.segment == 0

@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -52,7 +53,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 
 from mpcarm._validate import joint_vector, number
-from mpcarm.exceptions import MpcarmError, ParameterError, PathError
+from mpcarm.exceptions import MpcarmError, ParameterError, PathError, PlannerWarning
 from mpcarm.model.base import RobotModel
 from mpcarm.references.diff_ik import (
     ACCEPT_TOL,
@@ -70,6 +71,9 @@ from mpcarm.references.limit_aware import (
     JointLimits,
     LimitAwareProfile,
     LimitUsage,
+    MarginNote,
+    _fits,
+    reduced_fraction,
 )
 from mpcarm.references.limit_aware import GRID_STEP as TOPP_STEP
 from mpcarm.references.path import _fmt
@@ -367,31 +371,51 @@ def _usage(model: RobotModel, curve: _Curve, profile: object, jl: JointLimits, T
 
 
 def _plan_limits(model: RobotModel, curve: _Curve, limits: PathLimits, jl: JointLimits, Ts: float, T_f: float,
-                 candidate: SegmentProfile) -> tuple[SegmentProfile | LimitAwareProfile, LimitUsage]:
-    """One segment within the path limits and ``fraction`` of the joint limits: the candidate, or TOPP-RA."""
+                 candidate: SegmentProfile) -> tuple[SegmentProfile | LimitAwareProfile, LimitUsage,
+                                                     tuple[MarginNote, ...]]:
+    """One segment within the path limits and ``fraction`` of the joint limits: the candidate, or TOPP-RA.
+
+    A joint whose gravity torque alone needs more than ``fraction tau_max`` somewhere on the segment,
+    but no more than ``tau_max``, is planned within the reduced bound of
+    :func:`~mpcarm.references.limit_aware.reduced_fraction` (``g_peak + fraction (tau_max - g_peak)``),
+    as on the paper's arm, and gets a :class:`~mpcarm.references.MarginNote`; gravity beyond
+    ``tau_max`` (the arm cannot hold the pose) is a :class:`mpcarm.PathError`.
+    """
     import toppra
 
     f = jl.fraction
-    tol = f * (1.0 + 1e-9)
-    usage = _usage(model, curve, candidate, jl, Ts)
-    if usage.worst() <= tol:
-        return candidate, usage
     geo = curve.geo
     nq = model.nq
     grid = np.linspace(0.0, geo.length, int(np.clip(math.ceil(geo.length / TOPP_STEP) + 1, 101, 3001)))
     q_grid = curve.evaluate(grid)[0]
     moving = np.max(np.abs(curve.evaluate(grid)[1]), axis=0) > 1e-9
+    tau_frac = np.full(nq, f)
+    g_peak = None
     if jl.tau_max is not None:
         grav = np.array([model.gravity(qk) for qk in q_grid])
-        share = np.abs(grav).max(axis=0) / jl.tau_max
-        if np.any(share > f):
+        g_peak = np.abs(grav).max(axis=0)
+        share = g_peak / jl.tau_max
+        if np.any(share > 1.0):
             j = int(np.argmax(share))
             k = int(np.argmax(np.abs(grav[:, j])))
             raise PathError(geo.index, f"the gravity torque of joint {j + 1} ({model.joint_names[j]!r}) reaches "
-                            f"{grav[k, j]:.6g} N m, more than limit_fraction {f:g} of its tau_max = "
-                            f"{jl.tau_max[j]:.6g} N m: no timing keeps it within the planning share (raise the "
-                            "fraction or tau_max, or use time_law='path')", s=float(grid[k]), reason="torque",
-                            joint=j + 1)
+                            f"{grav[k, j]:.6g} N m, more than its tau_max = {jl.tau_max[j]:.6g} N m: the arm "
+                            "cannot hold this pose, so no speed keeps the joint within its torque limit (a "
+                            "stronger drive, a [limits] tau_max above it, another path, or time_law='path')",
+                            s=float(grid[k]), reason="torque", joint=j + 1)
+        tau_frac = np.where(share > f, reduced_fraction(g_peak, jl.tau_max, f), f)
+
+    def notes(usage: LimitUsage) -> tuple[MarginNote, ...]:
+        if g_peak is None:
+            return ()
+        return tuple(MarginNote(segment=geo.index, joint=j + 1, reason="gravity", gravity=float(g_peak[j]),
+                                tau_max=float(jl.tau_max[j]), fraction=f, bound=float(tau_frac[j] * jl.tau_max[j]),
+                                torque=float(usage.tau[j] * jl.tau_max[j]))
+                     for j in range(nq) if tau_frac[j] > f)
+
+    usage = _usage(model, curve, candidate, jl, Ts)
+    if _fits(usage, f, tau_frac):
+        return candidate, usage, notes(usage)
 
     class _Augmented(toppra.interpolator.AbstractGeometricPath):
         def __call__(self, path_positions: object, order: int = 0) -> np.ndarray:
@@ -412,7 +436,7 @@ def _plan_limits(model: RobotModel, curve: _Curve, limits: PathLimits, jl: Joint
 
     tpath = _Augmented()
     qd_lim = np.where(moving, f * jl.qd_max, 1.0)
-    tau_lim = None if jl.tau_max is None else f * jl.tau_max
+    tau_lim = None if jl.tau_max is None else tau_frac * jl.tau_max
     qdd_lim = None if jl.qdd_max is None else f * jl.qdd_max
     v_cap = limits.v_max
     if math.isfinite(getattr(geo, "radius", math.inf)):
@@ -429,15 +453,16 @@ def _plan_limits(model: RobotModel, curve: _Curve, limits: PathLimits, jl: Joint
         x = np.maximum(np.asarray(sd, dtype=float) ** 2, 0.0)
         prof = LimitAwareProfile(grid, x, Ts, limits.j_max, T_f if T_f > 0.0 else Ts)
         usage = _usage(model, curve, prof, jl, Ts)
-        if usage.worst() <= tol:
-            return prof, usage
+        if _fits(usage, f, tau_frac):
+            return prof, usage, notes(usage)
         qd_lim = qd_lim * np.minimum(1.0, f / np.maximum(usage.qd, 1e-300) * 0.995)
         if tau_lim is not None:
-            tau_lim = tau_lim * np.minimum(1.0, f / np.maximum(usage.tau, 1e-300) * 0.995)
+            tau_lim = tau_lim * np.minimum(1.0, tau_frac / np.maximum(usage.tau, 1e-300) * 0.995)
         if qdd_lim is not None:
             qdd_lim = qdd_lim * np.minimum(1.0, f / np.maximum(usage.qdd, 1e-300) * 0.995)
+    worst = max(float(np.max(usage.qd)), float(np.max(usage.qdd)), float(np.max(usage.tau / tau_frac * f)))
     raise PathError(geo.index, f"could not keep limit_fraction {f:g} of the joint limits after {_RETRIES} re-plans "
-                    f"(uses {usage.worst():.4g}): loosen them, or use time_law='path'", reason="limits")
+                    f"(uses {worst:.4g}): loosen them, or use time_law='path'", reason="limits")
 
 
 def _second_order(model: RobotModel, tau_lim: np.ndarray | None, a_max: float, qdd_lim: np.ndarray | None):  # noqa: ANN202
@@ -510,8 +535,10 @@ def make_pose_reference(
         twice as fine as ``Ts``) is re-timed by TOPP-RA on ``[q(sigma), sigma]`` and the two moving
         averages of :class:`~mpcarm.references.LimitAwareProfile`, re-planned with lowered limits
         until the verification passes (at most 12 times). Unlike the paper arm's law, a segment on
-        which a joint's gravity torque alone needs more than ``fraction tau_max`` is refused
-        (``reason == "torque"``) rather than planned with a reduced margin.
+        which a joint's gravity torque alone needs more than ``fraction tau_max`` (but not more than
+        ``tau_max``) is planned within a reduced margin, as on the paper's arm (``ref.planner_notes``,
+        a :class:`mpcarm.PlannerWarning` each); gravity beyond ``tau_max`` is refused
+        (``reason == "torque"``).
     joint_limits : JointLimits, optional
         The limits of ``time_law="limits"``; by default the model's ``qd_max`` and ``tau_max`` (and
         ``qdd_max``) at :data:`~mpcarm.references.DEFAULT_FRACTION`.
@@ -634,13 +661,15 @@ def make_pose_reference(
 
     path_duration = float(sum(p.duration for p in profiles))
     usage = None
+    notes: tuple[MarginNote, ...] = ()
     laws: tuple[str, ...] = ("path",) * len(curves)
     if time_law == "limits":
         assert joint_limits is not None
         timed = [_plan_limits(model, c, limits, joint_limits, Ts, T_f, p) for c, p in zip(curves, profiles,
                                                                                            strict=True)]
-        profiles = [p for p, _ in timed]
-        usage = tuple(u for _, u in timed)
+        profiles = [p for p, _, _ in timed]
+        usage = tuple(u for _, u, _ in timed)
+        notes = tuple(n for _, _, seg_notes in timed for n in seg_notes)
         laws = tuple("path" if isinstance(p, SegmentProfile) else "limits" for p in profiles)
         v = np.array([p.v_max for p in profiles])
         tl = _timeline(profiles, lengths, Ts, n_start, n_end)
@@ -651,11 +680,14 @@ def make_pose_reference(
         out = _pose_outputs(curves, tl)
     else:
         out = _joint_outputs(model, frame, curves, tl, q)
-    return JointReference(
+    ref = JointReference(
         Ts=Ts, t=tl["t"], q=q, qd=qd, qdd=qdd, segment=tl["segment"], sigma=tl["sigma"], sigmad=tl["sigmad"],
         sigmadd=tl["sigmadd"], sigmaddd=tl["sigmaddd"], segment_times=tl["segment_times"],
         segment_v_max=np.array(v, dtype=float), point=frame, s=0.0, elbow="", path=path, limits=limits,
         smoothing=T_f, time_law=time_law, path_limits_duration=path_duration,
         planning_time=time.perf_counter() - t_start, joint_limits=joint_limits if time_law == "limits" else None,
-        limit_usage=usage, segment_law=laws, **out,
+        limit_usage=usage, segment_law=laws, planner_notes=notes, **out,
     )
+    for note in notes:  # once the whole path is planned: a refused path warns of nothing
+        warnings.warn(note.message(), PlannerWarning, stacklevel=2)
+    return ref
