@@ -189,3 +189,12 @@ def test_pose_path_needs_a_pinocchio_model():
         make_pose_reference(arm, path, LIMITS)
     with pytest.raises(ModelError, match="no frame"):
         DiffIK(PinocchioModel(paper_arm_urdf()), "nope")
+
+
+def test_without_pink_the_error_names_the_extra(ur5, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "pink", None)  # import pink then raises ImportError
+    with pytest.raises(ModelError, match=r"pip install 'mpcarm\[robots\]'") as err:
+        DiffIK(ur5, "tool0")
+    assert err.value.field == "pink"

@@ -209,9 +209,13 @@ class DiffIK:
 
     def __init__(self, model: object, frame: str, *, solver: str | None = None, posture: object = None,
                  posture_cost: float = POSTURE_COST) -> None:
-        import pink
+        try:
+            import pink
+            from pink.limits import ConfigurationLimit, VelocityLimit
+        except ImportError as exc:
+            raise ModelError("pink", "pink (pin-pink), the differential IK of pose paths, is not installed; install "
+                             "the extra: pip install 'mpcarm[robots]'", None) from exc
         import qpsolvers
-        from pink.limits import ConfigurationLimit, VelocityLimit
 
         pm = pinocchio_model(model)
         self.model = model

@@ -68,7 +68,8 @@ def _import_mujoco() -> Any:
     try:
         import mujoco
     except ImportError as exc:
-        raise ModelError("mujoco", "MuJoCo is not installed; install it: pip install mujoco", None) from exc
+        raise ModelError("mujoco", "MuJoCo is not installed; install the extra: pip install 'mpcarm[mujoco]'",
+                         None) from exc
     return mujoco
 
 
