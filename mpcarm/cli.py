@@ -1,10 +1,15 @@
-"""Command line of mpcarm: ``mpcarm run PROBLEM``.
+"""Command line of mpcarm: ``mpcarm run PROBLEM``, ``mpcarm view RESULT_DIR``.
 
 ``mpcarm run PROBLEM [--solver S] [--formulation F] [--horizon N] [--out DIR] [--format png,svg,pdf] [--force]
-[--debug]`` loads a problem file (:func:`mpcarm.problem.load_problem`), runs the closed loop
+[--no-view] [--debug]`` loads a problem file (:func:`mpcarm.problem.load_problem`), runs the closed loop
 (:func:`mpcarm.simulation.simulate`), prints a summary table and writes ``result.npz``,
-``summary.json`` and ``fig6.png`` (and ``fig6.svg``, ``fig6.pdf`` with ``--format``) into ``DIR``
-(default ``runs/<problem name>``).
+``summary.json``, ``fig6.png`` (and ``fig6.svg``, ``fig6.pdf`` with ``--format``) and ``view.html``
+(the motion in 3-D, :mod:`mpcarm.report.view`; not with ``--no-view``) into ``DIR`` (default
+``runs/<problem name>``). Without meshcat (the ``view`` extra) the run writes no ``view.html`` and
+says so in one warning line.
+
+``mpcarm view RESULT_DIR [--problem FILE] [--out FILE]`` writes ``view.html`` of an earlier run from
+its folder: the arm is rebuilt from the problem file ``summary.json`` names (``--problem`` overrides it).
 
 Exit codes
 ----------
@@ -44,7 +49,7 @@ from mpcarm.exceptions import MpcarmError, MpcarmWarning
 
 PROG = "mpcarm"
 
-OUTPUT_FILES = ("result.npz", "summary.json", "fig6.png")
+OUTPUT_FILES = ("result.npz", "summary.json", "fig6.png", "view.html")
 """Files ``mpcarm run`` writes into its output folder."""
 
 
@@ -111,8 +116,23 @@ def build_parser() -> argparse.ArgumentParser:
                      help="figure formats, comma-separated: png (default), svg, pdf (vector); one fig6.<F> each")
     run.add_argument("--force", action="store_true",
                      help="write into DIR even if it is not empty (overwrites the run's files)")
+    run.add_argument("--no-view", action="store_false", dest="view",
+                     help="do not write view.html (the motion in 3-D)")
     run.add_argument("--debug", action="store_true",
                      help="show the traceback of an error instead of a one-line message")
+    view = sub.add_parser(
+        "view",
+        help="write view.html of a run from its result folder",
+        description="Write view.html (the run's motion in 3-D, a self-contained page) from a folder that "
+                    "'mpcarm run' wrote (result.npz, summary.json); the arm comes from the problem file the "
+                    "summary names.",
+    )
+    view.add_argument("result_dir", metavar="RESULT_DIR", help="a run's output folder")
+    view.add_argument("--problem", metavar="FILE", default=None,
+                      help="the problem file (default: the one summary.json names)")
+    view.add_argument("--out", metavar="FILE", default=None, help="the page to write (default: RESULT_DIR/view.html)")
+    view.add_argument("--debug", action="store_true",
+                      help="show the traceback of an error instead of a one-line message")
     return parser
 
 
@@ -277,6 +297,7 @@ def run_command(
     force: bool = False,
     stdout: TextIO | None = None,
     formats: Sequence[str] = ("png",),
+    view: bool = True,
 ) -> dict[str, Path]:
     """Load, simulate, save and summarise one problem (the body of ``mpcarm run``).
 
@@ -298,12 +319,16 @@ def run_command(
         Where the summary goes (default ``sys.stdout``).
     formats : sequence of str
         Figure formats (``png``, ``svg``, ``pdf``): one ``fig6.<format>`` each.
+    view : bool
+        Write ``view.html`` (:func:`mpcarm.report.view.write_view`); if it cannot be written
+        (meshcat missing, a mesh file missing), a :class:`~mpcarm.MpcarmWarning` says why and the
+        run goes on.
 
     Returns
     -------
     dict of str to pathlib.Path
         The written files (absolute paths) by name: ``result.npz``, ``summary.json``,
-        ``fig6.png`` (or the ``fig6.*`` of ``formats``).
+        ``fig6.png`` (or the ``fig6.*`` of ``formats``), ``view.html``.
 
     Raises
     ------
@@ -326,8 +351,51 @@ def run_command(
     drawn = figure6(result)
     figs = [save_figure6(result, out_dir / f"fig6.{f}", figure=drawn) for f in formats]
     files = {p.name: p.resolve() for p in (npz, summ, *figs)}
+    if view:
+        from mpcarm.report.view import VIEW_FILE, ViewUnavailable, write_view
+
+        try:
+            files[VIEW_FILE] = write_view(result, out_dir / VIEW_FILE).resolve()
+        except ViewUnavailable as exc:
+            warnings.warn(f"{VIEW_FILE} not written: {exc}", MpcarmWarning, stacklevel=2)
     print(format_summary(result.summary(), files), file=stream)
     return files
+
+
+def view_command(result_dir: str | Path, *, problem: str | Path | None = None, out: str | Path | None = None,
+                 stdout: TextIO | None = None) -> Path:
+    """Write ``view.html`` of a run from its result folder (the body of ``mpcarm view``).
+
+    Parameters
+    ----------
+    result_dir : str or pathlib.Path
+        A folder ``mpcarm run`` wrote.
+    problem : str or pathlib.Path, optional
+        The problem file; default the one ``summary.json`` names (``problem_file``).
+    out : str or pathlib.Path, optional
+        The page; default ``result_dir/view.html``.
+    stdout : file, optional
+        Where the written file's name goes (default ``sys.stdout``).
+
+    Returns
+    -------
+    pathlib.Path
+        The page (absolute).
+
+    Raises
+    ------
+    MpcarmError
+        Not a result folder, no problem file, meshcat missing (:class:`mpcarm.report.view.ViewUnavailable`).
+    """
+    from mpcarm.report.view import VIEW_FILE, load_run, write_view
+
+    folder = Path(result_dir)
+    if not folder.is_dir():
+        raise UsageError(f"no such result folder: {folder}")
+    target = Path(out) if out is not None else folder / VIEW_FILE
+    path = write_view(load_run(folder, problem), target).resolve()
+    print(f"wrote {path}", file=sys.stdout if stdout is None else stdout)
+    return path
 
 
 def _one_line(exc: BaseException) -> str:
@@ -375,11 +443,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             return exc.code if isinstance(exc.code, int) else 0
         if args.command is None:
             raise UsageError(f"missing command, e.g. '{PROG} run PROBLEM' (see '{PROG} --help')")
+        if args.command == "view":
+            view_command(args.result_dir, problem=args.problem, out=args.out)
+            return 0
         with warnings.catch_warnings():
             warnings.simplefilter("always", MpcarmWarning)  # each of this run's, even if an earlier run issued it
             warnings.showwarning = _one_line_warnings(warnings.showwarning)
             files = run_command(args.problem, solver=args.solver, horizon=args.horizon,
-                                formulation=args.formulation, out=args.out, force=args.force, formats=args.formats)
+                                formulation=args.formulation, out=args.out, force=args.force, formats=args.formats,
+                                view=args.view)
         diverged = json.loads(files["summary.json"].read_text()).get("diverged")
         if diverged:
             print(f"warning: the run diverged {divergence_text(diverged)}", file=sys.stderr)

@@ -218,6 +218,7 @@ class SimulationResult:
         statuses, counts = np.unique(self.status, return_counts=True)
         return {
             "problem": self.problem.name,
+            "problem_file": None if self.problem.source is None else str(FsPath(self.problem.source).resolve()),
             "solver": self.solver,
             "formulation": {"qr": "square-root", "lqr": "riccati-recursion"}.get(self.solver, self.formulation),
             "horizon": self.horizon,
