@@ -187,6 +187,7 @@ class HeadlessChromium:
             The page reported an error, or was not ready within :attr:`timeout`.
         """
         url = Path(path).resolve().as_uri() + (f"#{fragment}" if fragment else "")
+        self.call("Page.navigate", {"url": "about:blank"})  # a new document, even if only the fragment differs
         start = time.monotonic()
         self.call("Page.navigate", {"url": url})
         while True:

@@ -28,10 +28,10 @@ frames per second (the run's own states at the nearest steps, not interpolated),
 The page
 --------
 It plays the motion in a loop. A fragment ``#t=1.5`` shows the state at t = 1.5 s, paused (so a
-screenshot is deterministic); ``#hide=grid,axes,background,paths,tool,obstacles`` hides those
-parts (any of them). ``Space`` plays or pauses; meshcat's "Open Controls" panel has a time slider.
-When the scene is drawn (and seeked), the page sets ``window.mpcarmView.ready = true`` and appends
-``[ready]`` to its title.
+screenshot is deterministic); ``#hide=grid,axes,background,paths,tool,obstacles`` hides those parts
+(any of :data:`HIDEABLE`; ``hud`` is the text and meshcat's controls). ``Space`` plays or pauses;
+meshcat's "Open Controls" panel has a time slider. When the scene is drawn (and seeked), the page
+sets ``window.mpcarmView.ready = true`` and appends ``[ready]`` to its title.
 
 ``mpcarm run`` writes ``view.html`` beside ``result.npz`` (``--no-view`` skips it); ``mpcarm view
 RESULT_DIR`` writes it later from a result folder (:func:`load_run`), rebuilding the problem from the
@@ -83,7 +83,7 @@ VIEW_DIRECTION = (math.cos(math.radians(20.0)) * math.cos(math.radians(-50.0)),
 INSTALL_HINT = "pip install 'mpcarm[view]'"
 """How to install what the view needs."""
 
-HIDEABLE = ("grid", "axes", "background", "paths", "tool", "obstacles", "robot")
+HIDEABLE = ("grid", "axes", "background", "paths", "tool", "obstacles", "robot", "hud")
 """Parts of the scene the page's ``#hide=`` fragment can hide."""
 
 REFERENCE_COLOUR = 0x2CA02C
@@ -420,6 +420,9 @@ _PLAYER_JS = r"""
       viewer.scene_tree.find(PARTS[p]).set_property("visible", opts.hide.indexOf(p) < 0);
     });
     viewer.set_property(["Background"], "visible", opts.hide.indexOf("background") < 0);
+    var hud = opts.hide.indexOf("hud") < 0 ? "" : "none";
+    document.getElementById("mpcarm-hud").style.display = hud;
+    viewer.gui.domElement.style.display = hud;
     if (opts.t !== null) {
       viewer.animator.pause();
       viewer.animator.seek(opts.t);
