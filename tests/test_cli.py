@@ -77,8 +77,9 @@ def demo_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[int, Path, str]:
 def test_run_writes_result_summary_and_figure(demo_run: tuple[int, Path, str]) -> None:
     code, out, stdout = demo_run
     assert code == 0
-    assert sorted(p.name for p in out.iterdir()) == ["fig6.png", "result.npz", "summary.json"]
+    assert sorted(p.name for p in out.iterdir()) == ["fig6.png", "result.npz", "summary.json", "view.html"]
     summary = json.loads((out / "summary.json").read_text())
+    assert summary["problem_file"] == str(DEMO.resolve())
     assert SUMMARY_KEYS <= set(summary)
     assert summary["horizon"] == 10
     assert summary["solver"] == "qr"
@@ -90,7 +91,7 @@ def test_run_writes_result_summary_and_figure(demo_run: tuple[int, Path, str]) -
     # The printed table has the key numbers and the written files.
     assert "Cartesian error RMS" in stdout
     assert "horizon N" in stdout
-    for name in ("result.npz", "summary.json", "fig6.png"):
+    for name in ("result.npz", "summary.json", "fig6.png", "view.html"):
         assert str((out / name).resolve()) in stdout
 
 
@@ -116,12 +117,12 @@ def test_force_overwrites_non_empty_folder(tmp_path: Path, capsys) -> None:
     assert main(["run", str(problem), "--out", str(out), "--force"]) == 0
     captured = capsys.readouterr()
     assert captured.err == ""
-    assert {"result.npz", "summary.json", "fig6.png", "notes.txt"} == {p.name for p in out.iterdir()}
+    assert {"result.npz", "summary.json", "fig6.png", "view.html", "notes.txt"} == {p.name for p in out.iterdir()}
     assert (out / "notes.txt").read_text() == "kept\n"  # --force overwrites only the run's files
     # Again: our own files are replaced, no temporary files are left behind.
     assert main(["run", str(problem), "--out", str(out), "--force", "--horizon", "6"]) == 0
     assert json.loads((out / "summary.json").read_text())["horizon"] == 6
-    assert {p.name for p in out.iterdir()} == {"result.npz", "summary.json", "fig6.png", "notes.txt"}
+    assert {p.name for p in out.iterdir()} == {"result.npz", "summary.json", "fig6.png", "view.html", "notes.txt"}
 
 
 def test_default_output_folder_is_runs_problem_name(tmp_path: Path, monkeypatch, capsys) -> None:
@@ -129,7 +130,7 @@ def test_default_output_folder_is_runs_problem_name(tmp_path: Path, monkeypatch,
     monkeypatch.chdir(tmp_path)
     assert main(["run", str(problem)]) == 0
     out = tmp_path / "runs" / "tiny"
-    assert {p.name for p in out.iterdir()} == {"result.npz", "summary.json", "fig6.png"}
+    assert {p.name for p in out.iterdir()} == {"result.npz", "summary.json", "fig6.png", "view.html"}
     assert str(out / "fig6.png") in capsys.readouterr().out
 
 
@@ -268,7 +269,7 @@ def test_format_writes_vector_figures(tmp_path: Path) -> None:
     out = tmp_path / "vec"
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        code = main(["run", str(tiny_problem(tmp_path)), "--out", str(out), "--format", "svg,pdf"])
+        code = main(["run", str(tiny_problem(tmp_path)), "--out", str(out), "--format", "svg,pdf", "--no-view"])
     assert code == 0
     assert sorted(p.name for p in out.iterdir()) == ["fig6.pdf", "fig6.svg", "result.npz", "summary.json"]
     assert (out / "fig6.pdf").read_bytes().startswith(b"%PDF-") and b"<svg" in (out / "fig6.svg").read_bytes()
@@ -321,3 +322,39 @@ def test_gravity_above_tau_max_is_one_error_line(tmp_path, capsys):
     assert code == 2 and not (tmp_path / "e").exists()
     assert line.startswith(f"error: {problem}: path.segments[0]: path segment 0") and "joint 2" in line
     assert "cannot hold this pose" in line and "[limits] tau_max" in line and 'time_law = "path"' in line
+
+
+# -- view.html ----------------------------------------------------------------------------------
+def test_view_subcommand_rebuilds_the_page_from_a_result_folder(demo_run: tuple[int, Path, str], tmp_path: Path,
+                                                                capsys: pytest.CaptureFixture[str]) -> None:
+    """``mpcarm view RESULT_DIR`` makes the same page as the run did, from result.npz and the problem file."""
+    _, out, _ = demo_run
+    page = tmp_path / "again.html"
+    assert main(["view", str(out), "--out", str(page)]) == 0
+    assert str(page.resolve()) in capsys.readouterr().out
+    assert page.read_text() == (out / "view.html").read_text()
+    # A moved result folder whose summary names a gone problem file: one line saying to give --problem.
+    moved = tmp_path / "moved"
+    moved.mkdir()
+    (moved / "result.npz").write_bytes((out / "result.npz").read_bytes())
+    summary = json.loads((out / "summary.json").read_text())
+    (moved / "summary.json").write_text(json.dumps({**summary, "problem_file": str(tmp_path / "gone.toml")}))
+    assert main(["view", str(moved)]) == 2
+    (line,) = error_lines(capsys.readouterr().err)
+    assert "gone.toml" in line and "--problem" in line
+    assert main(["view", str(moved), "--problem", str(DEMO)]) == 0
+    assert (moved / "view.html").read_text() == (out / "view.html").read_text()
+    assert main(["view", str(tmp_path / "nothing")]) == 2
+    assert "no such result folder" in error_lines(capsys.readouterr().err)[0]
+
+
+def test_run_without_meshcat_writes_the_rest_and_warns(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    from mpcarm.report import view
+
+    monkeypatch.setattr(view, "available", lambda: False)
+    out = tmp_path / "out"
+    assert main(["run", str(tiny_problem(tmp_path)), "--out", str(out)]) == 0
+    assert {p.name for p in out.iterdir()} == {"result.npz", "summary.json", "fig6.png"}
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and err[0].startswith("warning: view.html not written") and "mpcarm[view]" in err[0]

@@ -31,7 +31,9 @@ It plays the motion in a loop. A fragment ``#t=1.5`` shows the state at t = 1.5 
 screenshot is deterministic); ``#hide=grid,axes,background,paths,tool,obstacles`` hides those parts
 (any of :data:`HIDEABLE`; ``hud`` is the text and meshcat's controls). ``Space`` plays or pauses;
 meshcat's "Open Controls" panel has a time slider. When the scene is drawn (and seeked), the page
-sets ``window.mpcarmView.ready = true`` and appends ``[ready]`` to its title.
+sets ``window.mpcarmView.ready = true`` and appends ``[ready]`` to its title; ``window.mpcarmView.ms``
+has when (ms since the navigation began) its script started, the scene was inflated, its commands
+ran, and it was ready.
 
 ``mpcarm run`` writes ``view.html`` beside ``result.npz`` (``--no-view`` skips it); ``mpcarm view
 RESULT_DIR`` writes it later from a result folder (:func:`load_run`), rebuilding the problem from the
@@ -51,6 +53,7 @@ import importlib.util
 import json
 import math
 import struct
+import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -117,6 +120,7 @@ class _Recorder:
         self.commands: list[dict[str, Any]] = []
         self.meshes: list[tuple[str, bytes]] = []  # (format, contents)
         self._mesh_index: dict[str, int] = {}
+        self._uuids = 0
 
     def _mesh_ref(self, fmt: str, data: Any) -> dict[str, int]:
         raw = data.data if hasattr(data, "data") and not isinstance(data, (str, bytes)) else data  # umsgpack.Ext
@@ -138,11 +142,39 @@ class _Recorder:
             if geom.get("type") in ("_meshfile", "_meshfile_geometry") and "data" in geom:
                 geom["data"] = self._mesh_ref(geom.get("format", ""), geom["data"])
 
+    def _stable_uuids(self, cmd: dict[str, Any]) -> None:
+        """Replace meshcat's random uuids (uuid1 per object) by numbered ones, so that a page is reproducible."""
+        found: dict[str, str] = {}
+
+        def collect(x: Any) -> None:
+            if isinstance(x, dict):
+                u = x.get("uuid")
+                if isinstance(u, str) and u not in found:
+                    self._uuids += 1
+                    found[u] = str(uuid.UUID(int=self._uuids))
+                for v in x.values():
+                    collect(v)
+            elif isinstance(x, list):
+                for v in x:
+                    collect(v)
+
+        def replace(x: Any) -> Any:
+            if isinstance(x, dict):
+                return {k: replace(v) for k, v in x.items()}
+            if isinstance(x, list):
+                return [replace(v) for v in x]
+            return found.get(x, x) if isinstance(x, str) else x
+
+        collect(cmd.get("object"))
+        if found:
+            cmd["object"] = replace(cmd["object"])
+
     def send(self, command: Any) -> None:
         """Record one meshcat command (anything with ``lower()``)."""
         cmd = command.lower()
         if cmd.get("type") == "set_object":
             self._share_meshes(cmd)
+            self._stable_uuids(cmd)
         self.commands.append(cmd)
 
     def get_scene(self) -> str:  # meshcat.Visualizer.static_html asks its window for this
@@ -398,6 +430,7 @@ _PLAYER_JS = r"""
   }
 
   function decode64(text) {
+    if (typeof Uint8Array.fromBase64 === "function") return Uint8Array.fromBase64(text);  // native, where there
     var bin = atob(text), n = bin.length, out = new Uint8Array(n);
     for (var i = 0; i < n; i++) out[i] = bin.charCodeAt(i);
     return out;
@@ -431,6 +464,7 @@ _PLAYER_JS = r"""
   }
 
   async function load() {
+    state.ms = { script: performance.now() };  // since the navigation started
     var raw = decode64(document.getElementById("mpcarm-scene").textContent.trim());
     var stream = new Blob([raw]).stream().pipeThrough(new DecompressionStream("gzip"));
     var buf = new Uint8Array(await new Response(stream).arrayBuffer());
@@ -440,6 +474,7 @@ _PLAYER_JS = r"""
       chunks.push(buf.subarray(off + 4, off + 4 + n));
       off += 4 + n;
     }
+    state.ms.inflated = performance.now();
     var text = new TextDecoder();
     var header = JSON.parse(text.decode(chunks[0]));
     duration = header.duration;
@@ -453,6 +488,7 @@ _PLAYER_JS = r"""
       base(cmd);
     };
     for (var i = 1 + meshes.length; i < chunks.length; i++) viewer.handle_command_bytearray(chunks[i]);
+    state.ms.scene = performance.now();
     if (header.camera) {  // meshcat's three.js world is its z-up world turned by Rx(-90 deg): (x, y, z) -> (x, z, -y)
       var e = header.camera.eye, c = header.camera.target;
       viewer.camera.position.set(e[0], e[2], -e[1]);
@@ -474,6 +510,7 @@ _PLAYER_JS = r"""
       });
     };
     requestAnimationFrame(function () { requestAnimationFrame(function () {
+      state.ms.ready = performance.now();
       state.ready = true; state.duration = duration;
       document.title = document.title + " [ready]";
     }); });
@@ -933,7 +970,7 @@ def build_view(run: RunData, *, fps: int = FPS, decorate: Callable[[ViewScene], 
         decorate(scene)
     scene.look_at(np.concatenate([geometry.points(q), run.y[:, :3], run.y_ref[:, :3]]))
     scene.info = {"problem": p.name, "robot": robot, "point": p.point, "frames": int(len(idx)),
-                  "problem_file": p.source}
+                  "problem_file": None if p.source is None else str(Path(p.source).resolve())}
     return scene
 
 
