@@ -12,6 +12,7 @@ times, each a fresh load, timing the navigation until the page reports the scene
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import tempfile
@@ -77,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
             rows.append((problem.name, result.summary()["robot"], float(result.t[-1]), result.wall_time,
                          page.stat().st_size / 1e6, first, statistics.median(again), shown))
             print(rows[-1], file=sys.stderr, flush=True)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     lines = ["| run | arm | motion (s) | run wall time (s) | view.html (MB) | writing it, first in the process (s) "
              "| writing it again, median of 3 (s) | shown in headless Chromium, first load / median (s) |",
              "|---|---|---|---|---|---|---|---|"]
@@ -86,7 +88,9 @@ def main(argv: list[str] | None = None) -> int:
     body += ("\nThe page embeds meshcat's viewer (about 0.85 MB of JavaScript), each mesh file once and the motion at "
              "30 frames per second, gzip-compressed and base64-encoded. \"Shown\" is from the navigation to the page "
              "reporting its scene drawn, in a browser already started; Chromium renders WebGL in software here "
-             "(SwiftShader), slower than on a GPU.\n")
+             "(SwiftShader), slower than on a GPU. The first load is in a browser just started, the later ones "
+             f"reload the page. The machine's load average (1 min) when the table was made: {load:.1f} "
+             f"on {os.cpu_count()} cores.\n")
     print(body)
     if args.results:
         print(write_result(args.results_name, "view.html: size, writing time, time to show",

@@ -6,11 +6,11 @@ animation of the run, and plays it in any browser with WebGL, also from ``file:/
 
 The scene
 ---------
-* **The arm.** A URDF arm by its visual meshes (``<visual>`` of the URDF, loaded by Pinocchio's
-  :class:`pinocchio.visualize.MeshcatVisualizer`, ``package://`` names resolved by
-  :func:`mpcarm.model.robots.package_dirs`); its primitive shapes (box, cylinder, sphere) drawn as
-  such. The paper's arm, which has no meshes, by its link geometry: a cylinder along each link of
-  its DH chain (Table I), a module at each joint and a two-finger gripper (:class:`PaperArmGeometry`).
+* **The arm.** A URDF arm by its visual meshes (the URDF's ``<visual>`` elements, placed by
+  Pinocchio's kinematics, ``package://`` names resolved by :func:`mpcarm.model.robots.package_dirs`;
+  :class:`UrdfArmGeometry`); its primitive shapes (box, cylinder, sphere) drawn as such. The
+  paper's arm, which has no meshes, by its link geometry: a cylinder along each link of its DH chain
+  (Table I), a module at each joint and a two-finger gripper (:class:`PaperArmGeometry`).
 * **The paths.** The controlled point's reference (``y_ref``) and actual (``y``) positions as two
   lines: the reference green, the actual orange.
 * **The controlled frame**, a triad (x red, y green, z blue) that rides on the tool.
