@@ -264,6 +264,9 @@ def format_summary(summary: dict[str, Any], files: dict[str, Path] | None = None
         if "deadline_misses" in s and "Ts" in s:
             text += f" ({s['deadline_misses']} steps over Ts = {_g(float(s['Ts']) * 1e3)} ms)"
         rows.append(("controller step time", text))
+    add("preparation", "prepare_s",
+        fmt=lambda v: f"{_g(v)} s before the first step (kernels compiled or loaded; not in the step times)"
+        if v else "none (the kernels compiled in the steps that first reached them)")
     add("fallbacks", "fallbacks")
     add("inaccurate solves", "inaccurate",
         fmt=lambda v: f"{v} (solver said solved_inaccurate; used, since within the KKT check of docs/simulation.md)"

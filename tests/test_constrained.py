@@ -533,7 +533,7 @@ def test_active_set_check_kernel_certifies_only_a_kkt_point():
 
     def check(W, sign):
         W = np.asarray(W, dtype=np.int64)
-        return ldp.active_set_check(A[W], W, np.asarray(sign, float), v, A, R, lo, up, eq, 1e-12)
+        return ldp.active_set_check(A[W].T, W, np.asarray(sign, float), v, A, R, lo, up, eq, 1e-12)
 
     out, x, lam, keep, viol, obj = check([0], [1.0])  # the optimum: y = (-1/2, -1/2), lam = 1/2
     assert out == ldp.OPTIMAL
@@ -546,7 +546,8 @@ def test_active_set_check_kernel_certifies_only_a_kkt_point():
     assert out == ldp.OPTIMAL and list(keep) == [True, False]
     np.testing.assert_allclose(x, [-0.5, -0.5], atol=1e-14)
     A2 = np.array([[1.0, 1.0], [1.0, 1.0]])  # the same row twice: dependent
-    out = ldp.active_set_check(A2, np.array([0, 1]), np.ones(2), v, A2, R, lo, np.array([-1.0, -1.0]), eq, 1e-12)[0]
+    out = ldp.active_set_check(A2.T, np.array([0, 1]), np.ones(2), v, A2, R, lo, np.array([-1.0, -1.0]), eq,
+                               1e-12)[0]
     assert out == ldp.DEPENDENT
 
 

@@ -44,7 +44,7 @@ from mpcarm.model.paper import PaperArmModel
 from mpcarm.qp import FORMULATIONS, QP, Layout, StageProblem, make_builder
 from mpcarm.qp import _kernel as qp_kernel
 from mpcarm.solvers import get_backend
-from mpcarm.solvers.base import Backend, Solution, SolverSettings
+from mpcarm.solvers.base import Backend, Solution, SolverSettings, Status
 from mpcarm.solvers.qr_ import QRBackend
 
 __all__ = ["FALLBACK_CLIPPED", "FALLBACK_SHIFTED", "MPC", "StepResult", "Weights"]
@@ -225,6 +225,10 @@ class MPC:
         terminal_tol: float = 1e-3,
         prediction: str = "frozen",
     ) -> None:
+        self._config = dict(arm=arm, horizon=horizon, Ts=Ts, weights=weights, solver=solver, formulation=formulation,
+                            limits=limits, settings=settings, time_budget=time_budget, strict=strict,
+                            check_kkt=check_kkt, warm_start=warm_start, terminal=terminal, estimator=estimator,
+                            terminal_tol=terminal_tol, prediction=prediction)  # (prepare's twin)
         if isinstance(arm, PaperArmModel):
             arm = arm.arm  # the paper's arm: its compiled path
         if isinstance(arm, Arm):
@@ -328,6 +332,10 @@ class MPC:
             if self.limits.soft_mode == "exact":
                 self._hard = soft.HardVersion(self.builder, solver, settings, self.builder.want_ls,
                                               self.builder.want_dense)
+        self.prepared = False
+        """True once :meth:`prepare` has run (the kernels stay compiled for the process; :meth:`reset` keeps it)."""
+        self.prepare_time: float | None = None
+        """Seconds the first :meth:`prepare` took (None before it)."""
         self.reset()
 
     def reset(self) -> None:
@@ -356,16 +364,19 @@ class MPC:
         """Validate a state (nx,) and a reference window (N, nj)."""
         nj, nx = self.nj, self.nx
         if (type(x) is np.ndarray and type(w) is np.ndarray and x.dtype == np.float64 and w.dtype == np.float64
-                and x.shape == (nx,) and w.shape == (self.horizon, nj) and _validate.all_finite(x, w)):
+                and x.shape == (nx,) and w.shape == (self.horizon, nj) and x.flags.carray and w.flags.carray
+                and _validate.all_finite(x, w)):
             return x, w  # (the controller's own arrays: one compiled check)
+        # anything else as a C-ordered, writeable float64 copy: the kernels see the array types that
+        # prepare() compiled for, whatever the caller's layout (a Fortran-ordered or read-only w)
         try:
-            x = np.asarray(x, dtype=float)
+            x = np.array(x, dtype=float, order="C")
         except (TypeError, ValueError) as exc:
             raise ParameterError("x", f"state must be {nx} finite numbers [q, qd], got {x!r}", x) from exc
         if x.shape != (nx,) or not _validate.all_finite(x):
             raise ParameterError("x", f"state must be {nx} finite numbers [q, qd], got shape {x.shape}", x)
         try:
-            w = np.asarray(w, dtype=float)
+            w = np.array(w, dtype=float, order="C")
         except (TypeError, ValueError) as exc:
             raise ParameterError("w", f"reference window must be numbers of shape ({self.horizon}, {nj})", w) from exc
         if w.shape != (self.horizon, nj) or not _validate.all_finite(w):
@@ -373,6 +384,99 @@ class MPC:
                 "w", f"reference window must be finite with shape ({self.horizon}, {nj}), got {w.shape}", w
             )
         return x, w
+
+    # -- preparation ---------------------------------------------------------------------
+    def prepare(self, x: object | None = None, w: object | None = None) -> float:
+        """Compile, or load from numba's disk cache, every kernel this controller's steps can call.
+
+        The controller's compiled kernels (its model, the problem's blocks, the builder's gathers,
+        the backend, the terminal cost, the estimator, the acceptance check, the fallback) are
+        compiled by numba on their first call with each type signature, or loaded from its disk
+        cache when an earlier process compiled them: without this call that happens inside the
+        first steps that reach each path, which then take from tens of milliseconds (a warm
+        cache) to a minute (a new joint count for the riccati kernels). ``prepare`` takes every
+        compiled path the controller can take for its configuration before the first step, so
+        that a run compiles nothing in its loop. It runs the steps on a private controller of
+        the same configuration (a *twin*: the same model object, settings and array types), so
+        this controller's state is not touched: a run after ``prepare()`` is bit for bit the run
+        without it. On the twin:
+
+        * three steps from ``x`` with the references ``w``: the first step (set-up, the terminal
+          cost's DARE, the estimator's start) and the later ones (warm starts: riccati's
+          active-set check and its polish, daqp's; the estimator's measurement update; the
+          terminal weight's model test; with ``prediction="ltv"`` the stage models along the plan);
+        * with an estimator of the input disturbance behind its gate, two steps with the
+          estimate engaged (the plan in ``v = u + d``);
+        * with soft limits in the exact mode, two steps through the hard version (its solve, the
+          raised weights, the soft QP solved again from its plan; then its warm start);
+        * with a backend that has deadlines and a time budget (or an iteration cap), a solve the
+          deadline stops (the best iterate made feasible);
+        * for a constrained backend, two steps whose solve fails: the fallbacks, the previous
+          plan shifted and the clipped "qr" solution (the infeasibility tests are inside the
+          solvers' own kernels, which the steps above compiled);
+        * the input checks' path for arrays that are not C-ordered float64 (which are copied to
+          C-ordered ones: the kernels see the types compiled here).
+
+        Idempotent: a second call does nothing and returns 0. The kernels stay compiled for the
+        process, so :meth:`reset` does not undo it, and a new controller of the same
+        configuration finds them loaded (its own ``prepare`` then costs its twin's few steps,
+        milliseconds to tens of milliseconds). The cost of the first call in a process is
+        numba's: loading the cached kernels from disk, a few tenths of a second; on a machine
+        (or a source tree) whose cache does not have them, compiling them: tens of seconds, and
+        for the riccati kernels about a minute per new joint count
+        (:func:`mpcarm.solvers._riccati.dims_for`). :func:`mpcarm.simulation.simulate` calls it
+        before its loop and reports the time as ``prepare_s``.
+
+        Parameters
+        ----------
+        x : array_like, shape (nx,), optional
+            A state ``[q, qd]`` (rad, rad/s) to take the steps from: the run's first state is a
+            good one. Default: the middle of the position limits (0 for a joint without both),
+            at rest.
+        w : array_like, shape (N, nj), optional
+            Joint-angle references for those steps (rad). Default: ``x``'s angles held. Give
+            both ``x`` and ``w`` or neither.
+
+        Returns
+        -------
+        float
+            Seconds spent (0.0 when the controller was already prepared); also kept in
+            :attr:`prepare_time` (the first call's).
+
+        Raises
+        ------
+        ParameterError
+            ``x`` or ``w`` not as :meth:`step` takes them, or only one of them given.
+        """
+        if self.prepared:
+            return 0.0
+        t0 = time.perf_counter()
+        if (x is None) != (w is None):
+            raise ParameterError("x" if x is None else "w", "give both the state x and the references w to prepare "
+                                 "from, or neither (the middle of the position limits, at rest)", None)
+        if x is None:
+            x, w = self._rest_point()
+        x, w = self.check_inputs(x, w)
+        _exercise(self._twin(), x, w)
+        self.prepared = True
+        self.prepare_time = time.perf_counter() - t0
+        return self.prepare_time
+
+    def _rest_point(self) -> tuple[np.ndarray, np.ndarray]:
+        """``prepare``'s default: the middle of the position limits (0 where a side is missing), at rest; held."""
+        lo, hi = np.asarray(self.limits.q_min, dtype=float), np.asarray(self.limits.q_max, dtype=float)
+        q = np.where(np.isfinite(lo) & np.isfinite(hi), 0.5 * (lo + hi), np.clip(0.0, lo, hi))
+        q = np.where(np.isfinite(q), q, 0.0)
+        return np.concatenate([q, np.zeros(self.nj)]), np.tile(q, (self.horizon, 1))
+
+    def _twin(self) -> MPC:
+        """A controller of this configuration (the constructor's arguments; the public switches as they are now)."""
+        with warnings.catch_warnings():  # (this controller's construction gave its warnings)
+            warnings.simplefilter("ignore")
+            twin = MPC(**self._config)
+        twin.time_budget, twin.check_kkt, twin.use_warm_start = self.time_budget, self.check_kkt, self.use_warm_start
+        twin.strict = False  # its forced failures fall back
+        return twin
 
     # -- the step ------------------------------------------------------------------------
     def problem(self, x: np.ndarray, w: np.ndarray) -> StageProblem:
@@ -648,3 +752,49 @@ class MPC:
         U = safeguard.clip_first_move(U, pb.M[0], pb.g[0], self.limits.tau_max)
         self._plan = None
         return FALLBACK_CLIPPED, U.ravel()
+
+
+def _failed_solve() -> Solution:
+    """A solve that failed (:func:`_exercise`'s fallbacks)."""
+    return Solution(status=Status.ERROR, raw={"reason": "MPC.prepare: a failure on purpose"})
+
+
+def _exercise(c: MPC, x: np.ndarray, w: np.ndarray) -> None:
+    """Take the compiled paths of :meth:`MPC.prepare` on the controller ``c`` (a twin: its state is spent)."""
+    c.check_inputs(x.tolist(), w.tolist())  # the copying path of the input checks
+    for _ in range(3):  # the first step; warm ones; a warm one from a warm one
+        c.step(x, w)
+    est = c.estimator
+    if est is not None and not est.engaged:  # the gate closed: the steps with the estimate engaged
+        thresholds = est.engage_threshold, est.release_threshold
+        est.engage_threshold = est.release_threshold = -np.inf
+        for _ in range(2):
+            c.step(x, w)
+        est.engage_threshold, est.release_threshold = thresholds
+    if c._hard is not None:  # the exact soft mode's hard version, as if every soft solve bent a limit
+        tolerance = c._hard.tolerance
+        c._hard.tolerance = np.full_like(tolerance, -np.inf)
+        for _ in range(2):  # from the soft plan; from the previous hard plan
+            c.step(x, w)
+        c._hard.tolerance = tolerance
+    if not c.constrained:
+        return
+    backend = c.backend
+    if backend.supports_deadline and (c.time_budget is not None
+                                      or backend.settings.options.get("deadline_iterations") is not None):
+        budget = c.time_budget
+        c.time_budget = 1e-12  # stopped after its first iteration
+        c._z = None  # a cold solve (a warm start's active-set check ignores the deadline)
+        c.step(x, w)
+        c.time_budget = budget
+        c.step(x, w)
+    solve = backend.solve
+    backend.solve = _failed_solve  # type: ignore[method-assign]
+    try:
+        if c._plan is None:
+            c.step(x, w)  # (a plan to shift)
+        c.step(x, w)  # the previous plan shifted
+        c._plan = None
+        c.step(x, w)  # the clipped unconstrained solution
+    finally:
+        backend.solve = solve  # type: ignore[method-assign]

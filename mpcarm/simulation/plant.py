@@ -63,6 +63,15 @@ class Plant:
         self.Ts = float(Ts)
         self.substeps = int(substeps)
 
+    def prepare(self, x: np.ndarray) -> None:
+        """Compile (or load from numba's disk cache) the paper arm's RK4 kernel by one substep from ``x`` (2 nj,).
+
+        Nothing is kept: :meth:`step` is the same after it. A model of another arm (its RK4 in
+        Python) has nothing to compile.
+        """
+        if self._data is not None:
+            self._rk4(np.array(x, dtype=float, order="C"), np.zeros(self.nj), 1)
+
     def derivative(self, x: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """``dx/dt = [qd, M^-1 (tau - N qd - g)]`` (eq. 12), shape (2 nj,)."""
         nj = self.nj

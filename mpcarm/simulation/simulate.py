@@ -18,7 +18,7 @@ from mpcarm.exceptions import ParameterError, PathError, SimulationError, Solver
 from mpcarm.problem import Problem
 from mpcarm.references import JointReference
 from mpcarm.simulation import divergence
-from mpcarm.simulation.plant import make_plant
+from mpcarm.simulation.plant import Plant, make_plant
 from mpcarm.solvers import Status
 
 BEND_TOLERANCE = {"velocity": 1e-3, "position": 1e-3, "du": 1e-6}
@@ -91,6 +91,10 @@ class SimulationResult:
         are the frame's position (K + 1, 3).
     plant : str
         The simulated arm: ``"rk4"`` (the model's dynamics by RK4) or ``"mujoco"``.
+    prepare_time : float
+        Seconds spent before the first step compiling or loading the run's kernels
+        (:meth:`mpcarm.control.MPC.prepare`, the plant's); not in ``step_times``. 0 when the run
+        was not prepared (``simulate(..., prepare=False)``).
     """
 
     problem: Problem
@@ -124,6 +128,7 @@ class SimulationResult:
     rotation: np.ndarray | None = None
     rotation_ref: np.ndarray | None = None
     plant: str = "rk4"
+    prepare_time: float = 0.0
 
     TIMING_PARTS = ("model", "build", "solve", "total")
 
@@ -273,6 +278,7 @@ class SimulationResult:
             "energy_tau2_Ts": float(np.sum(self.tau_applied**2) * self.problem.Ts),
             "payload_kg": self.problem.simulation.payload,
             "controller_payload_kg": self.problem.simulation.controller_payload,
+            "prepare_s": float(self.prepare_time),
             "wall_time_s": float(self.wall_time),
             "machine": {"python": platform.python_version(), "platform": platform.platform()},
         }
@@ -312,6 +318,7 @@ def simulate(
     settings: object | None = None,
     capture_every: int | None = None,
     warm_start: bool = True,
+    prepare: bool = True,
 ) -> SimulationResult:
     """Run the closed loop of a problem.
 
@@ -336,6 +343,11 @@ def simulate(
         of ``(step, QP)``); constrained solvers only.
     warm_start : bool
         Warm-start the solver from the shifted previous solution.
+    prepare : bool
+        Before the first step, compile (or load from numba's disk cache) every kernel the run can
+        call: :meth:`mpcarm.control.MPC.prepare` and the plant's (:meth:`Plant.prepare`); the
+        time is the summary's ``prepare_s``. False: the kernels compile in the steps that first
+        reach them (their times then include it; the run itself is the same, bit for bit).
 
     Returns
     -------
@@ -370,10 +382,14 @@ def simulate(
     nj = ctrl.nj
     noise = np.concatenate([np.full(nj, sim.noise_q), np.full(nj, sim.noise_qd)])
 
-    # One step before the run loads the compiled kernels and sets the solver up, so that the
-    # first timed step is not a one-off (numba's cache load takes ~0.1-0.3 s once per process).
-    ctrl.step(reference.x0, reference.window(0, horizon))
-    ctrl.reset()
+    # Every kernel of the run compiled, or loaded from numba's disk cache, before the first step
+    # (MPC.prepare: the controller's state untouched), and the plant's: nothing compiles in the loop.
+    t_prepare = time.perf_counter()
+    if prepare:
+        ctrl.prepare(reference.x0, reference.window(0, horizon))
+        if isinstance(plant, Plant):
+            plant.prepare(reference.x0)
+    prepare_time = time.perf_counter() - t_prepare if prepare else 0.0
     K = len(reference) - 1
     X = np.empty((K + 1, 2 * nj))
     X[0] = reference.x0
@@ -432,5 +448,5 @@ def simulate(
         deadline_stops=deadline_stops, iterations=iterations, formulation=ctrl.formulation, qps=qps, diverged=diverged,
         u=moves, soft_limits=soft_limits, rotation=rotation,
         rotation_ref=None if getattr(reference, "rotation", None) is None else reference.rotation[: K + 1].copy(),
-        plant=sim.plant,
+        plant=sim.plant, prepare_time=prepare_time,
     )

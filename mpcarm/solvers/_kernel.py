@@ -60,13 +60,15 @@ def _upper_solve(R: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def active_set_check(M: np.ndarray, W: np.ndarray, sign: np.ndarray, v: np.ndarray, A: np.ndarray,
+def active_set_check(Mt: np.ndarray, W: np.ndarray, sign: np.ndarray, v: np.ndarray, A: np.ndarray,
                      R: np.ndarray, lo: np.ndarray, up: np.ndarray, equality: np.ndarray,
                      tol: float) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
     """Test whether the rows W (at the side ``sign``) are the active set of the QP's optimum.
 
     The QP is the LDP ``min |y|^2/2 + v'y  s.t.  lo <= M_all y <= up`` with ``M_all = A R^-1``;
-    ``M = A_W R^-1`` (rows of W, shape (k, n)). With the rows of W at their bounds ``b``,
+    ``M = A_W R^-1`` (rows of W, shape (k, n)), given as its transpose ``Mt`` (n, k): dtrsm's
+    Fortran-ordered M is then a C-ordered array for every k (an M of 0 or 1 rows is C-ordered
+    too), one compiled type whatever the working set's size. With the rows of W at their bounds ``b``,
     ``(M M') lam = -(b + M v)``, ``y = -v - M' lam``, ``x = R^-1 y``. If some multiplier has the
     wrong sign (beyond ``tol``) those rows are dropped and the rest solved once more.
 
@@ -76,6 +78,7 @@ def active_set_check(M: np.ndarray, W: np.ndarray, sign: np.ndarray, v: np.ndarr
     primal point x (n,), the multipliers of all m rows (OSQP's sign convention), the kept rows
     of W (mask), the rows x violates and the LDP objective ``|y|^2/2 + v'y``.
     """
+    M = Mt.T
     k, m = len(W), len(lo)
     keep = np.ones(k, dtype=np.bool_)
     lam_all = np.zeros(m)

@@ -194,7 +194,7 @@ class DAQPBackend(Backend):
         W, sign = self._initial_set()
         M = dtrsm(1.0, self._R, self._A[W], side=1, lower=0) if len(W) else np.zeros((0, self.qp.n))
         outcome, x, lam, keep, violated, obj = _ldp.active_set_check(
-            M, W, sign, self._v, self._A, self._R, self._l, self._u, self._equality, self.settings.eps_abs)
+            M.T, W, sign, self._v, self._A, self._R, self._l, self._u, self._equality, self.settings.eps_abs)
         if outcome == _ldp.OPTIMAL:
             return Solution(status=Status.SOLVED, x=x, y=lam, obj=obj, iterations=0,
                             raw={"path": "active set check", "passes": 0, "working_set": W[keep]}), ()

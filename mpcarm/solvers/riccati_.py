@@ -264,6 +264,32 @@ class _StageMap:
         self.e_src = np.array(e_src, dtype=np.int64)
 
 
+_MAPS: dict[tuple, _StageMap] = {}
+MAPS_KEPT = 8
+"""Stage maps kept (:func:`_stage_map`): the last patterns set up in this process."""
+
+
+def _stage_map(qp: QP, per_size: bool) -> _StageMap:
+    """The :class:`_StageMap` of this QP's pattern: built once per pattern and process, then shared.
+
+    The map is a function of the sparsity pattern and column layout alone, and no kernel writes
+    into it, so the backends of every controller of one configuration share it: a controller's
+    first step after :meth:`mpcarm.control.MPC.prepare` (whose twin built it) does not build it
+    again (tens of milliseconds of Python loops for an arm of 6 joints).
+    """
+    P, A = qp.P, qp.A
+    key = (qp.formulation, qp.n, qp.m, qp.u_slice.start, qp.u_slice.stop, qp.s_slice.start, qp.s_slice.stop,
+           bool(per_size), P.indptr.dtype.str, P.indices.dtype.str, A.indptr.dtype.str, A.indices.dtype.str,
+           P.indptr.tobytes(), P.indices.tobytes(), A.indptr.tobytes(), A.indices.tobytes())
+    mp = _MAPS.get(key)
+    if mp is None:
+        mp = _StageMap(qp, per_size)
+        while len(_MAPS) >= MAPS_KEPT:
+            del _MAPS[next(iter(_MAPS))]  # the oldest
+        _MAPS[key] = mp
+    return mp
+
+
 def _deadline_iterations(settings: SolverSettings) -> int | None:
     """The option ``deadline_iterations`` (an integer >= 1, or None)."""
     cap = settings.options.get("deadline_iterations")
@@ -340,7 +366,7 @@ class RiccatiBackend(Backend):
 
     def setup(self, qp: QP) -> None:
         t0 = time.perf_counter()
-        self._map = mp = _StageMap(qp, self._per_size)
+        self._map = mp = _stage_map(qp, self._per_size)
         N, ns, nr, nd = mp.N, mp.ns, len(mp.r_qp), mp.nx * mp.N
         NXA, NU = mp.nxa, mp.nj  # the stage sizes (the kernels read them from these arrays' shapes)
         NV = NXA + NU
