@@ -78,9 +78,9 @@ def new_signatures(before: dict[str, set[str]], after: dict[str, set[str]]) -> d
 
 
 def run_loop(config: dict[str, Any]) -> dict[str, Any]:
-    """Simulate ``config``: ``problem``, ``solver``; optional ``options``, ``time_budget``, ``max_steps``.
+    """Simulate ``config``: ``problem``, ``solver``; optional ``options``, ``time_budget``, ``prediction``.
 
-    ``max_steps`` truncates the reference (a problem of the paper's arm).
+    ``max_steps`` (optional) truncates the reference (a problem of the paper's arm).
 
     Returns ``{"new": new_signatures(...), "dispatchers": n, "compiled": n with a signature,
     "steps": K, "prepare_s": s, "statuses": {...}}``.
@@ -91,8 +91,9 @@ def run_loop(config: dict[str, Any]) -> dict[str, Any]:
     from mpcarm.solvers import SolverSettings
 
     problem = load_problem(ROOT / "problems" / f"{config['problem']}.toml")
-    if "time_budget" in config:
-        problem = replace(problem, time_budget=config["time_budget"])
+    for key in ("time_budget", "prediction"):
+        if key in config:
+            problem = replace(problem, **{key: config[key]})
     reference = None
     if config.get("max_steps"):
         reference = problem.make_reference(problem.controller_model())

@@ -4,12 +4,12 @@
   signatures at the end of the run as at its first step (:mod:`tests.compiled_paths`, one fresh
   interpreter per configuration: numba's dispatchers are the process's, and in this one other
   tests have compiled most paths already). Configurations: qr on the paper demo and on its
-  payload problem (the estimator's gate opens mid-run); riccati on the fast move (soft limits in
-  the exact mode, the rate-aware terminal cost) and with an iteration cap (deadline stops in the
-  loop); daqp on the fast move, and with a time budget no solve keeps (every step falls back);
-  riccati on the UR5 (6 joints) with ``compile_per_size = False``: the per-size kernels of a
-  6-joint arm take about a minute to compile on a machine whose cache lacks them, the
-  run-time-size ones are shared by every size.
+  payload problem (the estimator's gate opens mid-run), lqr on the latter; riccati on the fast
+  move (soft limits in the exact mode, the rate-aware terminal cost), with an iteration cap
+  (deadline stops in the loop) and with the LTV prediction; daqp on the fast move, and with a
+  time budget no solve keeps (every step falls back); riccati on the UR5 (6 joints) with
+  ``compile_per_size = False``: the per-size kernels of a 6-joint arm take about a minute to
+  compile on a machine whose cache lacks them, the run-time-size ones are shared by every size.
 * A run with ``prepare()`` is the run without it, bit for bit (closed loops of shipped problems;
   a controller prepared in the middle of its run).
 * ``prepare`` is idempotent, its arguments are checked, and the summary reports its time
@@ -52,6 +52,9 @@ LOOPS = {
     "daqp, fast move": {"problem": "limits_fast_move", "solver": "daqp"},
     "daqp, fast move, every solve over its time budget": {"problem": "limits_fast_move", "solver": "daqp",
                                                           "time_budget": 1e-7, "max_steps": 60},
+    "riccati, fast move, ltv prediction": {"problem": "limits_fast_move", "solver": "riccati", "prediction": "ltv",
+                                           "max_steps": 120},
+    "lqr, paper demo with its payload": {"problem": "paper_demo_payload", "solver": "lqr"},
     "riccati, UR5, run-time sizes": {"problem": "ur5_pick_place", "solver": "riccati",
                                      "options": {"compile_per_size": False}},
 }

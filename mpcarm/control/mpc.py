@@ -197,6 +197,10 @@ class MPC:
     solved again from it (``StepResult.soft_limits == "held"``); otherwise the soft plan bends the
     limit (``"bent"``). The step's ``solve`` time includes every solve; the time budget covers them.
 
+    **Preparation.** numba compiles the controller's kernels on their first call (or loads them
+    from its disk cache): :meth:`prepare` takes every path before the first step, so that no step
+    of a run pays for it; :func:`mpcarm.simulation.simulate` calls it.
+
     **The input disturbance as a change of variables.** With ``c = B d`` and ``u_ref = -d`` the
     problem in ``v = u + d`` is the paper's problem without an affine term or an input target:
     ``x_{i+1} = A_i x_i + B_i v_i``, ``|Q_u v_i|^2``, the terminal cost on ``v_{N-1}``, torque
@@ -431,8 +435,8 @@ class MPC:
         ----------
         x : array_like, shape (nx,), optional
             A state ``[q, qd]`` (rad, rad/s) to take the steps from: the run's first state is a
-            good one. Default: the middle of the position limits (0 for a joint without both),
-            at rest.
+            good one. Default: the middle of the position limits (for a joint without both, 0
+            within its one limit), at rest.
         w : array_like, shape (N, nj), optional
             Joint-angle references for those steps (rad). Default: ``x``'s angles held. Give
             both ``x`` and ``w`` or neither.
