@@ -20,9 +20,14 @@ from threadpoolctl import threadpool_limits
 
 from solvers_bench.results_md import add_results_options, command_line, write_result
 
+_RECORDING = {"on": True}
+"""Off while ``MPC.prepare`` runs its twin's steps before the loop (they are not the run's calls)."""
+
 
 def _timed(fn: Callable, sink: list[float], paths: Counter | None = None) -> Callable:
     def wrapper(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        if not _RECORDING["on"]:
+            return fn(*args, **kwargs)
         t0 = time.perf_counter()
         out = fn(*args, **kwargs)
         sink.append(time.perf_counter() - t0)
@@ -57,10 +62,22 @@ def run(problem_path: str, backend: str, formulation: str, horizon: int, warmup:
                     (cls, "_ipm", "riccati, in solve: interior point kernel (a cold solve)"),
                     (_riccati, "polish", "riccati, in solve: polish kernel (each call)"),
                     (cls, "_solution", "riccati, in solve: solution assembly")]
-    originals = [(owner, name, getattr(owner, name)) for owner, name, _ in patched]
+    from mpcarm.control.mpc import MPC
+
+    prepare = MPC.prepare
+
+    def unrecorded_prepare(self: MPC, *args, **kwargs) -> float:  # noqa: ANN002, ANN003
+        _RECORDING["on"] = False
+        try:
+            return prepare(self, *args, **kwargs)
+        finally:
+            _RECORDING["on"] = True
+
+    originals = [(owner, name, getattr(owner, name)) for owner, name, _ in patched] + [(MPC, "prepare", prepare)]
     try:
         for owner, name, label in patched:
             setattr(owner, name, _timed(getattr(owner, name), times[label], paths if name == "solve" else None))
+        MPC.prepare = unrecorded_prepare  # type: ignore[method-assign]
         result = simulate(bench_problem(problem_path), solver=backend, formulation=formulation, horizon=horizon)
     finally:
         for owner, name, fn in originals:

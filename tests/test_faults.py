@@ -146,7 +146,8 @@ def _expected(faulty_steps: set[int], K: int) -> list[str]:
     return out
 
 
-# simulate() solves once before the run (warm-up) and resets: step k is solve call k + 1.
+# simulate() prepares the controller on a twin (MPC.prepare), whose backend is another instance: step k of the
+# run is solve call k of the run's backend, the first one made (made[0]; the twin's and hard versions' after it).
 CASES = {
     "raise": {3},
     "nan": {0, 1},
@@ -161,7 +162,7 @@ CASES = {
 def test_fault_falls_back_and_is_recorded(faulty, short_reference, kind) -> None:
     plan, made = faulty
     steps = CASES[kind]
-    plan["faults"] = {k + 1: kind for k in steps}
+    plan["faults"] = {k: kind for k in steps}
     budget = 0.02 if kind == "slow" else None
     res = simulate(_short_problem(time_budget=budget), reference=short_reference)
     K = len(res.status)
@@ -176,14 +177,14 @@ def test_fault_falls_back_and_is_recorded(faulty, short_reference, kind) -> None
     assert summ["statuses"].get(FALLBACK_SHIFTED, 0) == len(steps) - n_clipped
     assert np.all(np.isfinite(res.tau_applied)) and np.all(np.isfinite(res.q))
     assert summ["cartesian_max_mm"] < 5.0  # single faults do not wreck the tracking
-    assert sorted(c for c, _ in made[-1].injected) == sorted(plan["faults"])
+    assert sorted(c for c, _ in made[0].injected) == sorted(plan["faults"])
 
 
 def test_consecutive_faults_exhaust_the_plan(faulty, short_reference) -> None:
     """N + 2 faults in a row: N - 1 shifted fallbacks, then clipped ones."""
     plan, _ = faulty
     steps = set(range(10, 10 + N + 2))
-    plan["faults"] = {k + 1: "raise" for k in steps}
+    plan["faults"] = {k: "raise" for k in steps}
     res = simulate(_short_problem(), reference=short_reference)
     statuses = [str(s) for s in res.status[10:10 + N + 2]]
     assert statuses == [FALLBACK_SHIFTED] * (N - 1) + [FALLBACK_CLIPPED] * 3
@@ -249,10 +250,10 @@ def test_strict_raises_on_first_fault(faulty, short_reference, kind) -> None:
 
 def test_strict_simulate_raises(faulty, short_reference) -> None:
     plan, _ = faulty
-    plan["faults"] = {5: "nan"}
+    plan["faults"] = {4: "nan"}
     with pytest.raises(SolverError) as info:
         simulate(_short_problem(), reference=short_reference, strict=True)
-    assert info.value.step == 4  # call 5 is step 4 after the warm-up solve
+    assert info.value.step == 4  # call 4 of the run's backend (prepare's twin has its own)
 
 
 def test_kkt_check_off_lets_a_wrong_answer_through(faulty, short_reference) -> None:
@@ -315,7 +316,7 @@ def test_paper_demo_with_faults(faulty) -> None:
     plan, _ = faulty
     problem = load_problem(PROBLEMS / "paper_demo.toml")
     steps = {50 * (i + 1): KINDS[i % len(KINDS)] for i in range(10)}
-    plan["faults"] = {k + 1: v for k, v in steps.items()}
+    plan["faults"] = dict(steps)
     plan["sleep"] = 0.4  # the slow fault far beyond the budget, and the budget far beyond a normal solve
     from dataclasses import replace  # (on a loaded machine a 20 ms budget failed ordinary solves too)
 
