@@ -65,7 +65,8 @@ def fast_move():
     return replace(p, reference=replace(p.reference, time_law="path"))
 
 
-def _capture(fast_move, terminal: str, paper: bool, every: int = 60) -> list:  # noqa: ANN001
+def _capture(fast_move, terminal: str, paper: bool, every: int = 60, weights: dict | None = None) -> list:  # noqa: ANN001
+    """The captured QPs; ``weights`` gets each run's terminal weight (SimulationResult.terminal)."""
     demo = load_problem(PROBLEMS / "paper_demo.toml")
     qps = []
     for problem in (fast_move, demo):
@@ -75,6 +76,8 @@ def _capture(fast_move, terminal: str, paper: bool, every: int = 60) -> list:  #
             r = simulate(replace(problem, terminal=terminal), solver="qpsolvers:daqp", formulation=form, horizon=10,
                          capture_every=every)
             qps += [(problem.name, form, k, qp) for k, qp in r.qps]
+            if weights is not None:
+                weights[(problem.name, form)] = r.terminal
     return qps
 
 
@@ -91,8 +94,28 @@ def captured(fast_move):
 
 @pytest.fixture(scope="module")
 def captured_terminal(fast_move):
-    """The same runs with the defaults: the terminal cost (rate-aware DARE weight) and the estimator."""
-    return _capture(fast_move, "dare", paper=False, every=120)  # (half the QPs: the suite's time)
+    """The same runs with the defaults: the terminal cost and the estimator.
+
+    The fast move's ``du_max`` is far above what its reference asks: the controller takes the plain
+    DARE weight (with zeros on the last move). The same run with the rate-aware weight forced
+    (``terminal.RATE_MARGIN = inf``; what the controller takes under a tight rate limit) adds the
+    QPs of that weight (docs/mpc.md, "Terminal cost").
+    """
+    from mpcarm.control import terminal
+
+    weights: dict = {}
+    qps = _capture(fast_move, "dare", paper=False, every=120, weights=weights)  # (half the QPs: the suite's time)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(terminal, "RATE_MARGIN", np.inf)
+        for form in ("condensed", "sparse"):
+            r = simulate(replace(fast_move, terminal="dare"), solver="qpsolvers:daqp", formulation=form, horizon=10,
+                         capture_every=120)
+            qps += [("limits_fast_move/rate-aware", form, k, qp) for k, qp in r.qps]
+            weights[("limits_fast_move/rate-aware", form)] = r.terminal
+    for form in ("condensed", "sparse"):  # both weights among the QPs
+        assert weights[("limits_fast_move", form)] == "plain"
+        assert weights[("limits_fast_move/rate-aware", form)] == "rate-aware"
+    return qps
 
 
 def reference_solution(qp: QP) -> np.ndarray:
@@ -159,7 +182,8 @@ def test_backends_agree_and_satisfy_kkt(captured, backend, form):
 TERMINAL_KNOWN_FAILURES: dict[tuple[str, str], tuple[int, str]] = {
     ("osqp", "condensed"): (3, "first order: 200 000 iterations are not enough for 1e-8 on most fast-move QPs"),
     ("cvxpy:OSQP", "condensed"): (4, "as osqp condensed"),
-    ("cvxpy:PROXQP", "condensed"): (2, "ProxQP's infeasibility test, not adjustable through CVXPY"),
+    # (one of them a QP of the plain weight, two of the rate-aware one)
+    ("cvxpy:PROXQP", "condensed"): (3, "ProxQP's infeasibility test, not adjustable through CVXPY"),
 }
 TERMINAL_ACCURACY: dict[tuple[str, str], tuple[float, str]] = {
     ("qpsolvers:proxqp", "sparse"): (5e-5, "ProxQP stops at 2e-5 of DAQP's inputs on a fast-move QP"),

@@ -20,7 +20,16 @@ import scipy.linalg as sl
 from mpcarm import Arm, ParameterError, ProblemFileError
 from mpcarm.control import MPC, Weights
 from mpcarm.control import _kernel as ck
-from mpcarm.control.terminal import dare, rate_terminal_weight, terminal_weight
+from mpcarm.control.settings import LimitSettings
+from mpcarm.control.terminal import (
+    RATE_MARGIN,
+    TerminalWeight,
+    dare,
+    rate_limit_tight,
+    rate_terminal_weight,
+    reference_rate_demand,
+    terminal_weight,
+)
 from mpcarm.problem import load_problem
 from mpcarm.qp import Layout, StageProblem, make_builder
 from mpcarm.simulation import simulate
@@ -196,6 +205,104 @@ def test_problem_file_key(tmp_path: Path) -> None:
         load_problem(f)
 
 
+# -- which terminal weight: the rate-aware one only where the rate limit is tight -------------------
+def _jerk_window(jerk: np.ndarray, N: int = 10, Ts: float = 0.01) -> np.ndarray:
+    """A window whose acceleration changes by ``jerk * Ts`` per step (rad/s^2 per step), per joint."""
+    t = (np.arange(N) * Ts)[:, None]
+    return np.r_[0.1, -0.5, 1.2, 0.3, 0.0] + jerk * t**3 / 6
+
+
+def test_reference_rate_demand_is_the_change_per_step_of_the_acceleration() -> None:
+    jerk = np.array([2.0, -1.0, 0.5, 0.0, 8.0])
+    np.testing.assert_allclose(reference_rate_demand(_jerk_window(jerk), 0.01), np.abs(jerk) * 0.01, rtol=1e-6,
+                               atol=1e-9)
+    assert reference_rate_demand(_jerk_window(jerk, N=3), 0.01) is None  # no third difference
+
+
+def test_the_rule_is_tight_below_the_margin_times_the_demand() -> None:
+    Ts, jerk = 0.01, np.array([2.0, -1.0, 0.5, 0.0, 8.0])
+    w = _jerk_window(jerk)
+    demand = np.abs(jerk) * Ts
+    assert not rate_limit_tight(w, None, Ts)  # no rate limit
+    assert not rate_limit_tight(w, 1.5 * RATE_MARGIN * np.maximum(demand, 1e-3), Ts)  # loose on every joint
+    loose_but_one = 1.5 * RATE_MARGIN * np.maximum(demand, 1e-3)
+    loose_but_one[4] = 0.5 * RATE_MARGIN * demand[4]  # one joint is enough
+    assert rate_limit_tight(w, loose_but_one, Ts)
+    assert rate_limit_tight(w[:3], 1e3, Ts)  # too short to tell: the rate-aware weight
+    assert rate_limit_tight(w, 1e3, Ts, margin=np.inf) and not rate_limit_tight(w, 1e-9, Ts, margin=0.0)
+
+
+def test_terminal_weight_switches_to_the_rate_aware_one_in_the_same_layout() -> None:
+    from mpcarm.qp.square_root import psd_root
+
+    E, p1, p2, _, _, _, _ = _model(np.r_[0.1, -0.5, 1.2, 0.3, 0.0, 0.2, -0.1, 0.0, 0.3, 0.1])
+    qy, qu, r = np.ones(5), np.full(5, 1e-3), np.full(5, 0.5)
+    tw = TerminalWeight(qy, qu, r, tol=1e-3, rate_aware=False)
+    P = tw(E, p1, p2)
+    assert P.shape == (15, 15) and not tw.rate_aware
+    np.testing.assert_array_equal(P[:10, :10], terminal_weight(E, p1, p2, qy, qu))
+    assert not np.any(P[10:]) and not np.any(P[:, 10:])  # zeros on u_{N-1}
+    np.testing.assert_allclose(tw.root.T @ tw.root, P, rtol=1e-12, atol=1e-12 * np.abs(P).max())
+    tw.rate_aware = True
+    Pr = tw(E, p1, p2)  # solved again although the model did not move
+    assert tw.solves == 2 and np.allclose(Pr, rate_terminal_weight(E, p1, p2, qy, qu, r))
+    np.testing.assert_allclose(tw.root, psd_root(Pr))
+    with pytest.raises(ParameterError, match="rate_aware"):
+        TerminalWeight(qy, qu, None).rate_aware = True
+
+
+@pytest.mark.parametrize("tight", [False, True])
+def test_the_controller_takes_the_rate_aware_weight_only_where_the_limit_is_tight(tight: bool) -> None:
+    """Loose: du_max far above the window's demand (the plain weight, zeros on u_{N-1}); tight: below it."""
+    jerk = np.array([2.0, -1.0, 0.5, 1.0, 3.0])
+    demand = np.abs(jerk) * 0.01
+    du_max = (0.5 if tight else 2 * RATE_MARGIN) * demand
+    ctrl = MPC(ARM, horizon=10, Ts=0.01, solver="daqp", limits=LimitSettings(du_max=du_max), terminal="dare")
+    rest = np.tile(_jerk_window(jerk)[0], (10, 1))
+    x = np.r_[rest[0], np.zeros(5)]
+    ctrl.step(x, rest)  # a reference at rest asks for nothing: the plain weight
+    assert ctrl.terminal_weight == "plain" and ctrl.layout.terminal_size == 15
+    ctrl.step(x, _jerk_window(jerk))
+    P_N = ctrl.last_problem.P_N
+    E, p1, p2 = ctrl.last_problem.E[0], ctrl.last_problem.phi1[0], ctrl.last_problem.phi2[0]
+    qy, qu = ctrl.weights.qy, ctrl.weights.qu
+    if tight:
+        assert ctrl.terminal_weight == "rate-aware"
+        assert np.allclose(P_N, rate_terminal_weight(E, p1, p2, qy, qu, ctrl._r_du), rtol=1e-6,
+                           atol=1e-9 * np.abs(P_N).max())
+        ctrl.step(x, rest)  # once tight, for the rest of the run
+        assert ctrl.terminal_weight == "rate-aware"
+        ctrl.reset()
+        assert ctrl.terminal_weight == "plain"
+    else:
+        assert ctrl.terminal_weight == "plain" and not np.any(P_N[10:])
+        assert np.allclose(P_N[:10, :10], terminal_weight(E, p1, p2, qy, qu), rtol=1e-6,
+                           atol=1e-9 * np.abs(P_N).max())
+
+
+@pytest.mark.slow
+def test_osqp_on_the_fast_move_is_back_at_its_iterations_without_the_terminal_cost() -> None:
+    """The fast move under the path law as the benchmarks run it: its du_max is far above what the
+    reference asks, so the terminal cost is the plain DARE weight, and OSQP needs about the iterations
+    it needs without a terminal cost (the rate-aware weight made it stop at its limit on many steps:
+    docs/results/rate_terminal.md)."""
+    from solvers_bench.grid import bench_problem
+
+    def problem(terminal: str):  # noqa: ANN202
+        return lambda: dc.replace(bench_problem("limits_fast_move"), terminal=terminal)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        on = closed_loops.run("limits_fast_move/path law", problem("auto"), "osqp", formulation="sparse")
+        off = closed_loops.run("limits_fast_move/path law/terminal none", problem("none"), "osqp",
+                               formulation="sparse")
+    assert on.summary()["terminal"] == "plain" and off.summary()["terminal"] == "none"
+    assert on.fallbacks == 0 and off.fallbacks == 0
+    assert np.mean(on.iterations) <= 1.25 * np.mean(off.iterations)
+    assert np.median(on.iterations) <= 1.25 * np.median(off.iterations)
+    assert np.sum(on.status == "solved_inaccurate") <= np.sum(off.status == "solved_inaccurate")
+
+
 def _rate_limited(du: float, terminal: str, hold_end: float = 0.5):  # noqa: ANN202
     p0 = load_problem(ROOT / "problems" / "paper_demo.toml")
     lim = dc.replace(p0.limits, du_max=np.full(5, du), soft={**p0.limits.soft, "du": False})
@@ -217,6 +324,7 @@ def test_a_rate_limit_the_reference_cannot_follow_diverges_without_and_stays_bou
         warnings.simplefilter("ignore")
         off = simulate(_rate_limited(0.02, "none"), solver="daqp").summary()
         on = simulate(_rate_limited(0.02, "dare"), solver="daqp").summary()
+    assert on["terminal"] == "rate-aware"  # the rule: the limit is tight against the reference
     assert off["cartesian_max_mm"] > 100.0 and off["qd_limit_excess"] > 0.1  # the paper's criterion swings
     assert on["cartesian_max_mm"] < 20.0 and on["qd_limit_excess"] <= 0.0 and on["q_limit_excess"] <= 0.0
     assert on["end_error_mm"] < 0.1
@@ -231,6 +339,7 @@ def test_rate_limit_grid_is_stable_with_the_terminal_cost(du: float, N: int) -> 
         warnings.simplefilter("ignore")
         r = simulate(_rate_limited(du, "dare", hold_end=2.5), solver="daqp", horizon=N)
     s = r.summary()
+    assert s["terminal"] == "rate-aware"  # (every du of the grid is below what the reference asks)
     assert s["diverged"] is None and s["fallbacks"] == 0
     assert s["cartesian_max_mm"] < 60.0
     assert s["tau_limit_excess"] <= 0.01 and s["qd_limit_excess"] <= 1e-3 and s["q_limit_excess"] <= 0.0

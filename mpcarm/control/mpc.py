@@ -32,12 +32,13 @@ from scipy.linalg import lapack
 from mpcarm import _validate
 from mpcarm.arm.arm import Arm
 from mpcarm.control import _kernel, safeguard, soft
+from mpcarm.control import terminal as terminal_mod
 from mpcarm.control.constraints import limit_groups
 from mpcarm.control.estimation import EstimatorSettings, KalmanEstimator
 from mpcarm.control.ltv import check_prediction, model_stage_models, stage_models
 from mpcarm.control.safeguard import FALLBACK_CLIPPED, FALLBACK_SHIFTED, Rejection
 from mpcarm.control.settings import LimitSettings, Weights
-from mpcarm.control.terminal import TerminalWeight, check_terminal, rate_weight
+from mpcarm.control.terminal import TerminalWeight, check_terminal, rate_limit_tight, rate_weight
 from mpcarm.exceptions import FormulationWarning, ParameterError
 from mpcarm.model.base import RobotModel
 from mpcarm.model.paper import PaperArmModel
@@ -159,8 +160,8 @@ class MPC:
     terminal : {"auto", "none", "dare"}
         Terminal cost: "dare" adds the cost-to-go of the frozen model beyond the horizon
         (:mod:`mpcarm.control.terminal`; rate-aware when a constrained backend has a ``du_max``
-        rate limit); "none" is the paper's criterion; "auto" (default) is "dare" for the
-        constrained backends and "none" for "qr".
+        rate limit that is tight against the reference, :attr:`terminal_weight`); "none" is the
+        paper's criterion; "auto" (default) is "dare" for the constrained backends and "none" for "qr".
     terminal_tol : float
         The terminal weight is solved again when the step's model has moved by more than this
         (relative) from the one it was solved for (:class:`~mpcarm.control.terminal.TerminalWeight`);
@@ -182,6 +183,14 @@ class MPC:
 
     Notes
     -----
+    **The rate-aware terminal weight.** With "dare", a constrained backend and a ``du_max``, the
+    terminal weight is the plain one until a step's reference window asks for moves whose change
+    per step the rate limit is tight against
+    (:func:`~mpcarm.control.terminal.rate_limit_tight`, with :attr:`rate_margin`), and the
+    rate-aware one from that step to the end of the run (:meth:`reset` starts with the plain one
+    again). Both are on ``[x_N; u_{N-1}]`` (the plain one with zeros on ``u_{N-1}``), so that the
+    QP's layout stays that of the run.
+
     **Failure policy.** A solve that raises, returns a non-success status, non-finite numbers,
     takes longer than ``time_budget`` (a backend without deadlines; one with them stops in time and
     returns its best feasible iterate, or a failure status) or fails the KKT check makes the step fall back, in
@@ -298,6 +307,9 @@ class MPC:
         self._r_du = rate_weight(self.weights, self.limits) if terminal == "dare" and self.constrained else None
         self.layout = Layout(self.horizon, self.Ts, self.weights.qy, self.weights.qu, groups,
                              terminal_cost=terminal == "dare", terminal_size=nj * (2 if self._r_du is None else 3))
+        self.rate_margin = float(terminal_mod.RATE_MARGIN)
+        """The factor of :func:`~mpcarm.control.terminal.rate_limit_tight` (``RATE_MARGIN`` at construction;
+        ``inf``: the rate-aware weight from the first step, 0: never)."""
         self._terminal_tol = _validate.number("terminal_tol", terminal_tol, lower=0.0)
         self._terminal: TerminalWeight | None = None
         self._qr = self.backend if isinstance(self.backend, QRBackend) else QRBackend()  # the fallback's solver
@@ -345,12 +357,20 @@ class MPC:
         self.d_hat: np.ndarray | None = None
         self.input_shift: np.ndarray | None = None
         self._zero_shift = np.zeros(self.nj)
-        if self.layout.terminal_cost:
-            self._terminal = TerminalWeight(self.weights.qy, self.weights.qu, self._r_du, self._terminal_tol)
+        if self.layout.terminal_cost:  # (with r_du: the plain weight until the rate limit is tight)
+            self._terminal = TerminalWeight(self.weights.qy, self.weights.qu, self._r_du, self._terminal_tol,
+                                            rate_aware=False if self._r_du is not None else None)
         self._x_lin: np.ndarray | None = None  # "ltv": the states x_{k+1..k+N-1} the last plan predicted
         if self._hard is not None:
             self._hard.reset()
         self._hard_last = False  # the last step used the hard version's plan
+
+    @property
+    def terminal_weight(self) -> str:
+        """The terminal weight the last step used: ``"none"``, ``"plain"`` (DARE) or ``"rate-aware"``."""
+        if self._terminal is None:
+            return "none"
+        return "rate-aware" if self._terminal.rate_aware else "plain"
 
     def check_inputs(self, x: object, w: object) -> tuple[np.ndarray, np.ndarray]:
         """Validate a state (nx,) and a reference window (N, nj)."""
@@ -389,6 +409,9 @@ class MPC:
             raise ParameterError("x", "the dynamics at this state overflow (joint speeds far too large?); "
                                  "check the measured state", x)
         E, phi1, phi2 = _kernel.zoh_blocks(-K, self.Ts)
+        term = self._terminal
+        if term is not None and self._r_du is not None and not term.rate_aware:  # the rule, until it holds
+            term.rate_aware = rate_limit_tight(w, self.limits.du_max, self.Ts, self.rate_margin)
         shift = None
         g_plan = g
         if self.estimator is not None:  # plan from the estimate (the model at the measured state)

@@ -21,9 +21,14 @@ Int. J. Control 77, 2004; SDA), compiled, because the model changes every step a
 ``scipy.linalg.solve_discrete_are`` (a generalised Schur method, the tests' reference) costs more
 than a whole qr step at these sizes.
 
-With a rate limit on u the unconstrained cost-to-go is not enough (docs/mpc.md):
-:func:`rate_terminal_weight` is the cost-to-go of a continuation that moves the input at a
-quadratic rate penalty, on ``[x_N; u_{N-1}]``, with the penalty of :func:`rate_weight`.
+With a rate limit on u that the reference cannot follow the unconstrained cost-to-go is not
+enough (docs/mpc.md): :func:`rate_terminal_weight` is the cost-to-go of a continuation that moves
+the input at a quadratic rate penalty, on ``[x_N; u_{N-1}]``, with the penalty of :func:`rate_weight`.
+It is used only where the rate limit is tight against what the reference asks
+(:func:`rate_limit_tight`); with a looser limit the plain weight is the cost-to-go (the limit does
+not bind beyond the horizon), and the rate-aware one, whose continuation pays a rate penalty that
+the horizon's stages do not, only makes each step's plan differ more from the last one's shifted
+(a poorer warm start, which first-order solvers pay for in iterations).
 """
 
 from __future__ import annotations
@@ -211,32 +216,104 @@ def rate_weight(weights: object, limits: object) -> np.ndarray | None:
     return RATE_WEIGHT * float(np.max(weights.qy)) / np.asarray(du_max, dtype=float)
 
 
+RATE_MARGIN = 4.0
+"""The rate limit is tight (:func:`rate_limit_tight`) when some joint's ``du_max`` is below this
+factor times the change per step of the acceleration its reference asks for. The plain weight loses
+the closed loop only where ``du_max`` is about that demand or below; the factor leaves room above
+it for the feedback's own moves, which change faster than the reference's where other limits bind
+(the measured boundary: ``python -m solvers_bench.rate_terminal``, docs/results/rate_terminal.md)."""
+
+
+def reference_rate_demand(w: np.ndarray, Ts: float) -> np.ndarray | None:
+    """Per joint, the largest change per step of the acceleration a reference window asks for.
+
+    ``max_i |w_{i+3} - 3 w_{i+2} + 3 w_{i+1} - w_i| / Ts^2`` (rad/s^2 per step): the third
+    difference of the angles, the change of their second difference ``(w_{i+1} - 2 w_i +
+    w_{i-1}) / Ts^2``. Up to the model's speed terms (``u = qdd + M^-1 N qd``, small at these
+    speeds) it is the change per step of the moves that follow the reference, what ``du_max`` bounds.
+
+    Parameters
+    ----------
+    w : numpy.ndarray, shape (N, nj)
+        Joint-angle references of consecutive steps (rad).
+    Ts : float
+        Sampling period (s).
+
+    Returns
+    -------
+    numpy.ndarray of shape (nj,), or None
+        None when the window has fewer than 4 samples (no third difference).
+    """
+    w = np.asarray(w, dtype=float)
+    if w.ndim != 2 or w.shape[0] < 4:
+        return None
+    return np.abs(np.diff(w, 3, axis=0)).max(axis=0) / Ts**2
+
+
+def rate_limit_tight(w: np.ndarray, du_max: np.ndarray | None, Ts: float, margin: float = RATE_MARGIN) -> bool:
+    """Whether the rate limit is tight against the reference window ``w``: the rate-aware weight's case.
+
+    True when some joint's ``du_max`` is below ``margin`` times the window's demand
+    (:func:`reference_rate_demand`), and when the window is too short to tell (fewer than 4
+    samples: the rate-aware weight is the one that is stable either way). False without a rate
+    limit. ``margin = inf`` is always tight, ``margin = 0`` never.
+
+    Parameters
+    ----------
+    w : numpy.ndarray, shape (N, nj)
+    du_max : numpy.ndarray of shape (nj,), or None
+        The rate limit (rad/s^2 per step).
+    Ts : float
+    margin : float
+        :data:`RATE_MARGIN` by default.
+    """
+    if du_max is None:
+        return False
+    if margin == np.inf:
+        return True
+    demand = reference_rate_demand(w, Ts)
+    if demand is None:
+        return True
+    return bool(np.any(np.asarray(du_max, dtype=float) < margin * demand))
+
+
 class TerminalWeight:
     """``P_N`` of each step, solved again only when the model has moved by more than ``tol``.
 
     The model changes every step, slowly. The weight is the exact DARE solution (of
-    :func:`terminal_weight`, or :func:`rate_terminal_weight` with ``r_du``) of the model it was
-    last solved for, and that model differs from the step's by at most ``tol`` relative to the
-    largest entry of each of its blocks ``E``, ``Phi1``, ``Phi2``; ``tol = 0`` solves it at every
-    step (the step's own DARE). :attr:`solves` counts the solutions. When the equation has no
-    stabilising solution at a step, the last weight is kept (:attr:`failures` counts those steps);
-    at the first step of a run that is a :class:`mpcarm.ParameterError`.
+    :func:`terminal_weight`, or :func:`rate_terminal_weight` with ``r_du`` and :attr:`rate_aware`)
+    of the model it was last solved for, and that model differs from the step's by at most ``tol``
+    relative to the largest entry of each of its blocks ``E``, ``Phi1``, ``Phi2``; ``tol = 0`` solves
+    it at every step (the step's own DARE). :attr:`solves` counts the solutions. When the equation
+    has no stabilising solution at a step, the last weight is kept (:attr:`failures` counts those
+    steps); at the first step of a run that is a :class:`mpcarm.ParameterError`.
+
+    With ``r_du`` the weight is (nx + nj, nx + nj) on ``[x_N; u_{N-1}]`` whichever of the two it is:
+    the rate-aware one when :attr:`rate_aware`, else the plain one with zeros on ``u_{N-1}``, so that
+    the controller can switch to the rate-aware weight within a run without changing its QP's
+    layout. Switching solves the weight again at the next call.
 
     Parameters
     ----------
     qy, qu : numpy.ndarray, shape (nj,)
         Square-root weights of the criterion (18).
     r_du : numpy.ndarray or None, shape (nj,)
-        Rate weight of the rate-aware cost; None for the plain one.
+        Rate weight of the rate-aware cost; None for the plain one (nx, nx).
     tol : float
         Relative change of the model that triggers a new solution, >= 0.
+    rate_aware : bool, optional
+        The initial :attr:`rate_aware` (default: True with ``r_du``).
     """
 
-    def __init__(self, qy: np.ndarray, qu: np.ndarray, r_du: np.ndarray | None = None, tol: float = 1e-3) -> None:
+    def __init__(self, qy: np.ndarray, qu: np.ndarray, r_du: np.ndarray | None = None, tol: float = 1e-3,
+                 rate_aware: bool | None = None) -> None:
         self.qy, self.qu, self.r_du = qy, qu, r_du
         if not (isinstance(tol, (int, float)) and not isinstance(tol, bool) and np.isfinite(tol) and tol >= 0):
             raise ParameterError("terminal_tol", f"must be a finite number >= 0, got {tol!r}", tol)
         self.tol = float(tol)
+        self._rate_aware = r_du is not None if rate_aware is None else bool(rate_aware)
+        if self._rate_aware and r_du is None:
+            raise ParameterError("rate_aware", "the rate-aware weight needs a rate weight r_du", rate_aware)
         self.solves = 0
         self.failures = 0
         self._model: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
@@ -244,15 +321,44 @@ class TerminalWeight:
         self.root: np.ndarray | None = None
         """``R`` with ``R' R`` the last weight returned (:func:`mpcarm.qp.square_root.psd_root`), solved with it."""
 
+    @property
+    def rate_aware(self) -> bool:
+        """The rate-aware weight (True) or the plain one (False); settable only with ``r_du``."""
+        return self._rate_aware
+
+    @rate_aware.setter
+    def rate_aware(self, value: bool) -> None:
+        value = bool(value)
+        if value and self.r_du is None:
+            raise ParameterError("rate_aware", "the rate-aware weight needs a rate weight r_du", value)
+        if value != self._rate_aware:
+            self._rate_aware = value
+            self._model = None  # solved again at the next call
+
+    def _solve(self, E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The weight of these blocks and its root."""
+        if self.r_du is not None and self._rate_aware:
+            P = rate_terminal_weight(E, phi1, phi2, self.qy, self.qu, self.r_du)
+            if not np.all(np.isfinite(P)):
+                raise np.linalg.LinAlgError("non-finite solution")
+            return P, psd_root(P)
+        P = terminal_weight(E, phi1, phi2, self.qy, self.qu)
+        if not np.all(np.isfinite(P)):
+            raise np.linalg.LinAlgError("non-finite solution")
+        root = psd_root(P)
+        if self.r_du is None:
+            return P, root
+        n, nj = P.shape[0], len(self.r_du)  # the plain weight on [x_N; u_{N-1}]: zeros on u_{N-1}
+        P_pad, root_pad = np.zeros((n + nj, n + nj)), np.zeros((n + nj, n + nj))
+        P_pad[:n, :n], root_pad[:n, :n] = P, root
+        return P_pad, root_pad
+
     def __call__(self, E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray) -> np.ndarray:
         """``P_N`` for the step's blocks, (nx, nx), or (nx + nj, nx + nj) with ``r_du``."""
         m = self._model
         if m is None or self._P is None or not blocks_change(E, phi1, phi2, *m) <= self.tol:
             try:
-                P = (terminal_weight(E, phi1, phi2, self.qy, self.qu) if self.r_du is None
-                     else rate_terminal_weight(E, phi1, phi2, self.qy, self.qu, self.r_du))
-                if not np.all(np.isfinite(P)):
-                    raise np.linalg.LinAlgError("non-finite solution")
+                P, root = self._solve(E, phi1, phi2)
             except np.linalg.LinAlgError as exc:
                 if self._P is not None:  # keep the weight of the last model that had one
                     self.failures += 1
@@ -261,7 +367,7 @@ class TerminalWeight:
                                      f"solution at this state with these weights and Ts ({exc}); use "
                                      "terminal='none' or less extreme weights", "dare") from exc
             self._P = P
-            self.root = psd_root(P)
+            self.root = root
             self._model = (E.copy(), phi1.copy(), phi2.copy())
             self.solves += 1
         return self._P

@@ -91,6 +91,9 @@ class SimulationResult:
         are the frame's position (K + 1, 3).
     plant : str
         The simulated arm: ``"rk4"`` (the model's dynamics by RK4) or ``"mujoco"``.
+    terminal : str
+        The terminal weight of the run's last step (:attr:`mpcarm.control.mpc.MPC.terminal_weight`):
+        ``"none"``, ``"plain"`` or ``"rate-aware"``.
     """
 
     problem: Problem
@@ -124,6 +127,7 @@ class SimulationResult:
     rotation: np.ndarray | None = None
     rotation_ref: np.ndarray | None = None
     plant: str = "rk4"
+    terminal: str = "none"
 
     TIMING_PARTS = ("model", "build", "solve", "total")
 
@@ -221,6 +225,7 @@ class SimulationResult:
             "problem_file": None if self.problem.source is None else str(FsPath(self.problem.source).resolve()),
             "solver": self.solver,
             "formulation": {"qr": "square-root", "lqr": "riccati-recursion"}.get(self.solver, self.formulation),
+            "terminal": self.terminal,
             "horizon": self.horizon,
             "Ts": self.problem.Ts,
             "point": self.problem.point,
@@ -432,5 +437,5 @@ def simulate(
         deadline_stops=deadline_stops, iterations=iterations, formulation=ctrl.formulation, qps=qps, diverged=diverged,
         u=moves, soft_limits=soft_limits, rotation=rotation,
         rotation_ref=None if getattr(reference, "rotation", None) is None else reference.rotation[: K + 1].copy(),
-        plant=sim.plant,
+        plant=sim.plant, terminal=ctrl.terminal_weight,
     )
