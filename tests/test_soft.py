@@ -74,6 +74,7 @@ def bent_step():
     arm = Arm(p.controller_arm())
     ctrl = MPC(arm, horizon=10, Ts=p.Ts, weights=p.weights, solver="daqp", limits=p.limits, estimator=p.estimator,
                settings=SolverSettings.tight("daqp"))
+    ctrl.preview_reference(ref.q)  # (as a simulation does: the rate-aware terminal weight from the first step)
     plant = Plant(Arm(p.plant_arm()), p.Ts, p.simulation.substeps)
     x = ref.x0.copy()
     states = []
@@ -173,11 +174,13 @@ def test_the_exact_soft_solution_is_the_hard_one(bent_step, backend: str, form: 
 def test_the_controller_holds_what_the_hard_controller_plans(bent_step, solver: str) -> None:
     p, _, _, states = bent_step
     arm = Arm(p.controller_arm())
+    ref_q = p.make_reference(arm).q  # (the fixture's preview)
     out = {}
     for mode, limits in (("exact", dc.replace(p.limits, soft_mode="exact")),
                          ("hard", dc.replace(p.limits, soft={g: False for g in p.limits.soft}))):
         ctrl = MPC(arm, horizon=10, Ts=p.Ts, weights=p.weights, solver=solver, limits=limits, estimator=p.estimator,
                    settings=SolverSettings.tight(solver))
+        ctrl.preview_reference(ref_q)
         out[mode] = [ctrl.step(x, w) for x, w in states]
         if mode == "exact":
             qp, z, y, tol = ctrl.last_qp, ctrl._z, ctrl._y, soft_mod.slack_tolerance(ctrl.builder)

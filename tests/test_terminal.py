@@ -280,6 +280,23 @@ def test_the_controller_takes_the_rate_aware_weight_only_where_the_limit_is_tigh
                            atol=1e-9 * np.abs(P_N).max())
 
 
+@pytest.mark.parametrize("tight", [False, True])
+def test_a_previewed_reference_sets_the_weight_from_the_first_step(tight: bool) -> None:
+    jerk = np.array([2.0, -1.0, 0.5, 1.0, 3.0])
+    du_max = (0.5 if tight else 2 * RATE_MARGIN) * np.abs(jerk) * 0.01
+    ctrl = MPC(ARM, horizon=10, Ts=0.01, solver="daqp", limits=LimitSettings(du_max=du_max), terminal="dare")
+    q = _jerk_window(jerk, N=40)
+    ctrl.preview_reference(q)
+    x = np.r_[q[0], np.zeros(5)]
+    ctrl.step(x, np.tile(q[0], (10, 1)))  # the first window at rest
+    assert ctrl.terminal_weight == ("rate-aware" if tight else "plain")
+    with pytest.raises(ParameterError, match="q"):
+        ctrl.preview_reference(q[:, :3])
+    none = MPC(ARM, horizon=10, Ts=0.01, solver="daqp", limits=LimitSettings(du_max=du_max), terminal="none")
+    none.preview_reference(q)
+    assert none.terminal_weight == "none"
+
+
 @pytest.mark.slow
 def test_osqp_on_the_fast_move_is_back_at_its_iterations_without_the_terminal_cost() -> None:
     """The fast move under the path law as the benchmarks run it: its du_max is far above what the

@@ -184,12 +184,14 @@ class MPC:
     Notes
     -----
     **The rate-aware terminal weight.** With "dare", a constrained backend and a ``du_max``, the
-    terminal weight is the plain one until a step's reference window asks for moves whose change
-    per step the rate limit is tight against
-    (:func:`~mpcarm.control.terminal.rate_limit_tight`, with :attr:`rate_margin`), and the
-    rate-aware one from that step to the end of the run (:meth:`reset` starts with the plain one
-    again). Both are on ``[x_N; u_{N-1}]`` (the plain one with zeros on ``u_{N-1}``), so that the
-    QP's layout stays that of the run.
+    terminal weight is the rate-aware one where the rate limit is tight against the moves the
+    reference asks for (:func:`~mpcarm.control.terminal.rate_limit_tight`, with :attr:`rate_margin`),
+    else the plain one. A run whose whole reference is known (:meth:`preview_reference`; a
+    simulation gives it) takes the weight of that reference from its first step; otherwise the
+    weight is the plain one until a step's window is tight, and the rate-aware one from that step
+    to the end of the run (:meth:`reset` starts with the plain one again). Both are on
+    ``[x_N; u_{N-1}]`` (the plain one with zeros on ``u_{N-1}``), so that the QP's layout stays
+    that of the run.
 
     **Failure policy.** A solve that raises, returns a non-success status, non-finite numbers,
     takes longer than ``time_budget`` (a backend without deadlines; one with them stops in time and
@@ -371,6 +373,29 @@ class MPC:
         if self._terminal is None:
             return "none"
         return "rate-aware" if self._terminal.rate_aware else "plain"
+
+    def preview_reference(self, q: object) -> None:
+        """Tell the controller the run's whole joint reference ahead, after :meth:`reset`.
+
+        The terminal weight is then chosen for the run from its first step: the rate-aware one when
+        the rate limit is tight against this reference (:func:`~mpcarm.control.terminal.rate_limit_tight`
+        on all of it), else the plain one, which a later window can still find tight. Without a
+        rate-aware terminal weight (no ``du_max``, ``terminal="none"``, "qr") it changes nothing.
+
+        Parameters
+        ----------
+        q : array_like, shape (K, nj)
+            The joint-angle references of consecutive steps (rad), e.g. ``JointReference.q``.
+        """
+        try:
+            q = np.asarray(q, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise ParameterError("q", f"reference must be numbers of shape (K, {self.nj}), got {q!r}", q) from exc
+        if q.ndim != 2 or q.shape[1] != self.nj or not _validate.all_finite(q):
+            raise ParameterError("q", f"reference must be finite with shape (K, {self.nj}), got {q.shape}", q)
+        term = self._terminal
+        if term is not None and self._r_du is not None and not term.rate_aware:
+            term.rate_aware = rate_limit_tight(q, self.limits.du_max, self.Ts, self.rate_margin)
 
     def check_inputs(self, x: object, w: object) -> tuple[np.ndarray, np.ndarray]:
         """Validate a state (nx,) and a reference window (N, nj)."""

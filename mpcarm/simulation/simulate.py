@@ -379,6 +379,7 @@ def simulate(
     # first timed step is not a one-off (numba's cache load takes ~0.1-0.3 s once per process).
     ctrl.step(reference.x0, reference.window(0, horizon))
     ctrl.reset()
+    ctrl.preview_reference(reference.q)  # (the terminal weight of the whole run)
     K = len(reference) - 1
     X = np.empty((K + 1, 2 * nj))
     X[0] = reference.x0
