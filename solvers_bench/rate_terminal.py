@@ -16,7 +16,10 @@ plain DARE weight. Two parts:
 * **OSQP.** The fast move under the path time law as shipped (its soft rate limit, far above the
   demand), OSQP on the sparse formulation, with ``terminal = "none"``, ``"dare"`` (the rule) and
   ``"dare"`` with the rate-aware weight forced: iterations per step, steps that end
-  ``solved_inaccurate``, the step time (one BLAS thread, runs one after the other).
+  ``solved_inaccurate``, the step time (one BLAS thread, runs one after the other). And on the QPs
+  of every ``CAPTURE_EVERY``-th step of each run: a fresh OSQP's iterations (a cold start, no warm
+  start) and the condition number of the Hessian on the null space of the equality rows (the
+  reduced Hessian: the curvature the solver meets on the feasible set's affine hull).
 
 ``python -m solvers_bench.rate_terminal [--quick] [--results DIR]``; in ``make results``.
 """
@@ -47,6 +50,8 @@ END_MM = 1.0
 """A boundary run holds when it ends within this distance of the path's end (mm), among the other checks."""
 WEIGHTS = {"plain": 0.0, "rate-aware": np.inf}
 """The forced weights: the ``RATE_MARGIN`` that gives each."""
+CAPTURE_EVERY = 10
+"""The OSQP runs' QPs solved again cold, one in this many steps."""
 
 
 @contextmanager
@@ -122,15 +127,19 @@ def osqp_runs() -> list[dict[str, Any]]:
                                     ("dare, rate-aware forced", "dare", np.inf)):
         with rate_margin(margin) if margin is not None else _nothing(), warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            r = simulate(dc.replace(p, terminal=terminal), solver="osqp", formulation="sparse", reference=ref)
+            r = simulate(dc.replace(p, terminal=terminal), solver="osqp", formulation="sparse", reference=ref,
+                         capture_every=CAPTURE_EVERY)
         s = r.summary()
+        cold, cond = _cold_starts([qp for _, qp in r.qps])
         it = np.asarray(r.iterations, dtype=float)
         st = r.step_times[:, 3] * 1e3
         rows.append({"label": label, "terminal": s["terminal"], "steps": s["steps"],
                      "it_median": float(np.median(it)), "it_mean": float(np.mean(it)), "it_max": int(np.max(it)),
                      "inaccurate": int(np.sum(r.status == "solved_inaccurate")), "fallbacks": s["fallbacks"],
                      "step_median_ms": float(np.median(st)), "step_p99_ms": float(np.percentile(st, 99)),
-                     "rms_mm": s["cartesian_rms_mm"], "max_mm": s["cartesian_max_mm"]})
+                     "rms_mm": s["cartesian_rms_mm"], "max_mm": s["cartesian_max_mm"],
+                     "captured": len(cold), "cold_median": float(np.median(cold)), "cold_max": int(np.max(cold)),
+                     "cond_median": float(np.median(cond)), "cond_max": float(np.max(cond))})
         print(f"osqp {label:24s} weight {s['terminal']:10s} iterations mean {rows[-1]['it_mean']:.0f} "
               f"inaccurate {rows[-1]['inaccurate']} step median {rows[-1]['step_median_ms']:.2f} ms", flush=True)
     return rows
@@ -139,6 +148,26 @@ def osqp_runs() -> list[dict[str, Any]]:
 @contextmanager
 def _nothing() -> Iterator[None]:
     yield
+
+
+def _cold_starts(qps: list) -> tuple[list[int], list[float]]:
+    """A fresh OSQP's iterations on each QP (closed-loop settings) and each QP's reduced Hessian's condition."""
+    from scipy.linalg import null_space
+
+    from mpcarm.solvers import get_backend
+
+    its, conds = [], []
+    for qp in qps:
+        be = get_backend("osqp")
+        be.setup(qp)
+        its.append(int(be.solve().iterations))
+        P = qp.P.toarray()
+        P = P + np.triu(P, 1).T
+        eq = qp.l == qp.u
+        Z = null_space(qp.A.toarray()[eq])
+        lam = np.linalg.eigvalsh(Z.T @ P @ Z)
+        conds.append(float(lam[-1] / lam[0]) if lam[0] > 0 else np.inf)
+    return its, conds
 
 
 def markdown(bound: list[dict[str, Any]], osqp: list[dict[str, Any]]) -> str:
@@ -153,12 +182,20 @@ def markdown(bound: list[dict[str, Any]], osqp: list[dict[str, Any]]) -> str:
              "| terminal | weight | iterations median / mean / max | mean against `none` | solved_inaccurate steps "
              "| fallbacks | step median / p99 (ms) | Cartesian RMS / max (mm) |",
              "|---|---|---|---|---|---|---|---|"]
+    cold = ["", f"The same runs' QPs of every {CAPTURE_EVERY}th step, each solved again by a fresh OSQP (same "
+            "settings, no warm start), and the condition number of each QP's Hessian on the null space of its "
+            "equality rows:", "",
+            "| terminal | weight | QPs | cold-start iterations median / max | reduced Hessian condition median / max |",
+            "|---|---|---|---|---|"]
     base = next((r["it_mean"] for r in osqp if r["label"] == "none"), None)
     for r in osqp:
         rel = f"{r['it_mean'] / base:.2f}" if base else "-"
         lines.append(f"| {r['label']} | {r['terminal']} | {r['it_median']:.0f} / {r['it_mean']:.0f} / {r['it_max']} | "
                      f"{rel} | {r['inaccurate']} | {r['fallbacks']} | {r['step_median_ms']:.2f} / "
                      f"{r['step_p99_ms']:.2f} | {r['rms_mm']:.3g} / {r['max_mm']:.3g} |")
+        cold.append(f"| {r['label']} | {r['terminal']} | {r['captured']} | {r['cold_median']:.0f} / {r['cold_max']} | "
+                    f"{r['cond_median']:.3g} / {r['cond_max']:.3g} |")
+    lines += cold
     lines += ["", "## The boundary of the plain weight", "",
               "A hard `du_max` of the same value on every joint, in multiples of the largest *demand* (the change per "
               "step of the acceleration the reference asks for, `terminal.reference_rate_demand`, over the whole "
