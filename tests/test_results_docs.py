@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from solvers_bench import micro, paper_demo, robots
+from solvers_bench import micro, paper_demo, rate_terminal, robots
 from solvers_bench.results_md import GENERATED, from_report, write_result
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -128,3 +128,21 @@ def test_robots_table_verdict_keeps_hard_limits_and_tracking_targets() -> None:
     # A limit that binds lets the tracking yield to it; a limit passed or a divergence never meets.
     assert verdicts == {"ok": True, "far": False, "past": False, "binds": True, "diverged": False}
     assert set(robots.robot_problems()) >= {"ur5_pick_place", "panda_line_arc", "panda_mujoco_payload"}
+
+
+def test_rate_terminal_tables_state_the_ratio_to_no_terminal_and_the_plain_weights_boundary() -> None:
+    def osqp(label: str, weight: str, mean: float) -> dict:
+        return {"label": label, "terminal": weight, "steps": 10, "it_median": mean, "it_mean": mean, "it_max": 9,
+                "inaccurate": 0, "fallbacks": 0, "step_median_ms": 1.0, "step_p99_ms": 2.0, "rms_mm": 1.0,
+                "max_mm": 2.0, "captured": 1, "cold_median": 5.0, "cold_max": 5, "cond_median": 3.0, "cond_max": 3.0}
+
+    def run(holds: bool) -> dict:
+        return {"max_mm": 1.0, "end_mm": 0.0 if holds else 5.0, "qd_excess": -0.1, "holds": holds, "terminal": "x"}
+
+    bound = [{"problem": "paper_demo", "N": 5, "ratio": r, "du_max": r * 0.1, "demand": 0.1,
+              "rule": "rate-aware" if r < 4 else "plain", "plain": run(r > 1), "rate-aware": run(True)}
+             for r in (0.5, 1.0, 2.0)]
+    md = rate_terminal.markdown(bound, [osqp("none", "none", 100.0), osqp("dare (the rule)", "plain", 50.0)])
+    first = [line for line in md.splitlines() if line.startswith("| dare (the rule) |")][0]  # the OSQP table's row
+    assert first.split(" | ")[3] == "0.50"  # its mean iterations against terminal none
+    assert md.count("**fails**") == 2 and "fails up to `du_max` = 1 times the demand" in md
