@@ -95,6 +95,9 @@ class SimulationResult:
         Seconds spent before the first step compiling or loading the run's kernels
         (:meth:`mpcarm.control.MPC.prepare`, the plant's); not in ``step_times``. 0 when the run
         was not prepared (``simulate(..., prepare=False)``).
+    terminal : str
+        The terminal weight of the run's last step (:attr:`mpcarm.control.mpc.MPC.terminal_weight`):
+        ``"none"``, ``"plain"`` or ``"rate-aware"``.
     """
 
     problem: Problem
@@ -129,6 +132,7 @@ class SimulationResult:
     rotation_ref: np.ndarray | None = None
     plant: str = "rk4"
     prepare_time: float = 0.0
+    terminal: str = "none"
 
     TIMING_PARTS = ("model", "build", "solve", "total")
 
@@ -226,6 +230,7 @@ class SimulationResult:
             "problem_file": None if self.problem.source is None else str(FsPath(self.problem.source).resolve()),
             "solver": self.solver,
             "formulation": {"qr": "square-root", "lqr": "riccati-recursion"}.get(self.solver, self.formulation),
+            "terminal": self.terminal,
             "horizon": self.horizon,
             "Ts": self.problem.Ts,
             "point": self.problem.point,
@@ -390,6 +395,7 @@ def simulate(
         if isinstance(plant, Plant):
             plant.prepare(reference.x0)
     prepare_time = time.perf_counter() - t_prepare if prepare else 0.0
+    ctrl.preview_reference(reference.q)  # (the terminal weight of the whole run)
     K = len(reference) - 1
     X = np.empty((K + 1, 2 * nj))
     X[0] = reference.x0
@@ -448,5 +454,5 @@ def simulate(
         deadline_stops=deadline_stops, iterations=iterations, formulation=ctrl.formulation, qps=qps, diverged=diverged,
         u=moves, soft_limits=soft_limits, rotation=rotation,
         rotation_ref=None if getattr(reference, "rotation", None) is None else reference.rotation[: K + 1].copy(),
-        plant=sim.plant, prepare_time=prepare_time,
+        plant=sim.plant, prepare_time=prepare_time, terminal=ctrl.terminal_weight,
     )
