@@ -215,10 +215,6 @@ def solver_options() -> list[str]:
            + ", ".join(f"`{k}={v!r}`" for k, v in p.route("qpsolvers").fixed.items()) + " (the solver's default "
            "differs; the reason is in its profile, `mpcarm/solvers/profiles.py`)"
            for name, p in PROFILES.items() if p.route("qpsolvers").fixed]
-    out += [f"- `qpsolvers:{name}`, {form} formulation: "
-            + ", ".join(f"`{k}={v!r}`" for k, v in kw.items()) + " (the solver's default differs; the reason is "
-            "in its profile, `mpcarm/solvers/profiles.py`)"
-            for name, p in PROFILES.items() for form, kw in p.route("qpsolvers").fixed_on.items()]
     out += [f"- `qpsolvers:{solver}`, sparse formulation: the solver gets the augmented Hessian "
             f"`P + rho A_eq' A_eq` (and `q - rho A_eq' b`), rho = {qpsolvers_.AUGMENT_RHO:g}, because it needs a "
             "Hessian definite on the whole space (`DEFINITE_ONLY`); the optimum is the QP's" for solver in

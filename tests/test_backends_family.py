@@ -16,8 +16,6 @@ The main solvers (``MAIN``) are never skipped on their own formulation.
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 from qp_support import QPBuilder, StepModel
@@ -313,29 +311,6 @@ def test_qpsolvers_keyword_table():
     kw = qpsolvers_.solver_keywords("osqp", SolverSettings.tight("qpsolvers:osqp"))
     assert kw["eps_abs"] == 1e-8 and kw["sigma"] == 1e-9 and kw["delta"] == 1e-10 and kw["polishing"] is True
     assert qpsolvers_.installed() == sorted(qpsolvers_.installed())
-
-
-def test_proxqp_gets_its_small_inequality_step_on_the_condensed_formulation_only(qps, references):
-    from mpcarm.solvers import qpsolvers_
-
-    tight = SolverSettings.tight("qpsolvers:proxqp")
-    assert qpsolvers_.solver_keywords("proxqp", tight, "condensed")["mu_in"] == 1e-5
-    assert "mu_in" not in qpsolvers_.solver_keywords("proxqp", tight, "sparse")
-    assert "mu_in" not in qpsolvers_.solver_keywords("proxqp", tight)
-    assert qpsolvers_.solver_keywords("proxqp", SolverSettings(options={"mu_in": 0.1}), "condensed")["mu_in"] == 0.1
-    if "qpsolvers:proxqp" not in available():
-        pytest.skip("proxsuite is not installed")
-    for case in CASES:  # the same solution as with ProxQP's own default, in fewer iterations
-        qp = qps[("condensed", case, 0)]
-        sols = []
-        for options in ({}, {"mu_in": 0.1}):
-            be = get_backend("qpsolvers:proxqp", dataclasses.replace(tight, options=options))
-            be.setup(qp)
-            sols.append(be.solve())
-        for sol in sols:
-            _check(qp, sol, *references[(case, 0)], what=("qpsolvers:proxqp", "condensed", case))
-        if sols[0].iterations is not None and sols[1].iterations is not None:
-            assert sols[0].iterations <= sols[1].iterations, (case, sols[0].iterations, sols[1].iterations)
 
 
 def test_cvxpy_keyword_table_and_dpp(qps):

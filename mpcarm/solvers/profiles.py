@@ -147,8 +147,6 @@ class Route:
     fixed : Mapping[str, Any]
         Keywords with a fixed value, needed for our QPs (after ``keywords``, before
         ``SolverSettings.options``).
-    fixed_on : Mapping[str, Mapping[str, Any]]
-        Formulation -> keywords with a fixed value on that formulation only (after ``fixed``).
     preferred_formulation : str or None
         The route's own preference, where it differs from the solver's.
     poor_formulations : Mapping[str, str]
@@ -159,7 +157,6 @@ class Route:
 
     keywords: Mapping[str, Value] = field(default_factory=_frozen)
     fixed: Mapping[str, Any] = field(default_factory=_frozen)
-    fixed_on: Mapping[str, Mapping[str, Any]] = field(default_factory=_frozen)
     preferred_formulation: str | None = None
     poor_formulations: Mapping[str, str] = field(default_factory=_frozen)
     tight: Tolerances | None = None
@@ -167,11 +164,6 @@ class Route:
     def __post_init__(self) -> None:
         for name in ("keywords", "fixed", "poor_formulations"):
             object.__setattr__(self, name, _frozen(getattr(self, name)))
-        unknown = set(self.fixed_on) - {"condensed", "sparse"}
-        if unknown:
-            raise ParameterError("fixed_on", f"formulations are 'condensed' and 'sparse', got {sorted(unknown)}",
-                                 sorted(self.fixed_on))
-        object.__setattr__(self, "fixed_on", _frozen({k: _frozen(v) for k, v in self.fixed_on.items()}))
 
 
 @dataclass(frozen=True)
@@ -223,16 +215,11 @@ class SolverProfile:
         """The cross-check tolerances of the solver on ``route``."""
         return self.route(route).tight or self.tight
 
-    def keywords_on(self, route: str, settings: SolverSettings, formulation: str | None = None) -> dict[str, Any]:
-        """The solver's keywords on ``route`` for ``settings`` (on ``formulation``, when given).
-
-        The mapped ones, the fixed ones (and those fixed on ``formulation``), then ``options``.
-        """
+    def keywords_on(self, route: str, settings: SolverSettings) -> dict[str, Any]:
+        """The solver's keywords on ``route`` for ``settings``: the mapped ones, the fixed ones, then ``options``."""
         r = self.route(route)
         kwargs = {key: v for key, value in r.keywords.items() if (v := value(settings)) is not None}
         kwargs.update(r.fixed)
-        if formulation is not None:
-            kwargs.update(r.fixed_on.get(formulation, {}))
         kwargs.update(settings.options)
         return kwargs
 
@@ -328,11 +315,7 @@ PROFILES: Mapping[str, SolverProfile] = MappingProxyType({p.name: p for p in (
                 # qpsolvers) wrongly declares some of our feasible QPs infeasible;
                 # primal_infeasibility_solving makes it solve the closest feasible problem instead,
                 # which is the QP itself when it is feasible (checked by the qpsolvers backend).
-                fixed={"check_duality_gap": True, "primal_infeasibility_solving": True},
-                # The proximal step of the inequalities (default 1e-1) is far too large for the condensed
-                # QPs, whose Hessian is flat in U (qu = 1e-3): mu_in = 1e-5 takes about a third of the
-                # iterations to the same solution (tests/test_backends_family.py compares both).
-                fixed_on={"condensed": {"mu_in": 1e-5}}),
+                fixed={"check_duality_gap": True, "primal_infeasibility_solving": True}),
             "cvxpy": Route(
                 keywords={"eps_abs": eps_abs, "eps_rel": eps_rel, "max_iter": max_iter},
                 preferred_formulation="sparse",
@@ -501,16 +484,13 @@ def find(name: str | None) -> tuple[SolverProfile, str] | None:
         return None
 
 
-def keywords(name: str, settings: SolverSettings, formulation: str | None = None) -> dict[str, Any]:
-    """The keywords of the backend ``name`` for ``settings`` on ``formulation``.
-
-    Only ``options`` for a name without a profile.
-    """
+def keywords(name: str, settings: SolverSettings) -> dict[str, Any]:
+    """The keywords of the backend ``name`` for ``settings`` (only ``options`` for a name without a profile)."""
     found = find(name)
     if found is None:
         return dict(settings.options)
     prof, route = found
-    return prof.keywords_on(route, settings, formulation)
+    return prof.keywords_on(route, settings)
 
 
 def preferred_formulation(name: str, fallback: str = "sparse") -> str:

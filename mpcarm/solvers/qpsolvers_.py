@@ -125,12 +125,9 @@ def make(sub: str | None, settings: SolverSettings | None = None) -> QpsolversBa
     return QpsolversBackend(sub, settings)
 
 
-def solver_keywords(sub: str, settings: SolverSettings, formulation: str | None = None) -> dict[str, Any]:
-    """Keyword arguments of ``solve_problem`` for the solver ``sub`` on ``formulation``.
-
-    Its profile's qpsolvers map (with the keywords fixed on ``formulation``), then ``options``.
-    """
-    return profiles.keywords(f"qpsolvers:{sub}", settings, formulation)
+def solver_keywords(sub: str, settings: SolverSettings) -> dict[str, Any]:
+    """Keyword arguments of ``solve_problem`` for the solver ``sub``: its profile's qpsolvers map, then ``options``."""
+    return profiles.keywords(f"qpsolvers:{sub}", settings)
 
 
 def _extras_status(extras: Any) -> str:
@@ -232,7 +229,7 @@ class QpsolversBackend(Backend):
         if self.problem is None or self.qp is None:
             raise RuntimeError(f"{self.name}: solve() before setup()")
         qp = self.qp
-        kwargs = solver_keywords(self.sub, self.settings, qp.formulation)
+        kwargs = solver_keywords(self.sub, self.settings)
         initvals = self._initvals if self.supports_warm_start else None
         self._initvals = None
         t0 = time.perf_counter()
