@@ -71,6 +71,11 @@ def _parser() -> argparse.ArgumentParser:
     rt.add_argument("--horizons", type=_csv(int))
     rt.add_argument("--max-steps", type=int)
     rt.add_argument("--core", type=int, help="core to pin to (default: the last one this process may use)")
+    rt.add_argument("--time-law", choices=("path", "limits", "problem"),
+                    help="the reference's time law (default path, the benchmarks'; problem: the file's own)")
+    rt.add_argument("--budgets", type=_csv(str),
+                    help="time budgets of the constrained backends: problem (the file's time_budget), none "
+                         "(default problem)")
     add_results_options(rt, "realtime")
     e = sub.add_parser("export", help="captured QPs as an .npz test set")
     e.add_argument("results")
@@ -156,8 +161,13 @@ def _realtime(args: argparse.Namespace, command: str) -> int:
         raise UserError("horizons and --max-steps must be >= 1")
     if args.core is not None and hasattr(os, "sched_getaffinity") and args.core not in os.sched_getaffinity(0):
         raise UserError(f"--core {args.core} is not a core this process may use ({sorted(os.sched_getaffinity(0))})")
+    from solvers_bench.realtime import BUDGETS
+
+    bad = [b for b in args.budgets or () if b not in BUDGETS]
+    if bad:
+        raise UserError(f"--budgets {','.join(bad)}: each is one of {', '.join(BUDGETS)}")
     md = main_realtime(Path(args.out), args.quick, args.problem, args.backends, args.horizons, args.max_steps,
-                       args.core, command)
+                       args.core, command, time_law=args.time_law, budgets=args.budgets)
     print(md)
     if args.results:  # the tables under the run's command and machine (the plots stay in --out)
         from solvers_bench.micro import machine_info

@@ -7,11 +7,17 @@ distribution, how often a step misses its sampling period, and how many misses c
 The process is pinned to one core (``os.sched_setaffinity``) and runs with one BLAS thread
 (the thread variables set by ``solvers_bench.__main__`` and ``threadpoolctl``), serially, and
 records the machine load (``os.getloadavg``) before and after, since other work on the machine
-shows up in the tail. Each (backend, horizon) is one closed-loop :func:`mpcarm.simulation.simulate`
-run; its per-step ``total`` time (model + build + solve + torque) after ``warmup`` discarded
-steps is the sample. Deadlines are checked at Ts = 10, 5 and 2 ms whatever the problem's own Ts
-(the step's work does not depend on Ts, the controller's model does: a 2 ms column answers
-"could this backend run at 500 Hz", on this problem's QP sizes).
+shows up in the tail. Each (backend, horizon, time budget) is one closed-loop
+:func:`mpcarm.simulation.simulate` run; its per-step ``total`` time (model + build + solve + torque)
+after ``warmup`` discarded steps is the sample. Deadlines are checked at Ts = 10, 5 and 2 ms and at
+the problem's own Ts (the step's work does not depend on Ts, the controller's model does: a 2 ms
+column answers "could this backend run at 500 Hz", on this problem's QP sizes). The reference has
+the benchmarks' time law (:data:`solvers_bench.grid.BENCH_TIME_LAW`) unless the grid keeps the
+problem's own (``time_law=None``, ``--time-law problem``); each run's time budget is the problem's
+``[mpc] time_budget`` or none (``budgets``: a backend with deadlines keeps to it, the others fall
+back when a solve takes longer; the unconstrained ones run once, without). Beside the distribution,
+each run reports its tracking (Cartesian RMS and max), its deadline stops and fallbacks, and the
+model + build part of the step (what a solve's time budget must leave room for).
 
 Output in ``--out``: ``realtime.json`` (every number), ``realtime.md`` (tables), ``realtime_hist.png``
 (histograms) and ``realtime_cdf.png`` (empirical CDFs with the deadlines), ``realtime_steps/*.npz``
@@ -29,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from solvers_bench.grid import BENCH_TIME_LAW
 from solvers_bench.results import atomic_save_npz, atomic_write_text, write_machine
 
 DEADLINES_MS = (10.0, 5.0, 2.0)
@@ -53,8 +60,14 @@ class RealtimeGrid:
     warmup : int
         Steps left out of the sample.
     deadlines_ms : tuple of float
+        Sampling periods (ms) at which misses are counted; the problem's own Ts is added.
     core : int or None
         The core to pin the process to (None: the last core the process may use).
+    time_law : str or None
+        The reference's time law (``"path"``, ``"limits"``); None: the problem's own.
+    budgets : tuple of str
+        The time budgets each constrained backend runs with: ``"problem"`` (the problem's
+        ``time_budget``, none if it has none) and/or ``"none"``.
     """
 
     problem: str
@@ -64,9 +77,15 @@ class RealtimeGrid:
     warmup: int = 10
     deadlines_ms: tuple[float, ...] = DEADLINES_MS
     core: int | None = None
+    time_law: str | None = BENCH_TIME_LAW
+    budgets: tuple[str, ...] = ("problem",)
 
 
-DEFAULT = RealtimeGrid(problem="limits_fast_move", backends=("qr", "osqp", "clarabel", "daqp", "qpsolvers:daqp"),
+BUDGETS = ("problem", "none")
+"""What a run's time budget may be: the problem's ``[mpc] time_budget``, or none."""
+
+DEFAULT = RealtimeGrid(problem="limits_fast_move",
+                       backends=("qr", "lqr", "osqp", "clarabel", "daqp", "qpsolvers:daqp", "riccati"),
                        horizons=(10, 20))
 QUICK = RealtimeGrid(problem="paper_demo", backends=("qr", "daqp"), horizons=(5,), max_steps=60)
 
@@ -140,6 +159,11 @@ def _load() -> list[float] | None:
         return None
 
 
+def deadlines_of(grid: RealtimeGrid, Ts: float) -> tuple[float, ...]:
+    """The grid's deadlines (ms) and the problem's own sampling period ``Ts`` (s), longest first."""
+    return tuple(sorted(set(grid.deadlines_ms) | {round(Ts * 1e3, 9)}, reverse=True))
+
+
 def run_realtime(grid: RealtimeGrid, out: Path, command: str = "", progress: bool = True) -> dict[str, Any]:
     """Run the study and write its files into ``out``; return what ``realtime.json`` holds.
 
@@ -156,40 +180,68 @@ def run_realtime(grid: RealtimeGrid, out: Path, command: str = "", progress: boo
     -------
     dict
         ``machine`` (with ``core``, ``load_before``, ``load_after``, BLAS threads), ``grid``,
-        ``skipped`` (backends not installed) and ``runs``: one entry per (backend, horizon)
-        with ``backend``, ``horizon``, ``formulation``, ``fallbacks``, ``inaccurate`` and the
-        numbers of :func:`step_statistics`.
+        ``deadlines_ms`` (:func:`deadlines_of`), ``skipped`` (backends not installed) and ``runs``:
+        one entry per (backend, horizon, budget) with ``backend``, ``horizon``, ``budget_ms``
+        (None: none), ``formulation``, ``fallbacks``, ``inaccurate``, ``deadline_stops``,
+        ``cartesian_rms_mm``, ``cartesian_max_mm``, ``parts`` (median, p99 and max of the
+        ``model + build`` and ``solve`` parts, ms) and the numbers of :func:`step_statistics`.
     """
+    from dataclasses import replace
+
     from threadpoolctl import threadpool_info, threadpool_limits
     from tqdm import tqdm
 
+    from mpcarm.problem import load_problem
     from mpcarm.simulation import simulate
-    from mpcarm.solvers import available
-    from solvers_bench.grid import bench_problem, truncate
+    from mpcarm.solvers import available, get_backend
+    from solvers_bench.grid import problem_path, truncate
 
+    unknown = [b for b in grid.budgets if b not in BUDGETS]
+    if unknown:
+        raise ValueError(f"budgets {unknown}: each is one of {BUDGETS}")
     out.mkdir(parents=True, exist_ok=True)
-    problem = bench_problem(grid.problem)
-    ref = truncate(problem.make_reference(), grid.max_steps)  # the benchmarks' time law (grid.BENCH_TIME_LAW)
+    problem = load_problem(problem_path(str(grid.problem)))
+    if grid.time_law is not None:  # the benchmarks' time law (grid.BENCH_TIME_LAW) unless the problem's own
+        problem = replace(problem, reference=replace(problem.reference, time_law=grid.time_law))
+    ref = truncate(problem.make_reference(), grid.max_steps)
+    deadlines = deadlines_of(grid, problem.Ts)
     avail = set(available())
     backends = [b for b in grid.backends if b in avail]
     skipped = [b for b in grid.backends if b not in avail]
-    cells = [(b, h) for b in backends for h in grid.horizons]
+    cells = []
+    for b in backends:
+        budgets = grid.budgets if get_backend(b).enforces_limits else ("none",)  # qr, lqr: no solve to budget
+        for h in grid.horizons:
+            seen = set()
+            for which in budgets:
+                budget = problem.time_budget if which == "problem" else None
+                if budget not in seen:
+                    seen.add(budget)
+                    cells.append((b, h, budget))
     runs: list[dict[str, Any]] = []
     load_before = _load()
     core, before = pin_to_one_core(grid.core)
     try:
         with threadpool_limits(limits=1):
             blas_threads = [lib.get("num_threads") for lib in threadpool_info()]
-            for backend, horizon in tqdm(cells, desc="realtime", unit="run", disable=not progress):
-                res = simulate(problem, solver=backend, horizon=horizon, reference=ref)
-                total_ms = res.step_times[grid.warmup:, 3] * 1e3 if len(res.step_times) > grid.warmup \
-                    else res.step_times[:, 3] * 1e3
+            for backend, horizon, budget in tqdm(cells, desc="realtime", unit="run", disable=not progress):
+                res = simulate(replace(problem, time_budget=budget), solver=backend, horizon=horizon, reference=ref)
+                times = res.step_times[grid.warmup:] if len(res.step_times) > grid.warmup else res.step_times
+                total_ms = times[:, 3] * 1e3
                 s = res.summary()
-                name = f"{backend.replace(':', '-')}__N{horizon}.npz"
-                atomic_save_npz(out / "realtime_steps" / name, total_ms=total_ms, status=res.status.astype("U32"))
-                runs.append({"backend": backend, "horizon": horizon, "formulation": s["formulation"],
-                             "fallbacks": s["fallbacks"], "inaccurate": s["inaccurate"], "samples": name,
-                             **step_statistics(total_ms, grid.deadlines_ms)})
+                name = f"{backend.replace(':', '-')}__N{horizon}{'' if budget is None else '__budget'}.npz"
+                atomic_save_npz(out / "realtime_steps" / name, total_ms=total_ms, status=res.status.astype("U32"),
+                                model_build_ms=(times[:, 0] + times[:, 1]) * 1e3, solve_ms=times[:, 2] * 1e3)
+                parts = {part: {"median_ms": float(np.median(t)), "p99_ms": float(np.percentile(t, 99)),
+                                "max_ms": float(np.max(t))}
+                         for part, t in (("model_build", (times[:, 0] + times[:, 1]) * 1e3),
+                                         ("solve", times[:, 2] * 1e3))} if len(times) else {}
+                runs.append({"backend": backend, "horizon": horizon,
+                             "budget_ms": None if budget is None else budget * 1e3, "formulation": s["formulation"],
+                             "fallbacks": s["fallbacks"], "inaccurate": s["inaccurate"],
+                             "deadline_stops": s["deadline_stops"], "cartesian_rms_mm": s["cartesian_rms_mm"],
+                             "cartesian_max_mm": s["cartesian_max_mm"], "parts": parts, "samples": name,
+                             **step_statistics(total_ms, deadlines)})
     finally:
         if before is not None:
             os.sched_setaffinity(0, before)
@@ -200,15 +252,20 @@ def run_realtime(grid: RealtimeGrid, out: Path, command: str = "", progress: boo
                         "load_before": load_before, "load_after": load_after, "blas_threads": blas_threads,
                         "date": machine.get("date"), "command": command},
             "grid": asdict(grid), "problem": problem.name, "Ts_problem_ms": problem.Ts * 1e3,
-            "skipped": skipped, "runs": runs}
+            "time_law": ref.time_law, "deadlines_ms": list(deadlines), "skipped": skipped, "runs": runs}
     atomic_write_text(out / "realtime.json", json.dumps(data, indent=2) + "\n")
     _plots(out, data)
     atomic_write_text(out / "realtime.md", markdown(data))
     return data
 
 
+def _budget(r: dict[str, Any]) -> str:
+    b = r.get("budget_ms")
+    return "none" if b is None else f"{b:g} ms"
+
+
 def _label(r: dict[str, Any]) -> str:
-    return f"{r['backend']} N={r['horizon']}"
+    return f"{r['backend']} N={r['horizon']}" + ("" if r.get("budget_ms") is None else f" budget {_budget(r)}")
 
 
 def _plots(out: Path, data: dict[str, Any]) -> None:
@@ -217,7 +274,7 @@ def _plots(out: Path, data: dict[str, Any]) -> None:
 
     runs = data["runs"]
     samples = [np.load(out / "realtime_steps" / r["samples"])["total_ms"] for r in runs]
-    deadlines = data["grid"]["deadlines_ms"]
+    deadlines = data.get("deadlines_ms", data["grid"]["deadlines_ms"])
     lo = max(min((float(np.min(s)) for s in samples if len(s)), default=0.01), 1e-3)
     hi = max(max((float(np.max(s)) for s in samples if len(s)), default=10.0), max(deadlines))
     bins = np.geomspace(lo * 0.9, hi * 1.1, 60)
@@ -247,7 +304,7 @@ def _plots(out: Path, data: dict[str, Any]) -> None:
 def markdown(data: dict[str, Any]) -> str:
     """The report ``realtime.md`` of :func:`run_realtime`'s data."""
     m, runs = data["machine"], data["runs"]
-    dl = [f"{d:g}" for d in data["grid"]["deadlines_ms"]]
+    dl = [f"{d:g}" for d in data.get("deadlines_ms", data["grid"]["deadlines_ms"])]
 
     def load(v: list[float] | None) -> str:
         return "?" if v is None else " / ".join(f"{x:.2f}" for x in v)
@@ -255,7 +312,7 @@ def markdown(data: dict[str, Any]) -> str:
     lines = [
         "# Real-time study: jitter and deadlines", "",
         f"Command `{m['command'] or 'python -m solvers_bench realtime'}`, date {m['date']}. Problem "
-        f"`{data['problem']}` (its own Ts {data['Ts_problem_ms']:g} ms), "
+        f"`{data['problem']}` (its own Ts {data['Ts_problem_ms']:g} ms; time law `{data.get('time_law', '?')}`), "
         f"{runs[0]['steps'] if runs else 0} timed steps per run after {data['grid']['warmup']} discarded. "
         f"Process pinned to core {m['core']} of {m['cpu']} ({m['cores']} cores), BLAS threads {m['blas_threads']}, "
         "runs serial. Step time: `perf_counter` around the controller step (model, build, solve, torque).", "",
@@ -263,23 +320,42 @@ def markdown(data: dict[str, Any]) -> str:
         "near or above the number of cores means other work shared the CPU and the tail (p99.9, max, runs of "
         "misses) is partly theirs.", "",
         "## Distribution (ms)", "",
-        "| backend | N | formulation | median | p90 | p99 | p99.9 | max | mean ± std | fallbacks | inaccurate |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| backend | N | budget | formulation | median | p90 | p99 | p99.9 | max | mean ± std | fallbacks | "
+        "inaccurate |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in runs:
-        lines.append(f"| {r['backend']} | {r['horizon']} | {r['formulation']} | {r['median_ms']:.3f} | "
+        lines.append(f"| {r['backend']} | {r['horizon']} | {_budget(r)} | {r['formulation']} | {r['median_ms']:.3f} | "
                      f"{r['p90_ms']:.3f} | {r['p99_ms']:.3f} | {r['p99.9_ms']:.3f} | {r['max_ms']:.3f} | "
                      f"{r['mean_ms']:.3f} ± {r['std_ms']:.3f} | {r['fallbacks']} | {r['inaccurate']} |")
+    lines += ["", "## Parts of the step and tracking", "",
+              "The model + build part of the step (the dynamics, the discretisation, the QP's update: what a "
+              "solve's time budget must leave room for) and the solve (ms, over the timed steps); the run's "
+              "tracking (Cartesian error of the controlled point, mm, the whole run) and its steps that a "
+              "deadline stopped (`deadline_reason` set: the step used the best feasible iterate or the "
+              "fallback's plan, the better by the step's QP objective).", "",
+              "| backend | N | budget | model + build median | model + build p99 | model + build max | solve median | "
+              "solve p99 | RMS error (mm) | max error (mm) | deadline stops |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in runs:
+        p = r.get("parts") or {}
+        mb, sv = p.get("model_build"), p.get("solve")
+        cells = (f"{mb['median_ms']:.3f} | {mb['p99_ms']:.3f} | {mb['max_ms']:.3f} | {sv['median_ms']:.3f} | "
+                 f"{sv['p99_ms']:.3f}") if mb and sv else "- | - | - | - | -"
+        rms, mx = r.get("cartesian_rms_mm"), r.get("cartesian_max_mm")
+        track = "- | -" if rms is None else f"{rms:.4g} | {mx:.4g}"
+        lines.append(f"| {r['backend']} | {r['horizon']} | {_budget(r)} | {cells} | {track} | "
+                     f"{r.get('deadline_stops', '-')} |")
     lines += ["", "## Deadline misses", "",
               "Steps longer than Ts, of the timed steps, and the worst run of consecutive misses (a controller "
               "that holds the last torque over a late step survives one miss; a run of them is a run of "
               "open-loop periods).", "",
-              "| backend | N | " + " | ".join(f"misses at {d} ms | worst run at {d} ms" for d in dl) + " |",
-              "|---|---|" + "---|---|" * len(dl)]
+              "| backend | N | budget | " + " | ".join(f"misses at {d} ms | worst run at {d} ms" for d in dl) + " |",
+              "|---|---|---|" + "---|---|" * len(dl)]
     for r in runs:
         cells = " | ".join(f"{r['misses'][d]}/{r['steps']} ({100 * r['miss_rate'][d]:.1f} %) | {r['worst_run'][d]}"
                            for d in dl)
-        lines.append(f"| {r['backend']} | {r['horizon']} | {cells} |")
+        lines.append(f"| {r['backend']} | {r['horizon']} | {_budget(r)} | {cells} |")
     if data["skipped"]:
         lines += ["", f"Not installed, skipped: {', '.join(data['skipped'])}."]
     lines += ["", "## Plots", "", "![step-time histogram](realtime_hist.png)", "",
@@ -295,14 +371,19 @@ def markdown(data: dict[str, Any]) -> str:
 
 def main_realtime(out: Path, quick: bool, problem: str | None, backends: Sequence[str] | None,
                   horizons: Sequence[int] | None, max_steps: int | None, core: int | None, command: str,
-                  progress: bool = True) -> Path:
-    """Build the grid from the command line, run it, and return the path of ``realtime.md``."""
+                  progress: bool = True, time_law: str | None = None, budgets: Sequence[str] | None = None) -> Path:
+    """Build the grid from the command line, run it, and return the path of ``realtime.md``.
+
+    ``time_law``: ``"path"``, ``"limits"`` or ``"problem"`` (the problem's own); None: the grid's.
+    """
     import dataclasses
 
     grid = QUICK if quick else DEFAULT
     over = {k: v for k, v in (("problem", problem), ("backends", tuple(backends or ()) or None),
                               ("horizons", tuple(horizons or ()) or None), ("max_steps", max_steps),
-                              ("core", core)) if v is not None}
+                              ("core", core), ("budgets", tuple(budgets or ()) or None)) if v is not None}
+    if time_law is not None:
+        over["time_law"] = None if time_law == "problem" else time_law
     grid = dataclasses.replace(grid, **over)
     run_realtime(grid, out, command, progress)
     return out / "realtime.md"

@@ -36,7 +36,7 @@ from mpcarm.control import terminal as terminal_mod
 from mpcarm.control.constraints import limit_groups
 from mpcarm.control.estimation import EstimatorSettings, KalmanEstimator
 from mpcarm.control.ltv import check_prediction, model_stage_models, stage_models
-from mpcarm.control.safeguard import FALLBACK_CLIPPED, FALLBACK_SHIFTED, Rejection
+from mpcarm.control.safeguard import FALLBACK_CLIPPED, FALLBACK_SHIFTED, Kind, Rejection
 from mpcarm.control.settings import LimitSettings, Weights
 from mpcarm.control.terminal import TerminalWeight, check_terminal, rate_limit_tight, rate_weight
 from mpcarm.exceptions import FormulationWarning, ParameterError
@@ -49,6 +49,22 @@ from mpcarm.solvers.base import Backend, Solution, SolverSettings, Status
 from mpcarm.solvers.qr_ import QRBackend
 
 __all__ = ["FALLBACK_CLIPPED", "FALLBACK_SHIFTED", "MPC", "StepResult", "Weights"]
+
+
+def _bound_signs(qp: QP, z: np.ndarray) -> np.ndarray:
+    """Multipliers' signs guessed from a point: -1 on the rows at their lower bound, +1 at their upper, else 0.
+
+    The warm start after a deadline stop before any solve returned multipliers (the rows a feasible
+    point holds at a bound, such as the slacks' ``s >= 0`` at ``s = 0``, are the active set to try).
+    The equality rows get 0.
+    """
+    Az = qp.A_dot(z)
+    tol = 1e-9 * (1.0 + np.abs(np.where(np.isfinite(qp.l), qp.l, 0.0)) + np.abs(np.where(np.isfinite(qp.u), qp.u, 0.0)))
+    y = np.zeros(qp.m)
+    free = qp.l != qp.u
+    y[free & (Az <= qp.l + tol)] = -1.0
+    y[free & (Az >= qp.u - tol)] = 1.0
+    return y
 
 
 @dataclass(frozen=True)
@@ -84,9 +100,12 @@ class StepResult:
     fallback_reason : str
         Why the step fell back (empty when it did not).
     deadline_reason : str
-        Set when the step used a solve that a deadline stopped early (the backend's best feasible
-        iterate, status ``"solved_inaccurate"``; ``MPC(time_budget=...)`` on a backend with
-        deadlines): what stopped it and what was used. Empty otherwise.
+        Set when a deadline stopped the step's solve (``MPC(time_budget=...)`` or the option
+        ``deadline_iterations`` on a backend with deadlines): what stopped it and which plan the step
+        used, the better by this step's QP objective (:class:`MPC`, Notes, "Deadlines"): the
+        backend's best feasible iterate (status ``"solved_inaccurate"``, ``"...; the iterate used:
+        ..."``) or the fallback's plan (status ``"fallback_shifted"`` / ``"fallback_clipped"``,
+        ``"...; the fallback's plan used: ..."``). Empty otherwise.
     soft_limits : str
         What the step did with its soft limit groups (:mod:`mpcarm.control.soft`): ``""`` no slack
         came out positive (or there are none); ``"held"`` the soft solve bent a limit that the
@@ -200,6 +219,18 @@ class MPC:
     one is left; (2) the unconstrained square-root solution with its torque clipped to the
     limits (``"fallback_clipped"``). The step's ``status`` records which; a simulation
     counts them in ``fallbacks``.
+
+    **Deadlines.** A backend with deadlines stopped by one returns its best iterate that satisfies
+    the QP's equalities and hard rows. The step then compares it, by this step's QP objective, with
+    the plan the fallback would apply (the shifted previous plan while one is left, else the clipped
+    unconstrained solution), made a point of the same QP as the iterates are (its moves kept, the
+    states by the dynamics rows, the least slacks: :meth:`~mpcarm.solvers.base.Backend.feasible_point`):
+    when that point is feasible and its objective is lower, the step falls back to it (the fallback's
+    status, ``fallback_reason`` ``"deadline: ..."``), else it uses the iterate. Without an iterate
+    the step falls back as before. Either way ``deadline_reason`` says what was used, and the next
+    solve is warm-started from the plan used with the last multipliers a solve returned (zeros
+    before any), so that one stopped solve does not make every later one cold. With ``strict=True``
+    the iterate is used without the comparison (no iterate raises, as any rejection).
 
     **Soft limits.** With ``limits.soft_mode = "exact"`` (the default) a step whose soft groups'
     slacks come out positive solves its hard version too (:mod:`mpcarm.control.soft`, a second
@@ -363,6 +394,7 @@ class MPC:
         self._z: np.ndarray | None = None
         self._y: np.ndarray | None = None
         self._u_prev: np.ndarray | None = None
+        self._y_last: np.ndarray | None = None  # the last multipliers a solve returned (a deadline's warm start)
         self.k = 0
         self.last_qp: QP | None = None
         self.last_problem: StageProblem | None = None
@@ -729,7 +761,9 @@ class MPC:
         if hsol.y is not None and (left is None or left > 0):
             # the soft QP at the raised weights, from the lifted point: the step's plan by the step's own solver
             again, rej2 = self._solve(qp, warm=(z, y), budget=left)
-            if rej2 is None:
+            # (a deadline's iterate worse than the lifted hard plan, which is feasible, is not used)
+            worse = rej2 is None and again.deadline and again.obj > float(0.5 * z @ qp.hess_dot(z) + qp.q @ z)
+            if rej2 is None and not worse:
                 parts.append(again)
                 z, y = again.x, again.y
         it = None if all(p.iterations is None for p in parts) else sum(p.iterations or 0 for p in parts)
@@ -745,6 +779,9 @@ class MPC:
         self.last_qp = qp
         t2 = time.perf_counter()
         sol, rejection = self._solve(qp)
+        deadline_reason, plan, point = "", None, None
+        if sol is not None and sol.deadline:  # a deadline stopped the solve: the iterate or the fallback's plan
+            rejection, deadline_reason, plan, point = self._deadline_rule(pb, qp, sol, rejection)
         soft_limits, soft_detail = "", ""
         if rejection is None and self._hard is not None:
             sol, soft_limits, soft_detail = self._exact_soft(pb, qp, sol, t2)
@@ -757,6 +794,8 @@ class MPC:
             z = sol.x
             V = qp.inputs(z)
             self._z, self._y = z, sol.y
+            if sol.y is not None:
+                self._y_last = sol.y
             status = sol.status.value
             cost = qp.objective(z)
             if self.prediction == "ltv":  # the plan's states x_{k+1..k+N} (sparse: e_i + [w_i; 0])
@@ -765,10 +804,13 @@ class MPC:
                 self._x_lin = X[1:]
                 Y = X[:, :self.nj]
         else:
-            status, V = self._fallback(pb)
+            status, V = self._fallback(pb, plan)
             self._z, self._y = None, None
             self._hard_last = False
             self._x_lin = None  # the frozen model at the next step
+        if deadline_reason and self.use_warm_start:  # the next solve warm: from the plan used, the last multipliers
+            self._z = sol.x if rejection is None else point.x
+            self._y = self._y_last if self._y_last is not None else _bound_signs(qp, self._z)
         nj = self.nj
         tau = pb.M[0] @ V[:nj] + pb.g[0]
         if self.prediction != "ltv" or rejection is not None:
@@ -786,24 +828,66 @@ class MPC:
             status=status, solver_status=sol.status.value if sol is not None else "exception",
             iterations=sol.iterations if sol is not None else None,
             fallback_reason="" if rejection is None else rejection.detail,
-            deadline_reason=sol.deadline if rejection is None else "",
+            deadline_reason=deadline_reason or (sol.deadline if rejection is None else ""),
             soft_limits=soft_limits, soft_detail=soft_detail,
         )
 
-    def _fallback(self, pb: StageProblem) -> tuple[str, np.ndarray]:
-        """The documented fallback order: shifted previous plan, then clipped unconstrained.
+    def _deadline_rule(self, pb: StageProblem, qp: QP, sol: Solution, rejection: Rejection | None
+                       ) -> tuple[Rejection | None, str, tuple, object]:
+        """A solve a deadline stopped: its best feasible iterate, or the fallback's plan where that is better.
 
-        Returns the plan in the problem's variables (``V = U + d``, :meth:`_moves`).
+        The class docstring, Notes, "Deadlines". Returns ``(rejection, deadline_reason, the fallback's
+        plan (for :meth:`_fallback`), that plan as a point of the QP (a FeasiblePoint))``; the rejection
+        is the solve's own (no iterate), one of kind ``deadline`` (the fallback's plan is better) or None
+        (the iterate is used).
+        """
+        if self.strict:  # (a rejection raises)
+            return rejection, f"{sol.deadline}; the iterate used (strict: not compared with the fallback)", None, None
+        plan = self._fallback_plan(pb)
+        kind, V, _ = plan
+        what = "the shifted previous plan" if kind == FALLBACK_SHIFTED else "the clipped unconstrained plan"
+        z = np.zeros(qp.n)
+        z[qp.u_slice] = V / qp.u_scale
+        point = self.backend.feasible_point(z)
+        if rejection is not None:  # no iterate (or it failed the acceptance check): the fallback, as before
+            return rejection, f"{sol.deadline}; the fallback's plan used ({what})", plan, point
+
+        def J(obj: float) -> str:  # the QP's criterion J (scaled, with its constant)
+            return f"{qp.scale * obj + qp.constant:.6g}"
+
+        if point.feasible and point.objective < sol.obj:
+            detail = f"objective {J(point.objective)} < {J(sol.obj)} of the best feasible iterate"
+            return (Rejection(Kind.DEADLINE, f"deadline: {what} is better ({detail})", sol.status.value),
+                    f"{sol.deadline}; the fallback's plan used ({what}: {detail})", plan, point)
+        if point.feasible:
+            note = f"objective {J(sol.obj)} <= {J(point.objective)} of {what}"
+        else:
+            note = f"{what} is not feasible for this QP (its hard rows violated by {point.violation:.3g})"
+        return None, f"{sol.deadline}; the iterate used ({note})", plan, point
+
+    def _fallback_plan(self, pb: StageProblem) -> tuple[str, np.ndarray, np.ndarray | None]:
+        """The plan the fallback would apply, without applying it: ``(status, V, the plan left after it)``.
+
+        The documented order: the shifted previous plan while one is left, then the clipped unconstrained
+        solution. V is in the problem's variables (``V = U + d``, :meth:`_moves`).
         """
         shifted = safeguard.shifted_plan(self._plan, self.horizon)
         if shifted is not None:
-            U, self._plan = shifted
-            return FALLBACK_SHIFTED, self._moves(U, sign=1.0)
+            U, rest = shifted
+            return FALLBACK_SHIFTED, self._moves(U, sign=1.0), rest
         self._qr.update(pb if pb.time_invariant else pb.first_stage_frozen())
         U = self._qr.solve().x.reshape(self.horizon, self.nj)
         U = safeguard.clip_first_move(U, pb.M[0], pb.g[0], self.limits.tau_max)
-        self._plan = None
-        return FALLBACK_CLIPPED, U.ravel()
+        return FALLBACK_CLIPPED, U.ravel(), None
+
+    def _fallback(self, pb: StageProblem, plan: tuple | None = None) -> tuple[str, np.ndarray]:
+        """The documented fallback order: shifted previous plan, then clipped unconstrained.
+
+        Returns the plan in the problem's variables (``V = U + d``, :meth:`_moves`); ``plan``: the one
+        :meth:`_fallback_plan` gave for this step (else it is made here).
+        """
+        status, V, self._plan = self._fallback_plan(pb) if plan is None else plan
+        return status, V
 
 
 def _failed_solve() -> Solution:

@@ -38,6 +38,8 @@ class Kind(enum.StrEnum):
     NON_FINITE = "non_finite"
     TIME_BUDGET = "time_budget"
     KKT = "kkt"
+    DEADLINE = "deadline"
+    """A deadline stopped the solve and the fallback's plan is better than its best feasible iterate."""
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,7 @@ from importlib import metadata
 
 from mpcarm.exceptions import SolverNotFound
 from mpcarm.solvers import _hints
-from mpcarm.solvers.base import Backend, Solution, SolverSettings, Status
+from mpcarm.solvers.base import Backend, FeasiblePoint, Solution, SolverSettings, Status
 
 ENTRY_POINT_GROUP = "mpcarm.solvers"
 
@@ -155,6 +155,7 @@ def _importable(module: str) -> bool:
 __all__ = [
     "ENTRY_POINT_GROUP",
     "Backend",
+    "FeasiblePoint",
     "Solution",
     "SolverSettings",
     "Status",

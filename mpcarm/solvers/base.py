@@ -5,7 +5,7 @@ from __future__ import annotations
 import enum
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 
@@ -124,6 +124,19 @@ class Solution:
         return self.x is not None and bool(np.all(np.isfinite(self.x)))
 
 
+class FeasiblePoint(NamedTuple):
+    """A plan made a point of the current QP (:meth:`Backend.feasible_point`)."""
+
+    x: np.ndarray
+    """The point, shape (n,): the plan's inputs, the states by the dynamics rows, the least slacks."""
+    objective: float
+    """``x'Px/2 + q'x`` (without the QP's constant), as :attr:`Solution.obj`."""
+    violation: float
+    """The largest violation of the QP's rows (inf-norm, its scaled units): the hard rows' (the others hold)."""
+    feasible: bool
+    """``violation`` within the backend's feasibility tolerance (that of its deadline stops' iterates)."""
+
+
 class Backend(ABC):
     """A QP solver behind one interface: ``setup``, ``update``, ``warm_start``, ``solve``.
 
@@ -170,6 +183,25 @@ class Backend(ABC):
         if seconds is not None:
             seconds = _validate.seconds("deadline", seconds, lo=0.0)
         self.deadline = seconds
+
+    def feasible_point(self, x: np.ndarray) -> FeasiblePoint:
+        """The point of the current QP with the inputs of ``x``, made feasible as a deadline stop's iterate is.
+
+        A backend with :attr:`supports_deadline` judges a candidate plan (the controller's fallback) by the
+        measure it judges its own iterates with: the inputs of ``x`` (``x[qp.u_slice]``) kept, the states
+        rebuilt by the dynamics rows, the soft groups' slacks at their least values. The others raise
+        NotImplementedError.
+
+        Parameters
+        ----------
+        x : numpy.ndarray, shape (n,)
+            A point of the current QP; only its inputs are read.
+
+        Returns
+        -------
+        FeasiblePoint
+        """
+        raise NotImplementedError(f"{self.name or type(self).__name__} has no deadlines (supports_deadline False)")
 
     @abstractmethod
     def setup(self, qp: QP) -> None:

@@ -88,7 +88,7 @@ from mpcarm.exceptions import ParameterError
 from mpcarm.qp.qp import QP
 from mpcarm.solvers import _feasible
 from mpcarm.solvers import _riccati as _k
-from mpcarm.solvers.base import Backend, Solution, SolverSettings, Status
+from mpcarm.solvers.base import Backend, FeasiblePoint, Solution, SolverSettings, Status
 from mpcarm.solvers.profiles import PROFILES
 
 _PROFILE = PROFILES["riccati"]
@@ -291,13 +291,13 @@ def _stage_map(qp: QP, per_size: bool) -> _StageMap:
 
 
 def _deadline_iterations(settings: SolverSettings) -> int | None:
-    """The option ``deadline_iterations`` (an integer >= 1, or None)."""
+    """The option ``deadline_iterations`` (an integer >= 0, or None)."""
     cap = settings.options.get("deadline_iterations")
     if cap is None:
         return None
-    if isinstance(cap, (bool, np.bool_)) or not isinstance(cap, (int, np.integer)) or cap < 1:
-        raise ParameterError("options.deadline_iterations", f"must be an integer >= 1 (interior point iterations "
-                             f"per solve) or None, got {cap!r}", cap)
+    if isinstance(cap, (bool, np.bool_)) or not isinstance(cap, (int, np.integer)) or cap < 0:
+        raise ParameterError("options.deadline_iterations", f"must be an integer >= 0 (interior point iterations "
+                             f"per solve; 0: no work, no iterate) or None, got {cap!r}", cap)
     return int(cap)
 
 
@@ -307,8 +307,10 @@ class RiccatiBackend(Backend):
     Settings: ``eps_abs``, ``eps_rel``: the residuals' tolerances (dynamics and limit rows
     ``<= eps_abs + eps_rel max|bounds|``, stationarity ``<= eps_abs + eps_rel max|q|``) and the
     mean complementarity's (``<= eps_abs``); ``max_iter``: iterations (reaching it is a failure,
-    ``max_iter``). ``options``: ``deadline_iterations`` (int >= 1, default none), an iteration cap that
-    acts as a deadline (below); ``compile_per_size`` (default True): the kernels compiled for the
+    ``max_iter``). ``options``: ``deadline_iterations`` (int >= 0, default none), an iteration cap that
+    acts as a deadline (below; 0 stops every solve before any work: no warm check, no iteration, no
+    iterate, status ``max_iter``, so that every step of a controller uses its fallback's plan: the
+    run a deadline's plans are compared with); ``compile_per_size`` (default True): the kernels compiled for the
     problem's sizes, as constants (:func:`mpcarm.solvers._riccati.dims_for`: the fastest solve; a
     size new to the machine compiles for about a minute once, then numba's disk cache has it);
     False: one compiled version that reads the sizes at run time, shared by every size (no compile
@@ -425,15 +427,45 @@ class RiccatiBackend(Backend):
                       d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, self._eq, RHO_EQ, eps_abs, eps_rel,
                       max_iter, **self._iterate, **self._work)
 
-    def _consider(self, iteration: int) -> None:
-        """Make the current iterate feasible (:func:`~mpcarm.solvers._feasible.feasible_point`); keep it if best."""
+    def _project(self, z: np.ndarray) -> tuple[float, float]:
+        """``z`` (its inputs set) made feasible in place (:func:`~mpcarm.solvers._feasible.feasible_point`)."""
         mp, qp = self._map, self.qp
-        z = self._cand
-        z[mp.u_off: mp.s_off] = self._iterate["w"][: mp.N, mp.nxa:].ravel()
         A, P = qp.A, qp.P
         violation, obj = _feasible.feasible_point(A.indptr, A.indices, A.data, qp.l, qp.u, P.indptr, P.indices,
                                                   P.data, qp.q, self._nd, mp.s_off, mp.d_alpha, mp.d_ptr, mp.d_col,
                                                   mp.d_src, z, self._cand_Az)
+        return float(violation), float(obj)
+
+    def _feasibility_tolerance(self) -> float:
+        """:data:`FEASIBILITY_TOL` ``(1 + max |finite bound|)`` of the current QP."""
+        qp = self.qp
+        bounds = np.concatenate([qp.l[np.isfinite(qp.l)], qp.u[np.isfinite(qp.u)]])
+        return FEASIBILITY_TOL * (1.0 + float(np.max(np.abs(bounds), initial=0.0)))
+
+    def feasible_point(self, x: np.ndarray) -> FeasiblePoint:
+        """The point of the current QP with the inputs of ``x``, made feasible as the deadline stops' iterates.
+
+        See :meth:`mpcarm.solvers.base.Backend.feasible_point`: the inputs ``x[u_slice]`` kept, the
+        states by the dynamics rows, the least slacks; feasible when the hard rows hold to
+        :data:`FEASIBILITY_TOL` ``(1 + max |bound|)``, the test of a deadline stop's iterates.
+        """
+        mp = getattr(self, "_map", None)
+        x = np.asarray(x, dtype=float)
+        if mp is None or x.shape != (mp.n,):
+            raise ParameterError("x", f"a point of the current QP needs shape ({getattr(mp, 'n', '?')},) after "
+                                 f"setup, got {x.shape}", x.shape)
+        z = np.zeros(mp.n)
+        z[mp.u_off: mp.s_off] = x[mp.u_off: mp.s_off]
+        violation, obj = self._project(z)
+        return FeasiblePoint(x=z, objective=obj, violation=violation,
+                             feasible=bool(violation <= self._feasibility_tolerance()))
+
+    def _consider(self, iteration: int) -> None:
+        """Make the current iterate feasible (:meth:`_project`); keep it if best."""
+        mp = self._map
+        z = self._cand
+        z[mp.u_off: mp.s_off] = self._iterate["w"][: mp.N, mp.nxa:].ravel()
+        violation, obj = self._project(z)
         if violation <= self._feas_tol and obj < self._best_obj:
             self._best[:] = z
             self._best_obj, self._best_iter, self._best_violation = float(obj), iteration, float(violation)
@@ -479,12 +511,22 @@ class RiccatiBackend(Backend):
                             raw={"reason": "dynamics rows are not equalities x_(k+1) = A x + B u + c"})
         d, it, wk, mp = self._data, self._iterate, self._work, self._map
         warm, self._warm = self._warm, None
+        if self._cap == 0:  # no work at all: the fallback's run (the class docstring)
+            self._best_obj, self._best_iter, self._best_violation = np.inf, -1, np.inf
+            return self._stopped("iteration cap", None, 0, 0, {"path": "none (iteration cap 0)"}, t0)
         if warm is not None:
             sol = self._warm_polish(*warm, t0)
             if sol is not None:
                 return sol
-        _k.cold_start(d["lo"], d["hi"], self._has_l, self._has_u, T0, MU0, it["w"], it["s"], it["pi"], it["tl"],
-                      it["tu"], it["laml"], it["lamu"])  # (see the module docstring)
+            z = self._cand  # the interior point method from the warm start's point, made feasible
+            z[mp.u_off: mp.s_off] = warm[0][mp.u_off: mp.s_off]
+            self._project(z)  # (its row values in self._cand_Az)
+            _k.point_start(mp.dims, z, self._cand_Az, mp.u_off, mp.s_off, self._nd, d["lo"], d["hi"], self._has_l,
+                           self._has_u, T0, MU0, it["w"], it["s"], it["pi"], it["tl"], it["tu"], it["laml"],
+                           it["lamu"])
+        else:
+            _k.cold_start(d["lo"], d["hi"], self._has_l, self._has_u, T0, MU0, it["w"], it["s"], it["pi"], it["tl"],
+                          it["tu"], it["laml"], it["lamu"])  # (see the module docstring)
         st = self.settings
         eps = float(st.eps_abs)
         seconds = getattr(self, "deadline", None)
@@ -492,9 +534,7 @@ class RiccatiBackend(Backend):
         cap = self._cap
         timed = t_end is not None or cap is not None
         if timed:
-            qp = self.qp
-            bounds = np.concatenate([qp.l[np.isfinite(qp.l)], qp.u[np.isfinite(qp.u)]])
-            self._feas_tol = FEASIBILITY_TOL * (1.0 + float(np.max(np.abs(bounds), initial=0.0)))
+            self._feas_tol = self._feasibility_tolerance()
             self._best_obj, self._best_iter, self._best_violation = np.inf, -1, np.inf
         polished, used, outcomes, stopped, polish_skipped = False, 0, [], "", False
         for level in [e for e in POLISH_LEVELS if e > eps] + [eps]:
@@ -582,10 +622,10 @@ class RiccatiBackend(Backend):
         raw = dict(raw, best_iteration=self._best_iter, best_violation=self._best_violation)
         if self._best_iter < 0:
             status = Status.TIME_LIMIT if what == "time budget" else Status.MAX_ITER
+            why = "no iterate" if cap == 0 else "no iterate satisfied the hard limits"
             return Solution(status=status, iterations=used, setup_time=self._setup_time,
                             solve_time=time.perf_counter() - t0, raw=raw,
-                            deadline=f"deadline ({limit}): stopped after {used} iterations; no iterate satisfied "
-                                     "the hard limits")
+                            deadline=f"deadline ({limit}): stopped after {used} iterations; {why}")
         return Solution(status=Status.SOLVED_INACCURATE, x=self._best.copy(), obj=self._best_obj, iterations=used,
                         setup_time=self._setup_time, solve_time=time.perf_counter() - t0, raw=raw,
                         deadline=f"deadline ({limit}): stopped after {used} iterations; the best feasible iterate "
