@@ -135,6 +135,12 @@ def add_results_options(parser: argparse.ArgumentParser, default_name: str) -> N
                         help=f"file name in --results (default {default_name})")
 
 
+REALTIME_1KHZ = ("--problem", "paper_1khz", "--backends", "riccati,lqr", "--horizons", "50", "--time-law", "problem",
+                 "--budgets", "problem,none", "--results-name", "realtime_1khz")
+"""The real-time study of the paper's path at 1 kHz (``docs/results/realtime_1khz.md``): riccati with the file's
+time budget and without, lqr (the unconstrained solution) beside them, the problem's own time law."""
+
+
 def _jobs(quick: bool) -> list[tuple[str, list[str]]]:
     """Every measuring command: (module, arguments without --results)."""
     if quick:
@@ -155,6 +161,8 @@ def _jobs(quick: bool) -> list[tuple[str, list[str]]]:
             ("solvers_bench.robots", ["--problems", "ur5_pick_place", "--solvers", "qr", "daqp"]),
             ("solvers_bench.view", ["--loads", "1"]),
             ("solvers_bench", ["realtime", "--quick", "--out", "realtime_results_quick"]),
+            ("solvers_bench", ["realtime", *REALTIME_1KHZ, "--max-steps", "300", "--out",
+                               "realtime_1khz_results_quick"]),
             ("solvers_bench", ["study", "constrained-vs-unconstrained", "--quick",
                                "--mc-samples", "1", "--out", "study_results_quick"]),
             ("solvers_bench", ["study", "estimator-class", "--quick", "--out", "estimator_class_results_quick"]),
@@ -177,6 +185,7 @@ def _jobs(quick: bool) -> list[tuple[str, list[str]]]:
         ("solvers_bench.robots", []),
         ("solvers_bench.view", []),
         ("solvers_bench", ["realtime", "--out", "realtime_results"]),
+        ("solvers_bench", ["realtime", *REALTIME_1KHZ, "--out", "realtime_1khz_results"]),
         ("solvers_bench", ["study", "constrained-vs-unconstrained", "--out", "study_results"]),
         ("solvers_bench", ["study", "estimator-class", "--out", "estimator_class_results"]),
         ("solvers_bench", ["study", "soft-limits", "--out", "soft_results"]),

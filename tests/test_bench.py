@@ -122,6 +122,8 @@ def test_export_readable_with_numpy_scipy(results: Path, tmp_path: Path) -> None
     ["realtime", "--backends", "nope"],
     ["realtime", "--problem", "no_such_problem"],
     ["realtime", "--core", "9999"],
+    ["realtime", "--budgets", "problem,some"],
+    ["realtime", "--time-law", "fast"],
 ])
 def test_user_errors_one_line_exit_2(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
     assert main(argv) == 2
@@ -345,10 +347,42 @@ def test_realtime_quick_run_structure(tmp_path: Path, capsys: pytest.CaptureFixt
     for needle in ("## Distribution (ms)", "## Deadline misses", "worst run at 2 ms", "Machine load", "pinned to core",
                    "![step-time histogram](realtime_hist.png)", "![step-time CDF](realtime_cdf.png)"):
         assert needle in md, needle
-    assert sum(line.startswith("| qr | 5 |") for line in md.splitlines()) == 2  # one row in each table
+    assert sum(line.startswith("| qr | 5 | none |") for line in md.splitlines()) == 3  # one row in each table
     for png in ("realtime_hist.png", "realtime_cdf.png"):
         assert (tmp_path / png).read_bytes().startswith(b"\x89PNG") and (tmp_path / png).stat().st_size > 5000
     assert str(tmp_path / "realtime.md") in capsys.readouterr().out
+
+
+def test_realtime_takes_the_1khz_problem_with_its_budget_and_its_own_time_law(tmp_path: Path) -> None:
+    """The 1 kHz problem: riccati with the file's budget and without, lqr once; Ts's column; parts; tracking."""
+    from dataclasses import replace
+
+    from mpcarm.problem import load_problem
+    from mpcarm.simulation import simulate
+    from solvers_bench.grid import truncate
+
+    argv = ["realtime", "--problem", "paper_1khz", "--backends", "riccati,lqr", "--horizons", "50", "--time-law",
+            "problem", "--budgets", "problem,none", "--max-steps", "30", "--out", str(tmp_path)]
+    assert main(argv) == 0
+    data = json.loads((tmp_path / "realtime.json").read_text())
+    problem = load_problem(Path(__file__).resolve().parents[1] / "problems" / "paper_1khz.toml")
+    assert data["time_law"] == problem.reference.time_law == "limits" and data["Ts_problem_ms"] == 1.0
+    assert data["deadlines_ms"] == [10.0, 5.0, 2.0, 1.0]
+    runs = {(r["backend"], r["budget_ms"]): r for r in data["runs"]}
+    assert set(runs) == {("riccati", problem.time_budget * 1e3), ("riccati", None), ("lqr", None)}
+    free = simulate(replace(problem, time_budget=None), reference=truncate(problem.make_reference(), 30))
+    assert runs["riccati", None]["cartesian_rms_mm"] == free.summary()["cartesian_rms_mm"]  # the same closed loop
+    for r in data["runs"]:
+        for part in ("model_build", "solve"):
+            p = r["parts"][part]
+            assert 0 < p["median_ms"] <= p["p99_ms"] <= p["max_ms"]
+        with np.load(tmp_path / "realtime_steps" / r["samples"]) as d:
+            assert r["parts"]["solve"]["max_ms"] == pytest.approx(np.max(d["solve_ms"]))
+            assert np.all(d["model_build_ms"] + d["solve_ms"] <= d["total_ms"] + 1e-9)
+        assert r["misses"]["1"] == int(np.sum(np.load(tmp_path / "realtime_steps" / r["samples"])["total_ms"] > 1.0))
+    md = (tmp_path / "realtime.md").read_text()
+    assert "## Parts of the step and tracking" in md and "misses at 1 ms" in md
+    assert f"| riccati | 50 | {problem.time_budget * 1e3:g} ms |" in md
 
 
 @pytest.mark.parametrize("module", ["solvers_bench.micro", "solvers_bench.breakdown", "solvers_bench.rebuild",

@@ -198,10 +198,11 @@ def _shifted(x: np.ndarray, qp: QP, nx: int = 10, nj: int = 5) -> np.ndarray:
 def test_after_a_failed_warm_check_the_interior_point_method_starts_from_the_warm_point(fast_move):
     # consecutive QPs of the fast move: the warm start is the previous optimum shifted (the controller's),
     # without multipliers, so that its check fails where a row is active; the first iterate from that
-    # point is better than the cold start's first, and than the shifted plan on most steps
+    # point is better than the cold start's first, and than the shifted plan on most steps; converging
+    # takes no more iterations than from zero
     ref = truncate(fast_move.make_reference(), 120)
     qps = [qp for _, qp in simulate(fast_move, solver="riccati", reference=ref, capture_every=1).qps]
-    better_than_cold = better_than_shifted = tried = 0
+    better_than_cold = better_than_shifted = tried = iterations_warm = iterations_cold = 0
     for prev, qp in list(zip(qps[:-1], qps[1:], strict=True))[10::10]:
         shifted = _shifted(_riccati(prev).x, qp)
         be = get_backend("riccati", _capped(1))
@@ -216,7 +217,13 @@ def test_after_a_failed_warm_check_the_interior_point_method_starts_from_the_war
         _check_feasible_point(qp, warm)
         better_than_cold += warm.obj < _riccati(qp, cap=1).obj
         better_than_shifted += candidate.feasible and warm.obj < candidate.objective
+        full = get_backend("riccati")  # and to the end: no more iterations than from zero
+        full.setup(qp)
+        full.warm_start(shifted, np.zeros(qp.m))
+        iterations_warm += full.solve().iterations
+        iterations_cold += _riccati(qp).iterations
     assert tried >= 6 and better_than_cold == tried and 2 * better_than_shifted > tried
+    assert iterations_warm <= iterations_cold
 
 
 @pytest.mark.parametrize("bad", [-1, 2.5, True, "3"])

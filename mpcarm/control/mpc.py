@@ -164,11 +164,12 @@ class MPC:
     settings : mpcarm.solvers.SolverSettings, optional
         Solver tolerances and options.
     time_budget : float, optional
-        Seconds a solve may take (measured around the backend's solve). A backend with deadlines
-        (``backend.supports_deadline``: "riccati") gets it as its deadline and, stopped by it, returns
-        its best iterate that satisfies the equalities and hard limits: the step uses it
-        (``"solved_inaccurate"``, ``StepResult.deadline_reason``). With any other backend a slower
-        solve makes the step fall back.
+        Seconds a solve may take (measured around the backend's solve; the model and the build of
+        the step come on top). A backend with deadlines (``backend.supports_deadline``: "riccati")
+        gets it as its deadline and, stopped by it, returns its best iterate that satisfies the
+        equalities and hard limits: the step uses it (``"solved_inaccurate"``,
+        ``StepResult.deadline_reason``) unless the fallback's plan is better in the step's QP (Notes,
+        "Deadlines"). With any other backend a slower solve makes the step fall back.
     strict : bool
         Raise :class:`mpcarm.SolverError` instead of falling back.
     check_kkt : bool

@@ -58,17 +58,24 @@ backend solves it as one (after HPIPM, Frison and Diehl 2020):
   polish (below) is solved on them from the shifted plan, its primal active-set steps correcting
   the set (:data:`ROUNDS` sets at most). When its answer satisfies the KKT conditions of the whole
   QP it is the optimum, exact to round-off, and the interior point method is not run
-  (``iterations`` 0, ``raw["warm"]``); else the solve is the cold one: from ``z = 0`` with the row
-  slacks of ``z = 0`` (at least :data:`T0`) and multipliers that centre them (:data:`MU0`). (The
-  guess "the same row one stage later", the shift of the primal, was tried: the polish succeeded
-  on far fewer of the fast move's steps than with the same rows.)
+  (``iterations`` 0, ``raw["warm"]``); else the interior point method runs from the warm start's
+  point made feasible (its moves, the states by the dynamics rows, the least slacks:
+  :func:`mpcarm.solvers._riccati.point_start`) with the row slacks of that point (at least
+  :data:`T0`) and multipliers that centre them (:data:`MU0`): on the fast move's QPs no more
+  iterations than from zero, and first iterates near the shifted plan and better than the cold
+  start's, which is what a deadline stop returns. Without a warm start the solve is the cold one:
+  from ``z = 0`` with the row slacks of ``z = 0`` (at least :data:`T0`) and the same multipliers.
+  (The guess "the same row one stage later", the shift of the primal, was tried: the polish
+  succeeded on far fewer of the fast move's steps than with the same rows.)
 
 * **deadlines** (:attr:`RiccatiBackend.supports_deadline`): with a wall-time deadline
   (:meth:`~mpcarm.solvers.base.Backend.set_deadline`, the controller's ``time_budget``) or the
   iteration cap ``options["deadline_iterations"]``, a solve stopped early returns the best iterate,
   made feasible for the QP (inputs kept, states by the dynamics rows, least slacks:
   :mod:`mpcarm.solvers._feasible`), that satisfies the hard rows: ``solved_inaccurate`` with
-  :attr:`Solution.deadline` (:class:`RiccatiBackend`).
+  :attr:`Solution.deadline` (:class:`RiccatiBackend`). :meth:`RiccatiBackend.feasible_point` makes
+  any plan a point of the QP by the same rule, so that the controller can compare its fallback's
+  plan with the iterate on equal terms.
 
 The multipliers are returned in the package's convention for every row of the QP (dynamics rows
 included), so that :meth:`QP.residuals` and the safeguard apply unchanged; ``obj`` is
