@@ -91,7 +91,8 @@ def test_a_prepared_run_compiles_nothing_in_its_loop(name):
     assert report["prepare_s"] > 0
     assert report["new"] == {}, f"compiled in the loop: {report['new']}"
     if "cap" in name:  # the cap stopped solves in the loop: the deadline path was taken, not only prepared
-        assert report["statuses"].get("solved_inaccurate", 0) > 0
+        # (each stopped step used the iterate or the fallback's better plan; the other steps: the warm check)
+        assert sum(n for status, n in report["statuses"].items() if status != "solved") > 0
     if "budget" in name:  # every step fell back (the clipped qr solution)
         assert set(report["statuses"]) <= {"fallback_shifted", "fallback_clipped"}
 

@@ -403,8 +403,10 @@ class RiccatiBackend(Backend):
         self._cand = z(mp.n)  # a deadline stop's candidate point, its A z, the best one so far
         self._cand_Az = z(mp.m)
         self._best = z(mp.n)
+        self._zero_n, self._zero_m = z(mp.n), z(mp.m)  # the cold start's point and its row values
         self._setup_once = time.perf_counter() - t0
         self._load(qp)
+        self._project(self._cand)  # (z = 0: the projection's kernel loaded before a solve needs it)
         self._setup_time += self._setup_once
 
     def update(self, qp: QP) -> None:
@@ -531,9 +533,10 @@ class RiccatiBackend(Backend):
             _k.point_start(mp.dims, z, self._cand_Az, mp.u_off, mp.s_off, self._nd, d["lo"], d["hi"], self._has_l,
                            self._has_u, T0, MU0, it["w"], it["s"], it["pi"], it["tl"], it["tu"], it["laml"],
                            it["lamu"])
-        else:
-            _k.cold_start(d["lo"], d["hi"], self._has_l, self._has_u, T0, MU0, it["w"], it["s"], it["pi"], it["tl"],
-                          it["tu"], it["laml"], it["lamu"])  # (see the module docstring)
+        else:  # the cold start: the same kernel at z = 0 (see the module docstring)
+            _k.point_start(mp.dims, self._zero_n, self._zero_m, mp.u_off, mp.s_off, self._nd, d["lo"], d["hi"],
+                           self._has_l, self._has_u, T0, MU0, it["w"], it["s"], it["pi"], it["tl"], it["tu"],
+                           it["laml"], it["lamu"])
         st = self.settings
         eps = float(st.eps_abs)
         seconds = getattr(self, "deadline", None)
