@@ -180,50 +180,11 @@ def test_a_plan_is_made_a_point_of_the_qp_as_the_iterates_are(captured):
         assert point.objective == pytest.approx(0.5 * point.x @ qp.hess_dot(point.x) + qp.q @ point.x, rel=1e-12)
         _check_feasible_point(qp, Solution(status=Status.SOLVED, x=point.x, obj=point.objective))
         z = point.x.copy()
-        z[qp.u_slice] *= 50.0  # far larger moves: torques past the hard limits
+        z[qp.u_slice] += 10.0  # far larger moves (u Ts): torques past the hard limits
         far = be.feasible_point(z)
         assert not far.feasible and far.violation > FEASIBILITY_TOL * _bound_scale(qp)
     with pytest.raises(NotImplementedError, match="no deadlines"):
         get_backend("daqp").feasible_point(ref.x)
-
-
-def _shifted(x: np.ndarray, qp: QP, nx: int = 10, nj: int = 5) -> np.ndarray:
-    """A sparse QP's solution shifted by one stage (states and moves; the last one repeated), slacks kept."""
-    E = x[:qp.u_slice.start].reshape(-1, nx)
-    U = x[qp.u_slice].reshape(-1, nj)
-    return np.concatenate([np.concatenate([E[1:], E[-1:]]).ravel(), np.concatenate([U[1:], U[-1:]]).ravel(),
-                           x[qp.s_slice]])
-
-
-def test_after_a_failed_warm_check_the_interior_point_method_starts_from_the_warm_point(fast_move):
-    # consecutive QPs of the fast move: the warm start is the previous optimum shifted (the controller's),
-    # without multipliers, so that its check fails where a row is active; the first iterate from that
-    # point is better than the cold start's first, and than the shifted plan on most steps; converging
-    # takes no more iterations than from zero
-    ref = truncate(fast_move.make_reference(), 120)
-    qps = [qp for _, qp in simulate(fast_move, solver="riccati", reference=ref, capture_every=1).qps]
-    better_than_cold = better_than_shifted = tried = iterations_warm = iterations_cold = 0
-    for prev, qp in list(zip(qps[:-1], qps[1:], strict=True))[10::10]:
-        shifted = _shifted(_riccati(prev).x, qp)
-        be = get_backend("riccati", _capped(1))
-        be.setup(qp)
-        candidate = be.feasible_point(shifted)
-        be.warm_start(shifted, np.zeros(qp.m))
-        warm = be.solve()
-        if warm.raw["path"] == "active set check":
-            continue  # (the shifted optimum's bounds held: exact)
-        tried += 1
-        assert warm.status is Status.SOLVED_INACCURATE and warm.iterations == 1
-        _check_feasible_point(qp, warm)
-        better_than_cold += warm.obj < _riccati(qp, cap=1).obj
-        better_than_shifted += candidate.feasible and warm.obj < candidate.objective
-        full = get_backend("riccati")  # and to the end: no more iterations than from zero
-        full.setup(qp)
-        full.warm_start(shifted, np.zeros(qp.m))
-        iterations_warm += full.solve().iterations
-        iterations_cold += _riccati(qp).iterations
-    assert tried >= 6 and better_than_cold == tried and 2 * better_than_shifted > tried
-    assert iterations_warm <= iterations_cold
 
 
 @pytest.mark.parametrize("bad", [-1, 2.5, True, "3"])

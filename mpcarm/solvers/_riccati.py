@@ -1086,34 +1086,20 @@ def warm_guess(dims: tuple, x: np.ndarray, y: np.ndarray, u_off: int, s_off: int
 
 
 @njit(cache=True)
-def point_start(dims: tuple, x: np.ndarray, Az: np.ndarray, u_off: int, s_off: int, nd: int, lo: np.ndarray,
-                hi: np.ndarray, has_l: np.ndarray, has_u: np.ndarray, t0: float, mu0: float, w: np.ndarray,
-                s: np.ndarray, pi: np.ndarray, tl: np.ndarray, tu: np.ndarray, laml: np.ndarray,
-                lamu: np.ndarray) -> None:
-    """The interior point method's start from a point of the QP, in place.
+def cold_start(lo: np.ndarray, hi: np.ndarray, has_l: np.ndarray, has_u: np.ndarray, t0: float, mu0: float,
+               w: np.ndarray, s: np.ndarray, pi: np.ndarray, tl: np.ndarray, tu: np.ndarray, laml: np.ndarray,
+               lamu: np.ndarray) -> None:
+    """The interior point method's cold start, in place.
 
-    The stage point of the sparse QP's ``x = [e_1..e_N, V, s]`` (as :func:`warm_guess`), ``pi = 0``,
-    the row slacks of that point (``Az[nd:]``, its limit rows' values; at least ``t0``) and multipliers
-    that centre them (``t lam = mu0`` on every finite side, 0 on the others). The cold start is this
-    at ``x = 0`` (``Az = 0``); after a failed warm check, the warm start's point made feasible.
+    ``z = 0``, the row slacks of ``z = 0`` (at least ``t0``) and multipliers that centre them
+    (``t lam = mu0`` on every finite side, 0 on the others).
     """
-    NU, NX, NXA, NV = _sizes(dims)  # the stage sizes: constants of this specialisation (module docstring)
-    N = w.shape[0] - 1
     w[:] = 0.0
-    for k in range(N):
-        for i in range(NX):
-            w[k + 1, i] = x[k * NX + i]
-        for j in range(NU):
-            v = x[u_off + k * NU + j]
-            w[k, NXA + j] = v
-            w[k + 1, NX + j] = v
-    for j in range(len(s)):
-        s[j] = x[s_off + j]
+    s[:] = 0.0
     pi[:] = 0.0
     for r in range(len(lo)):
-        v = Az[nd + r]
-        tl[r] = max(v - lo[r] if has_l[r] else -0.0, t0)
-        tu[r] = max(hi[r] - v if has_u[r] else 0.0, t0)
+        tl[r] = max(-lo[r] if has_l[r] else -0.0, t0)
+        tu[r] = max(hi[r] if has_u[r] else 0.0, t0)
         laml[r] = (mu0 if has_l[r] else 0.0) / tl[r]
         lamu[r] = (mu0 if has_u[r] else 0.0) / tu[r]
 

@@ -58,15 +58,14 @@ backend solves it as one (after HPIPM, Frison and Diehl 2020):
   polish (below) is solved on them from the shifted plan, its primal active-set steps correcting
   the set (:data:`ROUNDS` sets at most). When its answer satisfies the KKT conditions of the whole
   QP it is the optimum, exact to round-off, and the interior point method is not run
-  (``iterations`` 0, ``raw["warm"]``); else the interior point method runs from the warm start's
-  point made feasible (its moves, the states by the dynamics rows, the least slacks:
-  :func:`mpcarm.solvers._riccati.point_start`) with the row slacks of that point (at least
-  :data:`T0`) and multipliers that centre them (:data:`MU0`): on the fast move's QPs no more
-  iterations than from zero, and first iterates near the shifted plan and better than the cold
-  start's, which is what a deadline stop returns. Without a warm start the solve is the cold one:
-  from ``z = 0`` with the row slacks of ``z = 0`` (at least :data:`T0`) and the same multipliers.
-  (The guess "the same row one stage later", the shift of the primal, was tried: the polish
-  succeeded on far fewer of the fast move's steps than with the same rows.)
+  (``iterations`` 0, ``raw["warm"]``); else the solve is the cold one: from ``z = 0`` with the row
+  slacks of ``z = 0`` (at least :data:`T0`) and multipliers that centre them (:data:`MU0`). (The
+  guess "the same row one stage later", the shift of the primal, was tried: the polish succeeded
+  on far fewer of the fast move's steps than with the same rows. Starting the interior point method
+  from the warm start's point made feasible, with its row slacks and centred multipliers, was tried
+  for deadline stops: on the fast move it took more iterations to converge than the cold start, and
+  its first iterates were worse, so that a stopped solve's iterate lost to the shifted plan on most
+  steps, which then ran open loop.)
 
 * **deadlines** (:attr:`RiccatiBackend.supports_deadline`): with a wall-time deadline
   (:meth:`~mpcarm.solvers.base.Backend.set_deadline`, the controller's ``time_budget``) or the
@@ -403,10 +402,8 @@ class RiccatiBackend(Backend):
         self._cand = z(mp.n)  # a deadline stop's candidate point, its A z, the best one so far
         self._cand_Az = z(mp.m)
         self._best = z(mp.n)
-        self._zero_n, self._zero_m = z(mp.n), z(mp.m)  # the cold start's point and its row values
         self._setup_once = time.perf_counter() - t0
         self._load(qp)
-        self._project(self._cand)  # (z = 0: the projection's kernel loaded before a solve needs it)
         self._setup_time += self._setup_once
 
     def update(self, qp: QP) -> None:
@@ -527,16 +524,8 @@ class RiccatiBackend(Backend):
             sol = self._warm_polish(*warm, t0)
             if sol is not None:
                 return sol
-            z = self._cand  # the interior point method from the warm start's point, made feasible
-            z[mp.u_off: mp.s_off] = warm[0][mp.u_off: mp.s_off]
-            self._project(z)  # (its row values in self._cand_Az)
-            _k.point_start(mp.dims, z, self._cand_Az, mp.u_off, mp.s_off, self._nd, d["lo"], d["hi"], self._has_l,
-                           self._has_u, T0, MU0, it["w"], it["s"], it["pi"], it["tl"], it["tu"], it["laml"],
-                           it["lamu"])
-        else:  # the cold start: the same kernel at z = 0 (see the module docstring)
-            _k.point_start(mp.dims, self._zero_n, self._zero_m, mp.u_off, mp.s_off, self._nd, d["lo"], d["hi"],
-                           self._has_l, self._has_u, T0, MU0, it["w"], it["s"], it["pi"], it["tl"], it["tu"],
-                           it["laml"], it["lamu"])
+        _k.cold_start(d["lo"], d["hi"], self._has_l, self._has_u, T0, MU0, it["w"], it["s"], it["pi"], it["tl"],
+                      it["tu"], it["laml"], it["lamu"])  # (see the module docstring)
         st = self.settings
         eps = float(st.eps_abs)
         seconds = getattr(self, "deadline", None)
