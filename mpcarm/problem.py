@@ -417,6 +417,21 @@ def _check_joint_limits(limits: LimitSettings, model: RobotModel, t: _Table) -> 
                               f"limits.{name}, or set limits.{group} = false")
 
 
+def _read_path_timing(t: _Table) -> tuple[PathLimits, float, float]:
+    """A path table's ``[path.limits]`` and its holds; the table is then finished."""
+    lim = t.table("limits", required=True)
+    limits = PathLimits(
+        v_max=lim.number("v_max", lo=0.0, strict_lo=True),
+        a_max=lim.number("a_max", lo=0.0, strict_lo=True),
+        j_max=lim.number("j_max", lo=0.0, strict_lo=True),
+    )
+    lim.finish()
+    hold_start = t.checked("hold_start", _validate.seconds, 0.2, lo=0.0, hi=60.0)
+    hold_end = t.checked("hold_end", _validate.seconds, 0.5, lo=0.0, hi=60.0)
+    t.finish()
+    return limits, hold_start, hold_end
+
+
 def _read_path(t: _Table) -> tuple[Path, PathLimits, float, float]:
     point = t.string("point", "T", choices=("F", "T", "P", "U", "V"))
     s = t.number("s", 0.0, lo=0.0)
@@ -431,16 +446,7 @@ def _read_path(t: _Table) -> tuple[Path, PathLimits, float, float]:
         to = seg.vector("to", 5)
         segments.append(Line(to=to) if kind == "line" else Arc(via=seg.vector("via", 3), to=to))
         seg.finish()
-    lim = t.table("limits", required=True)
-    limits = PathLimits(
-        v_max=lim.number("v_max", lo=0.0, strict_lo=True),
-        a_max=lim.number("a_max", lo=0.0, strict_lo=True),
-        j_max=lim.number("j_max", lo=0.0, strict_lo=True),
-    )
-    lim.finish()
-    hold_start = t.checked("hold_start", _validate.seconds, 0.2, lo=0.0, hi=60.0)
-    hold_end = t.checked("hold_end", _validate.seconds, 0.5, lo=0.0, hi=60.0)
-    t.finish()
+    limits, hold_start, hold_end = _read_path_timing(t)
     try:
         path = Path(start=start, segments=segments, point=point, s=s)
     except PathError as exc:  # a degenerate segment (an arc through collinear points, ...)
@@ -486,16 +492,7 @@ def _read_robot_path(t: _Table, robot: RobotDescription) -> tuple[Any, PathLimit
             pose_segments.append(PoseLine(to=to, rotation=rot) if kind == "line"
                                  else PoseArc(via=seg.vector("via", 3), to=to, rotation=rot))
         seg.finish()
-    lim = t.table("limits", required=True)
-    limits = PathLimits(
-        v_max=lim.number("v_max", lo=0.0, strict_lo=True),
-        a_max=lim.number("a_max", lo=0.0, strict_lo=True),
-        j_max=lim.number("j_max", lo=0.0, strict_lo=True),
-    )
-    lim.finish()
-    hold_start = t.checked("hold_start", _validate.seconds, 0.2, lo=0.0, hi=60.0)
-    hold_end = t.checked("hold_end", _validate.seconds, 0.5, lo=0.0, hi=60.0)
-    t.finish()
+    limits, hold_start, hold_end = _read_path_timing(t)
     outside = np.flatnonzero((start < model.q_min) | (start > model.q_max))
     if len(outside):
         j = outside[0]

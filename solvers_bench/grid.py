@@ -176,8 +176,9 @@ def excluded(backend: str, formulation: str) -> str | None:
     if backend not in UNCONSTRAINED:
         from mpcarm.solvers import available, get_backend
 
-        if backend in available() and formulation not in get_backend(backend).formulations:
-            return f"{backend} solves the {' or '.join(get_backend(backend).formulations)} formulation only"
+        forms = get_backend(backend).formulations if backend in available() else None
+        if forms is not None and formulation not in forms:
+            return f"{backend} solves the {' or '.join(forms)} formulation only"
     if backend in ("osqp", "qpsolvers:osqp", "cvxpy:OSQP", "cvxpy") and formulation == "condensed":
         return ("OSQP on the condensed formulation: slower than the control period per step, many steps falling back "
                 "(docs/results/constrained.md)")

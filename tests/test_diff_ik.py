@@ -9,14 +9,13 @@ posture among those placing the frame) -- which a run without the posture task d
 
 from __future__ import annotations
 
-import importlib.metadata
-
 import numpy as np
 import pinocchio as pin
 import pytest
 
 from mpcarm import ModelError, ParameterError, PathError
 from mpcarm.model import PaperArmModel, PinocchioModel, paper_arm_urdf
+from mpcarm.model.robots import robot_urdf
 from mpcarm.references import DiffIK, PathLimits, Pose, PoseLine, PosePath, make_pose_reference
 from mpcarm.references.diff_ik import GRID_STEP, ORIENTATION_STEP
 
@@ -26,20 +25,15 @@ Q_PANDA = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
 HAND = "panda_hand_tcp"
 
 
-def _robot_file(rel: str) -> str:
-    root = importlib.metadata.distribution("example-robot-data").locate_file(
-        "cmeel.prefix/share/example-robot-data/robots")
-    return str(root / rel)
-
 
 @pytest.fixture(scope="module")
 def ur5():
-    return PinocchioModel(_robot_file("ur_description/urdf/ur5_robot.urdf"))
+    return PinocchioModel(robot_urdf("ur5"))
 
 
 @pytest.fixture(scope="module")
 def panda():
-    return PinocchioModel(_robot_file("panda_description/urdf/panda.urdf"),
+    return PinocchioModel(robot_urdf("panda"),
                           {"panda_finger_joint1": 0.0, "panda_finger_joint2": 0.0})
 
 

@@ -23,6 +23,7 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
+from robot_support import random_q, rel
 
 from mpcarm import ModelError, ParameterError, SimulationError
 from mpcarm.model import PinocchioModel, paper_arm_urdf
@@ -41,18 +42,6 @@ needs_erd = pytest.mark.skipif(not HAVE_ERD, reason="example-robot-data is not i
 
 STATES = 20
 TOL = 1e-10
-
-
-def random_q(model: PinocchioModel, rng: np.random.Generator, margin: float = 0.0) -> np.ndarray:
-    """A configuration within the limits (within +-pi on an unbounded joint), ``margin`` of each range left free."""
-    lo = np.where(np.isfinite(model.q_min), model.q_min, -math.pi)
-    hi = np.where(np.isfinite(model.q_max), model.q_max, math.pi)
-    span = hi - lo
-    return rng.uniform(lo + margin * span, hi - margin * span)
-
-
-def rel(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-300))
 
 
 def with_damping(xml: str, damping: float) -> str:

@@ -17,8 +17,6 @@ Truth, independent of the planner:
 
 from __future__ import annotations
 
-import importlib.metadata
-
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -26,6 +24,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from mpcarm import ParameterError, PathError, PlannerWarning
 from mpcarm.model import PinocchioModel
+from mpcarm.model.robots import robot_urdf
 from mpcarm.references import (
     JointLimits,
     JointPath,
@@ -42,15 +41,10 @@ Q_UR5 = np.array([0.0, -1.2, 1.5, -1.9, -1.57, 0.3])
 LIMITS = PathLimits(0.2, 1.0, 10.0)
 
 
-def _robot_file(rel: str) -> str:
-    root = importlib.metadata.distribution("example-robot-data").locate_file(
-        "cmeel.prefix/share/example-robot-data/robots")
-    return str(root / rel)
-
 
 @pytest.fixture(scope="module")
 def ur5():
-    return PinocchioModel(_robot_file("ur_description/urdf/ur5_robot.urdf"))
+    return PinocchioModel(robot_urdf("ur5"))
 
 
 def _fk_errors(model, ref):

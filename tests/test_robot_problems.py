@@ -21,11 +21,11 @@ from closed_loops import run
 
 from mpcarm.cli import main
 from mpcarm.problem import load_problem, problem_from_dict
+from solvers_bench.robots import robot_problems
 
 ROOT = Path(__file__).resolve().parents[1]
 PROBLEMS = ROOT / "problems"
-ROBOT_PROBLEMS = sorted(p.stem for p in PROBLEMS.glob("*.toml")
-                        if {"robot", "urdf"} & set(tomllib.loads(p.read_text()).get("arm", {})))
+ROBOT_PROBLEMS = robot_problems(ROOT)
 SOLVERS = ("qr", "lqr", "daqp", "riccati", "clarabel", "osqp")
 RMS_MM, MAX_MM = 0.5, 2.0
 """The paper-grade tracking targets (issue #24) where no limit binds."""

@@ -23,6 +23,7 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
+from robot_support import random_q, rel
 
 from mpcarm import ModelError, ParameterError
 from mpcarm.model import PinocchioModel, paper_arm_urdf, robots, urdf_edit
@@ -37,18 +38,6 @@ except importlib.metadata.PackageNotFoundError:
 needs_erd = pytest.mark.skipif(not HAVE_ERD, reason="example-robot-data is not installed (mpcarm[robots])")
 
 STATES = 20
-
-
-def random_q(model: PinocchioModel, rng: np.random.Generator, margin: float = 0.0) -> np.ndarray:
-    """A configuration within the limits (within +-pi on an unbounded joint), ``margin`` of each range left free."""
-    lo = np.where(np.isfinite(model.q_min), model.q_min, -math.pi)
-    hi = np.where(np.isfinite(model.q_max), model.q_max, math.pi)
-    span = hi - lo
-    return rng.uniform(lo + margin * span, hi - margin * span)
-
-
-def rel(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-300))
 
 
 # -- the robots -----------------------------------------------------------------------------

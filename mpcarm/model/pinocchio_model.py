@@ -22,6 +22,7 @@ import pinocchio as pin
 from mpcarm import _validate
 from mpcarm.arm.dynamics import GRAVITY
 from mpcarm.exceptions import ModelError, ParameterError
+from mpcarm.model import urdf_edit
 from mpcarm.model.base import RobotModel
 
 _SUPPORTED = {"JointModelRX", "JointModelRY", "JointModelRZ", "JointModelRevoluteUnaligned",
@@ -109,7 +110,7 @@ class PinocchioModel(RobotModel):
         if continuous not in ("refuse", "revolute"):
             raise ParameterError("continuous", f"must be 'refuse' or 'revolute', got {continuous!r}", continuous)
         g0 = _validate.number("gravity", gravity)
-        xml, where = self._read(urdf)
+        xml, where = urdf_edit.read_urdf(urdf)
         root = _parse(xml, where)
         unbounded = _continuous_as_revolute(root) if continuous == "revolute" else {}
         if unbounded:
@@ -198,21 +199,6 @@ class PinocchioModel(RobotModel):
         out._setup(model)
         out.name = self.name
         return out
-
-    @staticmethod
-    def _read(urdf: str | Path) -> tuple[str, str]:
-        """(the URDF text, how to name it in a message)."""
-        if isinstance(urdf, str) and urdf.lstrip().startswith("<"):
-            return urdf, "the URDF text"
-        if not isinstance(urdf, (str, Path)):
-            raise ModelError("urdf", f"must be a URDF file or its text, got {type(urdf).__name__}", urdf)
-        path = Path(urdf)
-        try:
-            return path.read_text(), str(path)
-        except FileNotFoundError as exc:
-            raise ModelError("urdf", f"no such URDF file: {path}", str(path)) from exc
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ModelError("urdf", f"cannot read URDF file {path}: {exc}", str(path)) from exc
 
     @staticmethod
     def _lock(model: pin.Model, locked: dict[str, float], where: str) -> pin.Model:

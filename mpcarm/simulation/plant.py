@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from mpcarm.arm.arm import Arm
-from mpcarm.exceptions import ParameterError
+from mpcarm.exceptions import ModelError, ParameterError, ProblemFileError
 from mpcarm.model.base import RobotModel
 from mpcarm.model.paper import PaperArmModel
 from mpcarm.simulation import _kernel
@@ -124,7 +124,6 @@ def make_plant(problem: Any) -> Any:
     s = problem.simulation
     if s.plant == "rk4":
         return Plant(problem.plant_model(), problem.Ts, s.substeps)
-    from mpcarm.exceptions import ModelError, ProblemFileError
     from mpcarm.simulation.mujoco_plant import MujocoPlant
 
     robot = problem.robot
