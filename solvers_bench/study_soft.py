@@ -85,7 +85,7 @@ def _diagnose(p: Any, ref: Any, N: int, solver: str, du: np.ndarray, terminal: s
                terminal=terminal)
     plant = Plant(Arm(p.plant_arm()), p.Ts, p.simulation.substeps)
     hv = soft.HardVersion(ctrl.builder, solver, None, ctrl.builder.want_ls, ctrl.builder.want_dense)
-    names = [f"{g.name} joint {a + 1}" for g in ctrl.builder.soft_groups for a in range(ctrl.nj)]
+    names = [f"{g.name} joint {a + 1}" for g in ctrl.builder.soft_groups for a in range(g.count)]
     x = ref.x0.copy()
     bent = feasible = 0
     first: dict[str, Any] | None = None

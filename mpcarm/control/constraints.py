@@ -6,7 +6,10 @@ Groups (each per joint, each switchable):
   g at x_k (eq. 15, frozen like A);
 * ``velocity``: ``|qd_{k+i}| <= qd_max`` on the predicted joint speeds, i = 1..N;
 * ``position``: ``q_min <= q_{k+i} <= q_max`` on the predicted joint angles;
-* ``du``: optional rate limit ``|u_j - u_{j-1}| <= du_max`` (u_{-1} is the previous move).
+* ``du``: optional rate limit ``|u_j - u_{j-1}| <= du_max`` (u_{-1} is the previous move);
+* ``task``, ``task_soft``: the task-space constraints (``LimitSettings.task``,
+  :mod:`mpcarm.control.task_space`), the hard ones and the soft ones, one row per constraint and
+  stage, linearised along the prediction at every step (:func:`task_order` gives their order in the QP).
 
 **Soft constraints.** A soft group gets one slack per joint, ``s >= 0``, shared by all the
 rows of that joint over the horizon (so it bounds the worst violation), relaxing both sides:
@@ -41,9 +44,9 @@ import numpy as np
 
 from mpcarm.control.settings import GROUPS, LimitSettings
 from mpcarm.exceptions import ParameterError
-from mpcarm.qp.limits import LimitGroup, PositionLimit, RateLimit, TorqueLimit, VelocityLimit
+from mpcarm.qp.limits import LimitGroup, PositionLimit, RateLimit, SoftTaskLimit, TaskLimit, TorqueLimit, VelocityLimit
 
-__all__ = ["GROUPS", "LimitSettings", "limit_groups"]
+__all__ = ["GROUPS", "LimitSettings", "limit_groups", "task_order"]
 
 
 def limit_groups(limits: LimitSettings) -> tuple[LimitGroup, ...]:
@@ -75,4 +78,19 @@ def limit_groups(limits: LimitSettings) -> tuple[LimitGroup, ...]:
     for name in limits.enabled():
         g = make[name]()
         out.append(type(g)(g.lower, g.upper, soft=limits.soft[name], l1=limits.soft_l1, l2=limits.soft_l2))
+    order = task_order(limits)
+    n_hard = sum(not limits.task[i].soft for i in order)
+    if n_hard:
+        out.append(TaskLimit.of(n_hard, 0))
+    if len(order) > n_hard:
+        out.append(SoftTaskLimit.of(len(order) - n_hard, n_hard, soft=True, l1=limits.soft_l1, l2=limits.soft_l2))
     return tuple(out)
+
+
+def task_order(limits: LimitSettings) -> tuple[int, ...]:
+    """The task constraints' order in the QP (indices into ``limits.task``): the hard ones, then the soft ones.
+
+    The problem's ``task_rows`` and ``task_lower`` (:class:`~mpcarm.qp.StageProblem`) follow it.
+    """
+    task = limits.task
+    return tuple(i for i, c in enumerate(task) if not c.soft) + tuple(i for i, c in enumerate(task) if c.soft)

@@ -33,11 +33,12 @@ from mpcarm import _validate
 from mpcarm.arm.arm import Arm
 from mpcarm.control import _kernel, safeguard, soft
 from mpcarm.control import terminal as terminal_mod
-from mpcarm.control.constraints import limit_groups
+from mpcarm.control.constraints import limit_groups, task_order
 from mpcarm.control.estimation import EstimatorSettings, KalmanEstimator
 from mpcarm.control.ltv import check_prediction, model_stage_models, stage_models
 from mpcarm.control.safeguard import FALLBACK_CLIPPED, FALLBACK_SHIFTED, Kind, Rejection
 from mpcarm.control.settings import LimitSettings, Weights
+from mpcarm.control.task_space import check_constraints, linearised_rows
 from mpcarm.control.terminal import TerminalWeight, check_terminal, rate_limit_tight, rate_weight
 from mpcarm.exceptions import FormulationWarning, ParameterError
 from mpcarm.model.base import RobotModel
@@ -329,6 +330,12 @@ class MPC:
                                  "controller's acceptance check needs a QP, so it takes such a backend only "
                                  "without limits (like 'qr')", solver)
         groups = limit_groups(self.limits) if self.constrained else ()
+        # task-space constraints (LimitSettings.task): their frames checked on the model, their QP order
+        self.task_constraints = check_constraints(model, self.limits.task) if self.constrained else ()
+        """The task-space constraints the QP enforces (``limits.task``; none for "qr")."""
+        self._task_order = np.asarray(task_order(self.limits), dtype=np.int64) if self.task_constraints else None
+        self.last_task_clearance: np.ndarray | None = None
+        """The exact clearances (N, m; m) at the last step's linearisation points, in ``limits.task``'s order."""
         if estimator is not None and not isinstance(estimator, EstimatorSettings):
             raise ParameterError("estimator", f"must be an EstimatorSettings or None, got {type(estimator).__name__}",
                                  estimator)
@@ -562,7 +569,37 @@ class MPC:
 
     # -- the step ------------------------------------------------------------------------
     def problem(self, x: np.ndarray, w: np.ndarray) -> StageProblem:
-        """The stage-wise problem of a step at state x (nx,) with references w (N, nj): eq. (11), (13)-(16)."""
+        """The stage-wise problem of a step at state x (nx,) with references w (N, nj): eq. (11), (13)-(16).
+
+        With task-space constraints, their rows linearised along the prediction (:meth:`_task_rows`).
+        """
+        pb = self._problem(x, w)
+        if self._task_order is not None:
+            self._task_rows(pb)
+        return pb
+
+    def linearisation_points(self, pb: StageProblem) -> np.ndarray:
+        """The joint angles (N, nj) the task-space rows of a step are linearised at.
+
+        The previous step's plan shifted by one step (its last move repeated), predicted from this
+        step's state with this step's model; the step's state ``q_k`` for every stage when there is no
+        plan (the first step of a run, after the clipped fallback).
+        """
+        if self._plan is None:
+            return np.tile(pb.x0[:self.nj], (self.horizon, 1))
+        U = np.concatenate([self._plan[1:], self._plan[-1:]]).ravel()
+        return self._predict(pb, self._moves(U, sign=1.0))
+
+    def _task_rows(self, pb: StageProblem) -> None:
+        """Set the problem's ``task_rows``, ``task_lower`` (:mod:`mpcarm.control.task_space`, "row i")."""
+        Qbar = self.linearisation_points(pb)
+        C, lower, d = linearised_rows(self.model, self.task_constraints, Qbar)
+        self.last_task_clearance = d
+        order = self._task_order
+        pb.task_rows = np.ascontiguousarray(C[:, order])
+        pb.task_lower = np.ascontiguousarray(lower[:, order])
+
+    def _problem(self, x: np.ndarray, w: np.ndarray) -> StageProblem:
         nj = self.nj
         M, N, g = self._terms(x[:nj], x[nj:])
         if not _validate.all_finite(M, N, g):

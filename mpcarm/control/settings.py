@@ -15,6 +15,7 @@ import numpy as np
 from mpcarm import _validate
 from mpcarm._validate import number
 from mpcarm.arm.parameters import NJ, ArmParameters
+from mpcarm.control.task_space import TaskConstraint, constraint_names
 from mpcarm.exceptions import ParameterError
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -157,6 +158,11 @@ class LimitSettings:
         slack penalty alone, at the fixed ``rho1`` (bends where the multipliers exceed it).
     margin : float
         Back-off of the state limits in the QP, a fraction (0 <= margin < 0.5).
+    task : tuple of TaskConstraint
+        Task-space constraints on frames of the arm (:mod:`mpcarm.control.task_space`: planes,
+        keep-out spheres and boxes), each hard or soft by its own ``soft``; the QP's task groups
+        (:class:`mpcarm.qp.limits.TaskLimit`) hold their rows linearised along the prediction.
+        Enforced by the constrained backends ("qr" ignores them, as every limit). Default none.
     """
 
     torque: bool = True
@@ -172,8 +178,18 @@ class LimitSettings:
     soft_l2: float = 0.1
     margin: float = 0.005
     soft_mode: str = "exact"
+    task: tuple[TaskConstraint, ...] = ()
 
     def __post_init__(self) -> None:
+        if isinstance(self.task, TaskConstraint):
+            object.__setattr__(self, "task", (self.task,))
+        try:
+            task = tuple(self.task)
+        except TypeError:
+            raise ParameterError("limits.task", f"must be a sequence of Plane, Sphere or Box, got {self.task!r}",
+                                 self.task) from None
+        constraint_names(task)  # (their types, unique names)
+        object.__setattr__(self, "task", task)
         for name in ("torque", "velocity", "position"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ParameterError(f"limits.{name}", f"must be true or false, got {getattr(self, name)!r}",

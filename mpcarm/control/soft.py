@@ -1,11 +1,12 @@
 """Soft limits made exact: the hard version of a step, solved where a slack comes out positive.
 
-A soft group (:mod:`mpcarm.qp.limits`) has one slack per joint, shared by that joint's rows over
-the whole horizon, at the cost ``l1 s + l2 s^2 / 2``. The penalty is exact (the slack stays at zero
-and the solution is the hard one) when ``l1`` exceeds the sum of the multipliers of the joint's
-rows in the hard problem, a sum that grows with the horizon and with how hard the limits bind; at
-a fixed ``l1`` the plan then trades the limit against tracking (docs/constrained.md, "Soft
-constraints"). In the ``"exact"`` soft mode (``LimitSettings.soft_mode``) the controller therefore
+A soft group (:mod:`mpcarm.qp.limits`) has one slack per joint (per constraint of a task group),
+shared by that joint's rows over the whole horizon, at the cost ``l1 s + l2 s^2 / 2``. The penalty
+is exact (the slack stays at zero and the solution is the hard one) when ``l1`` exceeds the sum of
+the multipliers of the joint's rows in the hard problem, a sum that grows with the horizon and with
+how hard the limits bind; at a fixed ``l1`` the plan then trades the limit against tracking
+(docs/constrained.md, "Soft constraints"). In the ``"exact"`` soft mode
+(``LimitSettings.soft_mode``) the controller therefore
 
 1. solves the step's QP with the soft groups as usual; if no slack exceeds its tolerance
    (:func:`slack_tolerance`) the plan is used as it is;
@@ -50,7 +51,7 @@ def slack_tolerance(builder: Builder) -> np.ndarray:
     """Per slack (``ns``,): the value above which it counts as positive (:data:`SLACK_TOL`)."""
     out = []
     for g in builder.soft_groups:
-        for a in range(builder.layout.nj):
+        for a in range(g.count):
             b = [abs(v) for v in (g.lower[a], g.upper[a]) if np.isfinite(v)]
             out.append(SLACK_TOL * (1.0 + max(b, default=0.0)))
     return np.asarray(out, dtype=float)
@@ -94,7 +95,6 @@ class HardVersion:
         to_hard = np.full(soft.m, -1, dtype=np.int64)
         side = np.zeros(soft.m, dtype=np.int64)
         to_hard[:n_dyn] = np.arange(n_dyn)
-        nj = soft.layout.nj
         slack_rows = np.zeros((soft.ns, soft.N), dtype=np.int64)  # the hard rows of each slack
         self._slack_row0 = 0
         k = 0
@@ -108,9 +108,10 @@ class HardVersion:
             if is_soft:
                 to_hard[row + nr:row + 2 * nr] = hr
                 side[row:row + nr], side[row + nr:row + 2 * nr] = 1, -1
-                for a in range(nj):
-                    slack_rows[k + a] = hr[a::nj]
-                k += nj
+                n = g.count  # (one slack per joint, or per task constraint)
+                for a in range(n):
+                    slack_rows[k + a] = hr[a::n]
+                k += n
         self._to_hard, self._side, self._slack_rows = to_hard, side, slack_rows
         self._mapped = np.flatnonzero(to_hard >= 0)
 

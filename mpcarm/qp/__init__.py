@@ -17,7 +17,16 @@ length of its weights) or from the arrays' shapes.
 from mpcarm.exceptions import ParameterError
 from mpcarm.qp._builder import Builder
 from mpcarm.qp.condensed import CondensedBuilder
-from mpcarm.qp.limits import GROUP_ORDER, LimitGroup, PositionLimit, RateLimit, TorqueLimit, VelocityLimit
+from mpcarm.qp.limits import (
+    GROUP_ORDER,
+    LimitGroup,
+    PositionLimit,
+    RateLimit,
+    SoftTaskLimit,
+    TaskLimit,
+    TorqueLimit,
+    VelocityLimit,
+)
 from mpcarm.qp.problem import Layout, StageProblem
 from mpcarm.qp.qp import FORMULATIONS, QP
 from mpcarm.qp.sparse import SparseBuilder
@@ -44,8 +53,10 @@ __all__ = [
     "LimitGroup",
     "PositionLimit",
     "RateLimit",
+    "SoftTaskLimit",
     "SparseBuilder",
     "StageProblem",
+    "TaskLimit",
     "TorqueLimit",
     "VelocityLimit",
     "make_builder",

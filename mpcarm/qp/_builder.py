@@ -9,6 +9,7 @@ arrays laid end to end, so that an update is a few compiled gathers.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import ClassVar
 
 import numpy as np
@@ -115,16 +116,20 @@ class Builder:
         self.qy2 = layout.qy**2
         self.qu2 = layout.qu**2
         self.hard = bool(hard)
-        self.groups = tuple(type(g)(g.lower, g.upper, soft=False, l1=g.l1, l2=g.l2) for g in layout.groups) \
-            if self.hard else layout.groups
+        self.groups = tuple(replace(g, soft=False) for g in layout.groups) if self.hard else layout.groups
         self.soft_groups = tuple(g for g in self.groups if g.soft)
+        self.m_task = layout.task_count
         self.u_scale = self._input_scale(layout)
         nX = self._n_states()
         self.x_off, self.u_off = 0, nX
         self.s_off = nX + nj * N
-        self.ns = nj * len(self.soft_groups)
+        counts = [g.count for g in self.soft_groups]
+        self._slack_counts = np.asarray(counts, dtype=np.int64)
+        self.ns = int(sum(counts))
         self.n = self.s_off + self.ns
-        self._slack_col = {g.name: self.s_off + nj * i + np.arange(nj) for i, g in enumerate(self.soft_groups)}
+        first = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self._slack_col = {g.name: self.s_off + first[i] + np.arange(g.count) for i, g in enumerate(self.soft_groups)}
+        """Per soft group: its slacks' columns (one per joint, or per task constraint)."""
         self.want_ls = False
         self.want_dense = False
         self._qyw2 = np.tile(self.qy2, N)
@@ -231,6 +236,19 @@ class Builder:
         coef = np.concatenate([np.ones(len(r0)), -np.ones(len(r1))]) * self.u_scale
         return np.concatenate([r0, r1]), np.concatenate([c0, c1]), 0, coef
 
+    def task_rows(self, g: object) -> tuple:
+        """Pattern of a task group's rows ``C_i q_{k+i}`` (row ``count i + c``), the formulation's."""
+        raise NotImplementedError
+
+    def task_offset(self, g: object) -> tuple:
+        """Per-row ``(src, coef)`` of a task group's bounds: the bound vector's ``task`` entries of its constraints."""
+        i, c = np.meshgrid(np.arange(self.N), np.arange(g.count), indexing="ij")
+        return (self._boff["task"] + self.m_task * i + g.start + c).ravel(), 1.0
+
+    def _task_reference(self, pb: StageProblem) -> np.ndarray:
+        """The angles (N, nj) the task rows' variables are measured from (their bounds subtract C times them)."""
+        raise NotImplementedError
+
     def bound_src(self, name: str) -> np.ndarray:
         """Per-row indices into the bound vector of a per-joint quantity (``"g"``, ``"u_prev"``)."""
         a = np.tile(np.arange(self.nj), self.N)
@@ -271,13 +289,13 @@ class Builder:
             self._row_blocks.append(("dynamics", 0, row, False))
         for g in self.groups:
             lr, cols, src, coef = g.rows(self)
-            nr = self.nj * N
+            nr = g.count * N
             copies = 2 if g.soft else 1
             for c in range(copies):
                 A.add(row + c * nr + lr, cols, src, coef)
             if g.soft:  # copy 0: a z - s <= u; copy 1: a z + s >= l
                 base = np.arange(nr)
-                slack = self._slack_col[g.name][base % self.nj]
+                slack = self._slack_col[g.name][base % g.count]
                 A.add(row + base, slack, 0, -1.0)
                 A.add(row + nr + base, slack, 0, 1.0)
             self._row_blocks.append((g, row, nr, g.soft))
@@ -293,11 +311,11 @@ class Builder:
         n_head = self._hessian_pattern(Pp)
         if self.ns:
             Pp.add(self.s_off + np.arange(self.ns), self.s_off + np.arange(self.ns),
-                   n_head + np.repeat(np.arange(len(self.soft_groups)), self.nj))
+                   n_head + np.repeat(np.arange(len(self.soft_groups)), self._slack_counts))
         self._n_head = n_head
         self._P, self._P_src, self._P_coef = Pp.freeze((n, n))
         self._P_buffer = np.empty(n_head + len(self.soft_groups))
-        self._slack_l1 = np.repeat([g.l1 for g in self.soft_groups], self.nj).astype(float)
+        self._slack_l1 = np.repeat([g.l1 for g in self.soft_groups], self._slack_counts).astype(float)
         self._slack_l2 = np.array([g.l2 for g in self.soft_groups], dtype=float)
         self.row_blocks = tuple(self._row_blocks)
         """``(group or "dynamics" or "slack", first row, rows, soft)`` of the QP's row blocks, in order (a soft
@@ -309,7 +327,7 @@ class Builder:
         self._build_bound_recipes()
 
     def _bound_layout(self) -> dict[str, int]:
-        """The bound vector: ``[Fx (nj N), Fv (nj N), g (nj or nj N), u_prev (nj), w (nj N)]``.
+        """The bound vector: ``[Fx (nj N), Fv (nj N), g (nj or nj N), u_prev (nj), w (nj N), task (m N)]``.
 
         A general linear system's: ``[states (nx N), g, u_prev, w (ny N)]``, ``states`` what the
         formulation's state rows subtract (:meth:`state_offset`).
@@ -320,8 +338,9 @@ class Builder:
             nxs = self.nx * self.N
             return {"states": 0, "g": nxs, "u_prev": nxs + ng, "w": nxs + ng + self.nj,
                     "end": nxs + ng + self.nj + self.layout.ny * self.N}
+        end = 3 * nr + ng + self.nj
         return {"position": 0, "velocity": nr, "g": 2 * nr, "u_prev": 2 * nr + ng, "w": 2 * nr + ng + self.nj,
-                "end": 3 * nr + ng + self.nj}
+                "task": end, "end": end + self.m_task * self.N}
 
     def _build_bound_recipes(self) -> None:
         """Each bound as ``const + coef * vec[src]`` with the step's bound vector.
@@ -333,7 +352,6 @@ class Builder:
         self._boff = self._bound_layout()
         recipe = {side: (np.zeros(self.m), np.zeros(self.m, dtype=np.int64), np.zeros(self.m))
                   for side in ("l", "u")}
-        a = np.tile(np.arange(self.nj), N)
         first_free = []
         for g, row, nr_g, soft in self._row_blocks:
             if g == "dynamics":
@@ -341,6 +359,8 @@ class Builder:
             if g == "slack":
                 recipe["l"][0][row:row + nr_g], recipe["u"][0][row:row + nr_g] = 0.0, INF
                 continue
+            nr = nr_g
+            a = np.tile(np.arange(g.count), N)
             lo, hi = g.lower[a], g.upper[a]
             src, coef = g.offset(self)
             for side, r0, const in (("l", row + nr if soft else row, lo), ("u", row, hi)):
@@ -365,6 +385,7 @@ class Builder:
         if not pb.time_invariant and not self.time_varying:
             raise ParameterError("problem", "its stages differ; set the builder up with time_varying=True "
                                  "(sparse formulation)", pb)
+        pb.check_task()
         constant, scale = self._cost(pb)
         scale = scale if scale > 0 and np.isfinite(scale) else 1.0
         self.q[: self.s_off] /= scale
@@ -389,7 +410,7 @@ class Builder:
             _kernel.gather_scaled_to(buffer, d_src, d_coef, d_flat, A_dense.reshape(-1))
             if self.ns:
                 P_dense[self.s_off:, self.s_off:][np.diag_indices(self.ns)] = np.repeat(
-                    self._P_buffer[self._n_head:], self.nj)
+                    self._P_buffer[self._n_head:], self._slack_counts)
         ls = self._finish(pb)
         return QP(P=self._P, q=self.q, A=self._A, l=self.l, u=self.u, formulation=self.formulation,
                   constant=constant, scale=scale, u_scale=self.u_scale, u_slice=slice(self.u_off, self.s_off),
@@ -407,7 +428,10 @@ class Builder:
         else:
             vec[off["g"]:off["u_prev"]] = pb.g[0]
         vec[off["u_prev"]:off["w"]] = 0.0 if pb.u_prev is None else pb.u_prev
-        vec[off["w"]:] = pb.w.ravel()
+        vec[off["w"]:off["w"] + pb.w.size] = pb.w.ravel()
+        if self.m_task:  # b_i - C_i q_ref_i: the rows read C_i (q - q_ref)
+            ref = self._task_reference(pb)
+            vec[off["task"]:off["end"]] = (pb.task_lower - np.einsum("imb,ib->im", pb.task_rows, ref)).ravel()
         for side, out in (("l", self.l), ("u", self.u)):
             const, src, coef = self._bound_recipe[side]
             _kernel.affine_gather(const, src, coef, vec, out)

@@ -45,14 +45,29 @@ class CondensedBuilder(Builder):
         b = self.nj * self.nj
         off["Hq"] = off["end"]
         off["Hv"] = off["Hq"] + self.N * b
-        off["end"] = off["Hv"] + self.N * b
+        off["T"] = off["Hv"] + self.N * b  # the task rows times the Markov blocks, C_i Hq_k (N, N, m, nj)
+        off["end"] = off["T"] + self.N * self.N * self.m_task * self.nj
         return off
 
     def _buffer(self, pb: StageProblem) -> np.ndarray:
         if self.general:
             return np.concatenate((super()._buffer(pb), pb.prediction()[0].ravel()))
         _, Hq, _, Hv = pb.markov()
+        if self.m_task:
+            CH = np.einsum("imb,kbd->ikmd", pb.task_rows, Hq)
+            return np.concatenate((super()._buffer(pb), Hq.ravel(), Hv.ravel(), CH.ravel()))
         return np.concatenate((super()._buffer(pb), Hq.ravel(), Hv.ravel()))
+
+    def task_rows(self, g: object) -> tuple:
+        # dense lower block-triangular rows over U: row (i, c) on u_j is (C_i Hq_{i-j})[c, :]
+        N, nj, m = self.N, self.nj, self.m_task
+        idx = [(i, j, c, b) for i in range(N) for j in range(i + 1) for c in range(g.count) for b in range(nj)]
+        i, j, c, b = (np.array(t) for t in zip(*idx, strict=True))
+        src = self._off["T"] + ((N * i + (i - j)) * m + g.start + c) * nj + b
+        return g.count * i + c, self._ucol(j, b), src, 1.0
+
+    def _task_reference(self, pb: StageProblem) -> np.ndarray:
+        return self._free[0].reshape(self.N, self.nj)  # the free response: the rest is G U
 
     def state_rows(self, kind: str) -> tuple:
         # dense lower block-triangular rows over U, the Markov blocks H_{i-j}[a, b]

@@ -1,6 +1,7 @@
 """The limit groups of the optimal-control problem, one class per group.
 
-Each group is ``nj N`` rows, one per joint and stage of the horizon, ``lo <= a z + offset <= hi``.
+Each group is ``n N`` rows, n per stage of the horizon (one per joint, ``n = nj``, for the joint-space
+groups; one per constraint for the task groups), ``lo <= a z + offset <= hi``.
 A group knows which expression of the decision variables its rows bound (the inputs ``u_j``,
 their differences, or the predicted states) and what per-step offset its bounds carry; the
 formulation (:mod:`mpcarm.qp.condensed`, :mod:`mpcarm.qp.sparse`) says how those expressions
@@ -12,12 +13,17 @@ Groups, in the order their rows appear in the QP (:data:`GROUP_ORDER`):
 * :class:`VelocityLimit`: ``lo <= qd_{k+i} <= hi`` on the predicted joint speeds;
 * :class:`PositionLimit`: ``lo <= q_{k+i} <= hi`` on the predicted joint angles;
 * :class:`RateLimit`: ``|u_j - u_{j-1}| <= du_max`` (``u_{-1}`` the previous move; free at the
-  first move of a run).
+  first move of a run);
+* :class:`TaskLimit`, :class:`SoftTaskLimit`: ``m N`` rows ``C_i q_{k+i} >= b_i`` whose coefficients
+  (m, nj per stage) and bounds change every step (:attr:`StageProblem.task_rows`,
+  :attr:`StageProblem.task_lower`): the linearised task-space constraints of
+  :mod:`mpcarm.control.task_space` (the hard ones, and the soft ones).
 
-A **soft** group gets one slack per joint, ``s >= 0``, shared by all the rows of that joint over
-the horizon, relaxing both sides (``lo - s <= a z <= hi + s``), at the cost ``l1 s + l2 s^2 / 2``
-(see :mod:`mpcarm.control.constraints` for why and how the penalties are chosen, and
-:mod:`mpcarm.control.soft` for how the controller makes them exact).
+A **soft** group gets one slack per joint (per constraint: one per row of a stage), ``s >= 0``,
+shared by all the rows of that joint over the horizon, relaxing both sides
+(``lo - s <= a z <= hi + s``), at the cost ``l1 s + l2 s^2 / 2`` (see :mod:`mpcarm.control.constraints`
+for why and how the penalties are chosen, and :mod:`mpcarm.control.soft` for how the controller makes
+them exact).
 """
 
 from __future__ import annotations
@@ -52,6 +58,8 @@ class LimitGroup:
     """
 
     name: ClassVar[str] = ""
+    per_joint: ClassVar[bool] = True
+    """The group has one row per joint and stage (its length is the layout's nj); else :attr:`count` rows."""
     free_without_previous_move: ClassVar[bool] = False
     """The rows of the first move have no bound at the first step of a run (no ``u_prev``)."""
     lower: np.ndarray
@@ -89,6 +97,11 @@ class LimitGroup:
     @property
     def nj(self) -> int:
         """Joints: the length of ``lower`` and ``upper``."""
+        return len(self.lower)
+
+    @property
+    def count(self) -> int:
+        """Rows per stage (and slacks of a soft group): the length of ``lower`` and ``upper``."""
         return len(self.lower)
 
     def rows(self, f: Builder) -> tuple[np.ndarray, np.ndarray, np.ndarray | int, np.ndarray | float]:
@@ -152,5 +165,55 @@ class PositionLimit(LimitGroup):
         return f.state_offset("position")
 
 
-GROUP_ORDER: tuple[type[LimitGroup], ...] = (TorqueLimit, VelocityLimit, PositionLimit, RateLimit)
+@dataclass(frozen=True, eq=False)
+class TaskLimit(LimitGroup):
+    """``C_i q_{k+i} >= b_i + lower`` on the predicted joint angles, i = 1..N: m rows per stage.
+
+    The rows' coefficients ``C_i`` (m, nj) and bounds ``b_i`` (m,) are the step's
+    (:attr:`~mpcarm.qp.problem.StageProblem.task_rows`, ``task_lower``, entries ``start`` to
+    ``start + m`` of the problem's constraints): the linearised task-space constraints
+    (:mod:`mpcarm.control.task_space`). Each row involves one stage's angles only (stage-local).
+    :meth:`of` makes one.
+
+    Attributes
+    ----------
+    lower, upper : numpy.ndarray, shape (m,)
+        Constants added to the step's bounds: zeros and ``inf`` (:meth:`of`) for ``C q >= b``.
+    start : int
+        Index of the group's first constraint in the problem's task arrays.
+    """
+
+    name = "task"
+    per_joint = False
+    start: int = 0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        st = self.start
+        if isinstance(st, (bool, np.bool_)) or not isinstance(st, (int, np.integer)) or st < 0:
+            raise ParameterError(f"{self.name}.start", f"must be an integer >= 0, got {st!r}", st)
+        object.__setattr__(self, "start", int(st))
+
+    @classmethod
+    def of(cls, count: int, start: int = 0, soft: bool = False, l1: float = 10.0, l2: float = 0.1) -> TaskLimit:
+        """A group of ``count`` constraints ``C q >= b`` (bounds zeros and inf), from entry ``start``."""
+        if isinstance(count, (bool, np.bool_)) or not isinstance(count, (int, np.integer)) or count < 1:
+            raise ParameterError(f"{cls.name}.count", f"must be an integer >= 1, got {count!r}", count)
+        return cls(np.zeros(count), np.full(count, np.inf), soft=soft, l1=l1, l2=l2, start=start)
+
+    def rows(self, f: Builder) -> tuple:
+        return f.task_rows(self)
+
+    def offset(self, f: Builder) -> tuple:
+        return f.task_offset(self)
+
+
+class SoftTaskLimit(TaskLimit):
+    """:class:`TaskLimit` of the soft task-space constraints (a second group, so that hard and soft ones mix)."""
+
+    name = "task_soft"
+
+
+GROUP_ORDER: tuple[type[LimitGroup], ...] = (TorqueLimit, VelocityLimit, PositionLimit, RateLimit, TaskLimit,
+                                             SoftTaskLimit)
 """The order of the groups' rows in the QP."""

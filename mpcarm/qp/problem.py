@@ -111,7 +111,7 @@ class Layout:
         for g in groups:
             if not isinstance(g, LimitGroup):
                 raise ParameterError("groups", f"must be LimitGroup objects, got {type(g).__name__}", g)
-            if g.nj != nj:
+            if g.per_joint and g.nj != nj:
                 raise ParameterError(f"groups.{g.name}", f"has {g.nj} joints (lower, upper), the layout {nj} "
                                      "(the length of weights.qu)", g)
         kinds = [type(g) for g in groups]
@@ -124,6 +124,9 @@ class Layout:
         object.__setattr__(self, "groups", tuple(sorted(groups, key=lambda g: order[type(g)])))
         nx = 2 * nj if self.state_size is None else self.state_size
         for g in self.groups:
+            if not g.per_joint and self.state_size is not None:
+                raise ParameterError(f"groups.{g.name}", "task-space rows bound the arm's joint angles; a general "
+                                     "linear system's layout (state_size given) takes none", g)
             if g.name in ("position", "velocity") and nx != 2 * nj:
                 raise ParameterError(f"groups.{g.name}", f"bounds the states x[:nu] (position) or x[nu:2 nu] "
                                      f"(velocity) of an x = [q, qd] system, nx = 2 nu; this layout has nx = {nx}, "
@@ -138,6 +141,21 @@ class Layout:
                                  f"the state and the last move) for {nj} inputs, got {self.terminal_size!r}",
                                  self.terminal_size)
         object.__setattr__(self, "terminal_size", int(size))
+        covered = sorted((g.start, g.start + g.count) for g in self.task_groups)
+        for (_, a1), (b0, _) in zip([(0, 0)] + covered, covered, strict=False):
+            if b0 != a1:
+                raise ParameterError("groups.task", "the task groups' constraints (start, start + count) must "
+                                     f"follow each other from 0 without gaps or overlaps, got {covered}", covered)
+
+    @property
+    def task_groups(self) -> tuple[LimitGroup, ...]:
+        """The task-space groups (:class:`~mpcarm.qp.limits.TaskLimit`), in QP order."""
+        return tuple(g for g in self.groups if not g.per_joint)
+
+    @property
+    def task_count(self) -> int:
+        """m: the task-space constraints per stage, over every task group (0 without them)."""
+        return sum(g.count for g in self.task_groups)
 
     @property
     def nj(self) -> int:
@@ -213,6 +231,11 @@ class StageProblem:
         weight); None: computed from ``P_N`` when needed (:meth:`terminal_root`).
     Ad, Bd : numpy.ndarray or None, shapes (N or 1, nx, nx), (N or 1, nx, nj)
         A general linear system's ``A_i``, ``B_i`` (:meth:`linear`); None for the arm's blocks.
+    task_rows : numpy.ndarray or None, shape (N, m, nj)
+        The task groups' rows (:class:`~mpcarm.qp.limits.TaskLimit`): ``task_rows[i] q_{k+i+1} >=
+        task_lower[i]``, m = ``layout.task_count``; given exactly when the layout has task groups.
+    task_lower : numpy.ndarray or None, shape (N, m)
+        Their bounds.
     """
 
     layout: Layout
@@ -232,6 +255,8 @@ class StageProblem:
     P_N_root: np.ndarray | None = None
     Ad: np.ndarray | None = None
     Bd: np.ndarray | None = None
+    task_rows: np.ndarray | None = None
+    task_lower: np.ndarray | None = None
     _markov: tuple[np.ndarray, ...] | None = field(default=None, repr=False)
     _free: tuple[np.ndarray, np.ndarray | None] | None = field(default=None, repr=False)
     _prediction: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
@@ -318,11 +343,29 @@ class StageProblem:
             return StageProblem(layout=self.layout, x0=self.x0, w=self.w, M=self.M[:1], g=self.g[:1],
                                 c=None if self.c is None else self.c[:1], u_prev=self.u_prev, time_invariant=True,
                                 u_ref=self.u_ref, P_N=self.P_N, x_N_ref=self.x_N_ref, P_N_root=self.P_N_root,
-                                Ad=self.Ad[:1], Bd=self.Bd[:1])
+                                Ad=self.Ad[:1], Bd=self.Bd[:1], task_rows=self.task_rows, task_lower=self.task_lower)
         return StageProblem(layout=self.layout, x0=self.x0, w=self.w, E=self.E[:1], phi1=self.phi1[:1],
                             phi2=self.phi2[:1], M=self.M[:1], g=self.g[:1],
                             c=None if self.c is None else self.c[:1], u_prev=self.u_prev, time_invariant=True,
-                            u_ref=self.u_ref, P_N=self.P_N, x_N_ref=self.x_N_ref, P_N_root=self.P_N_root)
+                            u_ref=self.u_ref, P_N=self.P_N, x_N_ref=self.x_N_ref, P_N_root=self.P_N_root,
+                            task_rows=self.task_rows, task_lower=self.task_lower)
+
+    def check_task(self) -> None:
+        """ParameterError unless the task rows are given (shapes, finite) exactly when the layout has task groups."""
+        m = self.layout.task_count
+        if not m:
+            if self.task_rows is not None or self.task_lower is not None:
+                raise ParameterError("task_rows", "the layout has no task groups", self.task_rows)
+            return
+        for name, shape in (("task_rows", (self.N, m, self.nj)), ("task_lower", (self.N, m))):
+            v = getattr(self, name)
+            if v is None:
+                raise ParameterError(name, f"the layout has {m} task constraints; the problem must give {name} "
+                                     f"{shape}", None)
+            if np.shape(v) != shape:
+                raise ParameterError(name, f"must have shape {shape}, got {np.shape(v)}", v)
+            if not np.all(np.isfinite(v)):
+                raise ParameterError(name, "must be finite", v)
 
     def check_terminal(self) -> None:
         """ParameterError unless ``P_N`` is given exactly when the layout has a terminal cost."""

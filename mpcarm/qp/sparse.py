@@ -34,6 +34,28 @@ class SparseBuilder(Builder):
     formulation = "sparse"
     supports_time_varying = True
 
+    def _buffer_offsets(self) -> dict[str, int]:
+        """The model's blocks, then the task rows ``C_i`` (N, m, nj) when the layout has task groups."""
+        off = super()._buffer_offsets()
+        off["T"] = off["end"]
+        off["end"] += self.N * self.m_task * self.nj
+        return off
+
+    def _buffer(self, pb: StageProblem) -> np.ndarray:
+        if not self.m_task:
+            return super()._buffer(pb)
+        return np.concatenate((super()._buffer(pb), pb.task_rows.ravel()))
+
+    def task_rows(self, g: object) -> tuple:
+        # a dense (count x nj) block on the angles e_i[:nj] of each stage, valued by C_i
+        nj, m = self.nj, self.m_task
+        i, c, b = np.meshgrid(np.arange(1, self.N + 1), np.arange(g.count), np.arange(nj), indexing="ij")
+        src = self._off["T"] + m * nj * (i - 1) + nj * (g.start + c) + b
+        return (g.count * (i - 1) + c).ravel(), self._xcol(i, b).ravel(), src.ravel(), 1.0
+
+    def _task_reference(self, pb: StageProblem) -> np.ndarray:
+        return pb.w  # e_q = q - w
+
     def _input_scale(self, layout: Layout) -> float:
         return 1.0 / layout.Ts
 
