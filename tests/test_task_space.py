@@ -13,8 +13,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-
 from closed_loops import run
+
 from mpcarm import ModelError, ParameterError
 from mpcarm.control import MPC
 from mpcarm.control.settings import LimitSettings
@@ -285,7 +285,7 @@ def captured_both():
 
 @pytest.mark.parametrize(("backend", "formulation"), BACKENDS)
 def test_backends_agree_on_task_qps_and_satisfy_kkt(captured_both, backend, formulation):
-    for _, qp, r in captured_both[formulation]:
+    for _, qp, _ in captured_both[formulation]:
         ref = get_backend("qpsolvers:daqp", SolverSettings.tight())
         ref.setup(qp)
         z_ref = ref.solve().x
