@@ -8,7 +8,7 @@ naming the dotted key (``mpc.horizon``) and the file.
 from __future__ import annotations
 
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path as FsPath
 from typing import Any
 
@@ -16,14 +16,17 @@ import numpy as np
 
 from mpcarm import _validate
 from mpcarm.arm.arm import Arm
+from mpcarm.arm.kinematics import POINTS
 from mpcarm.arm.parameters import NJ, ArmParameters
 from mpcarm.control.estimation import DISTURBANCES, NOISE_MAX, EstimatorSettings
 from mpcarm.control.ltv import PREDICTIONS
 from mpcarm.control.settings import GROUPS, SOFT_MODES, LimitSettings, Weights
+from mpcarm.control.task_space import Box, Plane, Sphere, TaskConstraint
 from mpcarm.control.terminal import TERMINALS
 from mpcarm.exceptions import ModelError, MpcarmError, ParameterError, PathError, ProblemFileError
 from mpcarm.model.base import RobotModel
 from mpcarm.model.description import RobotDescription
+from mpcarm.model.urdf_edit import rpy_matrix
 from mpcarm.references import (
     DEFAULT_FRACTION,
     TIME_LAWS,
@@ -140,6 +143,8 @@ class Problem:
     source: str | None = None
     reference: ReferenceSettings = field(default_factory=ReferenceSettings)
     robot: RobotDescription | None = None
+    constraint_keys: tuple[str, ...] = ()
+    """The problem file's key of each task constraint of ``limits.task`` (e.g. ``"constraints.box[0]"``)."""
 
     # -- the arm -----------------------------------------------------------------------
     @property
@@ -598,6 +603,10 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
     if robot is not None:
         _check_joint_limits(limits, robot.base_model, lt)
     lt.finish()
+    point = path.point if robot is None else robot.frame
+    frames = POINTS if robot is None else robot.base_model.frame_names
+    task, keys = _read_constraints(top.table("constraints"), point, frames)
+    limits = replace(limits, task=task)
 
     rt = top.table("reference")
     qdd_max = rt.vector("qdd_max", top.nj, None, scalar_ok=True, positive=True)
@@ -673,7 +682,58 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
         source=source,
         reference=reference,
         robot=robot,
+        constraint_keys=keys,
     )
+
+
+CONSTRAINT_KINDS = ("plane", "sphere", "box")
+"""The tables of ``[constraints]``: ``[[constraints.plane]]``, ``[[constraints.sphere]]``, ``[[constraints.box]]``."""
+
+
+def _read_constraints(ct: _Table, point: str, frames: tuple[str, ...]
+                      ) -> tuple[tuple[TaskConstraint, ...], tuple[str, ...]]:
+    """The task-space constraints of ``[constraints]`` (docs/problem_files.md) and each one's key.
+
+    ``point`` (the path's point or the URDF arm's frame) is the default frame; ``frames`` those the arm has.
+    """
+    out: list[TaskConstraint] = []
+    keys: list[str] = []
+    for kind in CONSTRAINT_KINDS:
+        items = ct.get(kind, [])
+        if not isinstance(items, list) or not all(isinstance(i, dict) for i in items):
+            raise ct.error(kind, f"must be an array of tables [[constraints.{kind}]]")
+        for i, item in enumerate(items):
+            t = _Table(item, ct._k(f"{kind}[{i}]"), ct.src)
+            frame = t.string("point", point)
+            if frame not in frames:
+                raise t.error("point", f"the arm has no frame {frame!r}; its frames are: {', '.join(frames)}")
+            common = dict(margin=t.number("margin", 0.0, lo=0.0), soft=t.boolean("soft", False),
+                          name=t.string("name", f"{kind} {len(out) + 1}"))
+            try:
+                if kind == "plane":
+                    normal = t.vector("normal", 3)
+                    if not np.linalg.norm(normal) > 0:
+                        raise t.error("normal", "must not be zero (a direction)")
+                    if ("offset" in t.data) == ("through" in t.data):
+                        raise t.error("offset", "give the plane's offset (n . p on the plane, n the unit normal) "
+                                      "or a point on it, through = [x, y, z] (one of them)")
+                    through = t.vector("through", 3, None)
+                    c: TaskConstraint = Plane(frame, normal, t.number("offset", 0.0), through, **common)
+                elif kind == "sphere":
+                    c = Sphere(frame, t.vector("centre", 3), t.number("radius", lo=0.0), **common)
+                else:
+                    rpy = t.vector("rpy", 3, None)
+                    c = Box(frame, t.vector("centre", 3), t.vector("half_extents", 3, positive=True),
+                            None if rpy is None else rpy_matrix(rpy), **common)
+            except ParameterError as exc:
+                raise t.error(exc.field.split(".")[-1], exc.message) from exc
+            t.finish()
+            if c.name in (o.name for o in out):
+                raise t.error("name", f"another constraint is named {c.name!r}; names must be unique")
+            out.append(c)
+            keys.append(t.key)
+    ct.finish()
+    return tuple(out), tuple(keys)
 
 
 def _file(t: _Table, name: str, base_dir: FsPath | None) -> FsPath | None:

@@ -53,8 +53,8 @@ from mpcarm.exceptions import ParameterError
 if TYPE_CHECKING:  # pragma: no cover
     from mpcarm.model.base import RobotModel
 
-__all__ = ["Box", "Plane", "Sphere", "TaskConstraint", "check_constraints", "clearances", "constraint_names",
-           "linearised_rows", "min_clearance"]
+__all__ = ["Box", "Plane", "Sphere", "TaskConstraint", "check_constraints", "check_start_and_goal", "clearances",
+           "constraint_names", "linearised_rows", "min_clearance"]
 
 
 def _vec3(field: str, value: object, *, nonzero: bool = False, positive: bool = False) -> np.ndarray:
@@ -380,3 +380,35 @@ def linearised_rows(model: RobotModel, constraints: Sequence[TaskConstraint], Qb
             d[i, j] = dist
             lower[i, j] = c.margin - dist + C[i, j] @ Qbar[i]
     return C, lower, d
+
+
+def check_start_and_goal(model: RobotModel, constraints: Sequence[TaskConstraint], q_start: object,
+                         q_goal: object) -> None:
+    """Refuse a run that cannot keep its hard constraints: its start or its goal violates one.
+
+    A hard constraint whose clearance at the start angles ``q_start`` is below its margin (inside
+    an obstacle, behind a plane, or within the margin, which the first steps cannot restore), or at
+    the goal ``q_goal`` (the path ends where the constraint forbids: the controller could only stop
+    short of it, or penetrate). Soft constraints are not checked: they may start violated.
+
+    Raises
+    ------
+    ParameterError
+        ``field`` the constraint's name (:func:`constraint_names`); the message says which end,
+        the point, the clearance and the margin.
+    """
+    names = constraint_names(constraints)
+    if not constraints:
+        return
+    C = clearances(model, constraints, np.vstack([np.ravel(q_start), np.ravel(q_goal)]))
+    for j, (c, name) in enumerate(zip(constraints, names, strict=True)):
+        if c.soft:
+            continue
+        for k, end in enumerate(("start", "goal")):
+            d = C[k, j]
+            if d < c.margin:
+                where = ("inside it" if c.kind != "plane" else "on its forbidden side") if d < 0 else \
+                    f"within its margin ({c.margin:g} m)"
+                raise ParameterError(name, f"the {end} puts point {c.point} {where}: clearance {d * 1e3:.1f} mm, "
+                                     f"margin {c.margin * 1e3:.1f} mm; the hard {c.kind} cannot be kept (move the "
+                                     f"{end}, or the {c.kind}, or make it soft)", d)

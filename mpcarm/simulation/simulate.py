@@ -14,6 +14,7 @@ import numpy as np
 
 from mpcarm.control.mpc import MPC
 from mpcarm.control.settings import LimitSettings
+from mpcarm.control.task_space import check_start_and_goal, constraint_names
 from mpcarm.exceptions import ParameterError, PathError, SimulationError, SolverNotFound
 from mpcarm.problem import Problem
 from mpcarm.references import JointReference
@@ -381,6 +382,14 @@ def simulate(
             reference = problem.make_reference(ctrl_arm)
         except PathError as exc:  # the problem file's path
             exc.in_problem(problem.source, f"path.segments[{exc.segment}]")
+            raise
+    if problem.limits.task:  # a start or a goal that violates a hard task-space constraint: refused, named
+        try:
+            check_start_and_goal(ctrl.model, problem.limits.task, reference.q[0], reference.q[-1])
+        except ParameterError as exc:
+            names = constraint_names(problem.limits.task)
+            if exc.field in names and len(problem.constraint_keys) == len(names):
+                exc.in_problem(problem.source, problem.constraint_keys[names.index(exc.field)])
             raise
     limits = problem.limits.resolved(problem.limit_model())
     rng = np.random.default_rng(sim.seed)
