@@ -10,18 +10,22 @@ plant's joint trajectory of a closed loop.
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 from closed_loops import run
+from problem_texts import TINY
 
-from mpcarm import ModelError, ParameterError
+from mpcarm import ModelError, ParameterError, ProblemFileError
+from mpcarm.cli import main
 from mpcarm.control import MPC
 from mpcarm.control.settings import LimitSettings
 from mpcarm.control.task_space import (
     Box,
     Plane,
     Sphere,
+    check_start_and_goal,
     clearances,
     constraint_names,
     linearised_rows,
@@ -29,11 +33,14 @@ from mpcarm.control.task_space import (
 )
 from mpcarm.model import PaperArmModel, PinocchioModel
 from mpcarm.model.robots import robot_urdf
+from mpcarm.model.urdf_edit import rpy_matrix
 from mpcarm.problem import load_problem
 from mpcarm.qp import SoftTaskLimit, TaskLimit
+from mpcarm.simulation import simulate
 from mpcarm.solvers import SolverSettings, get_backend
 
 RNG_SEED = 27
+PROBLEMS = Path(__file__).resolve().parents[1] / "problems"
 
 
 def _rotation(rng: np.random.Generator) -> np.ndarray:
@@ -355,7 +362,7 @@ QR_FREE = ["riccati", "daqp", "osqp", "clarabel"]
 
 def _demo(task):
     def make():
-        p = load_problem("problems/paper_demo.toml")
+        p = load_problem(PROBLEMS / "paper_demo.toml")
         return replace(p, limits=replace(p.limits, task=task))
     return make
 
@@ -363,10 +370,139 @@ def _demo(task):
 @pytest.mark.slow
 @pytest.mark.parametrize("solver", QR_FREE)
 def test_closed_loop_keeps_the_tool_above_the_table(solver):
-    model = PaperArmModel(load_problem("problems/paper_demo.toml").controller_arm())
+    model = PaperArmModel(load_problem(PROBLEMS / "paper_demo.toml").controller_arm())
     free = run("paper_demo", _demo(()), solver)
     held = run("paper_demo/table", _demo((TABLE,)), solver)
     assert min_clearance(model, (TABLE,), free.q)["table"] < -5e-3  # the unconstrained run dips below
     assert min_clearance(model, (TABLE,), held.q)["table"] >= -1e-3
     assert np.abs(held.q[-1] - held.q_ref[-1]).max() < 1e-3  # reaches the goal
     assert not any(s.startswith("fallback") for s in held.status)
+
+
+# -- problem files ------------------------------------------------------------------------------------
+CONSTRAINED_TINY = TINY + """
+[[constraints.plane]]
+name = "table"
+normal = [0.0, 0.0, 1.0]
+offset = 0.3
+[[constraints.plane]]
+point = "E"
+normal = [1.0, 0.0, 0.0]
+through = [0.1, 0.0, 0.0]
+soft = true
+margin = 0.01
+[[constraints.sphere]]
+name = "ball"
+centre = [0.2, 0.3, 0.4]
+radius = 0.05
+[[constraints.box]]
+name = "crate"
+point = "P"
+centre = [0.3, -0.3, 0.1]
+half_extents = [0.05, 0.06, 0.07]
+rpy = [0.1, 0.2, 0.3]
+margin = 0.02
+"""
+
+
+def test_problem_file_constraints_are_read(tmp_path):
+    p = tmp_path / "c.toml"
+    p.write_text(CONSTRAINED_TINY)
+    problem = load_problem(p)
+    task = problem.limits.task
+    assert [type(c) for c in task] == [Plane, Plane, Sphere, Box]
+    assert [c.name for c in task] == ["table", "plane 2", "ball", "crate"]
+    assert [c.point for c in task] == [problem.point, "E", problem.point, "P"]
+    assert problem.constraint_keys == ("constraints.plane[0]", "constraints.plane[1]", "constraints.sphere[0]",
+                                       "constraints.box[0]")
+    assert task[1].soft and task[1].margin == 0.01 and task[1].offset == pytest.approx(0.1)
+    assert np.allclose(task[3].rotation, rpy_matrix([0.1, 0.2, 0.3])) and task[3].margin == 0.02
+    assert problem.limits.resolved(problem.limit_model()).task == task  # the limits carry them to the controller
+
+
+@pytest.mark.parametrize(("table", "key", "words"), [
+    ('[[constraints.plane]]\npoint = "tool0"\nnormal = [0, 0, 1]\noffset = 0.0', "constraints.plane[0].point",
+     "no frame 'tool0'"),
+    ("[[constraints.plane]]\noffset = 0.0", "constraints.plane[0].normal", "missing key"),
+    ("[[constraints.plane]]\nnormal = [0, 0, 0]\noffset = 0.0", "constraints.plane[0].normal", "not be zero"),
+    ("[[constraints.plane]]\nnormal = [0, 0, 1]\noffset = 0.0\nthrough = [0, 0, 0]", "constraints.plane[0].offset",
+     "one of them"),
+    ("[[constraints.sphere]]\ncentre = [0, 0, 0]\nradius = -1.0", "constraints.sphere[0].radius", ">= 0"),
+    ("[[constraints.box]]\ncentre = [0, 0, 0]\nhalf_extents = [0.1, 0.0, 0.1]", "constraints.box[0].half_extents",
+     "> 0"),
+    ("[[constraints.box]]\ncentre = [0, 0, 0]\nhalf_extents = [0.1, 0.1, 0.1]\nsize = 3",
+     "constraints.box[0].size", "unknown key"),
+    ("[[constraints.sphere]]\nname = \"a\"\ncentre = [0, 0, 0]\nradius = 0.1\n"
+     "[[constraints.box]]\nname = \"a\"\ncentre = [0, 0, 0]\nhalf_extents = [0.1, 0.1, 0.1]",
+     "constraints.box[0].name", "unique"),
+    ("[[constraints.cylinder]]\ncentre = [0, 0, 0]", "constraints.cylinder", "unknown key"),
+])
+def test_problem_file_constraint_errors_name_the_key(tmp_path, table, key, words):
+    p = tmp_path / "c.toml"
+    p.write_text(TINY + "\n" + table + "\n")
+    with pytest.raises(ProblemFileError) as e:
+        load_problem(p)
+    assert e.value.key == key and words in str(e.value), str(e.value)
+
+
+@pytest.mark.parametrize(("table", "end", "key"), [
+    # a box around the start point T = (0.45, -0.15, 0.45)
+    ('[[constraints.box]]\nname = "crate"\ncentre = [0.45, -0.15, 0.44]\nhalf_extents = [0.05, 0.05, 0.05]',
+     "start", "constraints.box[0]"),
+    # a wall between the start (y = -0.15) and the goal (y = -0.145): y <= -0.1475
+    ('[[constraints.sphere]]\ncentre = [0, 0, 0]\nradius = 0.01\n'
+     '[[constraints.plane]]\nname = "wall"\nnormal = [0, -1, 0]\noffset = 0.1475', "goal", "constraints.plane[0]"),
+])
+def test_start_or_goal_violating_a_hard_constraint_is_refused(tmp_path, capsys, table, end, key):
+    p = tmp_path / "c.toml"
+    p.write_text(TINY + "\n" + table + "\n")
+    problem = load_problem(p)
+    hard = problem.limits.task[problem.constraint_keys.index(key)]
+    name = hard.name
+    with pytest.raises(ParameterError) as e:
+        simulate(problem, solver="daqp")
+    assert e.value.field == name and f"the {end} puts point T" in str(e.value)
+    assert (e.value.problem_file, e.value.problem_key) == (str(p), key)
+    assert main(["run", str(p), "--out", str(tmp_path / "out")]) == 2  # the CLI: one line, exit 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: {p}: {key}: {name}: the {end}"), lines
+    # soft, the same start and goal are the slack's to handle: not refused
+    q = problem.make_reference().q
+    with pytest.raises(ParameterError):
+        check_start_and_goal(_model_of(problem), (hard,), q[0], q[-1])
+    check_start_and_goal(_model_of(problem), (replace(hard, soft=True),), q[0], q[-1])
+
+
+# -- the shipped problems ---------------------------------------------------------------------------
+SHIPPED = ["paper_box", "ur5_shelf"]
+
+
+def _shipped(name, task=None):
+    def make():
+        p = load_problem(PROBLEMS / f"{name}.toml")
+        return p if task is None else replace(p, limits=replace(p.limits, task=task))
+    return make
+
+
+def _model_of(problem):
+    return PaperArmModel(problem.controller_arm()) if problem.robot is None else problem.controller_model()
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_problems_pose_hard_keep_out_boxes(name):
+    p = load_problem(PROBLEMS / f"{name}.toml")
+    assert [type(c) for c in p.limits.task] == [Box] and not p.limits.task[0].soft
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("solver", QR_FREE)
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_problem_keeps_clear_and_reaches_its_goal(name, solver):
+    held = run(name, _shipped(name), solver)
+    free = run(f"{name}/no-constraints", _shipped(name, ()), solver)
+    model, task = _model_of(held.problem), held.problem.limits.task
+    assert min(min_clearance(model, task, held.q).values()) >= -1e-3
+    assert min(min_clearance(model, task, free.q).values()) < -5e-3  # without the box: through it
+    end = np.linalg.norm(model.frame_placement(held.q[-1], held.problem.point)[0]
+                         - model.frame_placement(held.q_ref[-1], held.problem.point)[0])
+    assert end < 1e-4  # the goal reached (m)
