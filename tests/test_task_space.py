@@ -506,3 +506,22 @@ def test_shipped_problem_keeps_clear_and_reaches_its_goal(name, solver):
     end = np.linalg.norm(model.frame_placement(held.q[-1], held.problem.point)[0]
                          - model.frame_placement(held.q_ref[-1], held.problem.point)[0])
     assert end < 1e-4  # the goal reached (m)
+
+
+@pytest.mark.parametrize("options", [{"prediction": "ltv"}, {"formulation": "sparse", "soft_mode": "penalty"}])
+def test_the_rows_hold_with_ltv_predictions_and_the_penalty_mode(options):
+    m, cons = _paper_task()
+    lim = {k: v for k, v in options.items() if k == "soft_mode"}
+    ctrl = MPC(m, horizon=12, Ts=0.01, solver="riccati", strict=True, limits=LimitSettings(task=cons, **lim),
+               **{k: v for k, v in options.items() if k != "soft_mode"})
+    x = np.concatenate([Q0, np.zeros(5)])
+    w = np.tile(Q0 + DQ, (12, 1))
+    for k in range(3):
+        r = ctrl.step(x, w)
+        pb = ctrl.last_problem
+        if k == 0:  # no plan yet: linearised at the step's own angles, every stage
+            assert np.allclose(ctrl.last_task_clearance, clearances(m, cons, np.tile(Q0, (12, 1))))
+        lin = np.einsum("imb,ib->im", pb.task_rows, r.Y) - pb.task_lower
+        assert lin[:, :2].min() >= -1e-7  # the hard rows (table, crate) of the plan
+        x = np.concatenate([r.Y[0], (r.Y[0] - x[:5]) / 0.01])
+    assert pb.time_invariant == (options.get("prediction") != "ltv")
