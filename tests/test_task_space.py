@@ -353,6 +353,9 @@ def test_min_clearance_over_a_trajectory():
     assert list(got) == ["table", "ball", "crate"]
     C = clearances(m, cons, Q)
     assert got["table"] == C[:, 0].min() and got["crate"] == C[:, 2].min()
+    assert min_clearance(m.arm, cons, Q) == got  # the paper's Arm (Problem.controller_model()) as its model
+    for j, c in enumerate(cons):  # the exact clearance of the frame's position
+        assert C[3, j] == c.clearance(m.frame_placement(Q[3], c.point)[0])
 
 
 # -- closed loops -------------------------------------------------------------------------------------

@@ -53,8 +53,8 @@ from mpcarm.exceptions import ParameterError
 if TYPE_CHECKING:  # pragma: no cover
     from mpcarm.model.base import RobotModel
 
-__all__ = ["Box", "Plane", "Sphere", "TaskConstraint", "check_constraints", "check_start_and_goal", "clearances",
-           "constraint_names", "linearised_rows", "min_clearance"]
+__all__ = ["Box", "Plane", "Sphere", "TaskConstraint", "as_model", "check_constraints", "check_start_and_goal",
+           "clearances", "constraint_names", "linearised_rows", "min_clearance"]
 
 
 def _vec3(field: str, value: object, *, nonzero: bool = False, positive: bool = False) -> np.ndarray:
@@ -291,9 +291,32 @@ def check_constraints(model: RobotModel, constraints: Sequence[TaskConstraint]) 
     """
     constraints = tuple(constraints)
     constraint_names(constraints)
+    model = as_model(model)
     for c in constraints:
         model._frame(c.point)
     return constraints
+
+
+def as_model(model: object) -> RobotModel:
+    """``model`` as a :class:`~mpcarm.model.RobotModel` (a model unchanged).
+
+    The paper's :class:`~mpcarm.Arm` (what ``Problem.controller_model()`` gives for it) becomes its
+    :class:`~mpcarm.model.PaperArmModel`.
+
+    Raises
+    ------
+    ParameterError
+        Neither an Arm nor a RobotModel.
+    """
+    from mpcarm.arm.arm import Arm
+    from mpcarm.model.base import RobotModel
+    from mpcarm.model.paper import PaperArmModel
+
+    if isinstance(model, Arm):
+        return PaperArmModel(model)
+    if not isinstance(model, RobotModel):
+        raise ParameterError("model", f"must be a RobotModel or the paper's Arm, got {type(model).__name__}", model)
+    return model
 
 
 def _positions_and_jacobians(model: RobotModel, constraints: Sequence[TaskConstraint], Q: np.ndarray,
@@ -325,13 +348,14 @@ def clearances(model: RobotModel, constraints: Sequence[TaskConstraint], Q: obje
 
     Parameters
     ----------
-    model : RobotModel
-        The arm (its frames).
+    model : RobotModel or Arm
+        The arm (its frames; the paper's Arm is read as its PaperArmModel, :func:`as_model`).
     constraints : sequence of TaskConstraint
         m constraints.
     Q : array_like, shape (T, nj) or (nj,)
         Joint angles (rad).
     """
+    model = as_model(model)
     Q = _trajectory(model, Q)
     P, _ = _positions_and_jacobians(model, constraints, Q, False)
     out = np.empty((len(Q), len(constraints)))
@@ -344,6 +368,7 @@ def min_clearance(model: RobotModel, constraints: Sequence[TaskConstraint], Q: o
     """Each constraint's minimum clearance (m; negative: penetration) over a joint trajectory Q (T, nj).
 
     Keys are :func:`constraint_names`; the margin is not subtracted (the geometry's clearance).
+    ``model`` as in :func:`clearances` (e.g. ``problem.controller_model()``, ``result.q``).
     """
     names = constraint_names(constraints)
     C = clearances(model, constraints, Q)
@@ -366,6 +391,7 @@ def linearised_rows(model: RobotModel, constraints: Sequence[TaskConstraint], Qb
     d : numpy.ndarray, shape (N, m)
         The exact clearances at ``Qbar`` (m).
     """
+    model = as_model(model)
     Qbar = _trajectory(model, Qbar, "Qbar")
     P, J = _positions_and_jacobians(model, constraints, Qbar, True)
     N, m = len(Qbar), len(constraints)
