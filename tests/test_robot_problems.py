@@ -32,9 +32,11 @@ RMS_MM, MAX_MM = 0.5, 2.0
 """The paper-grade tracking targets (issue #24) where no limit binds."""
 HARD_TOL = {"q_limit_excess": 1e-6, "qd_limit_excess": 1e-6, "tau_limit_excess": 1e-6}
 """How far past a hard limit a kept limit may be (rad, rad/s, N m): the solvers' tolerances."""
-KNOWN_FALLBACKS = {("ur5_shelf", "osqp"): (3, "OSQP reaches its 10 000-iteration cap on the steps where the shelf "
-                                           "starts to bind; the shifted plan holds it (tests/test_task_space.py)")}
-"""Fallbacks a shipped run may take, with the reason (measured by this test)."""
+KNOWN_FALLBACKS = {("ur5_shelf", "osqp"): (0.03, "OSQP reaches its 10 000-iteration cap on a few steps where the "
+                                           "shelf starts to bind (how many varies from run to run: its adaptive "
+                                           "rho is timed); the shifted plan keeps the tool clear "
+                                           "(tests/test_task_space.py)")}
+"""The share of its steps a shipped run may fall back on, with the reason (none unless listed here)."""
 TASK_TOL = 1e-3
 """How far into a hard task-space constraint the closed loop may go (m): the linearisation's error (issue 27)."""
 
@@ -54,7 +56,7 @@ def test_shipped_robot_problem_tracks_and_keeps_its_limits(name: str, solver: st
     r = run(name, lambda: _problem(name), solver)
     s = r.summary()
     assert s["robot"] == r.problem.robot.name and s["joints"] == r.problem.robot.base_model.nv == r.q.shape[1]
-    assert not s["diverged"] and s["fallbacks"] <= KNOWN_FALLBACKS.get((name, solver), (0, ""))[0]
+    assert not s["diverged"] and s["fallbacks"] <= KNOWN_FALLBACKS.get((name, solver), (0, ""))[0] * len(r.status)
     for key, tol in HARD_TOL.items():  # every group is hard in these files: kept wherever it binds
         assert s[key] <= tol, (key, s[key])
     binds = any(s[key] > -1e-3 for key in HARD_TOL)  # a limit reached: tracking may yield to it

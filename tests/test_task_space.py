@@ -354,8 +354,11 @@ def test_min_clearance_over_a_trajectory():
     C = clearances(m, cons, Q)
     assert got["table"] == C[:, 0].min() and got["crate"] == C[:, 2].min()
     assert min_clearance(m.arm, cons, Q) == got  # the paper's Arm (Problem.controller_model()) as its model
-    for j, c in enumerate(cons):  # the exact clearance of the frame's position
-        assert C[3, j] == c.clearance(m.frame_placement(Q[3], c.point)[0])
+    Cr, _, _ = linearised_rows(m, cons, Q)
+    for j, c in enumerate(cons):  # against the model's own frame API, one configuration at a time
+        p = m.frame_placement(Q[3], c.point)[0]
+        assert C[3, j] == pytest.approx(c.clearance(p), abs=1e-14)
+        assert np.allclose(Cr[3, j], c.linearise(p)[0] @ m.frame_jacobian(Q[3], c.point)[:3], atol=1e-14)
 
 
 # -- closed loops -------------------------------------------------------------------------------------

@@ -122,6 +122,11 @@ class TaskConstraint:
 
         ``d + n' (p' - p)`` is the signed distance of p' to the tangent plane at the closest point.
         """
+        n, d = self.linearise_many(np.asarray(p, dtype=float).reshape(1, 3))
+        return n[0], float(d[0])
+
+    def linearise_many(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`linearise` at the rows of P (T, 3): the gradients (T, 3) and the distances (T,)."""
         raise NotImplementedError
 
 
@@ -160,9 +165,9 @@ class Plane(TaskConstraint):
                 raise ParameterError("plane.offset", "must be finite (m)", self.offset)
             object.__setattr__(self, "offset", off)
 
-    def linearise(self, p: np.ndarray) -> tuple[np.ndarray, float]:
-        """``(n, d)``: the unit normal and ``n . p - offset``."""
-        return self.normal, float(self.normal @ p - self.offset)
+    def linearise_many(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The unit normal at every point, and ``n . p - offset``."""
+        return np.broadcast_to(self.normal, P.shape).copy(), P @ self.normal - self.offset
 
 
 @dataclass(frozen=True, eq=False)
@@ -189,11 +194,13 @@ class Sphere(TaskConstraint):
             raise ParameterError("sphere.radius", "must be finite (m)", self.radius)
         object.__setattr__(self, "radius", r)
 
-    def linearise(self, p: np.ndarray) -> tuple[np.ndarray, float]:
-        """``(n, d)``: the direction from the centre to p (``+z`` at the centre) and ``|p - c| - radius``."""
-        v = np.asarray(p, dtype=float) - self.centre
-        r = float(np.linalg.norm(v))
-        n = v / r if r > 0 else np.array([0.0, 0.0, 1.0])  # (at the centre every direction is a gradient)
+    def linearise_many(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The directions from the centre to the points (``+z`` at the centre) and ``|p - c| - radius``."""
+        v = P - self.centre
+        r = np.sqrt(np.einsum("ij,ij->i", v, v))
+        n = np.zeros_like(v)
+        n[:, 2] = 1.0  # (at the centre every direction is a gradient)
+        np.divide(v, r[:, None], out=n, where=r[:, None] > 0)
         return n, r - self.radius
 
 
@@ -236,27 +243,27 @@ class Box(TaskConstraint):
             R.flags.writeable = False
             object.__setattr__(self, "rotation", R)
 
-    def linearise(self, p: np.ndarray) -> tuple[np.ndarray, float]:
-        """``(n, d)``: the signed distance's gradient and value.
+    def linearise_many(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The signed distance's gradients and values.
 
         Outside, the direction from the closest surface point to p and the distance; inside (or on
         the surface), the nearest face's outward normal and minus the distance to that face.
         """
-        v = np.asarray(p, dtype=float) - self.centre
+        v = P - self.centre
         R = self.rotation
-        d = v if R is None else R.T @ v  # the point in the box's axes
+        d = v if R is None else v @ R  # the points in the box's axes
         h = self.half_extents
         q = np.abs(d) - h
-        if np.any(q > 0):  # outside: from the closest surface point to p
-            out = d - np.clip(d, -h, h)
-            dist = float(np.linalg.norm(out))
-            n = out / dist
-        else:  # inside (or on the surface): the nearest face's normal, minus the distance to it
-            k = int(np.argmax(q))
-            dist = float(q[k])
-            n = np.zeros(3)
-            n[k] = 1.0 if d[k] >= 0 else -1.0
-        return (n if R is None else R @ n), dist
+        out = d - np.clip(d, -h, h)  # from the closest surface point (zero inside)
+        dist_out = np.sqrt(np.einsum("ij,ij->i", out, out))
+        outside = np.any(q > 0, axis=1)
+        k = np.argmax(q, axis=1)  # inside: the nearest face
+        rows = np.arange(len(P))
+        n = np.zeros_like(d)
+        n[rows, k] = np.where(d[rows, k] >= 0, 1.0, -1.0)
+        np.divide(out, dist_out[:, None], out=n, where=outside[:, None])
+        dist = np.where(outside, dist_out, q[rows, k])
+        return (n if R is None else n @ R.T), dist
 
 
 # -- lists of constraints on a model ---------------------------------------------------------
@@ -322,8 +329,17 @@ def as_model(model: object) -> RobotModel:
 def _positions_and_jacobians(model: RobotModel, constraints: Sequence[TaskConstraint], Q: np.ndarray,
                              jacobians: bool) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """Per frame of the constraints: its positions (T, 3) along Q (T, nj) and, if asked, its Jacobians (T, 3, nj)."""
+    from mpcarm.model.paper import PaperArmModel
+
     P: dict[str, np.ndarray] = {}
     J: dict[str, np.ndarray] = {}
+    if isinstance(model, PaperArmModel):  # the paper's arm: its batched kinematics, every stage at once
+        for frame in dict.fromkeys(c.point for c in constraints):
+            model._frame(frame)
+            P[frame] = model.arm.fk(Q, point=frame, s=model.stroke)[:, :3, 3]
+            if jacobians:  # (Arm.jacobian's rows 0-2 are frame_jacobian's linear rows)
+                J[frame] = model.arm.jacobian(Q, point=frame, s=model.stroke)[:, :3, :]
+        return P, J
     for frame in dict.fromkeys(c.point for c in constraints):
         P[frame] = np.array([model.frame_placement(q, frame)[0] for q in Q]).reshape(len(Q), 3)
         if jacobians:
@@ -360,7 +376,7 @@ def clearances(model: RobotModel, constraints: Sequence[TaskConstraint], Q: obje
     P, _ = _positions_and_jacobians(model, constraints, Q, False)
     out = np.empty((len(Q), len(constraints)))
     for j, c in enumerate(constraints):
-        out[:, j] = [c.clearance(p) for p in P[c.point]]
+        out[:, j] = c.linearise_many(P[c.point])[1]
     return out
 
 
@@ -399,12 +415,10 @@ def linearised_rows(model: RobotModel, constraints: Sequence[TaskConstraint], Qb
     lower = np.empty((N, m))
     d = np.empty((N, m))
     for j, c in enumerate(constraints):
-        Pj, Jj = P[c.point], J[c.point]
-        for i in range(N):
-            n, dist = c.linearise(Pj[i])
-            C[i, j] = n @ Jj[i]
-            d[i, j] = dist
-            lower[i, j] = c.margin - dist + C[i, j] @ Qbar[i]
+        n, dist = c.linearise_many(P[c.point])
+        C[:, j] = np.einsum("ia,iab->ib", n, J[c.point])
+        d[:, j] = dist
+        lower[:, j] = c.margin - dist + np.einsum("ib,ib->i", C[:, j], Qbar)
     return C, lower, d
 
 
