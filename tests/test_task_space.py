@@ -19,7 +19,7 @@ from problem_texts import TINY
 
 from mpcarm import ModelError, ParameterError, ProblemFileError
 from mpcarm.cli import main
-from mpcarm.control import MPC
+from mpcarm.control import MPC, _kernel
 from mpcarm.control.settings import LimitSettings
 from mpcarm.control.task_space import (
     Box,
@@ -35,7 +35,7 @@ from mpcarm.model import PaperArmModel, PinocchioModel
 from mpcarm.model.robots import robot_urdf
 from mpcarm.model.urdf_edit import rpy_matrix
 from mpcarm.problem import load_problem
-from mpcarm.qp import SoftTaskLimit, TaskLimit
+from mpcarm.qp import Layout, SoftTaskLimit, StageProblem, TaskLimit, make_builder
 from mpcarm.simulation import simulate
 from mpcarm.solvers import SolverSettings, get_backend
 
@@ -281,8 +281,8 @@ def test_task_rows_read_C_q_against_the_stage_dynamics(formulation):
             assert np.allclose(got, want, atol=1e-9)
 
 
-BACKENDS = [("daqp", "condensed"), ("daqp", "sparse"), ("osqp", "sparse"), ("clarabel", "condensed"),
-            ("clarabel", "sparse"), ("riccati", "sparse"), ("qpsolvers:daqp", "condensed"), ("cvxpy", "sparse")]
+BACKENDS = [(b, f) for b in ("daqp", "osqp", "clarabel", "qpsolvers:daqp", "qpsolvers:piqp", "cvxpy")
+            for f in ("condensed", "sparse")] + [("riccati", "sparse")]
 
 
 @pytest.fixture(scope="module")
@@ -531,3 +531,36 @@ def test_the_rows_hold_with_ltv_predictions_and_the_penalty_mode(options):
         assert lin[:, :2].min() >= -1e-7  # the hard rows (table, crate) of the plan
         x = np.concatenate([r.Y[0], (r.Y[0] - x[:5]) / 0.01])
     assert pb.time_invariant == (options.get("prediction") != "ltv")
+
+
+def test_condensed_and_sparse_plan_the_same_steps(captured_both):
+    for (_, _, rc), (_, _, rs) in zip(captured_both["condensed"], captured_both["sparse"], strict=True):
+        assert np.allclose(rc.U, rs.U, atol=1e-6 * max(1.0, np.abs(rc.U).max()))
+
+
+def test_layout_and_problem_refuse_bad_task_groups():
+    qy, qu = np.ones(5), np.full(5, 0.01)
+    with pytest.raises(ParameterError) as e:  # the groups' constraints must follow each other from 0
+        Layout(5, 0.01, qy, qu, (TaskLimit.of(2, 0), SoftTaskLimit.of(1, 3, soft=True)))
+    assert e.value.field == "groups.task"
+    with pytest.raises(ParameterError) as e:  # a general linear system has no joint angles to bound
+        Layout(5, 0.01, np.ones(2), np.ones(1), (TaskLimit.of(1),), state_size=2)
+    assert e.value.field == "groups.task"
+    with pytest.raises(ParameterError) as e:
+        TaskLimit.of(0)
+    assert e.value.field == "task.count"
+    lay = Layout(5, 0.01, qy, qu, (TaskLimit.of(2, 0),))
+    assert lay.task_count == 2 and lay.task_groups[0].count == 2
+    m = PaperArmModel()
+    x = np.concatenate([Q0, np.zeros(5)])
+    M, N_, g = m.terms(Q0, np.zeros(5))
+    E, p1, p2 = _kernel.zoh_blocks(-np.linalg.solve(M, N_), 0.01)
+    pb = StageProblem.frozen(lay, x, np.tile(Q0, (5, 1)), E, p1, p2, M, g)
+    builder = make_builder("sparse", lay)
+    with pytest.raises(ParameterError) as e:
+        builder.update(pb)  # the layout's task groups need the step's rows
+    assert e.value.field == "task_rows"
+    pb.task_rows, pb.task_lower = np.zeros((5, 2, 5)), np.zeros((5, 3))
+    with pytest.raises(ParameterError) as e:
+        builder.update(pb)
+    assert e.value.field == "task_lower" and "(5, 2)" in str(e.value)
