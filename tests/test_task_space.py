@@ -25,6 +25,7 @@ from mpcarm.control.task_space import (
     Box,
     Plane,
     Sphere,
+    binding,
     check_start_and_goal,
     clearances,
     constraint_names,
@@ -509,6 +510,8 @@ def test_shipped_problem_keeps_clear_and_reaches_its_goal(name, solver):
     model, task = _model_of(held.problem), held.problem.limits.task
     assert min(min_clearance(model, task, held.q).values()) >= -1e-3
     assert min(min_clearance(model, task, free.q).values()) < -5e-3  # without the box: through it
+    bound = binding(model, task, held.q)[:, 0]  # it binds for a stretch of the run, and not at the start or end
+    assert 0 < bound.sum() < len(bound) and not bound[0] and not bound[-1]
     end = np.linalg.norm(model.frame_placement(held.q[-1], held.problem.point)[0]
                          - model.frame_placement(held.q_ref[-1], held.problem.point)[0])
     assert end < 1e-4  # the goal reached (m)

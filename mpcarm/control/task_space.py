@@ -53,8 +53,8 @@ from mpcarm.exceptions import ParameterError
 if TYPE_CHECKING:  # pragma: no cover
     from mpcarm.model.base import RobotModel
 
-__all__ = ["Box", "Plane", "Sphere", "TaskConstraint", "as_model", "check_constraints", "check_start_and_goal",
-           "clearances", "constraint_names", "linearised_rows", "min_clearance"]
+__all__ = ["Box", "Plane", "Sphere", "TaskConstraint", "as_model", "binding", "check_constraints",
+           "check_start_and_goal", "clearances", "constraint_names", "linearised_rows", "min_clearance"]
 
 
 def _vec3(field: str, value: object, *, nonzero: bool = False, positive: bool = False) -> np.ndarray:
@@ -389,6 +389,17 @@ def min_clearance(model: RobotModel, constraints: Sequence[TaskConstraint], Q: o
     names = constraint_names(constraints)
     C = clearances(model, constraints, Q)
     return {n: float(C[:, j].min()) if len(C) else float("nan") for j, n in enumerate(names)}
+
+
+def binding(model: RobotModel, constraints: Sequence[TaskConstraint], Q: object, tol: float = 1e-3) -> np.ndarray:
+    """Where each constraint binds along a joint trajectory Q (T, nj): clearance <= margin + tol, shape (T, m).
+
+    ``tol`` (m, >= 0): how close to its margin a clearance counts as binding (the closed loop keeps
+    the linearised rows, so the exact clearance sits within the linearisation's error of the margin).
+    """
+    tol = _validate.number("tol", tol, lower=0.0)
+    margins = np.array([c.margin for c in constraints], dtype=float)
+    return clearances(model, constraints, Q) <= margins + tol
 
 
 def linearised_rows(model: RobotModel, constraints: Sequence[TaskConstraint], Qbar: object
