@@ -618,6 +618,8 @@ def problem_from_dict(data: dict[str, Any], source: str | None = None, base_dir:
     for key in ("gate", "release"):  # probabilities in (0, 1] (EstimatorSettings checks the upper end)
         if et.get(key, None) is not None:
             est_kw[key] = et.number(key, lo=0.0, strict_lo=True)
+    if et.get("offset_tol", None) is not None:  # m, the materiality test (0: off)
+        est_kw["offset_tol"] = et.number("offset_tol", lo=0.0)
     et.finish()
 
     st = top.table("simulation")

@@ -59,8 +59,9 @@ class Grid:
     """Noise seeds on a constrained solver's path (its runs take far longer)."""
     own_payload: tuple[str, ...] = ("paper_demo_payload",)
     """Problems run at their file's own payload only."""
-    small: tuple[tuple[float, float], ...] = ((0.05, 1.0), (0.005, 1.0), (0.0, 0.95), (0.0, 0.995), (0.0, 0.998),
-                                              (0.0, 0.999), (0.0, 1.002), (0.0, 1.05))
+    small: tuple[tuple[float, float], ...] = ((0.05, 1.0), (0.005, 1.0), (0.0, 0.95), (0.0, 0.995), (0.0, 0.9965),
+                                              (0.0, 0.997), (0.0, 0.998), (0.0, 0.9983), (0.0, 0.999), (0.0, 1.002),
+                                              (0.0, 1.003), (0.0, 1.05))
     """Small disturbances, ``(payload, mass scale)``, run without noise on ``small_problems``: the members
     near the estimator gate's threshold (reported apart from the class grid)."""
     small_problems: tuple[str, ...] = ("paper_demo", "limits_fast_move")
@@ -302,9 +303,10 @@ def write_report(out: Path, grid: Grid) -> Path:
         after_small = [p for p in small if _f(p["on"], "after_motion_mm") <= AFTER_TARGET_MM]
         md += ["", "## Small disturbances", "",
                "Members outside the grid above with a small disturbance, without noise, near the threshold of the "
-               "estimator's gate (`mpcarm/control/estimation.py`, \"The gate\"): below it the estimator plans from "
-               "the measurement, as without it, and the two runs are the same (*same*: equal max and RMS); above it "
-               f"the disturbance is compensated. on <= off held in {len(held_small)} of {len(small)}; after-motion "
+               "estimator's gate and its materiality test (`mpcarm/control/estimation.py`, \"The gate\"; "
+               "`offset_tol`): below them the estimator plans from the measurement, as without it, and the two runs "
+               "are the same (*same*: equal max and RMS); above them the disturbance is compensated. "
+               f"on <= off held in {len(held_small)} of {len(small)}; after-motion "
                f"offset at most {AFTER_TARGET_MM:g} mm with the estimator in {len(after_small)} of {len(small)}.", "",
                "| problem | payload (kg) | mass scale | max on (mm) | max off (mm) | on - off (mm) | after on (mm) "
                "| after off (mm) | same |", "|" + "---|" * 9]

@@ -108,3 +108,51 @@ def test_the_fast_move_without_a_disturbance_is_the_estimator_off_run() -> None:
     the estimator's worst error was larger there by the remainder of its within-step prediction."""
     on, off = (_run("limits_fast_move", 0.0, 1.0, 0.0, est) for est in ("on", "off"))
     assert on["cartesian_max_mm"] == off["cartesian_max_mm"] and on["cartesian_rms_mm"] == off["cartesian_rms_mm"]
+
+
+def test_the_static_offset_is_the_rest_state_of_the_lq_law_that_ignores_the_disturbance() -> None:
+    """:func:`static_offset` against the closed loop run to rest, its gain from SciPy's DARE."""
+    import scipy.linalg
+
+    from mpcarm.control import _kernel
+    from mpcarm.control.estimation import static_offset
+    from mpcarm.model import PaperArmModel
+
+    model, Ts = PaperArmModel(), 0.01
+    q, qy, qu = np.array([0.3, 0.8, -0.6, 0.4, 0.2]), np.full(5, 30.0), np.full(5, 0.05)
+    M, N, _ = model.terms(q, np.zeros(5))
+    E, phi1, phi2 = _kernel.zoh_blocks(-np.linalg.solve(M, N), Ts)
+    A, B = _kernel.model_matrices(E, phi1, phi2)
+    Q = np.zeros((10, 10))
+    Q[:5, :5] = np.diag(qy**2)
+    R = np.diag(qu**2)
+    P = scipy.linalg.solve_discrete_are(A, B, Q + 1e-9 * 900 * np.eye(10), R)
+    K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+    d = np.array([0.02, -0.05, 0.01, 0.03, -0.01])
+    x = np.zeros(10)
+    for _ in range(20000):
+        x = A @ x + B @ (-K @ x + d)
+    np.testing.assert_allclose(static_offset(E, phi1, phi2, qy, qu, d), x, rtol=1e-6, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_a_disturbance_below_the_offset_tolerance_is_left_as_the_estimator_off_run_leaves_it() -> None:
+    """limits_fast_move without noise, plant masses x0.998: the mass error is significant but its offset is
+    below ``offset_tol``. Without the materiality test the compensated run lost to the estimator-off run
+    here (the small error's own offset happened to cancel part of the nominal controller's worst error)."""
+    on, off = (_run("limits_fast_move", 0.0, 0.998, 0.0, est) for est in ("on", "off"))
+    assert on["cartesian_max_mm"] == off["cartesian_max_mm"] and on["cartesian_rms_mm"] == off["cartesian_rms_mm"]
+    assert on["after_motion_mm"] <= AFTER_TARGET_MM
+
+
+def test_the_materiality_tests_frame_must_be_one_of_the_models() -> None:
+    from mpcarm import Arm
+    from mpcarm.control.estimation import EstimatorSettings
+    from mpcarm.control.mpc import MPC
+    from mpcarm.exceptions import ParameterError
+
+    with pytest.raises(ParameterError, match="estimator.frame.*'Q' is not a frame") as err:
+        MPC(Arm.default(), estimator=EstimatorSettings(frame="Q"))
+    assert isinstance(err.value, ValueError)
+    with pytest.raises(ParameterError, match="offset_tol"):
+        EstimatorSettings(offset_tol=-1.0)

@@ -179,7 +179,7 @@ from scipy.linalg import lapack
 
 from mpcarm import _validate
 from mpcarm.control import _kernel
-from mpcarm.control.terminal import dare
+from mpcarm.control.terminal import Q_REGULARISATION, dare
 from mpcarm.exceptions import ParameterError
 
 DISTURBANCES = ("input", "output", "none")
@@ -193,6 +193,10 @@ GATE = 1e-9
 
 RELEASE = 0.5
 """Default ``EstimatorSettings.release``: the release threshold is the statistic's median."""
+
+OFFSET_TOL = 4e-5
+"""Default ``EstimatorSettings.offset_tol`` (m): an input disturbance whose static offset of the
+controlled point, left uncompensated, is smaller is not used (module docstring, "The gate")."""
 
 DISTURBANCE_SCALE = 1e-2
 """``s_d`` (rad/s^2) of the default random walk of the input disturbance, ``s_d^2 Ts / noise_qd``
@@ -264,6 +268,17 @@ class EstimatorSettings:
         controller plans from the measurement again) when its statistic falls below the chi-square
         quantile of this upper-tail probability, or of ``gate`` when that is larger (the release
         threshold is at most the engage one). The default, 0.5, is the median.
+    offset_tol : float
+        The materiality test of the input disturbance (module docstring, "The gate"), in m, >= 0:
+        a significant disturbance is used only once the static offset it would leave in the
+        controlled point (``frame``) if the controller ignored it (:func:`static_offset`) reaches
+        ``offset_tol``; then it stays in use until the significance test releases it. 0, or no
+        ``frame``, skips the test. The default, 0.04 mm, is below the 0.05 mm after-motion offset
+        the estimator is held to.
+    frame : str or None
+        The controlled point of the materiality test, a frame of the controller's model
+        (:attr:`mpcarm.model.RobotModel.frame_names`). :func:`mpcarm.simulation.simulate` sets the
+        problem's point when it is None.
     """
 
     disturbance: str = "input"
@@ -276,6 +291,8 @@ class EstimatorSettings:
     initial_d: float = 10.0
     gate: float = GATE
     release: float = RELEASE
+    offset_tol: float = OFFSET_TOL
+    frame: str | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.disturbance, str) or self.disturbance not in DISTURBANCES:
@@ -303,6 +320,41 @@ class EstimatorSettings:
             raise ParameterError("release", f"must be a probability in (0, 1], got {self.release!r}", self.release)
         object.__setattr__(self, "gate", gate)
         object.__setattr__(self, "release", release)
+        object.__setattr__(self, "offset_tol", _validate.number("offset_tol", self.offset_tol, lower=0.0))
+        if self.frame is not None and not isinstance(self.frame, str):
+            raise ParameterError("frame", f"must be a frame name (str) or None, got {self.frame!r}", self.frame)
+
+
+def static_offset(E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray, qy: np.ndarray, qu: np.ndarray,
+                  d: np.ndarray) -> np.ndarray:
+    """The steady state (nx,) a constant input disturbance d leaves under the controller that ignores it.
+
+    The controller is the infinite-horizon LQ law of the frozen model (16) with the criterion's
+    weights, ``u = -K x`` with ``K = (R + B'PB)^-1 B'PA``, ``P`` of :func:`~mpcarm.control.terminal.dare`
+    (``Q = diag(qy^2)`` on the angles, ``R = diag(qu^2)``): the MPC's unconstrained law when it
+    has the DARE terminal cost, and close to it with a horizon that settles. The plant
+    ``x+ = A x + B (u + d)`` then rests at ``x = (I - A + B K)^-1 B d``: the angles' offset
+    ``x[:nj]`` (rad) and no speed.
+
+    Parameters
+    ----------
+    E, phi1, phi2 : numpy.ndarray, shape (nj, nj)
+        Blocks of the model (16): ``A = [[I, Phi1], [0, E]]``, ``B = [[Phi2], [Phi1]]``.
+    qy, qu : numpy.ndarray, shape (nj,)
+        Square-root weights of the criterion (18).
+    d : numpy.ndarray, shape (nj,)
+        The input disturbance (rad/s^2, in the units of u).
+    """
+    nj = len(qy)
+    A, B = _kernel.model_matrices(E, phi1, phi2)
+    Q = np.zeros((2 * nj, 2 * nj))
+    Q[:nj, :nj] = np.diag(qy**2)
+    Q[np.diag_indices(2 * nj)] += Q_REGULARISATION * max(float(np.max(qy**2)), 1.0)
+    R = np.diag(qu**2)
+    P = dare(A, B, Q, R)
+    BtP = B.T @ P
+    K = np.linalg.solve(R + BtP @ B, BtP @ A)
+    return np.linalg.solve(np.eye(2 * nj) - A + B @ K, B @ d)
 
 
 def step_model(M: np.ndarray, N: np.ndarray, Ts: float) -> tuple[np.ndarray, np.ndarray]:

@@ -34,7 +34,7 @@ from mpcarm.arm.arm import Arm
 from mpcarm.control import _kernel, safeguard, soft
 from mpcarm.control import terminal as terminal_mod
 from mpcarm.control.constraints import limit_groups
-from mpcarm.control.estimation import EstimatorSettings, KalmanEstimator
+from mpcarm.control.estimation import EstimatorSettings, KalmanEstimator, static_offset
 from mpcarm.control.ltv import check_prediction, model_stage_models, stage_models
 from mpcarm.control.safeguard import FALLBACK_CLIPPED, FALLBACK_SHIFTED, Kind, Rejection
 from mpcarm.control.settings import LimitSettings, Weights
@@ -332,6 +332,9 @@ class MPC:
         if estimator is not None and not isinstance(estimator, EstimatorSettings):
             raise ParameterError("estimator", f"must be an EstimatorSettings or None, got {type(estimator).__name__}",
                                  estimator)
+        if estimator is not None and estimator.frame is not None and estimator.frame not in model.frame_names:
+            raise ParameterError("estimator.frame", f"{estimator.frame!r} is not a frame of the controller's model; "
+                                 f"its frames are: {', '.join(model.frame_names)}", estimator.frame)
         self.estimator_settings = estimator
         terminal = check_terminal(terminal)
         if terminal == "auto":
@@ -403,6 +406,10 @@ class MPC:
                           else KalmanEstimator(self.Ts, self.estimator_settings))
         self.d_hat: np.ndarray | None = None
         self.input_shift: np.ndarray | None = None
+        self.disturbance_offset: float | None = None
+        """The static offset (m) of the controlled point the estimated disturbance would leave if ignored
+        (:meth:`_material`; None before the significance test first engaged or without the test)."""
+        self._disturbance_material = False
         self._zero_shift = np.zeros(self.nj)
         if self.layout.terminal_cost:  # (with r_du: the plain weight until the rate limit is tight)
             self._terminal = TerminalWeight(self.weights.qy, self.weights.qu, self._r_du, self._terminal_tol,
@@ -561,6 +568,26 @@ class MPC:
         return twin
 
     # -- the step ------------------------------------------------------------------------
+    def _material(self, x: np.ndarray, d: np.ndarray, E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray) -> bool:
+        """The estimator's materiality test (:class:`~mpcarm.control.estimation.EstimatorSettings` ``offset_tol``).
+
+        Called while the significance test has the input disturbance engaged: True once the static
+        offset of the controlled point that ``d`` would leave under the controller that ignores it
+        (:func:`~mpcarm.control.estimation.static_offset`, through the frame's Jacobian at the
+        measured angles) reaches ``offset_tol``; it then stays True until the significance test
+        releases the disturbance. True at once for the other disturbance models, ``offset_tol = 0``
+        or no frame.
+        """
+        s = self.estimator_settings
+        if self._disturbance_material or s.disturbance != "input" or s.offset_tol == 0.0 or s.frame is None:
+            return True
+        nj = self.nj
+        xs = static_offset(E, phi1, phi2, self.weights.qy, self.weights.qu, d)
+        J = self.model.frame_jacobian(x[:nj], s.frame)[:3]
+        self.disturbance_offset = float(np.linalg.norm(J @ xs[:nj]))
+        self._disturbance_material = self.disturbance_offset >= s.offset_tol
+        return self._disturbance_material
+
     def problem(self, x: np.ndarray, w: np.ndarray) -> StageProblem:
         """The stage-wise problem of a step at state x (nx,) with references w (N, nj): eq. (11), (13)-(16)."""
         nj = self.nj
@@ -583,8 +610,10 @@ class MPC:
         if self.estimator is not None:  # plan from the estimate (the model at the measured state)
             x_hat, d, g_hat = self.estimator.correct_step(x, E, phi1, phi2, M, g, K=K)  # tau = M v + (g - M d)
             self.d_hat = d  # (a read-only view of this step's estimate)
-            if self.estimator.engaged:  # (else the measurement, as without the estimator: its gate)
-                x, g_plan = x_hat, g_hat
+            if not self.estimator.engaged:  # released (or not yet engaged): the materiality test starts again
+                self._disturbance_material = False
+            if self.estimator.engaged and self._material(x, d, E, phi1, phi2):  # (else the measurement, as
+                x, g_plan = x_hat, g_hat                                          # without the estimator)
                 if self.estimator_settings.disturbance == "input":
                     shift = d  # plan in v = u + d (the class docstring)
                 elif self.estimator_settings.disturbance == "output":
@@ -905,7 +934,8 @@ def _exercise(c: MPC, x: np.ndarray, w: np.ndarray) -> None:
     if est is not None and not est.engaged:  # the gate closed: the steps with the estimate engaged
         thresholds = est.engage_threshold, est.release_threshold
         est.engage_threshold = est.release_threshold = -np.inf
-        for _ in range(2):
+        for i in range(3):  # the materiality test's (its DARE); then the plan from the estimate, twice
+            c._disturbance_material = i > 0
             c.step(x, w)
         est.engage_threshold, est.release_threshold = thresholds
     if c._hard is not None:  # the exact soft mode's hard version, as if every soft solve bent a limit

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import platform
@@ -12,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from mpcarm.control.estimation import EstimatorSettings
 from mpcarm.control.mpc import MPC
 from mpcarm.control.settings import LimitSettings
 from mpcarm.exceptions import ParameterError, PathError, SimulationError, SolverNotFound
@@ -313,6 +315,13 @@ class SimulationResult:
         return npz, summ
 
 
+def _with_frame(estimator: EstimatorSettings | None, point: str) -> EstimatorSettings | None:
+    """The estimator's settings with the problem's controlled point for its materiality test, unless they name one."""
+    if estimator is None or estimator.frame is not None:
+        return estimator
+    return dataclasses.replace(estimator, frame=point)
+
+
 def simulate(
     problem: Problem,
     solver: str | None = None,
@@ -370,7 +379,8 @@ def simulate(
         ctrl = MPC(ctrl_arm, horizon=horizon, Ts=problem.Ts, weights=problem.weights, solver=solver,
                    formulation=problem.formulation if formulation is None else formulation, limits=problem.limits,
                    settings=settings, time_budget=problem.time_budget, strict=strict, warm_start=warm_start,
-                   terminal=problem.terminal, estimator=problem.estimator, prediction=problem.prediction)
+                   terminal=problem.terminal, estimator=_with_frame(problem.estimator, problem.point),
+                   prediction=problem.prediction)
     except SolverNotFound as exc:  # the problem file's solver: name the file, as its schema errors do
         if solver_of_file:
             exc.in_problem(problem.source, "mpc.solver")
