@@ -75,6 +75,8 @@ VIEW_FILE = "view.html"
 FPS = 30
 """Frames per second of the page's animation (the run is sampled at this rate)."""
 
+GRID_SPAN = 4.0
+"""The floor grid's width in scene radii (:meth:`ViewScene.look_at`)."""
 FOV_DEG = 75.0
 """meshcat's camera: its vertical field of view (degrees)."""
 
@@ -331,6 +333,10 @@ class ViewScene:
         d = d / np.linalg.norm(d)
         dist = margin * radius / math.sin(math.radians(FOV_DEG) / 2.0)
         self.camera = Camera(target=target, eye=target + dist * d)
+        # meshcat's floor grid is 20 m wide in 0.5 m cells; seen from here its far lines merge into a
+        # grey band at the horizon. Scaled to the scene it is a floor of GRID_SPAN radii.
+        scale = min(1.0, GRID_SPAN * radius / 20.0)
+        self.visualizer["/Grid"].set_property("scale", [scale, scale, scale])
         return self.camera
 
     # -- the page --------------------------------------------------------------------------------
@@ -429,6 +435,18 @@ _PLAYER_JS = r"""
     });
   }
 
+  // meshcat merges the geometries of a COLLADA file into one mesh with a group and a material each; a
+  // geometry that has several materials itself brings an array of them, which three.js does not draw
+  // (those parts of the UR5's links were missing). Such a geometry gets its first material.
+  function singleMaterials(path) {
+    var node = viewer.scene_tree.find(path.split("/").filter(function (s) { return s.length > 0; }));
+    if (!node || !node.object) return;
+    node.object.traverse(function (o) {
+      if (o.isMesh && Array.isArray(o.material))
+        o.material = o.material.map(function (m) { return Array.isArray(m) ? m[0] : m; });
+    });
+  }
+
   function decode64(text) {
     if (typeof Uint8Array.fromBase64 === "function") return Uint8Array.fromBase64(text);  // native, where there
     var bin = atob(text), n = bin.length, out = new Uint8Array(n);
@@ -486,6 +504,7 @@ _PLAYER_JS = r"""
     viewer.handle_command = function (cmd) {
       if (cmd.type === "set_object") resolveMeshes(cmd.object, meshes);
       base(cmd);
+      if (cmd.type === "set_object") singleMaterials(cmd.path);
     };
     for (var i = 1 + meshes.length; i < chunks.length; i++) viewer.handle_command_bytearray(chunks[i]);
     state.ms.scene = performance.now();
