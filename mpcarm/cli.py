@@ -1,15 +1,18 @@
 """Command line of mpcarm: ``mpcarm run PROBLEM``, ``mpcarm view RESULT_DIR``.
 
 ``mpcarm run PROBLEM [--solver S] [--formulation F] [--horizon N] [--out DIR] [--format png,svg,pdf] [--force]
-[--no-view] [--debug]`` loads a problem file (:func:`mpcarm.problem.load_problem`), runs the closed loop
-(:func:`mpcarm.simulation.simulate`), prints a summary table and writes ``result.npz``,
+[--no-view] [--report] [--debug]`` loads a problem file (:func:`mpcarm.problem.load_problem`), runs the
+closed loop (:func:`mpcarm.simulation.simulate`), prints a summary table and writes ``result.npz``,
 ``summary.json``, ``fig6.png`` (and ``fig6.svg``, ``fig6.pdf`` with ``--format``) and ``view.html``
 (the motion in 3-D, :mod:`mpcarm.report.view`; not with ``--no-view``) into ``DIR`` (default
 ``runs/<problem name>``). Without meshcat (the ``view`` extra) the run writes no ``view.html`` and
-says so in one warning line.
+says so in one warning line. ``--report`` also writes ``report.html``: the summary table, Fig. 6 and
+the view on one self-contained page (:mod:`mpcarm.report.run_report`).
 
 ``mpcarm view RESULT_DIR [--problem FILE] [--out FILE]`` writes ``view.html`` of an earlier run from
 its folder: the arm is rebuilt from the problem file ``summary.json`` names (``--problem`` overrides it).
+When the folder has a ``report.html`` and the view goes to the folder's ``view.html``, the report is
+rewritten with the new view.
 
 Exit codes
 ----------
@@ -35,6 +38,7 @@ less than its torque margin) print one line ``warning: <message>`` each; the run
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import re
 import sys
@@ -49,8 +53,8 @@ from mpcarm.exceptions import MpcarmError, MpcarmWarning
 
 PROG = "mpcarm"
 
-OUTPUT_FILES = ("result.npz", "summary.json", "fig6.png", "view.html")
-"""Files ``mpcarm run`` writes into its output folder."""
+OUTPUT_FILES = ("result.npz", "summary.json", "fig6.png", "view.html", "report.html")
+"""Files ``mpcarm run`` writes into its output folder (``report.html`` with ``--report``)."""
 
 
 class UsageError(MpcarmError):
@@ -118,6 +122,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="write into DIR even if it is not empty (overwrites the run's files)")
     run.add_argument("--no-view", action="store_false", dest="view",
                      help="do not write view.html (the motion in 3-D)")
+    run.add_argument("--report", action="store_true",
+                     help="also write report.html: the summary table, Fig. 6 and the 3-D view on one "
+                          "self-contained page")
     run.add_argument("--debug", action="store_true",
                      help="show the traceback of an error instead of a one-line message")
     view = sub.add_parser(
@@ -191,20 +198,21 @@ def divergence_text(diverged: dict[str, Any]) -> str:
     return f"at step {diverged['step']} (t = {diverged['t_s']:g} s), stopped there: {diverged['reason']}"
 
 
-def format_summary(summary: dict[str, Any], files: dict[str, Path] | None = None) -> str:
-    """A readable, aligned table of the key numbers of a run.
+def summary_rows(summary: dict[str, Any]) -> list[tuple[str, str]]:
+    """The rows of the run's summary table: (label, value), as ``mpcarm run`` prints them.
+
+    The one source of the summary's text: :func:`format_summary` aligns these rows for the terminal,
+    ``report.html`` (:mod:`mpcarm.report.run_report`) shows them as a table.
 
     Parameters
     ----------
     summary : dict
-        :meth:`mpcarm.simulation.SimulationResult.summary`. Missing keys are skipped.
-    files : dict of str to pathlib.Path, optional
-        Written files by label, listed under the table.
+        :meth:`mpcarm.simulation.SimulationResult.summary` (or ``summary.json`` read back). Missing
+        keys are skipped.
 
     Returns
     -------
-    str
-        The table (no trailing newline).
+    list of (str, str)
     """
     s = summary
     rows: list[tuple[str, str]] = []
@@ -277,7 +285,26 @@ def format_summary(summary: dict[str, Any], files: dict[str, Path] | None = None
     if isinstance(s.get("statuses"), dict):
         rows.append(("statuses", ", ".join(f"{k} {v}" for k, v in s["statuses"].items())))
     add("wall time", "wall_time_s", fmt=lambda v: f"{v:.2f} s")
+    return rows
 
+
+def format_summary(summary: dict[str, Any], files: dict[str, Path] | None = None) -> str:
+    """A readable, aligned table of the key numbers of a run (:func:`summary_rows`).
+
+    Parameters
+    ----------
+    summary : dict
+        :meth:`mpcarm.simulation.SimulationResult.summary`. Missing keys are skipped.
+    files : dict of str to pathlib.Path, optional
+        Written files by label, listed under the table.
+
+    Returns
+    -------
+    str
+        The table (no trailing newline).
+    """
+    s = summary
+    rows = summary_rows(summary)
     width = max((len(label) for label, _ in rows), default=0)
     head = f"run '{s.get('problem', '?')}'"
     lines = [head, "-" * len(head)]
@@ -301,6 +328,7 @@ def run_command(
     stdout: TextIO | None = None,
     formats: Sequence[str] = ("png",),
     view: bool = True,
+    report: bool = False,
 ) -> dict[str, Path]:
     """Load, simulate, save and summarise one problem (the body of ``mpcarm run``).
 
@@ -326,12 +354,16 @@ def run_command(
         Write ``view.html`` (:func:`mpcarm.report.view.write_view`); if it cannot be written
         (meshcat missing, a mesh file missing), a :class:`~mpcarm.MpcarmWarning` says why and the
         run goes on.
+    report : bool
+        Also write ``report.html`` (:func:`mpcarm.report.run_report.write_run_report`): the rows of the
+        printed summary (:func:`summary_rows`), Fig. 6 as a PNG inside the page (drawn in memory when
+        ``formats`` has no ``png``) and the view (or why there is none).
 
     Returns
     -------
     dict of str to pathlib.Path
         The written files (absolute paths) by name: ``result.npz``, ``summary.json``,
-        ``fig6.png`` (or the ``fig6.*`` of ``formats``), ``view.html``.
+        ``fig6.png`` (or the ``fig6.*`` of ``formats``), ``view.html``, ``report.html``.
 
     Raises
     ------
@@ -354,14 +386,33 @@ def run_command(
     drawn = figure6(result)
     figs = [save_figure6(result, out_dir / f"fig6.{f}", figure=drawn) for f in formats]
     files = {p.name: p.resolve() for p in (npz, summ, *figs)}
+    from mpcarm.report.view import VIEW_FILE
+
+    view_note = "The view was skipped (mpcarm run --no-view); 'mpcarm view RESULT_DIR' writes it later."
     if view:
-        from mpcarm.report.view import VIEW_FILE, ViewUnavailable, write_view
+        from mpcarm.report.view import ViewUnavailable, write_view
 
         try:
             files[VIEW_FILE] = write_view(result, out_dir / VIEW_FILE).resolve()
         except ViewUnavailable as exc:
             warnings.warn(f"{VIEW_FILE} not written: {exc}", MpcarmWarning, stacklevel=2)
-    print(format_summary(result.summary(), files), file=stream)
+            view_note = f"The view was not written: {exc}."
+    summary = result.summary()
+    if report:
+        from mpcarm.report.figure6 import DPI
+        from mpcarm.report.run_report import REPORT_FILE, write_run_report
+
+        png = files.get("fig6.png")
+        if png is not None:
+            figure = png.read_bytes()
+        else:  # --format without png: the page's PNG drawn in memory
+            buf = io.BytesIO()
+            drawn.savefig(buf, format="png", dpi=DPI)
+            figure = buf.getvalue()
+        files[REPORT_FILE] = write_run_report(
+            out_dir / REPORT_FILE, summary, summary_rows(summary), figure=figure, view=files.get(VIEW_FILE),
+            view_note=view_note, files=list(files)).resolve()
+    print(format_summary(summary, files), file=stream)
     return files
 
 
@@ -385,19 +436,28 @@ def view_command(result_dir: str | Path, *, problem: str | Path | None = None, o
     pathlib.Path
         The page (absolute).
 
+    The folder's ``report.html``, if it has one, is rewritten with the new view when the view goes to
+    the folder's ``view.html`` (:func:`mpcarm.report.run_report.rewrite_run_report`).
+
     Raises
     ------
     MpcarmError
         Not a result folder, no problem file, meshcat missing (:class:`mpcarm.report.view.ViewUnavailable`).
     """
+    from mpcarm.report.run_report import rewrite_run_report
     from mpcarm.report.view import VIEW_FILE, load_run, write_view
 
     folder = Path(result_dir)
     if not folder.is_dir():
         raise UsageError(f"no such result folder: {folder}")
     target = Path(out) if out is not None else folder / VIEW_FILE
+    stream = sys.stdout if stdout is None else stdout
     path = write_view(load_run(folder, problem), target).resolve()
-    print(f"wrote {path}", file=sys.stdout if stdout is None else stdout)
+    print(f"wrote {path}", file=stream)
+    if path == (folder / VIEW_FILE).resolve():
+        page = rewrite_run_report(folder, summary_rows)
+        if page is not None:
+            print(f"wrote {page.resolve()}", file=stream)
     return path
 
 
@@ -454,7 +514,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             warnings.showwarning = _one_line_warnings(warnings.showwarning)
             files = run_command(args.problem, solver=args.solver, horizon=args.horizon,
                                 formulation=args.formulation, out=args.out, force=args.force, formats=args.formats,
-                                view=args.view)
+                                view=args.view, report=args.report)
         diverged = json.loads(files["summary.json"].read_text()).get("diverged")
         if diverged:
             print(f"warning: the run diverged {divergence_text(diverged)}", file=sys.stderr)

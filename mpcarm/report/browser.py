@@ -38,6 +38,22 @@ INSTALL_HINT = "install Chromium (Debian: apt-get install -y chromium) or set MP
 """How to get a browser."""
 
 
+OVERFLOW_JS = """(function () {
+  var root = document.documentElement, width = root.clientWidth, wide = [], scrolled = [];
+  document.querySelectorAll("body *").forEach(function (el) {
+    var r = el.getBoundingClientRect();
+    if (r.width > 0 && r.right > width + 0.5 && wide.length < 20)
+      wide.push({tag: el.tagName, id: el.id, cls: String(el.className), right: r.right});
+  });
+  document.querySelectorAll("div.table-wrap").forEach(function (el, i) {
+    if (el.scrollWidth > el.clientWidth)
+      scrolled.push({index: i, scrollWidth: el.scrollWidth, clientWidth: el.clientWidth});
+  });
+  return {scrollWidth: root.scrollWidth, clientWidth: width, wide: wide, scrolled: scrolled};
+})()"""
+"""What :meth:`HeadlessChromium.overflow` runs in the page: the document's widths and what passes the window."""
+
+
 class BrowserError(MpcarmError, RuntimeError):
     """Chromium is missing, failed, timed out, or the page reported an error."""
 
@@ -171,6 +187,51 @@ class HeadlessChromium:
             raise BrowserError(f"the page raised: {res['exceptionDetails'].get('text', '')} "
                                f"{res['exceptionDetails'].get('exception', {}).get('description', '')}")
         return res.get("result", {}).get("value")
+
+    # -- pages -----------------------------------------------------------------------------------
+    def open_page(self, path: str | Path, ready: str = "document.readyState === 'complete'",
+                  fragment: str = "") -> float:
+        """Load a page (``#fragment`` appended) and wait until the JavaScript expression ``ready`` is true.
+
+        Returns
+        -------
+        float
+            Seconds from the navigation until ``ready`` held.
+
+        Raises
+        ------
+        BrowserError
+            ``ready`` did not hold within :attr:`timeout`, or raised.
+        """
+        url = Path(path).resolve().as_uri() + (f"#{fragment}" if fragment else "")
+        self.call("Page.navigate", {"url": "about:blank"})  # a new document, even if only the fragment differs
+        start = time.monotonic()
+        self.call("Page.navigate", {"url": url})
+        while True:
+            try:
+                done = self.evaluate(f"(function () {{ try {{ return !!({ready}); }} "
+                                     "catch (e) { return false; } })()")
+            except BrowserError:
+                done = False  # the navigation replaced the context under the call
+            elapsed = time.monotonic() - start
+            if done and self.evaluate("document.readyState") == "complete":
+                return elapsed
+            if elapsed > self.timeout:
+                raise BrowserError(f"{path}: {ready} did not hold within {self.timeout:g} s")
+            time.sleep(0.02)
+
+    def overflow(self) -> dict[str, Any]:
+        """How the open page fits its window: :data:`OVERFLOW_JS`'s answer.
+
+        Returns
+        -------
+        dict
+            ``scrollWidth`` and ``clientWidth`` of the document (it overflows when the first is larger),
+            ``wide``: up to 20 elements whose right edge passes ``clientWidth`` (tag, id, class, right
+            edge), and ``scrolled``: the ``div.table-wrap`` wrappers whose content is wider than they are
+            (they scroll inside), each with its ``scrollWidth`` and ``clientWidth``.
+        """
+        return self.evaluate(OVERFLOW_JS)
 
     # -- the view --------------------------------------------------------------------------------
     def open_view(self, path: str | Path, fragment: str = "") -> float:
