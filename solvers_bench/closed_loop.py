@@ -3,8 +3,10 @@
 Runs are serial, with one BLAS thread, and timed with ``time.perf_counter`` inside
 :func:`mpcarm.simulation.simulate` (``step_times``); the first ``grid.warmup`` steps are left
 out of the timing statistics (the simulation has already done one untimed step to load the
-kernels). The per-step times of every run are kept in ``steps/KEY.npz`` for the plots, and
-the QPs of the capture runs in ``qps/`` for the open-loop pass.
+kernels). The per-step times of every run are kept in ``steps/KEY.npz`` for the plots, with the
+run's motion (``t``, ``q``, ``y``, ``y_ref``: what :class:`mpcarm.report.view.RunData` holds, and
+``problem_file``) for its 3-D view (the report writes ``views/KEY.html``, :func:`run_data`), and the
+QPs of the capture runs in ``qps/`` for the open-loop pass.
 """
 
 from __future__ import annotations
@@ -107,10 +109,51 @@ def run_cell(cell: Cell, grid: Grid, problems: _Problems, out: Path, capture: bo
     )
     atomic_save_npz(out / STEPS_DIR / f"{cell_id(cell)}.npz", step_times=res.step_times,
                     status=res.status.astype("U32"),
-                    warmup=np.array(grid.warmup))
+                    warmup=np.array(grid.warmup), **motion_arrays(res))
     if capture and res.qps:
         _save_qps(out, cell, res.qps)
     return row
+
+
+MOTION = ("t", "q", "y", "y_ref")
+"""The arrays of a run its view needs (:class:`mpcarm.report.view.RunData`), kept in ``steps/KEY.npz``."""
+
+
+def motion_arrays(result: Any) -> dict[str, np.ndarray]:
+    """The run's :data:`MOTION` arrays and its problem file (``problem_file``, "" when not from a file)."""
+    src = result.problem.source
+    return {k: np.asarray(getattr(result, k)) for k in MOTION} | {
+        "problem_file": np.array("" if src is None else str(Path(src).resolve()))}
+
+
+def run_data(steps_file: Path, problems: dict[str, Any]) -> Any:
+    """The :class:`mpcarm.report.view.RunData` of a run from its ``steps/KEY.npz``, or None.
+
+    Parameters
+    ----------
+    steps_file : pathlib.Path
+        The run's file.
+    problems : dict
+        Problems loaded so far by file (filled here): the arm is rebuilt once per problem file.
+
+    Returns
+    -------
+    RunData or None
+        None when the file holds no motion (a results directory of an older harness) or names no
+        problem file that exists.
+    """
+    from mpcarm.report.view import RunData
+
+    with np.load(steps_file) as d:
+        if not set(MOTION) <= set(d.files) or "problem_file" not in d.files:
+            return None
+        arrays = {k: np.asarray(d[k]) for k in MOTION}
+        src = str(d["problem_file"])
+    if not src or not Path(src).is_file():
+        return None
+    if src not in problems:
+        problems[src] = bench_problem(src)
+    return RunData(problems[src], **arrays)
 
 
 def _save_qps(out: Path, cell: Cell, qps: list) -> None:

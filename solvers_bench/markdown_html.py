@@ -1,22 +1,40 @@
-"""A minimal markdown-to-HTML converter for the reports: headings, paragraphs, lists, tables, images, code."""
+"""A minimal markdown-to-HTML converter for the reports: headings, paragraphs, lists, tables, images, code.
+
+The page is made of :mod:`mpcarm.report.page`'s parts: its style (the tables fit the page: a small
+font, wrapping headers, a table still too wide scrolls inside its wrapper) and its sorting script
+(click a header to sort by that column). Nothing is loaded from elsewhere.
+"""
 
 from __future__ import annotations
 
 import html
 import re
 
+from mpcarm.report.page import page, table
+
 
 def _inline(text: str) -> str:
     t = html.escape(text, quote=False)
-    t = re.sub(r"!\[([^\]]*)\]\(([^)]+)\)", r'<img alt="\1" src="\2" style="max-width:100%">', t)
+    t = re.sub(r"!\[([^\]]*)\]\(([^)]+)\)", r'<img alt="\1" src="\2">', t)
     t = re.sub(r"\[([^\]]+)\]\(([^)]+)\)", r'<a href="\2">\1</a>', t)
     t = re.sub(r"`([^`]+)`", r"<code>\1</code>", t)
     t = re.sub(r"\*\*([^*]+)\*\*", r"<b>\1</b>", t)
+    t = re.sub(r"(?<![\w*])\*(\w[^*]*?)\*(?![\w*])", r"<em>\1</em>", t)
     return t
 
 
+def _cell(text: str) -> str:
+    """A table cell: :func:`_inline`, with a break opportunity (``<wbr>``) after each ``_ : /`` of its text.
+
+    Names such as ``limits_fast_move`` or ``qpsolvers:proxqp`` may then wrap, so that wide tables
+    fit the page; the text (what the sorting reads) is unchanged.
+    """
+    parts = re.split(r"(<[^>]*>)", _inline(text))
+    return "".join(p if p.startswith("<") else re.sub(r"([_:/])(?=\w)", r"\1<wbr>", p) for p in parts)
+
+
 def to_html(md: str, title: str = "report") -> str:
-    """Convert the subset of markdown the reports use into a standalone HTML page."""
+    """Convert the subset of markdown the reports use into a standalone HTML page (sortable tables)."""
     out: list[str] = []
     lines = md.splitlines()
     i = 0
@@ -39,9 +57,7 @@ def to_html(md: str, title: str = "report") -> str:
                 rows.append([c.strip() for c in lines[i].strip().strip("|").split("|")])
                 i += 1
             body = [r for r in rows[1:] if not all(set(c) <= set("-: ") for c in r)]
-            out.append("<table border=1 cellspacing=0 cellpadding=3><tr>" + "".join(
-                f"<th>{_inline(c)}</th>" for c in rows[0]) + "</tr>" + "".join(
-                "<tr>" + "".join(f"<td>{_inline(c)}</td>" for c in r) + "</tr>" for r in body) + "</table>")
+            out.append(table([_cell(c) for c in rows[0]], [[_cell(c) for c in r] for r in body]))
             continue
         elif line.startswith("- "):
             items = []
@@ -61,6 +77,4 @@ def to_html(md: str, title: str = "report") -> str:
                 para.append(lines[i])
             out.append("<p>" + _inline(" ".join(para)) + "</p>")
         i += 1
-    return (f"<!DOCTYPE html>\n<html><head><meta charset='utf-8'><title>{html.escape(title)}</title></head>"
-            "<body style='font-family:sans-serif;max-width:1100px;margin:auto'>\n"
-            + "\n".join(out) + "\n</body></html>\n")
+    return page(title, "\n".join(out))

@@ -1,4 +1,12 @@
-"""``python -m solvers_bench report RESULTS_DIR``: report.md, report.html and PNG plots from a results directory."""
+"""``python -m solvers_bench report RESULTS_DIR``: report.md, report.html and PNG plots from a results directory.
+
+The report opens with its findings (:func:`findings`: per problem and horizon, the fastest route that
+kept the limits, by the criterion it states) and the plots, then the tables. ``report.html`` is the
+same text as a page whose tables fit it and sort by any column (:mod:`solvers_bench.markdown_html`),
+and links each closed-loop run's 3-D view: ``views/KEY.html``, written here from the motion the run
+kept in ``steps/KEY.npz`` (:func:`write_views`; the views share one copy of meshcat's viewer,
+``views/meshcat.min.js``).
+"""
 
 from __future__ import annotations
 
@@ -11,7 +19,14 @@ import numpy as np
 
 from solvers_bench.markdown_html import to_html
 from solvers_bench.results import CLOSED_CSV, MACHINE_JSON, OPEN_CSV, STEPS_DIR, atomic_write_text, read_rows
+from solvers_bench.robots import HARD_TOL
 from solvers_bench.shgeom import SHIFT, dwarfing_time_limit, normalised_shgeom
+
+VIEWS_DIR = "views"
+"""The folder of the results directory that holds the closed-loop runs' views."""
+EXCESS = (("tau_limit_excess", "torque", "N m"), ("qd_limit_excess", "speed", "rad/s"),
+          ("q_limit_excess", "position", "rad"))
+"""The limits a run must keep to count in the findings: its largest excess over each, at most :data:`HARD_TOL`."""
 
 #: Shift (microseconds) of the shifted geometric mean (qpbenchmark's sh = 10).
 SHIFT_US = SHIFT
@@ -59,8 +74,14 @@ def _label(r: dict[str, str]) -> str:
     return f"{r['backend']} {r['formulation']}" + ("" if r["start"] in ("n/a", "cold") else f" {r['start']}")
 
 
-def closed_loop_table(rows: list[dict[str, str]]) -> tuple[str, dict[tuple[str, ...], dict[str, float]]]:
-    """Markdown table aggregated over repeats (median of the per-run statistics)."""
+def closed_loop_table(rows: list[dict[str, str]], views: dict[tuple[str, ...], str] | None = None
+                      ) -> tuple[str, dict[tuple[str, ...], dict[str, float]]]:
+    """Markdown table aggregated over repeats (median of the per-run statistics), with a link to each run's view.
+
+    ``views`` maps the key (problem, N, backend, formulation, start) to the view's address relative
+    to the report (:func:`write_views`); a row without one shows ``-``.
+    """
+    views = views or {}
     groups: dict[tuple[str, ...], list[dict[str, str]]] = defaultdict(list)
     for r in rows:
         if r["status"] == "ok":
@@ -68,13 +89,13 @@ def closed_loop_table(rows: list[dict[str, str]]) -> tuple[str, dict[tuple[str, 
     agg: dict[tuple[str, ...], dict[str, float]] = {}
     cols = ("total_median_ms", "total_p99_ms", "total_max_ms", "solve_median_ms", "iterations_median",
             "deadline_misses", "fallbacks", "inaccurate", "cartesian_rms_mm", "joint_rms_rad", "tau_limit_excess",
-            "qd_limit_excess", "timed_steps")
+            "qd_limit_excess", "q_limit_excess", "timed_steps")
     for k, rs in groups.items():
         agg[k] = {c: float(np.nanmedian([_f(r, c) for r in rs])) if any(np.isfinite(_f(r, c)) for r in rs)
                   else float("nan") for c in cols} | {"repeats": len(rs)}
     lines = ["| problem | N | backend | formulation | start | total median | p99 | max | solve median | iterations "
              "| deadline misses | fallbacks | inaccurate | Cartesian RMS (mm) | joint RMS (rad) | tau excess (N m) "
-             "| qd excess (rad/s) | repeats |", "|" + "---|" * 18]
+             "| qd excess (rad/s) | repeats | view |", "|" + "---|" * 19]
     for k in sorted(agg, key=lambda k: (k[0], int(k[1]), agg[k]["total_median_ms"])):
         a = agg[k]
         lines.append(f"| {k[0]} | {k[1]} | {k[2]} | {k[3]} | {k[4]} | {a['total_median_ms']:.3f} | "
@@ -82,8 +103,127 @@ def closed_loop_table(rows: list[dict[str, str]]) -> tuple[str, dict[tuple[str, 
                      f"{_num(a['iterations_median'], '.0f')} | {a['deadline_misses']:.0f}/{a['timed_steps']:.0f} | "
                      f"{a['fallbacks']:.0f} | {_num(a['inaccurate'], '.0f')} | {a['cartesian_rms_mm']:.3f} | "
                      f"{a['joint_rms_rad']:.2e} | "
-                     f"{a['tau_limit_excess']:.3g} | {a['qd_limit_excess']:.3g} | {a['repeats']} |")
+                     f"{a['tau_limit_excess']:.3g} | {a['qd_limit_excess']:.3g} | {a['repeats']} | "
+                     f"{_view_link(views, k)} |")
     return "\n".join(lines), agg
+
+
+def _view_link(views: dict[tuple[str, ...], str], key: tuple[str, ...]) -> str:
+    return f"[view]({views[key]})" if key in views else "-"
+
+
+def kept_limits(a: dict[str, float]) -> bool:
+    """Whether an aggregated run kept every limit of :data:`EXCESS` (each largest excess at most :data:`HARD_TOL`)."""
+    return all(np.isfinite(a.get(k, float("nan"))) and a[k] <= HARD_TOL for k, _, _ in EXCESS)
+
+
+def findings(agg: dict[tuple[str, ...], dict[str, float]]) -> list[dict[str, Any]]:
+    """Per (problem, horizon): the fastest route that kept the limits, and the fastest of all.
+
+    Fastest: the least median controller step time (``total_median_ms``, model + build + solve; the
+    median over repeats). Kept the limits: :func:`kept_limits`.
+
+    Returns
+    -------
+    list of dict
+        Sorted by problem and horizon; each has ``problem``, ``horizon`` (int), ``runs`` (routes run),
+        ``kept`` (how many kept the limits), ``best`` (the key of the fastest that kept them, or None)
+        and ``fastest`` (the key of the fastest of all).
+    """
+    groups: dict[tuple[str, int], list[tuple[str, ...]]] = defaultdict(list)
+    for k, a in agg.items():
+        if np.isfinite(a["total_median_ms"]):
+            groups[(k[0], int(k[1]))].append(k)
+    out = []
+    for (prob, h), keys in sorted(groups.items()):
+        keys.sort(key=lambda k: (agg[k]["total_median_ms"], k))
+        kept = [k for k in keys if kept_limits(agg[k])]
+        out.append({"problem": prob, "horizon": h, "runs": len(keys), "kept": len(kept),
+                    "best": kept[0] if kept else None, "fastest": keys[0]})
+    return out
+
+
+def _route(k: tuple[str, ...]) -> str:
+    return f"{k[2]} {k[3]}" + ("" if k[4] == "n/a" else f" {k[4]}")
+
+
+def findings_section(agg: dict[tuple[str, ...], dict[str, float]],
+                     views: dict[tuple[str, ...], str] | None = None) -> list[str]:
+    """Markdown of :func:`findings`: the criterion, then one row per problem and horizon."""
+    views = views or {}
+    lines = ["## Findings", "",
+             "Per problem and horizon N, the fastest route (backend, formulation, start) that kept the limits. "
+             f"*Kept the limits*: over the whole run, the largest excess of the planned torque, of the speed and of "
+             f"the position over their limits is at most {HARD_TOL:g} (N m, rad/s, rad: solver tolerances). "
+             "*Fastest*: the least median controller step time (model + build + solve; the median over repeats) "
+             "among the routes run at that N. The unconstrained `qr` and `lqr` count when their run stayed within "
+             "the limits. Deadline misses and fallbacks are shown, not weighed; the last column names the fastest "
+             "route of all when it broke a limit, and by how much.", "",
+             "| problem | N | fastest that kept the limits | median step (ms) | p99 (ms) | deadline misses "
+             "| fallbacks | Cartesian RMS (mm) | kept / runs | fastest of all, if it broke a limit | view |",
+             "|" + "---|" * 11]
+    for f in findings(agg):
+        b, fast = f["best"], f["fastest"]
+        if fast == b:
+            other = "the same"
+        else:
+            a = agg[fast]
+            broke = ", ".join(f"{what} +{a[k]:.3g} {unit}" for k, what, unit in EXCESS
+                              if not (np.isfinite(a[k]) and a[k] <= HARD_TOL))
+            other = f"{_route(fast)}, {a['total_median_ms']:.3f} ms ({broke})"
+        if b is None:
+            lines.append(f"| {f['problem']} | {f['horizon']} | none | - | - | - | - | - | 0 / {f['runs']} | "
+                         f"{other} | - |")
+            continue
+        a = agg[b]
+        lines.append(f"| {f['problem']} | {f['horizon']} | {_route(b)} | {a['total_median_ms']:.3f} | "
+                     f"{a['total_p99_ms']:.3f} | {a['deadline_misses']:.0f}/{a['timed_steps']:.0f} | "
+                     f"{a['fallbacks']:.0f} | {a['cartesian_rms_mm']:.3f} | {f['kept']} / {f['runs']} | {other} | "
+                     f"{_view_link(views, b)} |")
+    return lines + [""]
+
+
+def write_views(out: Path, rows: list[dict[str, str]]) -> tuple[dict[tuple[str, ...], str], str | None]:
+    """Write the 3-D view of each closed-loop run (its repeat 0) into ``views/``, from its ``steps/KEY.npz``.
+
+    A view newer than its run's file is kept. Runs whose file holds no motion (an older harness's)
+    get none.
+
+    Returns
+    -------
+    views : dict
+        (problem, N, backend, formulation, start) -> ``views/KEY.html``.
+    note : str or None
+        Why no view was written (meshcat missing), else None.
+    """
+    from mpcarm.report.view import VIEWER_SCRIPT, ViewUnavailable, available, write_view, write_viewer_script
+    from solvers_bench.closed_loop import cell_id, run_data
+    from solvers_bench.grid import Cell
+
+    if not available():
+        return {}, "the views are not written: they need meshcat (pip install 'mpcarm[view]')"
+    views: dict[tuple[str, ...], str] = {}
+    problems: dict[str, Any] = {}
+    folder = out / VIEWS_DIR
+    for r in rows:
+        if r["status"] != "ok" or r["repeat"] != "0":
+            continue
+        key = cell_id(Cell(r["problem"], r["backend"], r["formulation"], int(r["horizon"]), r["start"], 0))
+        steps, page = out / STEPS_DIR / f"{key}.npz", folder / f"{key}.html"
+        if not steps.exists():
+            continue
+        if not (page.exists() and page.stat().st_mtime >= steps.stat().st_mtime):
+            run = run_data(steps, problems)
+            if run is None:
+                continue
+            if not (folder / VIEWER_SCRIPT).exists():
+                write_viewer_script(folder)
+            try:
+                write_view(run, page, viewer_src=VIEWER_SCRIPT)
+            except ViewUnavailable as exc:
+                return views, f"the views are not written: {exc}"
+        views[(r["problem"], r["horizon"], r["backend"], r["formulation"], r["start"])] = f"{VIEWS_DIR}/{key}.html"
+    return views, None
 
 
 def _route_times(agg: dict[tuple[str, ...], dict[str, float]], problem: str, backend: str,
@@ -339,7 +479,8 @@ def write_report(out: str | Path) -> Path:
     rows = read_rows(out / CLOSED_CSV)
     orows = read_rows(out / OPEN_CSV)
     ts_ms = float(next((r["Ts_ms"] for r in rows if r.get("Ts_ms")), 10.0))
-    ctab, agg = closed_loop_table(rows)
+    views, views_note = write_views(out, rows)
+    ctab, agg = closed_loop_table(rows, views)
     otab, ostats, limits = open_loop_table(orows, ts_ms * 1e3)
     sweep = machine.get("grid", {}).get("sweep")
     figs = _plots(out, rows, agg, ostats, sweep)
@@ -355,13 +496,19 @@ def write_report(out: str | Path) -> Path:
         f"Machine: {machine.get('cpu', '?')}, {machine.get('cores', '?')} cores, Python {machine.get('python', '?')}; "
         f"BLAS: {blas or '?'}; thread variables {machine.get('thread_env', {})}. Timing runs serial, one BLAS thread.",
         "", f"Versions: {vers}.", "",
+        *findings_section(agg, views),
+        "## Plots", ""]
+    for title, name in figs:
+        md += [f"### {title}", "", f"![{title}]({name})", ""]
+    md += [
         "## Closed loop", "",
         f"{len(rows)} runs. Times in ms per controller step (model + build + solve), first "
         f"{machine.get('grid', {}).get('warmup', '?')} steps discarded; deadline misses count steps longer than "
         f"Ts = {ts_ms:g} ms; fallbacks count the steps whose solve the controller rejected, *inaccurate* the "
         "steps it used although the solver called them `solved_inaccurate` (they passed its KKT check, "
         "docs/simulation.md: a plan feasible to about 1e-3, of unknown optimality). Each cell is the median over "
-        "repeats of the per-run statistic.", "",
+        "repeats of the per-run statistic. *view*: the run's motion in 3-D (its first repeat; "
+        + (views_note or f"`{VIEWS_DIR}/` in the results directory") + ").", "",
         ctab, "",
     ]
     if errors:
@@ -385,10 +532,7 @@ def write_report(out: str | Path) -> Path:
            "them, and speed separates solvers that solve equally many. The control period is a separate matter: "
            "the column 'successes slower than Ts' counts the solves that succeeded but missed the "
            f"Ts = {ts_ms:g} ms deadline, and the median time is that of the successes.", "",
-           otab, "", "Solver options that differ from the solvers' defaults:", "", *solver_options(), "",
-           "## Plots", ""]
-    for title, name in figs:
-        md += [f"### {title}", "", f"![{title}]({name})", ""]
+           otab, "", "Solver options that differ from the solvers' defaults:", "", *solver_options(), ""]
     md += ["## Limitations", "", "What the numbers do not show:", "", LIMITATIONS]
     text = "\n".join(md)
     atomic_write_text(out / "report.md", text)

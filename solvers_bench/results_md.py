@@ -110,7 +110,8 @@ def from_report(report_md: str, drop: Sequence[str] = ()) -> str:
     """A report's markdown without its title and without the ``## `` sections named in ``drop``.
 
     The reports' plots are files of their results directory: their sections are dropped here,
-    and any image line left is replaced by a note naming the image.
+    and any image line left is replaced by a note naming the image. Links to the runs' views
+    (``[view](views/KEY.html)``, files of the results directory too) become the file's name.
     """
     out: list[str] = []
     skipping = False
@@ -123,7 +124,7 @@ def from_report(report_md: str, drop: Sequence[str] = ()) -> str:
             continue
         if line.startswith("!["):
             line = f"(plot `{line[line.index('(') + 1:-1]}` in the results directory)"
-        out.append(line)
+        out.append(re.sub(r"\[[^\]]+\]\((views/[^)\s]+)\)", r"`\1`", line))
     return "\n".join(out).strip() + "\n"
 
 

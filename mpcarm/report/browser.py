@@ -42,7 +42,7 @@ OVERFLOW_JS = """(function () {
   var root = document.documentElement, width = root.clientWidth, wide = [], scrolled = [];
   document.querySelectorAll("body *").forEach(function (el) {
     var r = el.getBoundingClientRect();
-    if (r.width > 0 && r.right > width + 0.5 && wide.length < 20)
+    if (r.width > 0 && r.right > width + 0.5 && wide.length < 20 && !el.closest("div.table-wrap"))
       wide.push({tag: el.tagName, id: el.id, cls: String(el.className), right: r.right});
   });
   document.querySelectorAll("div.table-wrap").forEach(function (el, i) {
@@ -227,9 +227,9 @@ class HeadlessChromium:
         -------
         dict
             ``scrollWidth`` and ``clientWidth`` of the document (it overflows when the first is larger),
-            ``wide``: up to 20 elements whose right edge passes ``clientWidth`` (tag, id, class, right
-            edge), and ``scrolled``: the ``div.table-wrap`` wrappers whose content is wider than they are
-            (they scroll inside), each with its ``scrollWidth`` and ``clientWidth``.
+            ``wide``: up to 20 elements, outside the table wrappers, whose right edge passes ``clientWidth``
+            (tag, id, class, right edge), and ``scrolled``: the ``div.table-wrap`` wrappers whose content is
+            wider than they are (they scroll inside), each with its ``scrollWidth`` and ``clientWidth``.
         """
         return self.evaluate(OVERFLOW_JS)
 

@@ -33,9 +33,9 @@ pre { white-space: pre-wrap; overflow-wrap: anywhere; background: #f6f7f9; paddi
 code { font-size: 0.92em; overflow-wrap: anywhere; }
 .table-wrap { max-width: 100%; overflow-x: auto; margin: 0.6em 0 1em; }
 table { border-collapse: collapse; font-size: 12px; line-height: 1.3; }
-th, td { border: 1px solid #c8ccd2; padding: 2px 5px; text-align: left; vertical-align: top; }
-th { background: #eef1f5; font-weight: 600; overflow-wrap: break-word; }
-td { overflow-wrap: anywhere; }
+th, td { border: 1px solid #c8ccd2; padding: 2px 4px; text-align: left; vertical-align: top; }
+th { background: #eef1f5; font-weight: 600; font-size: 11px; overflow-wrap: anywhere; }
+td { overflow-wrap: break-word; }
 td.num { text-align: right; white-space: nowrap; font-variant-numeric: tabular-nums; }
 tbody tr:nth-child(even) { background: #f9fafb; }
 table.sortable th { cursor: pointer; user-select: none; }

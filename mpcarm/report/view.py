@@ -355,13 +355,50 @@ class ViewScene:
         blob = b"".join(struct.pack("<I", len(c)) + c for c in chunks)
         return gzip.compress(blob, compresslevel=1, mtime=0)  # level 6 is 12 % smaller, 7 x slower
 
-    def html(self) -> str:
-        """The self-contained page (a string of HTML)."""
-        meshcat_js = _meshcat_js().replace("</script", "<\\/script")
+    def html(self, viewer_src: str | None = None) -> str:
+        """The page (a string of HTML): self-contained, or loading meshcat's viewer from ``viewer_src``.
+
+        Parameters
+        ----------
+        viewer_src : str, optional
+            A relative address of meshcat's viewer script (:func:`write_viewer_script`) that the page
+            loads instead of holding it: for many views in one folder (the benchmark report's), which
+            then share one copy. Default: the viewer inside the page.
+        """
         data = base64.b64encode(self.payload()).decode("ascii")
         title = html.escape(self.title)
-        return (_PAGE.replace("@TITLE@", title).replace("@MESHCAT_JS@", meshcat_js)
+        if viewer_src is None:
+            viewer = "<script>" + _meshcat_js().replace("</script", "<\\/script") + "</script>"
+        else:
+            viewer = f'<script src="{html.escape(viewer_src, quote=True)}"></script>'
+        return (_PAGE.replace("@TITLE@", title).replace("<script>@MESHCAT_JS@</script>", viewer)
                 .replace("@PLAYER_JS@", _PLAYER_JS).replace("@DATA@", data))
+
+
+VIEWER_SCRIPT = "meshcat.min.js"
+"""The file name :func:`write_viewer_script` writes."""
+
+
+def write_viewer_script(folder: str | Path) -> Path:
+    """Write meshcat's viewer script into ``folder`` (as :data:`VIEWER_SCRIPT`) for views made with ``viewer_src``.
+
+    Returns
+    -------
+    pathlib.Path
+        The file (rewritten only when its text differs).
+
+    Raises
+    ------
+    ViewUnavailable
+        meshcat is not installed.
+    """
+    _require_meshcat()
+    out = Path(folder) / VIEWER_SCRIPT
+    text = _meshcat_js()
+    if not out.is_file() or out.read_text(encoding="utf-8") != text:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text, encoding="utf-8")
+    return out
 
 
 def _meshcat_js() -> str:
@@ -975,7 +1012,7 @@ def build_view(run: RunData, *, fps: int = FPS, decorate: Callable[[ViewScene], 
 
 
 def write_view(run: RunData | SimulationResult, path: str | Path, *, fps: int = FPS,
-               decorate: Callable[[ViewScene], None] | None = None) -> Path:
+               decorate: Callable[[ViewScene], None] | None = None, viewer_src: str | None = None) -> Path:
     """Write the run's ``view.html`` (the module docstring), atomically.
 
     Parameters
@@ -987,6 +1024,9 @@ def write_view(run: RunData | SimulationResult, path: str | Path, *, fps: int = 
         Frames per second of the animation.
     decorate : callable, optional
         Adds obstacles and planes to the scene (:func:`build_view`).
+    viewer_src : str, optional
+        Load meshcat's viewer from this address, relative to the page (:meth:`ViewScene.html`,
+        :func:`write_viewer_script`), instead of holding it. Default: the page stands alone.
 
     Returns
     -------
@@ -1000,7 +1040,7 @@ def write_view(run: RunData | SimulationResult, path: str | Path, *, fps: int = 
     """
     if not isinstance(run, RunData):
         run = RunData.of(run)
-    text = build_view(run, fps=fps, decorate=decorate).html()
+    text = build_view(run, fps=fps, decorate=decorate).html(viewer_src)
     out = Path(path)
     tmp = out.with_name(out.name + ".tmp")
     try:
