@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 from pathlib import Path
 
 import closed_loops
@@ -70,6 +71,100 @@ def test_run_writes_rows_machine_and_report(results: Path) -> None:
     assert (results / "report.html").read_text().count("<img") >= 4
     for png in ("steps_paper_demo.png", "horizon_paper_demo.png", "open_loop.png", "pareto.png", "tracking.png"):
         assert (results / png).stat().st_size > 1000
+
+
+def _kept(r: dict[str, str]) -> bool:
+    from solvers_bench.robots import HARD_TOL
+
+    return all(float(r[k]) <= HARD_TOL for k in ("tau_limit_excess", "qd_limit_excess", "q_limit_excess"))
+
+
+def test_report_opens_with_findings_then_plots_and_links_each_runs_view(results: Path) -> None:
+    from solvers_bench.closed_loop import cell_id
+    from solvers_bench.grid import Cell
+
+    md = (results / "report.md").read_text()
+    sections = [line for line in md.splitlines() if line.startswith("## ")]
+    assert sections[:3] == ["## Findings", "## Plots", "## Closed loop"]
+    assert "Kept the limits" in md and "Fastest" in md  # the criterion is stated
+    # The findings row: the fastest run that kept the limits, found here from the CSV rows (one repeat each).
+    closed = [r for r in read_rows(results / "closed_loop.csv") if r["status"] == "ok"]
+    kept = [r for r in closed if _kept(r)]
+    assert kept
+    best = min(kept, key=lambda r: float(r["total_median_ms"]))
+    route = f"{best['backend']} {best['formulation']}" + ("" if best["start"] == "n/a" else f" {best['start']}")
+    def section(name: str) -> str:
+        return md.split(f"\n## {name}\n", 1)[1].split("\n## ", 1)[0]
+
+    findings = section("Findings")
+    assert f"| paper_demo | 5 | {route} | {float(best['total_median_ms']):.3f} |" in findings
+    assert f"{len(kept)} / {len(closed)}" in findings
+    # Every closed-loop run links its view, which is there, and the views share one viewer script.
+    want = {f"views/{cell_id(Cell(r['problem'], r['backend'], r['formulation'], int(r['horizon']), r['start'], 0))}"
+            ".html" for r in closed if r["repeat"] == "0"}
+    table = section("Closed loop")
+    assert set(re.findall(r"\[view\]\((views/[^)]+)\)", table)) == want
+    for link in want:
+        page = (results / link).read_text()
+        assert '<script src="meshcat.min.js"></script>' in page and len(page) < 200_000
+    assert (results / "views" / "meshcat.min.js").stat().st_size > 100_000
+
+
+def test_findings_take_the_fastest_route_that_kept_every_limit() -> None:
+    from solvers_bench.report import findings, findings_section
+
+    def run(ms: float, tau: float = -1.0, qd: float = -0.1, q: float = -0.2) -> dict[str, float]:
+        return {"total_median_ms": ms, "total_p99_ms": 2 * ms, "deadline_misses": 0.0, "timed_steps": 30.0,
+                "fallbacks": 0.0, "cartesian_rms_mm": 1.0, "tau_limit_excess": tau, "qd_limit_excess": qd,
+                "q_limit_excess": q}
+
+    agg = {("p", "5", "qr", "square-root", "n/a"): run(0.1, tau=0.5),        # fastest, breaks the torque limit
+           ("p", "5", "daqp", "condensed", "warm"): run(0.4),
+           ("p", "5", "clarabel", "sparse", "cold"): run(0.3, q=1e-3),         # breaks the position limit
+           ("p", "5", "osqp", "sparse", "warm"): run(0.9),
+           ("p", "10", "qr", "square-root", "n/a"): run(0.2, qd=0.01)}        # the only run at N = 10, broke one
+    (f5, f10) = findings(agg)
+    assert (f5["horizon"], f5["best"], f5["fastest"], f5["kept"], f5["runs"]) == (
+        5, ("p", "5", "daqp", "condensed", "warm"), ("p", "5", "qr", "square-root", "n/a"), 2, 4)
+    assert (f10["horizon"], f10["best"], f10["kept"]) == (10, None, 0)
+    text = "\n".join(findings_section(agg))
+    assert "| p | 5 | daqp condensed warm | 0.400 |" in text and "qr square-root, 0.100 ms (torque +0.5 N m)" in text
+    assert "| p | 10 | none |" in text and "speed +0.01 rad/s" in text
+
+
+@pytest.mark.slow
+def test_report_html_fits_1200_px_sorts_by_any_column_and_opens_the_views(results: Path) -> None:
+    """In headless Chromium at 1200 px nothing passes the page's width; a click on a header sorts the rows."""
+    from browser_support import assert_fits, chromium, click_header, external_urls, headers, rows, table_index
+
+    from mpcarm.report import browser
+
+    exe = chromium()
+    page = results / "report.html"
+    assert not external_urls(page.read_text())
+    with browser.HeadlessChromium(exe, width=1200, height=900) as b:
+        b.open_page(page)
+        assert_fits(b, page)
+        t = table_index(b, "total median")
+        head = headers(b, t)
+        before = rows(b, t)
+        assert len(before) == len(read_rows(results / "closed_loop.csv"))
+        total, form = head.index("total median"), head.index("formulation")
+        assert click_header(b, t, total) == "ascending"  # numbers numerically
+        after = rows(b, t)
+        assert [r[total] for r in after] == sorted((r[total] for r in before), key=float)
+        assert sorted(after) == sorted(before)  # whole rows moved
+        assert click_header(b, t, total) == "descending"
+        assert [r[total] for r in rows(b, t)] == sorted((r[total] for r in before), key=float, reverse=True)
+        assert click_header(b, t, form) == "ascending"  # text
+        assert [r[form] for r in rows(b, t)] == sorted(r[form] for r in before)
+        views = b.evaluate("Array.from(document.querySelectorAll('a[href^=\"views/\"]'))"
+                           ".map(function (a) { return a.getAttribute('href'); })")
+        assert views
+        b.open_view(results / views[0])  # it plays: the page reports its scene drawn
+    with browser.HeadlessChromium(exe, width=800, height=900) as b:  # narrower: tables may scroll, the page not
+        b.open_page(page)
+        assert_fits(b, page, tables_too=False)
 
 
 def test_run_takes_a_urdf_robot_problem(tmp_path: Path) -> None:
