@@ -358,3 +358,93 @@ def test_run_without_meshcat_writes_the_rest_and_warns(tmp_path: Path, monkeypat
     assert {p.name for p in out.iterdir()} == {"result.npz", "summary.json", "fig6.png"}
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 1 and err[0].startswith("warning: view.html not written") and "mpcarm[view]" in err[0]
+
+
+# -- report.html ---------------------------------------------------------------------------------
+def _srcdoc(page: str) -> str | None:
+    """The view a report embeds: its iframe's srcdoc, unescaped (None: no iframe)."""
+    import html
+    import re
+
+    m = re.search(r'<iframe [^>]*srcdoc="([^"]*)"', page)
+    return None if m is None else html.unescape(m.group(1))
+
+
+def _embedded_png(page: str) -> bytes:
+    import base64
+    import re
+
+    (data,) = re.findall(r'<img [^>]*src="data:image/png;base64,([A-Za-z0-9+/=]+)"', page)
+    return base64.b64decode(data)
+
+
+@pytest.fixture(scope="module")
+def report_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``mpcarm run tiny.toml --report`` (the shortest run: about 60 steps)."""
+    folder = tmp_path_factory.mktemp("report")
+    out = folder / "out"
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert main(["run", str(tiny_problem(folder)), "--report", "--out", str(out)]) == 0
+    return out
+
+
+def test_run_report_holds_the_summary_figure_and_view(report_run: Path) -> None:
+    """report.html: every row of the printed summary, fig6.png inside it, view.html inside it; nothing external."""
+    import html
+
+    from browser_support import external_urls
+
+    from mpcarm.cli import format_summary, summary_rows
+
+    out = report_run
+    assert sorted(p.name for p in out.iterdir()) == ["fig6.png", "report.html", "result.npz", "summary.json",
+                                                      "view.html"]
+    page = (out / "report.html").read_text()
+    summary = json.loads((out / "summary.json").read_text())
+    rows = summary_rows(summary)
+    assert len(rows) > 15
+    printed = format_summary(summary)
+    for label, value in rows:  # the same facts the command line prints, in a table row each
+        assert f"{label}" in printed and value in printed
+        assert f"<td>{html.escape(label)}</td><td>{html.escape(value)}</td>" in page
+    assert _embedded_png(page) == (out / "fig6.png").read_bytes()
+    assert _srcdoc(page) == (out / "view.html").read_text()
+    assert not external_urls(page)
+    assert 'href="view.html"' in page and 'href="result.npz"' in page  # the run's files, relative
+
+
+def test_run_report_without_view_says_so_and_draws_the_png(tmp_path: Path) -> None:
+    """``--no-view --format svg --report``: no view.html, the page says the view was skipped; Fig. 6 still a PNG."""
+    out = tmp_path / "out"
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert main(["run", str(tiny_problem(tmp_path)), "--no-view", "--format", "svg", "--report",
+                     "--out", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["fig6.svg", "report.html", "result.npz", "summary.json"]
+    page = (out / "report.html").read_text()
+    assert _srcdoc(page) is None and 'id="view-skipped"' in page and "--no-view" in page
+    assert _embedded_png(page).startswith(PNG_MAGIC)
+    # `mpcarm view` writes the view later, and the report then embeds it.
+    with contextlib.redirect_stdout(io.StringIO()) as buf:
+        assert main(["view", str(out)]) == 0
+    assert str((out / "report.html").resolve()) in buf.getvalue()
+    page = (out / "report.html").read_text()
+    assert _srcdoc(page) == (out / "view.html").read_text() and 'id="view-skipped"' not in page
+
+
+@pytest.mark.slow
+def test_run_report_loads_in_chromium_within_1200_px(report_run: Path) -> None:
+    """In headless Chromium at 1200 px: the embedded view plays (it reports its scene drawn), the figure is
+    decoded, and nothing passes the page's width."""
+    from browser_support import assert_fits, chromium
+
+    from mpcarm.report import browser
+
+    page = report_run / "report.html"
+    with browser.HeadlessChromium(chromium(), width=1200, height=900) as b:
+        b.open_page(page, "document.querySelector('iframe.view').contentWindow.mpcarmView.ready")
+        assert_fits(b, page)
+        img = b.evaluate("(function () { var i = document.querySelector('img'); "
+                         "return [i.complete, i.naturalWidth, i.getBoundingClientRect().right]; })()")
+        assert img[0] and img[1] > 500 and img[2] <= 1200
+        frame = b.evaluate("document.querySelector('iframe.view').getBoundingClientRect().width")
+        assert 600 < frame <= 1200

@@ -28,6 +28,8 @@ import pytest
 
 pytest.importorskip("meshcat", reason="the view extra: pip install 'mpcarm[view]'")
 
+from browser_support import NAMESPACES, chromium, urls  # noqa: E402
+
 from mpcarm.problem import load_problem  # noqa: E402
 from mpcarm.report import browser  # noqa: E402
 from mpcarm.report.view import (  # noqa: E402
@@ -46,8 +48,6 @@ from mpcarm.report.view import (  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PROBLEMS = ROOT / "problems"
-NAMESPACES = ("http://www.w3.org/", "http://www.collada.org/2005/11/COLLADASchema")
-"""The only http(s) addresses a page may hold: XML namespaces, names and not places to load from."""
 HIDE_ALL_BUT_ARM = ("grid", "axes", "background", "paths", "tool", "obstacles", "hud")
 
 
@@ -92,10 +92,6 @@ def commands(raw: list[bytes]) -> list[dict]:
     import umsgpack
 
     return [umsgpack.unpackb(c) for c in raw]
-
-
-def urls(text: str) -> set[str]:
-    return set(re.findall(r"https?://[^\s\"'<>)\\]+", text))
 
 
 # -- what the page holds -------------------------------------------------------------------------
@@ -231,13 +227,6 @@ def test_page_size_of_a_10_s_panda_run_is_within_20_mb(panda: RunData) -> None:
 
 
 # -- in a real browser ---------------------------------------------------------------------------
-def chromium() -> str:
-    exe = browser.find_chromium()
-    if exe is None:
-        pytest.skip(f"headless Chromium not found: {browser.INSTALL_HINT} (.ci/run installs it)")
-    return exe
-
-
 def png_pixels(png: bytes) -> np.ndarray:
     from PIL import Image
 
