@@ -54,6 +54,12 @@ def test_from_report_drops_plots() -> None:
     assert "(plot `b.png` in the results directory)" in out
 
 
+def test_from_report_names_the_views_it_cannot_link() -> None:
+    md = "# R\n\n| run | view |\n|---|---|\n| a | [view](views/a__N5__r0.html) |\n\nsee [docs](other.md)\n"
+    out = from_report(md)
+    assert "| a | `views/a__N5__r0.html` |" in out and "[docs](other.md)" in out
+
+
 def _typed_figures() -> list[tuple[str, int, str]]:
     hits = []
     for path in sorted((ROOT / "mpcarm").rglob("*.py")):
