@@ -379,34 +379,36 @@ def _embedded_png(page: str) -> bytes:
 
 
 @pytest.fixture(scope="module")
-def report_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """``mpcarm run tiny.toml --report`` (the shortest run: about 60 steps)."""
+def report_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    """``mpcarm run tiny.toml --report`` (the shortest run: about 60 steps): its folder and what it printed."""
     folder = tmp_path_factory.mktemp("report")
     out = folder / "out"
-    with contextlib.redirect_stdout(io.StringIO()):
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
         assert main(["run", str(tiny_problem(folder)), "--report", "--out", str(out)]) == 0
-    return out
+    return out, buf.getvalue()
 
 
-def test_run_report_holds_the_summary_figure_and_view(report_run: Path) -> None:
+def test_run_report_holds_the_summary_figure_and_view(report_run: tuple[Path, str]) -> None:
     """report.html: every row of the printed summary, fig6.png inside it, view.html inside it; nothing external."""
     import html
 
     from browser_support import external_urls
 
-    from mpcarm.cli import format_summary, summary_rows
+    from mpcarm.cli import summary_rows
 
-    out = report_run
+    out, printed = report_run
     assert sorted(p.name for p in out.iterdir()) == ["fig6.png", "report.html", "result.npz", "summary.json",
                                                       "view.html"]
     page = (out / "report.html").read_text()
     summary = json.loads((out / "summary.json").read_text())
     rows = summary_rows(summary)
     assert len(rows) > 15
-    printed = format_summary(summary)
-    for label, value in rows:  # the same facts the command line prints, in a table row each
-        assert f"{label}" in printed and value in printed
+    printed_rows = [line.strip() for line in printed.splitlines()]
+    for label, value in rows:  # the facts the command line printed, in a table row each
+        assert any(line.startswith(label) and line.endswith(value) for line in printed_rows), (label, value)
         assert f"<td>{html.escape(label)}</td><td>{html.escape(value)}</td>" in page
+    assert str((out / "report.html").resolve()) in printed
     assert _embedded_png(page) == (out / "fig6.png").read_bytes()
     assert _srcdoc(page) == (out / "view.html").read_text()
     assert not external_urls(page)
@@ -432,14 +434,14 @@ def test_run_report_without_view_says_so_and_draws_the_png(tmp_path: Path) -> No
 
 
 @pytest.mark.slow
-def test_run_report_loads_in_chromium_within_1200_px(report_run: Path) -> None:
+def test_run_report_loads_in_chromium_within_1200_px(report_run: tuple[Path, str]) -> None:
     """In headless Chromium at 1200 px: the embedded view plays (it reports its scene drawn), the figure is
     decoded, and nothing passes the page's width."""
     from browser_support import assert_fits, chromium
 
     from mpcarm.report import browser
 
-    page = report_run / "report.html"
+    page = report_run[0] / "report.html"
     with browser.HeadlessChromium(chromium(), width=1200, height=900) as b:
         b.open_page(page, "document.querySelector('iframe.view').contentWindow.mpcarmView.ready")
         assert_fits(b, page)
