@@ -167,6 +167,23 @@ def test_report_html_fits_1200_px_sorts_by_any_column_and_opens_the_views(result
         assert_fits(b, page, tables_too=False)
 
 
+@pytest.mark.slow
+def test_the_published_bench_tables_fit_1200_px(tmp_path: Path) -> None:
+    """The widest tables the harness has published (docs/results/bench.md, the default grid's) fit a 1200 px page."""
+    from browser_support import assert_fits, chromium
+
+    from mpcarm.report import browser
+    from solvers_bench.markdown_html import to_html
+
+    md = (Path(__file__).resolve().parents[1] / "docs" / "results" / "bench.md").read_text()
+    assert md.count("\n| limits_fast_move |") > 20  # the long table, so the test means something
+    page = tmp_path / "bench.html"
+    page.write_text(to_html(md, "bench"))
+    with browser.HeadlessChromium(chromium(), width=1200, height=900) as b:
+        b.open_page(page)
+        assert_fits(b, page)
+
+
 def test_run_takes_a_urdf_robot_problem(tmp_path: Path) -> None:
     out = tmp_path / "robot"
     assert main(["run", "--problems", "ur5_pick_place", "--backends", "qr,daqp", "--horizons", "5",
