@@ -161,7 +161,7 @@ class MPC:
         QP formulation; "auto" takes the backend's preferred one.
     limits : LimitSettings, optional
         Limits to enforce (values default to the model's ``tau_max``, ``qd_max``, ``q_min``,
-        ``q_max``). Ignored by "qr".
+        ``q_max``), and its task-space constraints ``limits.task`` (Notes). Ignored by "qr".
     settings : mpcarm.solvers.SolverSettings, optional
         Solver tolerances and options.
     time_budget : float, optional
@@ -240,6 +240,13 @@ class MPC:
     raised above its multipliers, which makes its plan the soft QP's optimum, and the soft QP is
     solved again from it (``StepResult.soft_limits == "held"``); otherwise the soft plan bends the
     limit (``"bent"``). The step's ``solve`` time includes every solve; the time budget covers them.
+
+    **Task-space constraints.** Each of ``limits.task`` (:mod:`mpcarm.control.task_space`: a plane,
+    a keep-out sphere or box on a frame of the model) is one row per stage of the QP's task groups,
+    its clearance linearised at the angles :meth:`linearisation_points` gives (the previous plan
+    shifted, predicted from the step's state; the step's angles without a plan): the tangent plane
+    of the region at the closest point, through the frame's Jacobian there. The frames are checked
+    on the model at construction (a :class:`~mpcarm.ModelError` lists the model's frames).
 
     **Preparation.** numba compiles the controller's kernels on their first call (or loads them
     from its disk cache): :meth:`prepare` takes every path before the first step, so that no step
