@@ -258,6 +258,11 @@ def summary_rows(summary: dict[str, Any]) -> list[tuple[str, str]]:
     add("position limit", "q_limit_excess", fmt=lambda v: _limit(v, "rad", "plant"))
     if s.get("du_limit_excess") is not None:
         add("rate limit", "du_limit_excess", fmt=lambda v: _limit(v, "rad/s^2 per step", "applied moves"))
+    if isinstance(s.get("task_clearance_min_mm"), dict):
+        bound = s.get("task_bound_s") or {}
+        rows.append(("task clearance (least)", "; ".join(
+            f"{name} {_g(mm)} mm" + (f" (bound {_g(bound[name])} s)" if bound.get(name) else "")
+            for name, mm in s["task_clearance_min_mm"].items()) + " (negative: inside)"))
     if isinstance(s.get("soft_limit_bends"), list):
         bends = s["soft_limit_bends"]
         text = "; ".join(f"{b['group']} joint {b['joint']} by {_g(b['max_excess'])} {b['unit']} for "

@@ -584,3 +584,47 @@ def test_layout_and_problem_refuse_bad_task_groups():
     with pytest.raises(ParameterError) as e:
         builder.update(pb)
     assert e.value.field == "task_lower" and "(5, 2)" in str(e.value)
+
+
+# -- the reports: the summary, Fig. 6, the 3-D view --------------------------------------------------
+@pytest.mark.slow
+def test_the_summary_gives_each_constraints_least_clearance_and_how_long_it_bound():
+    held = run("paper_box", _shipped("paper_box"), "riccati")
+    box = held.problem.limits.task[0]
+    model = _model_of(held.problem)
+    p = np.array([model.frame_placement(q, box.point)[0] for q in held.q])  # independent of task_space:
+    excess = np.abs(p - box.centre) - box.half_extents  # the axis-aligned box's signed distance
+    outside = np.linalg.norm(np.maximum(excess, 0.0), axis=1)
+    d = np.where(np.all(excess <= 0.0, axis=1), np.max(excess, axis=1), outside)
+    s = held.summary()
+    assert s["task_clearance_min_mm"] == pytest.approx({"box": float(np.min(d)) * 1e3}, abs=1e-9)
+    near = d <= box.margin + 1e-3
+    assert s["task_bound_s"]["box"] == pytest.approx(float(np.sum(np.diff(held.t)[near[1:]])))
+    assert 0.0 < s["task_bound_s"]["box"] < s["duration_s"]
+    from mpcarm.cli import summary_rows
+
+    (row,) = [v for k, v in summary_rows(s) if k == "task clearance (least)"]
+    assert row.startswith(f"box {s['task_clearance_min_mm']['box']:.3g} mm (bound ")
+    free = run("paper_box/no-constraints", _shipped("paper_box", ()), "riccati").summary()
+    assert free["task_clearance_min_mm"] is None and free["task_bound_s"] is None
+
+
+@pytest.mark.slow
+def test_fig6_marks_where_a_constraint_bound_and_the_view_draws_it():
+    from mpcarm.report.figure6 import figure6
+    from mpcarm.report.view import RunData, build_view
+
+    held = run("paper_box", _shipped("paper_box"), "riccati")
+    fig = figure6(held)
+    texts = [t.get_text() for leg in fig.legends + [a.get_legend() for a in fig.axes if a.get_legend()]
+             for t in leg.get_texts()]
+    assert "task constraint bound (box)" in texts
+    bound = held.task_binding().any(axis=1)
+    spans = [p for a in fig.axes for p in a.patches]  # the figure's only patches: one band per stretch
+    assert len(spans) == int(np.sum(np.diff(np.concatenate([[0], bound.astype(int)])) == 1))
+    scene = build_view(RunData.of(held))
+    paths = [c.get("path", "") for c in scene._recorder.commands if isinstance(c, dict)]
+    assert any(p.endswith("obstacles/box") for p in paths)
+    free = run("paper_box/no-constraints", _shipped("paper_box", ()), "riccati")
+    paths = [c.get("path", "") for c in build_view(RunData.of(free))._recorder.commands if isinstance(c, dict)]
+    assert not any("obstacles" in p for p in paths)

@@ -53,7 +53,7 @@ from mpcarm.exceptions import ParameterError
 if TYPE_CHECKING:  # pragma: no cover
     from mpcarm.model.base import RobotModel
 
-__all__ = ["Box", "Plane", "Sphere", "TaskConstraint", "as_model", "binding", "check_constraints",
+__all__ = ["BINDING_TOL", "Box", "Plane", "Sphere", "TaskConstraint", "as_model", "binding", "check_constraints",
            "check_start_and_goal", "clearances", "constraint_names", "linearised_rows", "min_clearance"]
 
 
@@ -391,7 +391,12 @@ def min_clearance(model: RobotModel, constraints: Sequence[TaskConstraint], Q: o
     return {n: float(C[:, j].min()) if len(C) else float("nan") for j, n in enumerate(names)}
 
 
-def binding(model: RobotModel, constraints: Sequence[TaskConstraint], Q: object, tol: float = 1e-3) -> np.ndarray:
+BINDING_TOL = 1e-3
+"""How close to its margin (m) a clearance counts as binding (:func:`binding`)."""
+
+
+def binding(model: RobotModel, constraints: Sequence[TaskConstraint], Q: object, tol: float = BINDING_TOL
+            ) -> np.ndarray:
     """Where each constraint binds along a joint trajectory Q (T, nj): clearance <= margin + tol, shape (T, m).
 
     ``tol`` (m, >= 0): how close to its margin a clearance counts as binding (the closed loop keeps

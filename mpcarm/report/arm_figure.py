@@ -35,6 +35,7 @@ from mpcarm.report.figure6 import (
     _legend_above,
     _plot_pair,
     _style_axes,
+    mark_task_binding,
 )
 
 if TYPE_CHECKING:
@@ -116,7 +117,7 @@ def arm_figure(result: SimulationResult, *, label: str | None = TITLE_LABEL) -> 
         ax_e.plot(t, e[:, j], color=_POS_COLOURS[j], linewidth=1.0, label=f"e_{name}")
     ax_e.plot(t, np.linalg.norm(e, axis=1), color="black", linewidth=1.2, label="|e|")
     _style_axes(ax_e, "position error\n(mm)", show_x=False)
-    _legend_above(ax_e, ncol=4)
+    _legend_above(ax_e, ax_e.get_lines() + mark_task_binding(ax_e, result), ncol=4)
 
     ax_q, ax_r = axes[1]
     _plot_pair(ax_q, t, result.q_ref, result.q, q_names, colours, markers)

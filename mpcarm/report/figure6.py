@@ -79,6 +79,10 @@ _ORI_UNITS = ("rad", "rad/s", r"rad/s$^2$", r"rad/s$^3$")
 _JERK_CLIP = 2.0  # the actual jerk axis is clipped to this many times the reference range
 
 
+_TASK_COLOUR = "tab:purple"
+"""The band that marks where a task-space constraint bound (:func:`mark_task_binding`)."""
+
+
 def _diag(values: Any) -> str:
     """``diag(a, b, ...)`` of a weight vector, compact number format."""
     return "diag(" + ", ".join(f"{float(v):g}" for v in np.ravel(values)) + ")"
@@ -237,6 +241,30 @@ def _plot_pair(
     return False
 
 
+def mark_task_binding(ax: Axes, result: SimulationResult) -> list:
+    """Shade the times where a task-space constraint bound (:meth:`SimulationResult.task_binding`) on ``ax``.
+
+    One light band per stretch of steps where any constraint was within its binding tolerance of
+    its margin. Returns the legend handle (a list of one patch), empty when no constraint bound.
+    """
+    from matplotlib.patches import Patch
+
+    bound = result.task_binding()
+    if bound is None or not np.any(bound):
+        return []
+    t = np.asarray(result.t)
+    any_bound = np.any(bound, axis=1)
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], any_bound.astype(int), [0]])))
+    dt = float(t[1] - t[0]) if len(t) > 1 else 0.0
+    for start, stop in zip(edges[::2], edges[1::2], strict=True):
+        ax.axvspan(t[start], t[stop - 1] + dt, color=_TASK_COLOUR, alpha=0.25, linewidth=0, zorder=0)
+    from mpcarm.control.task_space import constraint_names
+
+    names = ", ".join(n for n, b in zip(constraint_names(result.problem.limits.task), bound.any(axis=0), strict=True)
+                      if b)
+    return [Patch(color=_TASK_COLOUR, alpha=0.25, label=f"task constraint bound ({names})")]
+
+
 def figure6(result: SimulationResult, path: str | os.PathLike[str] | None = None, *,
             label: str | None = TITLE_LABEL) -> Figure:
     """Draw the paper's Fig. 6 for a closed-loop run.
@@ -321,7 +349,7 @@ def figure6(result: SimulationResult, path: str | os.PathLike[str] | None = None
     ax_c.tick_params(labelsize=8)
     ax_c.margins(x=0.0)
     ax_c.set_ylim(0.0, 1.05 * max(float(np.max(e_cart)), 1e-12))
-    handles = ax_e.get_lines() + ax_c.get_lines()
+    handles = ax_e.get_lines() + ax_c.get_lines() + mark_task_binding(ax_e, result)
     _legend_above(ax_e, handles, ncol=nj + 1)
 
     # Row 6: control actions and the MPC parameters.

@@ -990,6 +990,32 @@ def tool_transforms(problem: Problem, q: np.ndarray) -> np.ndarray:
     return out
 
 
+def draw_task_constraints(scene: ViewScene, constraints: Sequence[Any], points: np.ndarray) -> None:
+    """Add a problem's task-space constraints (:mod:`mpcarm.control.task_space`) to ``scene``.
+
+    Keep-out spheres and boxes as translucent red solids of their geometry (the margin not drawn);
+    planes as translucent blue squares through their closest point to the run's ``points`` (K, 3),
+    wide enough to hold them (at least 0.5 m). Each is named ``obstacles/<name>``.
+    """
+    from mpcarm.control.task_space import Box, Plane, Sphere, constraint_names
+
+    pts = np.asarray(points, dtype=float).reshape(-1, 3)
+    centre = pts.mean(axis=0) if len(pts) else np.zeros(3)
+    span = max(0.5, 3.0 * float(np.max(np.linalg.norm(pts - centre, axis=1)))) if len(pts) else 1.0
+    for c, name in zip(constraints, constraint_names(constraints), strict=True):
+        if isinstance(c, Sphere):
+            scene.add_sphere(name, c.radius, c.centre)
+        elif isinstance(c, Box):
+            pose = np.eye(4)
+            pose[:3, :3] = np.eye(3) if c.rotation is None else c.rotation
+            pose[:3, 3] = c.centre
+            scene.add_box(name, 2.0 * np.asarray(c.half_extents), pose)
+        elif isinstance(c, Plane):
+            n = np.asarray(c.normal, dtype=float)
+            on = centre - (float(n @ centre) - c.offset) * n  # the run's centre projected onto the plane
+            scene.add_plane(name, on, n, size=span)
+
+
 def build_view(run: RunData, *, fps: int = FPS, decorate: Callable[[ViewScene], None] | None = None) -> ViewScene:
     """The scene of a run: the arm moving, its paths, the controlled frame (the module docstring).
 
@@ -1022,6 +1048,7 @@ def build_view(run: RunData, *, fps: int = FPS, decorate: Callable[[ViewScene], 
 
     scene.visualizer["tool"].set_object(mg.triad(0.1))
     scene.animate("tool", times, tool_transforms(p, q))
+    draw_task_constraints(scene, p.limits.task, np.concatenate([run.y[:, :3], run.y_ref[:, :3]]))
     if decorate is not None:
         decorate(scene)
     scene.look_at(np.concatenate([geometry.points(q), run.y[:, :3], run.y_ref[:, :3]]))

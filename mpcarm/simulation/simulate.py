@@ -16,7 +16,7 @@ import numpy as np
 from mpcarm.control.estimation import EstimatorSettings
 from mpcarm.control.mpc import MPC
 from mpcarm.control.settings import LimitSettings
-from mpcarm.control.task_space import check_start_and_goal, constraint_names
+from mpcarm.control.task_space import BINDING_TOL, check_start_and_goal, clearances, constraint_names
 from mpcarm.exceptions import ParameterError, PathError, SimulationError, SolverNotFound
 from mpcarm.problem import Problem
 from mpcarm.references import JointReference
@@ -136,6 +136,7 @@ class SimulationResult:
     plant: str = "rk4"
     prepare_time: float = 0.0
     terminal: str = "none"
+    _task_clearances: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
 
     TIMING_PARTS = ("model", "build", "solve", "total")
 
@@ -188,6 +189,26 @@ class SimulationResult:
         if lim.du_max is not None and self.u is not None:
             out["du"] = np.abs(np.diff(self.u, axis=0)) - lim.du_max
         return out
+
+    def task_clearances(self) -> np.ndarray | None:
+        """The task-space constraints' exact clearances along the plant's angles (m), shape (K + 1, m).
+
+        Column j is constraint j of ``problem.limits.task`` (:func:`mpcarm.control.task_space.clearances`:
+        the signed distance of its point to its region, negative inside); None without constraints.
+        """
+        task = self.problem.limits.task
+        if not task:
+            return None
+        if self._task_clearances is None:
+            self._task_clearances = clearances(self.problem.controller_model(), task, self.q)
+        return self._task_clearances
+
+    def task_binding(self, tol: float = BINDING_TOL) -> np.ndarray | None:
+        """Where each task-space constraint binds (its clearance within ``tol`` m of its margin), (K + 1, m) bool."""
+        d = self.task_clearances()
+        if d is None:
+            return None
+        return d <= np.array([c.margin for c in self.problem.limits.task]) + tol
 
     def soft_limit_bends(self) -> list[dict[str, Any]]:
         """The soft limits the run bent: per soft group and joint past :data:`BEND_TOLERANCE` (:meth:`limit_excess`).
@@ -271,6 +292,8 @@ class SimulationResult:
             "fallbacks": int(self.fallbacks),
             "du_limit_excess": (float(np.max(np.abs(np.diff(self.u, axis=0)) - lim.du_max))
                                 if lim.du_max is not None and self.u is not None and len(self.u) > 1 else None),
+            "task_clearance_min_mm": self._task_summary("min"),
+            "task_bound_s": self._task_summary("bound"),
             "soft_mode": lim.soft_mode,
             "soft_limit_bends": self.soft_limit_bends(),
             "soft_steps": ({k: int(np.sum(self.soft_limits == k)) for k in ("held", "bent")}
@@ -290,6 +313,18 @@ class SimulationResult:
             "wall_time_s": float(self.wall_time),
             "machine": {"python": platform.python_version(), "platform": platform.platform()},
         }
+
+    def _task_summary(self, what: str) -> dict[str, float] | None:
+        """Per task-space constraint (by name): its least clearance (mm) or how long it bound (s); None: none."""
+        d = self.task_clearances()
+        if d is None:
+            return None
+        names = constraint_names(self.problem.limits.task)
+        if what == "min":
+            return {n: float(np.min(d[:, j]) * 1e3) for j, n in enumerate(names)}
+        bound = self.task_binding()
+        dt = np.diff(self.t)
+        return {n: float(np.sum(dt[bound[1:, j]])) for j, n in enumerate(names)}
 
     # -- files --------------------------------------------------------------------------
     def save(self, out_dir: str | FsPath) -> tuple[FsPath, FsPath]:
