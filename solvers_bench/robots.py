@@ -34,6 +34,8 @@ RMS_MM, MAX_MM = 0.5, 2.0
 """Paper-grade tracking targets where no limit binds (mm)."""
 HARD_TOL = 1e-6
 """How far past a hard limit a run may go and still keep it (rad, rad/s, N m): solver tolerances."""
+TASK_CLEARANCE_MM = -1.0
+"""The least clearance (mm) a run must keep of its hard task-space constraints."""
 _EXCESS = ("tau_limit_excess", "qd_limit_excess", "q_limit_excess")
 
 
@@ -59,10 +61,22 @@ def run_one(name: str, solver: str) -> dict[str, Any]:
     return summary
 
 
+def _least_clearance(summary: Mapping[str, Any]) -> float | None:
+    """The least clearance (mm) of the run's task-space constraints, None without any."""
+    c = summary.get("task_clearance_min_mm")
+    return min(c.values()) if c else None
+
+
 def verdict(summary: Mapping[str, Any]) -> str:
-    """``met`` or ``missed``: hard limits kept, and the tracking targets where no limit binds."""
-    kept = all(summary[k] <= HARD_TOL for k in _EXCESS)
-    binds = any(summary[k] > -1e-3 for k in _EXCESS)
+    """``met`` or ``missed``: hard limits and task-space constraints kept, and the tracking targets where none binds.
+
+    A task-space constraint is kept at a clearance of at least :data:`TASK_CLEARANCE_MM`; where one
+    bound (``task_bound_s`` > 0) the controller traded tracking for clearance, so the tracking targets
+    do not apply (the end error still shows that the goal was reached).
+    """
+    clearance = _least_clearance(summary)
+    kept = all(summary[k] <= HARD_TOL for k in _EXCESS) and (clearance is None or clearance >= TASK_CLEARANCE_MM)
+    binds = any(summary[k] > -1e-3 for k in _EXCESS) or any((summary.get("task_bound_s") or {}).values())
     tracks = binds or (summary["cartesian_rms_mm"] <= RMS_MM and summary["cartesian_max_mm"] <= MAX_MM)
     return "**met**" if kept and tracks and not summary["diverged"] else "**missed**"
 
@@ -75,17 +89,20 @@ def markdown(rows: Sequence[tuple[str, Mapping[str, Any]]]) -> str:
              "the reference's tool orientation to the arm's) in mrad. Limit excess is the largest "
              "`|x| - limit` over the run: negative, the limit was never reached. Targets: RMS <= "
              f"{RMS_MM:g} mm and max <= {MAX_MM:g} mm where no limit binds, every hard limit kept "
-             f"(excess <= {HARD_TOL:g}). Step time: the controller's whole step, one BLAS thread.", "",
+             f"(excess <= {HARD_TOL:g}), every hard task-space constraint kept (least clearance >= "
+             f"{TASK_CLEARANCE_MM:g} mm; where one binds the tracking targets do not apply). Step time: the "
+             "controller's whole step, one BLAS thread.", "",
              "| problem | robot, joints | plant | solver, N | estimator | position RMS / max (mm) "
              "| orientation RMS / max (mrad) | end error (mm) | torque / speed / position excess "
-             "| verdict | step median / p99 (ms) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| least task clearance (mm) | verdict | step median / p99 (ms) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, s in rows:
         lines.append(
             f"| {name} | {s['robot']}, {s['joints']} | {s['plant']} | {s['solver']}, {s['horizon']} | "
             f"{s['estimator']} | {s['cartesian_rms_mm']:.4g} / {s['cartesian_max_mm']:.4g} | "
             f"{s['orientation_rms_mrad']:.3g} / {s['orientation_max_mrad']:.3g} | {s['end_error_mm']:.2g} | "
             f"{s['tau_limit_excess']:.3g} N m / {s['qd_limit_excess']:.3g} rad/s / {s['q_limit_excess']:.3g} rad | "
+            f"{'-' if _least_clearance(s) is None else format(_least_clearance(s), '.3g')} | "
             f"{verdict(s)} | {s['step_ms']['median']:.3g} / {s['step_ms']['p99']:.3g} |")
     return "\n".join(lines) + "\n"
 

@@ -30,9 +30,13 @@ FIELDS = ("case", "part", "problem", "controller", "payload", "mass_scale", "see
           "steps", "cartesian_rms_mm", "cartesian_max_mm", "joint_rms_rad", "tau_limit_excess", "qd_limit_excess",
           "q_limit_excess", "max_abs_tau", "energy_tau2_Ts", "near_tau", "near_qd", "fallbacks",
           "inaccurate", "estimator", "time_law", "after_motion_mm", "chatter_Nm", "path_deviation_max_mm",
-          "planned_duration_s")
+          "planned_duration_s", "task", "task_clearance_mm", "end_error_mm")
 NOISE_Q = 1e-4
 """Measurement noise of the noise cases (rad; 10x that in rad/s on the speeds)."""
+TASK_PROBLEMS = ("paper_box", "ur5_shelf")
+"""The shipped problems with task-space constraints: the study's task-space part runs each with and without them."""
+TASK_CLEARANCE_MM = -1.0
+"""The clearance (mm) a run with hard task-space constraints must keep (issue #27): at least this."""
 
 
 def make_cases(problems: list[str], constrained: list[str], mc_samples: int, max_steps: int | None) -> list[dict]:
@@ -64,6 +68,20 @@ def make_cases(problems: list[str], constrained: list[str], mc_samples: int, max
     return cases
 
 
+def make_task_cases(problems: list[str], constrained: list[str], max_steps: int | None) -> list[dict]:
+    """The task-space part: each problem with its task-space constraints and without them, every controller.
+
+    These run from their own problem files (their own time law: the constraints, not the limits, are
+    what this part is about), whole: ``max_steps`` (the other parts' truncation) would stop them
+    before the constraints bind, so it is not applied here.
+    """
+    del max_steps
+    return [{"case": f"task__{problem_name(prob)}__{ctrl}__{task}", "part": "task space", "problem": prob,
+             "controller": ctrl, "payload": 0.0, "mass_scale": 1.0, "seed": 0, "noise_q": 0.0, "task": task,
+             "own_file": True, "max_steps": None}
+            for prob in problems for ctrl in ["qr", *constrained] for task in ("with", "without")]
+
+
 def run_case(case: dict) -> dict[str, Any]:
     """Run one study case (in a worker); returns the CSV row and, for nominal cases, trajectories."""
     import dataclasses
@@ -74,7 +92,15 @@ def run_case(case: dict) -> dict[str, Any]:
     try:
         # the path-parameter time law (grid.BENCH_TIME_LAW), under which the fast move's limits bind;
         # (the two laws compared in the closed loop: solvers_bench.reference_timing)
-        p = bench_problem(case["problem"])
+        if case.get("own_file"):
+            from mpcarm.problem import load_problem
+            from solvers_bench.grid import problem_path
+
+            p = load_problem(problem_path(case["problem"]))
+        else:
+            p = bench_problem(case["problem"])
+        if case.get("task") == "without":
+            p = dataclasses.replace(p, limits=dataclasses.replace(p.limits, task=()))
         p = dataclasses.replace(p, simulation=dataclasses.replace(
             p.simulation, payload=case["payload"], mass_scale=case["mass_scale"], seed=case["seed"],
             noise_q=case["noise_q"], noise_qd=10 * case["noise_q"]))
@@ -97,7 +123,14 @@ def run_case(case: dict) -> dict[str, Any]:
     row |= {"estimator": "off" if p.estimator is None else p.estimator.disturbance, "time_law": s["time_law"],
             "after_motion_mm": float(np.max(after) * 1e3) if len(after) else float("nan"),
             "chatter_Nm": float(np.sqrt(np.mean(np.sum(np.diff(r.tau_applied, axis=0) ** 2, axis=1)))),
-            "path_deviation_max_mm": s["path_deviation_max_mm"], "planned_duration_s": s["planned_duration_s"]}
+            "path_deviation_max_mm": s["path_deviation_max_mm"], "planned_duration_s": s["planned_duration_s"],
+            "end_error_mm": s["end_error_mm"]}
+    if case.get("task"):  # the clearance of the file's constraints, also in the run without them
+        from mpcarm.control.task_space import clearances
+
+        task = file_task(case)
+        row |= {"task": case["task"],
+                "task_clearance_mm": float(np.min(clearances(p.controller_model(), task, r.q)) * 1e3)}
     row |= {"problem": p.name, "status": "ok", "error": "", "steps": s["steps"],
             **{k: s[k] for k in ("cartesian_rms_mm", "cartesian_max_mm", "joint_rms_rad", "tau_limit_excess",
                                  "qd_limit_excess", "q_limit_excess", "max_abs_tau", "energy_tau2_Ts", "fallbacks",
@@ -109,6 +142,19 @@ def run_case(case: dict) -> dict[str, Any]:
         out["traj"] = {"t": r.t, "qd": r.qd, "tau": r.tau_planned, "tau_applied": r.tau_applied,
                        "tau_max": lim.tau_max, "qd_max": lim.qd_max, "err_mm": r.cartesian_error() * 1e3}
     return out
+
+
+def _has_task(problem: str) -> bool:
+    """Whether a problem file has task-space constraints."""
+    return bool(file_task({"problem": problem}))
+
+
+def file_task(case: dict) -> tuple:
+    """The task-space constraints of a case's problem file (the run without them still reports against them)."""
+    from mpcarm.problem import load_problem
+    from solvers_bench.grid import problem_path
+
+    return load_problem(problem_path(case["problem"])).limits.task
 
 
 def run_study(out: Path, cases: list[dict], scheduler: str | None = None, workers: int = 2,
@@ -293,6 +339,24 @@ def write_study_report(out: Path) -> Path:
                           f"{'keeps' if kept else 'does not keep'} the limits (torque excess "
                           f"{float(r['tau_limit_excess']):.3g} N m, speed excess {float(r['qd_limit_excess']):.3g} "
                           "rad/s).")
+    task_rows = [r for r in rows if r["part"] == "task space"]
+    if task_rows:
+        md += ["", "## What the task-space constraints keep", "",
+               "The shipped problems with hard task-space constraints (docs/mpc.md, \"Task-space constraints\"), "
+               "each run from its own file with its constraints and without them (`task = ()`). *Clearance*: the "
+               "least signed distance of the constrained point to the constraint's region over the run "
+               "(negative: inside, penetration), of the file's constraints in both runs; *held*: at least "
+               f"{TASK_CLEARANCE_MM:g} mm. The unconstrained `qr` ignores every limit, the task-space ones too. "
+               "*End error*: the point's distance from the path's end at the end of the run.", "",
+               "| problem | controller | task constraints | least clearance (mm) | held | Cartesian RMS / max (mm) "
+               "| end error (mm) | fallbacks |", "|" + "---|" * 8]
+        for r in sorted(task_rows, key=lambda r: (r["problem"], r["controller"] != "qr", r["controller"],
+                                                   r["task"] != "with")):
+            c = float(r["task_clearance_mm"])
+            md.append(f"| {r['problem']} | {r['controller']} | {r['task']} | {c:.3f} | "
+                      f"{'yes' if c >= TASK_CLEARANCE_MM else 'no'} | "
+                      f"{float(r['cartesian_rms_mm']):.3f} / {float(r['cartesian_max_mm']):.3f} | "
+                      f"{float(r['end_error_mm']):.4f} | {r['fallbacks']} |")
     md += ["", "## Trajectories", ""]
     ctrls = sorted({r["controller"] for r in nom}, key=lambda c: c != "qr")
     for prob in sorted({r["problem"] for r in nom}):
@@ -312,13 +376,22 @@ def write_study_report(out: Path) -> Path:
 
 
 def main_study(out: Path, quick: bool, scheduler: str | None, problems: list[str] | None, backends: list[str] | None,
-               mc_samples: int | None, max_steps: int | None, command: str, progress: bool = True) -> Path:
-    """Run the study and write its report."""
+               mc_samples: int | None, max_steps: int | None, command: str, progress: bool = True,
+               task_problems: list[str] | None = None) -> Path:
+    """Run the study and write its report.
+
+    The task-space part runs ``task_problems``; by default :data:`TASK_PROBLEMS` when no ``problems``
+    are given, else those of ``problems`` whose files have task-space constraints.
+    """
+    if task_problems is None:
+        task_problems = list(TASK_PROBLEMS) if not problems else [p for p in problems if _has_task(p)]
     problems = problems or ["paper_demo", "limits_fast_move"]
     constrained = backends or (["clarabel"] if quick else ["clarabel", "qpsolvers:daqp"])
     n_mc = mc_samples if mc_samples is not None else (2 if quick else 12)
     out.mkdir(parents=True, exist_ok=True)
     write_machine(out, {"command": command, "study": {"problems": problems, "controllers": ["qr", *constrained],
                                                       "mc_samples": n_mc, "max_steps": max_steps}})
-    run_study(out, make_cases(problems, constrained, n_mc, max_steps), scheduler, progress=progress)
+    cases = make_cases(problems, constrained, n_mc, max_steps)
+    cases += make_task_cases(task_problems, constrained, max_steps)
+    run_study(out, cases, scheduler, progress=progress)
     return write_study_report(out)

@@ -624,3 +624,18 @@ def test_step_vs_baseline_compares_two_trees_in_one_run(tmp_path: Path, capsys: 
     assert step_vs_baseline.main(["--baseline", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error:") and "\n" not in err
+
+
+def test_study_task_space_part(tmp_path: Path) -> None:
+    """The study's new rows: the shipped box problem with its task-space constraint and without it."""
+    assert main(["study", "constrained-vs-unconstrained", "--quick", "--problems", "paper_box", "--backends", "riccati",
+                 "--mc-samples", "0", "--max-steps", "20", "--out", str(tmp_path)]) == 0
+    rows = {(r["controller"], r["task"]): r for r in read_rows(tmp_path / "study.csv") if r["part"] == "task space"}
+    assert set(rows) == {(c, t) for c in ("qr", "riccati") for t in ("with", "without")}
+    assert all(r["status"] == "ok" and int(r["steps"]) > 20 for r in rows.values())  # whole runs
+    assert float(rows["riccati", "with"]["task_clearance_mm"]) >= -1.0
+    assert float(rows["riccati", "without"]["task_clearance_mm"]) < -5.0  # without the box: through it
+    assert float(rows["riccati", "with"]["end_error_mm"]) < 0.1
+    md = (tmp_path / "study.md").read_text()
+    assert "## What the task-space constraints keep" in md
+    assert "| paper_box | riccati | with |" in md and "| paper_box | riccati | without |" in md

@@ -127,12 +127,20 @@ def test_robots_table_verdict_keeps_hard_limits_and_tracking_targets() -> None:
             "orientation_max_mrad": 0.3, "end_error_mm": 1e-6, "tau_limit_excess": -1.0, "qd_limit_excess": -0.1,
             "q_limit_excess": -0.5, "diverged": False, "step_ms": {"median": 1.0, "p99": 2.0}}
     cases = {"ok": {}, "far": {"cartesian_max_mm": 3.0}, "past": {"qd_limit_excess": 1e-3},
-             "binds": {"qd_limit_excess": 0.0, "cartesian_max_mm": 3.0}, "diverged": {"diverged": True}}
+             "binds": {"qd_limit_excess": 0.0, "cartesian_max_mm": 3.0}, "diverged": {"diverged": True},
+             "task binds": {"task_clearance_min_mm": {"shelf": 4.9}, "task_bound_s": {"shelf": 0.5},
+                            "cartesian_max_mm": 30.0},
+             "task inside": {"task_clearance_min_mm": {"shelf": -1.5}, "task_bound_s": {"shelf": 0.5}},
+             "task far": {"task_clearance_min_mm": {"shelf": 40.0}, "task_bound_s": {"shelf": 0.0},
+                          "cartesian_max_mm": 3.0}}
     md = robots.markdown([(name, {**base, **change}) for name, change in cases.items()])
     rows = {line.split(" | ")[0].lstrip("| "): line for line in md.splitlines() if line.startswith("| ")}
     verdicts = {name: "**met**" in rows[name] for name in cases}
-    # A limit that binds lets the tracking yield to it; a limit passed or a divergence never meets.
-    assert verdicts == {"ok": True, "far": False, "past": False, "binds": True, "diverged": False}
+    # A limit or a task-space constraint that binds lets the tracking yield to it; a limit passed, a
+    # clearance below -1 mm or a divergence never meets.
+    assert verdicts == {"ok": True, "far": False, "past": False, "binds": True, "diverged": False,
+                        "task binds": True, "task inside": False, "task far": False}
+    assert rows["task binds"].count(" 4.9 |") == 1 and rows["ok"].count(" - |") == 1
     assert set(robots.robot_problems()) >= {"ur5_pick_place", "panda_line_arc", "panda_mujoco_payload"}
 
 
