@@ -436,7 +436,7 @@ def ipm(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarr
         sig: np.ndarray, rho: np.ndarray, gw: np.ndarray, gss: np.ndarray, dw: np.ndarray, ds: np.ndarray,
         dpi: np.ndarray, dcz: np.ndarray, dtl: np.ndarray, dtu: np.ndarray, dll: np.ndarray, dlu: np.ndarray,
         atw: np.ndarray, ats: np.ndarray, yr: np.ndarray, ind_l: np.ndarray, ind_u: np.ndarray,
-        info: np.ndarray) -> int:
+        info: np.ndarray, sl: np.ndarray) -> int:
     """Mehrotra predictor-corrector interior point method on the stage QP (see the module docstring).
 
     Rows ``lo <= c'z <= hi`` with slacks ``tl = c'z - lo``, ``tu = hi - c'z`` on their finite sides
@@ -528,7 +528,7 @@ def ipm(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarr
                 v = rho_eq
             sig[r] = v
         if not _newton_matrix(dims, H, Hss, r_stage, r_ptr, e_var, e_val, sig, G, Ht, Hws, Hsst, Ps, Ls, Ks, PG, Mk,
-                              col, p, kk, t, gt, Gam, KS, Fw, S, LS):
+                              col, p, kk, t, gt, Gam, KS, Fw, S, LS, sl):
             status = NUMERICAL
             break
         # -- predictor (affine) and corrector -----------------------------------------------------
@@ -553,7 +553,7 @@ def ipm(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarr
             gw[:] = rd
             gss[:] = rds
             _rows_transpose_add(rho, r_stage, r_ptr, e_var, e_val, gw, gss)
-            _newton_solve(dims, gw, gss, re, G, Ps, Ls, Ks, Gam, KS, LS, dw, ds, dpi, p, kk, t, gt)
+            _newton_solve(dims, gw, gss, re, G, Ps, Ls, Ks, Gam, KS, LS, dw, ds, dpi, p, kk, t, gt, sl)
             _rows_dot(dw, ds, r_stage, r_ptr, e_var, e_val, dcz)
             for r in range(nr):
                 if has_l[r]:
@@ -684,7 +684,8 @@ def _newton_matrix(dims: tuple, H: np.ndarray, Hss: np.ndarray, r_stage: np.ndar
                    e_var: np.ndarray, e_val: np.ndarray, sig: np.ndarray, G: np.ndarray, Ht: np.ndarray,
                    Hws: np.ndarray, Hsst: np.ndarray, Ps: np.ndarray, Ls: np.ndarray, Ks: np.ndarray, PG: np.ndarray,
                    Mk: np.ndarray, col: np.ndarray, p: np.ndarray, kk: np.ndarray, t: np.ndarray, gt: np.ndarray,
-                   Gam: np.ndarray, KS: np.ndarray, Fw: np.ndarray, S: np.ndarray, LS: np.ndarray) -> bool:
+                   Gam: np.ndarray, KS: np.ndarray, Fw: np.ndarray, S: np.ndarray, LS: np.ndarray,
+                   sl: np.ndarray) -> bool:
     """Factor ``H + C' diag(sig) C``: the stages by Riccati, the slacks by their Schur complement.
 
     The slacks' columns ``F`` (``Hws``: how the rows couple the slacks with each stage) are carried
@@ -692,7 +693,11 @@ def _newton_matrix(dims: tuple, H: np.ndarray, Hss: np.ndarray, r_stage: np.ndar
     ``V_k(x, s) = x'P_k x/2 + x'Gam_k s + ...``: ``KS_k = -(R + B'PB)^-1 (F_u + B'Gam_{k+1})`` (the
     moves' response to the slacks) and ``Gam_k = F_x + A'Gam_{k+1} + K_k'(F_u + B'Gam_{k+1})``. Their
     sum ``S = Hss - F'K^-1 F`` (the Schur complement of the stage system, what ``ns`` back-solves
-    would give) is factored by Cholesky into ``LS``. ``Fw`` is a workspace.
+    would give) is factored by Cholesky into ``LS``. ``Fw`` is a workspace. Only the slacks that a
+    row of ``sig != 0`` couples with a stage variable go through the recursion (their columns
+    ``sl[1: 1 + sl[0]]``; :func:`_newton_solve` reads the list): the others' columns of ``Gam``, ``KS``
+    are zero and are neither computed nor read (an active-set polish with no soft row held couples
+    none, and its factorisation is the stages' alone).
     """
     NU, NX, NXA, NV = _sizes(dims)  # the stage sizes: constants of this specialisation (module docstring)
     N = G.shape[0]
@@ -700,6 +705,8 @@ def _newton_matrix(dims: tuple, H: np.ndarray, Hss: np.ndarray, r_stage: np.ndar
     Ht[:] = H
     Hws[:] = 0.0
     Hsst[:] = Hss
+    for j in range(ns + 1):
+        sl[j] = 0
     for r in range(len(r_stage)):
         k, sr = r_stage[r], sig[r]
         if sr == 0.0:
@@ -714,34 +721,50 @@ def _newton_matrix(dims: tuple, H: np.ndarray, Hss: np.ndarray, r_stage: np.ndar
                     Hsst[-1 - j1, -1 - j2] += c
                 elif j1 >= 0:
                     Hws[-1 - j2, k, j1] += c
+                    sl[-j2] = 1  # slack -1 - j2 is coupled (its flag at 1 + its index)
     if not factor(dims, Ht, G, Ps, Ls, Ks, PG, Mk, col):
         return False
     if ns == 0:
         return True
-    for i in range(NXA):
-        for j in range(ns):
-            Gam[N, i, j] = Hws[j, N, i]
+    nc = 0
+    for j in range(ns):  # the coupled slacks' list, in place of the flags
+        if sl[1 + j]:
+            sl[1 + nc] = j
+            nc += 1
+    sl[0] = nc
     S[:] = Hsst
+    if nc:
+        for i in range(NXA):
+            for c in range(nc):
+                j = sl[1 + c]
+                Gam[N, i, j] = Hws[j, N, i]
     for k in range(N - 1, -1, -1):
+        if nc == 0:
+            break
         Gk = G[k]
         Gn = Gam[k + 1]
         for v in range(NV):  # Fw = F_k + G_k' Gam_{k+1}
-            for j in range(ns):
+            for c in range(nc):
+                j = sl[1 + c]
                 Fw[v, j] = Hws[j, k, v]
         for m in range(NXA):
             for v in range(NV):
                 gmv = Gk[m, v]
                 if gmv != 0.0:
-                    for j in range(ns):
+                    for c in range(nc):
+                        j = sl[1 + c]
                         Fw[v, j] += gmv * Gn[m, j]
-        for j in range(ns):
+        for c in range(nc):
+            j = sl[1 + c]
             for a in range(NU):
                 col[a] = Fw[NXA + a, j]
             _cho_solve(Ls[k], NU, col)
             for a in range(NU):
                 KS[k, a, j] = -col[a]
-        for i in range(ns):
-            for j in range(ns):
+        for ci in range(nc):
+            i = sl[1 + ci]
+            for c in range(nc):
+                j = sl[1 + c]
                 v = 0.0
                 for a in range(NU):
                     v += Fw[NXA + a, i] * KS[k, a, j]
@@ -749,7 +772,8 @@ def _newton_matrix(dims: tuple, H: np.ndarray, Hss: np.ndarray, r_stage: np.ndar
         if k > 0:
             K = Ks[k]
             for i in range(NXA):
-                for j in range(ns):
+                for c in range(nc):
+                    j = sl[1 + c]
                     v = Fw[i, j]
                     for a in range(NU):
                         v += K[a, i] * Fw[NXA + a, j]
@@ -766,17 +790,19 @@ def _newton_matrix(dims: tuple, H: np.ndarray, Hss: np.ndarray, r_stage: np.ndar
 def _newton_solve(dims: tuple, gw: np.ndarray, gss: np.ndarray, re: np.ndarray, G: np.ndarray, Ps: np.ndarray,
                   Ls: np.ndarray, Ks: np.ndarray, Gam: np.ndarray, KS: np.ndarray, LS: np.ndarray, dw: np.ndarray,
                   ds: np.ndarray, dpi: np.ndarray, p: np.ndarray, kk: np.ndarray, t: np.ndarray,
-                  gt: np.ndarray) -> None:
+                  gt: np.ndarray, sl: np.ndarray) -> None:
     """The step of the system :func:`_newton_matrix` factored, for the residuals ``gw``, ``gss``, ``re``.
 
     ``gw``, ``gss``: the stage and slack gradients; ``re``: the dynamics residuals. The backward
     pass also gathers the slacks' gradient of the cost to go (``Gam' b`` and ``KS' r``), the
     slacks' step is solved with ``LS``, and the forward pass adds their response (``KS``, ``Gam``).
-    Returns the step ``dw``, ``ds`` and the dynamics multipliers' ``dpi``.
+    Returns the step ``dw``, ``ds`` and the dynamics multipliers' ``dpi``. ``sl``: the coupled slacks
+    of the factorisation (:func:`_newton_matrix`); the others' columns of ``Gam``, ``KS`` are zero.
     """
     NU, NX, NXA, NV = _sizes(dims)  # the stage sizes: constants of this specialisation (module docstring)
     N = G.shape[0]
     ns = len(ds)
+    nc = sl[0] if ns else 0
     for j in range(ns):
         ds[j] = 0.0
     for i in range(NXA):
@@ -806,7 +832,8 @@ def _newton_solve(dims: tuple, gw: np.ndarray, gss: np.ndarray, re: np.ndarray, 
                 for a in range(NU):
                     v += K[a, i] * kk[k, a]
                 p[k, i] = v
-        for j in range(ns):  # the slacks' gradient of the cost to go
+        for c in range(nc):  # the slacks' gradient of the cost to go (the coupled ones; 0 for the others)
+            j = sl[1 + c]
             v = 0.0
             for i in range(NXA):
                 v += Gam[k + 1, i, j] * re[k, i]
@@ -830,8 +857,8 @@ def _newton_solve(dims: tuple, gw: np.ndarray, gss: np.ndarray, re: np.ndarray, 
             if k > 0:
                 for j in range(NXA):
                     v += K[a, j] * dw[k, j]
-            for j in range(ns):
-                v += KS[k, a, j] * ds[j]
+            for c in range(nc):
+                v += KS[k, a, sl[1 + c]] * ds[sl[1 + c]]
             dw[k, NXA + a] = v
         for i in range(NXA):
             v = re[k, i]
@@ -845,8 +872,8 @@ def _newton_solve(dims: tuple, gw: np.ndarray, gss: np.ndarray, re: np.ndarray, 
             v = p[k + 1, i]
             for j in range(NXA):
                 v += P[i, j] * dw[k + 1, j]
-            for j in range(ns):
-                v += Gam[k + 1, i, j] * ds[j]
+            for c in range(nc):
+                v += Gam[k + 1, i, sl[1 + c]] * ds[sl[1 + c]]
             dpi[k + 1, i] = v
     for a in range(NU):
         dw[N, NXA + a] = 0.0
@@ -867,7 +894,7 @@ def polish(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.nd
            gt: np.ndarray, Gam: np.ndarray, KS: np.ndarray, Fw: np.ndarray, S: np.ndarray, LS: np.ndarray,
            rd: np.ndarray, rds: np.ndarray, re: np.ndarray, cz: np.ndarray, sig: np.ndarray, rho_r: np.ndarray,
            gw: np.ndarray, gss: np.ndarray, dw: np.ndarray, ds: np.ndarray, dpi: np.ndarray, dcz: np.ndarray,
-           greedy: bool = False) -> int:
+           sl: np.ndarray, stats: np.ndarray, greedy: bool = False, refine_to: float = 1e-3) -> int:
     """The exact solution on the interior point solution's active set, if it is the optimum.
 
     Rows of equal bounds (``eqr``) are always held (``side = 2``, a multiplier of either sign).
@@ -916,10 +943,12 @@ def polish(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.nd
     pip[:] = pi
     outcome = POLISH_VIOLATED
     dropped_once = False
+    stats[:] = 0
     for _ in range(rounds):
-        outcome = _polish_on(dims, H, g, Hss, gs, G, b, r_stage, r_ptr, e_var, e_val, tol, rho, refine, wp, sp, pip, yp,
-                             side, bnd, Ht, Hws, Hsst, Ps, Ls, Ks, PG, Mk, col, p, kk, t, gt, Gam, KS, Fw, S, LS,
-                             rd, rds, re, cz, sig, rho_r, gw, gss, dw, ds, dpi, dcz)
+        stats[0] += 1
+        outcome = _polish_on(dims, H, g, Hss, gs, G, b, r_stage, r_ptr, e_var, e_val, tol, rho, refine, refine_to, wp,
+                             sp, pip, yp, side, bnd, Ht, Hws, Hsst, Ps, Ls, Ks, PG, Mk, col, p, kk, t, gt, Gam, KS, Fw,
+                             S, LS, rd, rds, re, cz, sig, rho_r, gw, gss, dw, ds, dpi, dcz, sl, stats)
         if outcome != POLISHED:
             return outcome
         _rows_dot(wp, sp, r_stage, r_ptr, e_var, e_val, cz)
@@ -999,20 +1028,21 @@ def polish(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.nd
 @njit(cache=True)
 def _polish_on(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.ndarray, b: np.ndarray,
                r_stage: np.ndarray, r_ptr: np.ndarray, e_var: np.ndarray, e_val: np.ndarray, tol: float, rho: float,
-               refine: int, wp: np.ndarray, sp: np.ndarray, pip: np.ndarray, yp: np.ndarray, side: np.ndarray,
+               refine: int, refine_to: float, wp: np.ndarray, sp: np.ndarray, pip: np.ndarray, yp: np.ndarray,
+               side: np.ndarray,
                bnd: np.ndarray, Ht: np.ndarray, Hws: np.ndarray, Hsst: np.ndarray, Ps: np.ndarray, Ls: np.ndarray,
                Ks: np.ndarray, PG: np.ndarray, Mk: np.ndarray, col: np.ndarray, p: np.ndarray, kk: np.ndarray,
                t: np.ndarray, gt: np.ndarray, Gam: np.ndarray, KS: np.ndarray, Fw: np.ndarray, S: np.ndarray,
                LS: np.ndarray, rd: np.ndarray, rds: np.ndarray, re: np.ndarray, cz: np.ndarray, sig: np.ndarray,
                rho_r: np.ndarray, gw: np.ndarray, gss: np.ndarray, dw: np.ndarray, ds: np.ndarray, dpi: np.ndarray,
-               dcz: np.ndarray) -> int:
+               dcz: np.ndarray, sl: np.ndarray, stats: np.ndarray) -> int:
     """Solve the QP with the rows ``side != 0`` held at ``bnd`` by refinement from ``wp, sp, pip, yp``."""
     NU, NX, NXA, NV = _sizes(dims)  # the stage sizes: constants of this specialisation (module docstring)
     N = G.shape[0]
     ns = len(sp)
     nr = len(side)
     if not _newton_matrix(dims, H, Hss, r_stage, r_ptr, e_var, e_val, sig, G, Ht, Hws, Hsst, Ps, Ls, Ks, PG, Mk, col,
-                          p, kk, t, gt, Gam, KS, Fw, S, LS):
+                          p, kk, t, gt, Gam, KS, Fw, S, LS, sl):
         return POLISH_SINGULAR
     res = np.inf
     for _ in range(refine + 1):
@@ -1030,12 +1060,13 @@ def _polish_on(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: n
                 rho_r[r] = rho * v
         if not np.isfinite(res):
             return POLISH_RESIDUAL
-        if res <= 1e-3 * tol:
+        if res <= refine_to * tol:
             break
+        stats[1] += 1
         gw[:] = rd
         gss[:] = rds
         _rows_transpose_add(rho_r, r_stage, r_ptr, e_var, e_val, gw, gss)
-        _newton_solve(dims, gw, gss, re, G, Ps, Ls, Ks, Gam, KS, LS, dw, ds, dpi, p, kk, t, gt)
+        _newton_solve(dims, gw, gss, re, G, Ps, Ls, Ks, Gam, KS, LS, dw, ds, dpi, p, kk, t, gt, sl)
         _rows_dot(dw, ds, r_stage, r_ptr, e_var, e_val, dcz)
         for k in range(N + 1):
             for m in range(NV):
@@ -1053,14 +1084,16 @@ def _polish_on(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: n
 
 
 @njit(cache=True)
-def warm_guess(dims: tuple, x: np.ndarray, y: np.ndarray, u_off: int, s_off: int, nd: int, eps: float,
-               has_l: np.ndarray, has_u: np.ndarray, w: np.ndarray, s: np.ndarray, pi: np.ndarray, tl: np.ndarray,
-               tu: np.ndarray, laml: np.ndarray, lamu: np.ndarray) -> None:
+def warm_guess(dims: tuple, x: np.ndarray, y: np.ndarray, shift: np.ndarray, u_off: int, s_off: int, nd: int,
+               eps: float, has_l: np.ndarray, has_u: np.ndarray, w: np.ndarray, s: np.ndarray, pi: np.ndarray,
+               tl: np.ndarray, tu: np.ndarray, laml: np.ndarray, lamu: np.ndarray) -> None:
     """The warm start's point and active set for :func:`polish` (``ratio > 0``), in place.
 
     The stage point of the sparse QP's ``x = [e_1..e_N, V, s]`` (``w[k] = [e_k; v_{k-1}; v_k]``,
-    ``s``; ``pi = 0``), and each limit row's side from the previous multipliers ``y[nd:]``: upper
-    when ``y > eps``, lower when ``y < -eps`` (``lam = 1``, ``t = 0`` on that side), else none.
+    ``s``; ``pi = 0``), and each limit row's side from the previous multipliers ``y[nd:]`` of the
+    row ``shift[r]`` (the same kind of row one stage later: the previous step's plan shifted by one
+    stage, as ``x`` is): upper when ``y > eps``, lower when ``y < -eps`` (``lam = 1``, ``t = 0`` on
+    that side), else none.
     """
     NU, NX, NXA, NV = _sizes(dims)  # the stage sizes: constants of this specialisation (module docstring)
     N = w.shape[0] - 1
@@ -1076,7 +1109,7 @@ def warm_guess(dims: tuple, x: np.ndarray, y: np.ndarray, u_off: int, s_off: int
         s[j] = x[s_off + j]
     pi[:] = 0.0
     for r in range(len(tl)):
-        prev = y[nd + r]
+        prev = y[nd + shift[r]]
         up = has_u[r] and prev > eps
         lo = has_l[r] and prev < -eps
         lamu[r] = 1.0 if up else 0.0

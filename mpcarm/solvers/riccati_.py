@@ -123,12 +123,15 @@ GUESSES = (0.0, 1.0)
 """The polish's first active sets, in turn while the last one was inconsistent (its KKT residual not
 reached): 0 the Tapia indicators, r > 0 the rows with ``lam > r t``."""
 """Active sets the polish solves at most (the interior point guess, then primal active-set steps)."""
+WARM_REFINE_TO = 1e-3
+"""The warm check's iterative refinement stops at a KKT residual of ``WARM_REFINE_TO * eps_abs`` (an answer is
+accepted at ``eps_abs``)."""
 FEASIBILITY_TOL = 1e-6
 """A deadline stop's iterate satisfies the hard rows to ``FEASIBILITY_TOL (1 + max |finite bound|)`` (the QP's
 scaled units; the acceptance check's primal test, :data:`mpcarm.control.safeguard.KKT_TOLERANCE`, is looser)."""
 _POLISH_WORK = ("Ht", "Hws", "Hsst", "Ps", "Ls", "Ks", "PG", "Mk", "col", "p", "kk", "t", "gt", "Gam", "KS", "Fw",
                 "S", "LS", "rd", "rds", "re", "cz", "sig", "rho_r", "gw", "gss", "dw", "ds", "dpi", "dcz", "ind_l",
-                "ind_u")
+                "ind_u", "sl")
 
 
 class _StageMap:
@@ -268,6 +271,45 @@ class _StageMap:
         self.r_ptr = np.array(r_ptr, dtype=np.int64)
         self.e_var = np.array(e_var, dtype=np.int64)
         self.e_src = np.array(e_src, dtype=np.int64)
+        self.shift = self._shift_rows()
+
+    def _shift_rows(self) -> np.ndarray:
+        """Per inequality row, the row whose previous multiplier guesses it: the same kind of row one stage later.
+
+        Rows of one kind are the rows of a stage with the same variable pattern (``e_var``), told
+        apart by their order in the stage; stage 0 has no state, so its rows are matched with
+        those of stage 1 on their non-state variables. A row with no such row one stage later
+        (the terminal stage's, a kind that stage N lacks) and a row on the slacks alone keeps its
+        own multiplier.
+        """
+        nxa, nr = self.nxa, len(self.r_stage)
+        shift = np.arange(nr, dtype=np.int64)
+        rows: dict[tuple, int] = {}  # (form, pattern, stage, order) -> row
+        seen: dict[tuple, int] = {}
+        keys: list[tuple | None] = [None] * nr
+
+        def add(form: str, pattern: tuple, k: int, r: int) -> tuple:
+            c = seen.get((form, pattern, k), 0)
+            seen[(form, pattern, k)] = c + 1
+            rows[(form, pattern, k, c)] = r
+            return pattern, c
+
+        for r in range(nr):
+            var = tuple(int(v) for v in self.e_var[self.r_ptr[r]: self.r_ptr[r + 1]])
+            k = int(self.r_stage[r])
+            if all(v < 0 for v in var):
+                continue  # the slacks alone
+            full = add("full", var, k, r)
+            if k <= 1:  # stage 0 (no state) against stage 1, on the non-state variables
+                reduced = add("reduced", tuple(v for v in var if v < 0 or v >= nxa), k, r)
+            keys[r] = reduced if k == 0 else full
+        for r in range(nr):
+            if keys[r] is not None:
+                k = int(self.r_stage[r])
+                target = rows.get(("reduced" if k == 0 else "full", *keys[r][:1], k + 1, keys[r][1]))
+                if target is not None:
+                    shift[r] = target
+        return shift
 
 
 _MAPS: dict[tuple, _StageMap] = {}
@@ -390,11 +432,12 @@ class RiccatiBackend(Backend):
             S=z((ns, ns)), LS=z((ns, ns)), rd=z((N + 1, NV)), rds=z(ns), re=z((N, NXA)), rl=z(nr), ru=z(nr),
             cz=z(nr), sig=z(nr), rho=z(nr), gw=z((N + 1, NV)), gss=z(ns), dw=z((N + 1, NV)), ds=z(ns),
             dpi=z((N + 1, NXA)), dcz=z(nr), dtl=z(nr), dtu=z(nr), dll=z(nr), dlu=z(nr), atw=z((N + 1, NV)),
-            ats=z(ns), yr=z(nr), ind_l=z(nr), ind_u=z(nr), info=z(4))
+            ats=z(ns), yr=z(nr), ind_l=z(nr), ind_u=z(nr), info=z(4),
+            sl=np.zeros(ns + 1, dtype=np.int64))
         self._polish_work = {k: self._work['rho' if k == 'rho_r' else k] for k in _POLISH_WORK}
         self._polish = dict(wp=z((N + 1, NV)), sp=z(ns), pip=z((N + 1, NXA)), yp=z(nr),
                             side=np.zeros(nr, dtype=np.int64), bnd=z(nr), wc=z((N + 1, NV)),
-                            sc=z(ns), czc=z(nr))
+                            sc=z(ns), czc=z(nr), stats=np.zeros(4, dtype=np.int64))
         self._has_l = np.zeros(nr, dtype=np.bool_)
         self._has_u = np.zeros(nr, dtype=np.bool_)
         self._eq = np.zeros(nr, dtype=np.bool_)
@@ -602,11 +645,12 @@ class RiccatiBackend(Backend):
         """
         d, it, mp = self._data, self._iterate, self._map
         eps = float(self.settings.eps_abs)  # (an interior point solution's inactive multipliers are not 0)
-        _k.warm_guess(mp.dims, x, y, mp.u_off, mp.s_off, self._nd, eps, self._has_l, self._has_u, it["w"], it["s"],
-                      it["pi"], it["tl"], it["tu"], it["laml"], it["lamu"])
+        _k.warm_guess(mp.dims, x, y, mp.shift, mp.u_off, mp.s_off, self._nd, eps, self._has_l, self._has_u, it["w"],
+                      it["s"], it["pi"], it["tl"], it["tu"], it["laml"], it["lamu"])
         outcome = _k.polish(mp.dims, d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr, mp.e_var,
                             d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, self._eq, eps, RHO, REFINE,
-                            ROUNDS, 1.0, **it, **self._polish, **self._polish_work, greedy=WARM_GREEDY)
+                            ROUNDS, 1.0, **it, **self._polish, **self._polish_work, greedy=WARM_GREEDY,
+                            refine_to=WARM_REFINE_TO)
         if outcome != _k.POLISHED:
             return None
         pol = self._polish
