@@ -222,12 +222,13 @@ def _stage_matrix_augmented(dims: tuple, Hk: np.ndarray, Gk: np.ndarray, P: np.n
     stage 0 (``inputs_only``).
     """
     NU, NX, NXA, NV = _sizes(dims)  # the stage sizes: constants of this specialisation (module docstring)
-    for a in range(NU):  # U = B'P11 + P21 (nj x nx)
+    for a in range(NU):  # U = B'P11 + P21 (nj x nx); the inner loops run along rows (contiguous, vectorised)
         for j in range(NX):
-            v = P[NX + a, j]
-            for m in range(NX):
-                v += Gk[m, NXA + a] * P[m, j]
-            PG[NX + a, j] = v
+            PG[NX + a, j] = P[NX + a, j]
+        for m in range(NX):
+            bma = Gk[m, NXA + a]
+            for j in range(NX):
+                PG[NX + a, j] += bma * P[m, j]
     for a in range(NU):  # the input block
         for b in range(a + 1):
             v = Hk[NXA + a, NXA + b] + P[NX + a, NX + b]
@@ -239,26 +240,28 @@ def _stage_matrix_augmented(dims: tuple, Hk: np.ndarray, Gk: np.ndarray, P: np.n
         return
     for i in range(NX):  # P11 A
         for j in range(NX):
-            v = 0.0
-            for m in range(NX):
-                v += P[i, m] * Gk[m, j]
-            PG[i, j] = v
-    for i in range(NXA):  # the state block: A'P11 A in its top left
-        for j in range(i + 1):
-            v = Hk[i, j]
-            if i < NX:
-                for m in range(NX):
-                    v += Gk[m, i] * PG[m, j]
-            Mk[i, j] = v
-            Mk[j, i] = v
+            PG[i, j] = 0.0
+        for m in range(NX):
+            pim = P[i, m]
+            for j in range(NX):
+                PG[i, j] += pim * Gk[m, j]
+    for i in range(NXA):  # the state block: A'P11 A in its top left (both triangles; the lower one is read)
+        for j in range(NXA):
+            Mk[i, j] = Hk[i, j]
+    for m in range(NX):
+        for i in range(NX):
+            ami = Gk[m, i]
+            for j in range(NX):
+                Mk[i, j] += ami * PG[m, j]
     for a in range(NU):  # the cross block [U A, 0]
         for j in range(NXA):
-            v = Hk[NXA + a, j]
-            if j < NX:
-                for m in range(NX):
-                    v += PG[NX + a, m] * Gk[m, j]
-            Mk[NXA + a, j] = v
-            Mk[j, NXA + a] = v
+            Mk[NXA + a, j] = Hk[NXA + a, j]
+        for m in range(NX):
+            uam = PG[NX + a, m]
+            for j in range(NX):
+                Mk[NXA + a, j] += uam * Gk[m, j]
+        for j in range(NXA):
+            Mk[j, NXA + a] = Mk[NXA + a, j]
 
 
 @njit(cache=True)
@@ -312,12 +315,13 @@ def factor(dims: tuple, Ht: np.ndarray, G: np.ndarray, Ps: np.ndarray, Ls: np.nd
             for a in range(NU):
                 K[a, j] = -col[a]
         Pk = Ps[k]
-        for i in range(NXA):
-            for j in range(i + 1):
-                v = Mk[i, j]
-                for a in range(NU):
-                    v += Mk[NXA + a, i] * K[a, j]
-                Pk[i, j] = v
+        for i in range(NXA):  # P_k = Q + S'K, along rows; its lower triangle is kept
+            for j in range(NXA):
+                Pk[i, j] = Mk[i, j]
+            for a in range(NU):
+                c = Mk[NXA + a, i]
+                for j in range(NXA):
+                    Pk[i, j] += c * K[a, j]
         for i in range(NXA):  # symmetric from the lower triangle
             for j in range(i + 1, NXA):
                 Pk[i, j] = Pk[j, i]
@@ -703,8 +707,7 @@ def _newton_matrix(dims: tuple, H: np.ndarray, Hss: np.ndarray, r_stage: np.ndar
     N = G.shape[0]
     ns = Hss.shape[0]
     Ht[:] = H
-    Hws[:] = 0.0
-    Hsst[:] = Hss
+    Hsst[:] = Hss  # (Hws is zero on entry: its columns are cleared after use, below)
     for j in range(ns + 1):
         sl[j] = 0
     for r in range(len(r_stage)):
@@ -722,16 +725,18 @@ def _newton_matrix(dims: tuple, H: np.ndarray, Hss: np.ndarray, r_stage: np.ndar
                 elif j1 >= 0:
                     Hws[-1 - j2, k, j1] += c
                     sl[-j2] = 1  # slack -1 - j2 is coupled (its flag at 1 + its index)
-    if not factor(dims, Ht, G, Ps, Ls, Ks, PG, Mk, col):
-        return False
-    if ns == 0:
-        return True
     nc = 0
     for j in range(ns):  # the coupled slacks' list, in place of the flags
         if sl[1 + j]:
             sl[1 + nc] = j
             nc += 1
     sl[0] = nc
+    if not factor(dims, Ht, G, Ps, Ls, Ks, PG, Mk, col):
+        for c in range(nc):
+            Hws[sl[1 + c]] = 0.0
+        return False
+    if ns == 0:
+        return True
     S[:] = Hsst
     if nc:
         for i in range(NXA):
@@ -778,6 +783,8 @@ def _newton_matrix(dims: tuple, H: np.ndarray, Hss: np.ndarray, r_stage: np.ndar
                     for a in range(NU):
                         v += K[a, i] * Fw[NXA + a, j]
                     Gam[k, i, j] = v
+    for c in range(nc):  # Hws back to zero for the next call (only the coupled slacks' columns were written)
+        Hws[sl[1 + c]] = 0.0
     for i in range(ns):  # symmetric up to round-off
         for j in range(i):
             v = 0.5 * (S[i, j] + S[j, i])
@@ -894,7 +901,7 @@ def polish(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.nd
            gt: np.ndarray, Gam: np.ndarray, KS: np.ndarray, Fw: np.ndarray, S: np.ndarray, LS: np.ndarray,
            rd: np.ndarray, rds: np.ndarray, re: np.ndarray, cz: np.ndarray, sig: np.ndarray, rho_r: np.ndarray,
            gw: np.ndarray, gss: np.ndarray, dw: np.ndarray, ds: np.ndarray, dpi: np.ndarray, dcz: np.ndarray,
-           sl: np.ndarray, stats: np.ndarray, greedy: bool = False, refine_to: float = 1e-3) -> int:
+           sl: np.ndarray, stats: np.ndarray, greedy: bool = False) -> int:
     """The exact solution on the interior point solution's active set, if it is the optimum.
 
     Rows of equal bounds (``eqr``) are always held (``side = 2``, a multiplier of either sign).
@@ -946,8 +953,8 @@ def polish(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.nd
     stats[:] = 0
     for _ in range(rounds):
         stats[0] += 1
-        outcome = _polish_on(dims, H, g, Hss, gs, G, b, r_stage, r_ptr, e_var, e_val, tol, rho, refine, refine_to, wp,
-                             sp, pip, yp, side, bnd, Ht, Hws, Hsst, Ps, Ls, Ks, PG, Mk, col, p, kk, t, gt, Gam, KS, Fw,
+        outcome = _polish_on(dims, H, g, Hss, gs, G, b, r_stage, r_ptr, e_var, e_val, tol, rho, refine, wp, sp,
+                             pip, yp, side, bnd, Ht, Hws, Hsst, Ps, Ls, Ks, PG, Mk, col, p, kk, t, gt, Gam, KS, Fw,
                              S, LS, rd, rds, re, cz, sig, rho_r, gw, gss, dw, ds, dpi, dcz, sl, stats)
         if outcome != POLISHED:
             return outcome
@@ -1028,8 +1035,7 @@ def polish(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.nd
 @njit(cache=True)
 def _polish_on(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.ndarray, b: np.ndarray,
                r_stage: np.ndarray, r_ptr: np.ndarray, e_var: np.ndarray, e_val: np.ndarray, tol: float, rho: float,
-               refine: int, refine_to: float, wp: np.ndarray, sp: np.ndarray, pip: np.ndarray, yp: np.ndarray,
-               side: np.ndarray,
+               refine: int, wp: np.ndarray, sp: np.ndarray, pip: np.ndarray, yp: np.ndarray, side: np.ndarray,
                bnd: np.ndarray, Ht: np.ndarray, Hws: np.ndarray, Hsst: np.ndarray, Ps: np.ndarray, Ls: np.ndarray,
                Ks: np.ndarray, PG: np.ndarray, Mk: np.ndarray, col: np.ndarray, p: np.ndarray, kk: np.ndarray,
                t: np.ndarray, gt: np.ndarray, Gam: np.ndarray, KS: np.ndarray, Fw: np.ndarray, S: np.ndarray,
@@ -1060,7 +1066,7 @@ def _polish_on(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: n
                 rho_r[r] = rho * v
         if not np.isfinite(res):
             return POLISH_RESIDUAL
-        if res <= refine_to * tol:
+        if res <= 1e-3 * tol:
             break
         stats[1] += 1
         gw[:] = rd

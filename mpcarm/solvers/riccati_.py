@@ -123,9 +123,6 @@ GUESSES = (0.0, 1.0)
 """The polish's first active sets, in turn while the last one was inconsistent (its KKT residual not
 reached): 0 the Tapia indicators, r > 0 the rows with ``lam > r t``."""
 """Active sets the polish solves at most (the interior point guess, then primal active-set steps)."""
-WARM_REFINE_TO = 1e-3
-"""The warm check's iterative refinement stops at a KKT residual of ``WARM_REFINE_TO * eps_abs`` (an answer is
-accepted at ``eps_abs``)."""
 FEASIBILITY_TOL = 1e-6
 """A deadline stop's iterate satisfies the hard rows to ``FEASIBILITY_TOL (1 + max |finite bound|)`` (the QP's
 scaled units; the acceptance check's primal test, :data:`mpcarm.control.safeguard.KKT_TOLERANCE`, is looser)."""
@@ -649,8 +646,7 @@ class RiccatiBackend(Backend):
                       it["s"], it["pi"], it["tl"], it["tu"], it["laml"], it["lamu"])
         outcome = _k.polish(mp.dims, d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr, mp.e_var,
                             d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, self._eq, eps, RHO, REFINE,
-                            ROUNDS, 1.0, **it, **self._polish, **self._polish_work, greedy=WARM_GREEDY,
-                            refine_to=WARM_REFINE_TO)
+                            ROUNDS, 1.0, **it, **self._polish, **self._polish_work, greedy=WARM_GREEDY)
         if outcome != _k.POLISHED:
             return None
         pol = self._polish
