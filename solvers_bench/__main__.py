@@ -76,6 +76,7 @@ def _parser() -> argparse.ArgumentParser:
     rt.add_argument("--budgets", type=_csv(str),
                     help="time budgets of the constrained backends: problem (the file's time_budget), none "
                          "(default problem)")
+    rt.add_argument("--repeats", type=int, help="closed-loop runs of every cell, interleaved (default 1)")
     add_results_options(rt, "realtime")
     e = sub.add_parser("export", help="captured QPs as an .npz test set")
     e.add_argument("results")
@@ -157,8 +158,9 @@ def _realtime(args: argparse.Namespace, command: str) -> int:
     unknown = [b for b in args.backends or () if b not in available()]
     if unknown:
         raise UserError(f"backend(s) not available: {', '.join(unknown)} (available: {', '.join(available())})")
-    if any(h < 1 for h in args.horizons or ()) or (args.max_steps is not None and args.max_steps < 1):
-        raise UserError("horizons and --max-steps must be >= 1")
+    if (any(h < 1 for h in args.horizons or ()) or (args.max_steps is not None and args.max_steps < 1)
+            or (args.repeats is not None and args.repeats < 1)):
+        raise UserError("horizons, --max-steps and --repeats must be >= 1")
     if args.core is not None and hasattr(os, "sched_getaffinity") and args.core not in os.sched_getaffinity(0):
         raise UserError(f"--core {args.core} is not a core this process may use ({sorted(os.sched_getaffinity(0))})")
     from solvers_bench.realtime import BUDGETS
@@ -167,7 +169,7 @@ def _realtime(args: argparse.Namespace, command: str) -> int:
     if bad:
         raise UserError(f"--budgets {','.join(bad)}: each is one of {', '.join(BUDGETS)}")
     md = main_realtime(Path(args.out), args.quick, args.problem, args.backends, args.horizons, args.max_steps,
-                       args.core, command, time_law=args.time_law, budgets=args.budgets)
+                       args.core, command, time_law=args.time_law, budgets=args.budgets, repeats=args.repeats)
     print(md)
     if args.results:  # the tables under the run's command and machine (the plots stay in --out)
         from solvers_bench.micro import machine_info

@@ -8,8 +8,11 @@ The process is pinned to one core (``os.sched_setaffinity``) and runs with one B
 (the thread variables set by ``solvers_bench.__main__`` and ``threadpoolctl``), serially, and
 records the machine load (``os.getloadavg``) before and after, since other work on the machine
 shows up in the tail. Each (backend, horizon, time budget) is one closed-loop
-:func:`mpcarm.simulation.simulate` run; its per-step ``total`` time (model + build + solve + torque)
-after ``warmup`` discarded steps is the sample. Deadlines are checked at Ts = 10, 5 and 2 ms and at
+:func:`mpcarm.simulation.simulate` run, or ``--repeats`` of them interleaved with the other cells'
+(per horizon the backends in turn, the whole sequence repeated: a slow spell of the shared machine
+falls on every backend alike); the per-step ``total`` time (model + build + solve + torque) of its
+runs after ``warmup`` discarded steps is the sample, and each run's median is also given over the
+median of ``lqr`` (the unconstrained Riccati step, the floor) at the same horizon. Deadlines are checked at Ts = 10, 5 and 2 ms and at
 the problem's own Ts (the step's work does not depend on Ts, the controller's model does: a 2 ms
 column answers "could this backend run at 500 Hz", on this problem's QP sizes). The reference has
 the benchmarks' time law (:data:`solvers_bench.grid.BENCH_TIME_LAW`) unless the grid keeps the
@@ -68,6 +71,13 @@ class RealtimeGrid:
     budgets : tuple of str
         The time budgets each constrained backend runs with: ``"problem"`` (the problem's
         ``time_budget``, none if it has none) and/or ``"none"``.
+    repeats : int
+        Closed-loop runs of every cell, interleaved: the cells run in turn (per horizon, backend
+        after backend), ``repeats`` times over, so that a slow spell of the shared machine falls on
+        every backend alike; a cell's sample is the timed steps of all its runs.
+    reference : str or None
+        The backend whose median every run's median is divided by (``"lqr"``, the unconstrained
+        Riccati step: the floor), per horizon; None: no ratio column.
     """
 
     problem: str
@@ -79,6 +89,8 @@ class RealtimeGrid:
     core: int | None = None
     time_law: str | None = BENCH_TIME_LAW
     budgets: tuple[str, ...] = ("problem",)
+    repeats: int = 1
+    reference: str | None = "lqr"
 
 
 BUDGETS = ("problem", "none")
@@ -208,43 +220,37 @@ def run_realtime(grid: RealtimeGrid, out: Path, command: str = "", progress: boo
     avail = set(available())
     backends = [b for b in grid.backends if b in avail]
     skipped = [b for b in grid.backends if b not in avail]
+    if grid.repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {grid.repeats}")
     cells = []
-    for b in backends:
-        budgets = grid.budgets if get_backend(b).enforces_limits else ("none",)  # qr, lqr: no solve to budget
-        for h in grid.horizons:
+    for h in grid.horizons:  # per horizon, backend after backend: interleaved (the grid's repeats)
+        for b in backends:
+            budgets = grid.budgets if get_backend(b).enforces_limits else ("none",)  # qr, lqr: no solve to budget
             seen = set()
             for which in budgets:
                 budget = problem.time_budget if which == "problem" else None
                 if budget not in seen:
                     seen.add(budget)
                     cells.append((b, h, budget))
-    runs: list[dict[str, Any]] = []
+    samples: dict[tuple, list] = {cell: [] for cell in cells}
     load_before = _load()
     core, before = pin_to_one_core(grid.core)
     try:
         with threadpool_limits(limits=1):
             blas_threads = [lib.get("num_threads") for lib in threadpool_info()]
-            for backend, horizon, budget in tqdm(cells, desc="realtime", unit="run", disable=not progress):
+            order = [cell for _ in range(grid.repeats) for cell in cells]
+            for backend, horizon, budget in tqdm(order, desc="realtime", unit="run", disable=not progress):
                 res = simulate(replace(problem, time_budget=budget), solver=backend, horizon=horizon, reference=ref)
-                times = res.step_times[grid.warmup:] if len(res.step_times) > grid.warmup else res.step_times
-                total_ms = times[:, 3] * 1e3
-                s = res.summary()
-                name = f"{backend.replace(':', '-')}__N{horizon}{'' if budget is None else '__budget'}.npz"
-                atomic_save_npz(out / "realtime_steps" / name, total_ms=total_ms, status=res.status.astype("U32"),
-                                model_build_ms=(times[:, 0] + times[:, 1]) * 1e3, solve_ms=times[:, 2] * 1e3)
-                parts = {part: {"median_ms": float(np.median(t)), "p99_ms": float(np.percentile(t, 99)),
-                                "max_ms": float(np.max(t))}
-                         for part, t in (("model_build", (times[:, 0] + times[:, 1]) * 1e3),
-                                         ("solve", times[:, 2] * 1e3))} if len(times) else {}
-                runs.append({"backend": backend, "horizon": horizon,
-                             "budget_ms": None if budget is None else budget * 1e3, "formulation": s["formulation"],
-                             "fallbacks": s["fallbacks"], "inaccurate": s["inaccurate"],
-                             "deadline_stops": s["deadline_stops"], "cartesian_rms_mm": s["cartesian_rms_mm"],
-                             "cartesian_max_mm": s["cartesian_max_mm"], "parts": parts, "samples": name,
-                             **step_statistics(total_ms, deadlines)})
+                samples[(backend, horizon, budget)].append(res)
     finally:
         if before is not None:
             os.sched_setaffinity(0, before)
+    runs = [_run_entry(cell, samples[cell], grid.warmup, deadlines, out) for cell in cells]
+    if grid.reference is not None:
+        floor = {r["horizon"]: r["median_ms"] for r in runs if r["backend"] == grid.reference and r["steps"]}
+        for r in runs:
+            r["median_over_reference"] = (r["median_ms"] / floor[r["horizon"]] if r["horizon"] in floor and
+                                          r["steps"] else None)
     load_after = _load()
     machine = write_machine(out, {"command": command, "realtime_grid": asdict(grid)})
     data = {"machine": {"cpu": machine.get("cpu"), "cores": machine.get("cores"), "core": core,
@@ -257,6 +263,35 @@ def run_realtime(grid: RealtimeGrid, out: Path, command: str = "", progress: boo
     _plots(out, data)
     atomic_write_text(out / "realtime.md", markdown(data))
     return data
+
+
+def _run_entry(cell: tuple, results: list, warmup: int, deadlines: Sequence[float], out: Path) -> dict[str, Any]:
+    """One cell's entry of ``realtime.json`` from its closed-loop runs (the timed steps of all of them pooled).
+
+    The step-time statistics and parts pool the runs' steps after ``warmup``; fallbacks, inaccurate
+    solves and deadline stops are summed over the runs, the tracking is the first run's (the runs
+    differ in their timing only, unless a deadline acts). The samples are written to
+    ``out/realtime_steps/NAME.npz``.
+    """
+    backend, horizon, budget = cell
+    times = np.concatenate([r.step_times[warmup:] if len(r.step_times) > warmup else r.step_times for r in results])
+    status = np.concatenate([r.status[warmup:] if len(r.status) > warmup else r.status for r in results])
+    total_ms = times[:, 3] * 1e3
+    summaries = [r.summary() for r in results]
+    s = summaries[0]
+    name = f"{backend.replace(':', '-')}__N{horizon}{'' if budget is None else '__budget'}.npz"
+    atomic_save_npz(out / "realtime_steps" / name, total_ms=total_ms, status=status.astype("U32"),
+                    model_build_ms=(times[:, 0] + times[:, 1]) * 1e3, solve_ms=times[:, 2] * 1e3)
+    parts = {part: {"median_ms": float(np.median(t)), "p99_ms": float(np.percentile(t, 99)),
+                    "max_ms": float(np.max(t))}
+             for part, t in (("model_build", (times[:, 0] + times[:, 1]) * 1e3),
+                             ("solve", times[:, 2] * 1e3))} if len(times) else {}
+    return {"backend": backend, "horizon": horizon, "budget_ms": None if budget is None else budget * 1e3,
+            "formulation": s["formulation"], "runs": len(results),
+            "fallbacks": sum(x["fallbacks"] for x in summaries), "inaccurate": sum(x["inaccurate"] for x in summaries),
+            "deadline_stops": sum(x["deadline_stops"] for x in summaries), "cartesian_rms_mm": s["cartesian_rms_mm"],
+            "cartesian_max_mm": s["cartesian_max_mm"], "parts": parts, "samples": name,
+            **step_statistics(total_ms, deadlines)}
 
 
 def _budget(r: dict[str, Any]) -> str:
@@ -305,6 +340,10 @@ def markdown(data: dict[str, Any]) -> str:
     """The report ``realtime.md`` of :func:`run_realtime`'s data."""
     m, runs = data["machine"], data["runs"]
     dl = [f"{d:g}" for d in data.get("deadlines_ms", data["grid"]["deadlines_ms"])]
+    repeats = int(data["grid"].get("repeats", 1))
+    ref = data["grid"].get("reference")
+    if ref is not None and not any(r["backend"] == ref for r in runs):
+        ref = None  # not in the run: no ratio column
 
     def load(v: list[float] | None) -> str:
         return "?" if v is None else " / ".join(f"{x:.2f}" for x in v)
@@ -313,21 +352,31 @@ def markdown(data: dict[str, Any]) -> str:
         "# Real-time study: jitter and deadlines", "",
         f"Command `{m['command'] or 'python -m solvers_bench realtime'}`, date {m['date']}. Problem "
         f"`{data['problem']}` (its own Ts {data['Ts_problem_ms']:g} ms; time law `{data.get('time_law', '?')}`), "
-        f"{runs[0]['steps'] if runs else 0} timed steps per run after {data['grid']['warmup']} discarded. "
+        f"{runs[0]['steps'] if runs else 0} timed steps per cell ({repeats} closed-loop run(s) of each, their "
+        f"first {data['grid']['warmup']} steps discarded). "
         f"Process pinned to core {m['core']} of {m['cpu']} ({m['cores']} cores), BLAS threads {m['blas_threads']}, "
-        "runs serial. Step time: `perf_counter` around the controller step (model, build, solve, torque).", "",
+        "runs serial" + (", interleaved: per horizon the backends in turn, the whole sequence repeated"
+                         if repeats > 1 else "") +
+        ". Step time: `perf_counter` around the controller step (model, build, solve, torque).", "",
         f"Machine load (1 / 5 / 15 min) before {load(m['load_before'])}, after {load(m['load_after'])}: a load "
         "near or above the number of cores means other work shared the CPU and the tail (p99.9, max, runs of "
         "misses) is partly theirs.", "",
         "## Distribution (ms)", "",
-        "| backend | N | budget | formulation | median | p90 | p99 | p99.9 | max | mean ± std | fallbacks | "
-        "inaccurate |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        (f"`÷ {ref}`: the run's median over `{ref}`'s median at the same N (the same run; `{ref}` is the "
+         "unconstrained Riccati step, the floor a constrained step is measured against); `p99 ÷ median`: the "
+         "run's own tail.\n\n" if ref else "") +
+        "| backend | N | budget | formulation | median | p90 | p99 | p99.9 | max | mean ± std | "
+        + (f"÷ {ref} | " if ref else "") + "p99 ÷ median | fallbacks | inaccurate |",
+        "|---|---|---|---|---|---|---|---|---|---|" + ("---|" if ref else "") + "---|---|---|",
     ]
     for r in runs:
+        over = r.get("median_over_reference")
+        ratio = (("-" if over is None else f"{over:.2f}") + " | ") if ref else ""
+        tail = f"{r['p99_ms'] / r['median_ms']:.2f}" if r["steps"] and r["median_ms"] > 0 else "-"
         lines.append(f"| {r['backend']} | {r['horizon']} | {_budget(r)} | {r['formulation']} | {r['median_ms']:.3f} | "
                      f"{r['p90_ms']:.3f} | {r['p99_ms']:.3f} | {r['p99.9_ms']:.3f} | {r['max_ms']:.3f} | "
-                     f"{r['mean_ms']:.3f} ± {r['std_ms']:.3f} | {r['fallbacks']} | {r['inaccurate']} |")
+                     f"{r['mean_ms']:.3f} ± {r['std_ms']:.3f} | {ratio}{tail} | {r['fallbacks']} | "
+                     f"{r['inaccurate']} |")
     lines += ["", "## Parts of the step and tracking", "",
               "The model + build part of the step (the dynamics, the discretisation, the QP's update: what a "
               "solve's time budget must leave room for) and the solve (ms, over the timed steps); the run's "
@@ -371,7 +420,8 @@ def markdown(data: dict[str, Any]) -> str:
 
 def main_realtime(out: Path, quick: bool, problem: str | None, backends: Sequence[str] | None,
                   horizons: Sequence[int] | None, max_steps: int | None, core: int | None, command: str,
-                  progress: bool = True, time_law: str | None = None, budgets: Sequence[str] | None = None) -> Path:
+                  progress: bool = True, time_law: str | None = None, budgets: Sequence[str] | None = None,
+                  repeats: int | None = None) -> Path:
     """Build the grid from the command line, run it, and return the path of ``realtime.md``.
 
     ``time_law``: ``"path"``, ``"limits"`` or ``"problem"`` (the problem's own); None: the grid's.
@@ -381,7 +431,8 @@ def main_realtime(out: Path, quick: bool, problem: str | None, backends: Sequenc
     grid = QUICK if quick else DEFAULT
     over = {k: v for k, v in (("problem", problem), ("backends", tuple(backends or ()) or None),
                               ("horizons", tuple(horizons or ()) or None), ("max_steps", max_steps),
-                              ("core", core), ("budgets", tuple(budgets or ()) or None)) if v is not None}
+                              ("core", core), ("budgets", tuple(budgets or ()) or None), ("repeats", repeats))
+            if v is not None}
     if time_law is not None:
         over["time_law"] = None if time_law == "problem" else time_law
     grid = dataclasses.replace(grid, **over)

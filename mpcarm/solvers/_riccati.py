@@ -212,6 +212,15 @@ def _augmented(dims: tuple, Gk: np.ndarray) -> bool:
 
 
 @njit(cache=True)
+def augmented_all(dims: tuple, G: np.ndarray) -> bool:
+    """Every stage's ``G_k`` is ``[[A, 0, B], [0, 0, I]]`` (:func:`_augmented`): the structured products apply."""
+    for k in range(G.shape[0]):
+        if not _augmented(dims, G[k]):
+            return False
+    return True
+
+
+@njit(cache=True)
 def _stage_matrix_augmented(dims: tuple, Hk: np.ndarray, Gk: np.ndarray, P: np.ndarray, PG: np.ndarray, Mk: np.ndarray,
                             inputs_only: bool) -> None:
     """``Mk = H_k + G_k' P G_k`` for ``G_k = [[A, 0, B], [0, 0, I]]`` by its nx x nx and nx x nj blocks.
@@ -362,8 +371,8 @@ def _rows_transpose_add(y: np.ndarray, r_stage: np.ndarray, r_ptr: np.ndarray, e
 
 @njit(cache=True)
 def _stage_gradient(dims: tuple, H: np.ndarray, g: np.ndarray, G: np.ndarray, w: np.ndarray, pi: np.ndarray,
-                    out: np.ndarray) -> None:
-    """``out = H w + g + G' pi_{k+1} - [pi_k; 0]`` per stage (stage 0's state part zero)."""
+                    out: np.ndarray, aug: bool) -> None:
+    """``out = H w + g + G' pi_{k+1} - [pi_k; 0]`` per stage (stage 0's state part zero; ``aug``: by blocks)."""
     NU, NX, NXA, NV = _sizes(dims)  # the stage sizes: constants of this specialisation (module docstring)
     N = G.shape[0]
     for k in range(N + 1):
@@ -374,12 +383,23 @@ def _stage_gradient(dims: tuple, H: np.ndarray, g: np.ndarray, G: np.ndarray, w:
                 v = g[k, i]
                 for j in range(nv):
                     v += H[k, i, j] * w[k, j]
-                if k < N:
-                    for m in range(NXA):
-                        v += G[k, m, i] * pi[k + 1, m]
                 if i < NXA:
                     v -= pi[k, i]
             out[k, i] = v
+        if k < N and aug:  # G_k' pi_{k+1} by blocks: [A' pi_x; 0; B' pi_x + pi_v]
+            for m in range(NX):
+                pm = pi[k + 1, m]
+                for j in range(NX):
+                    out[k, j] += G[k, m, j] * pm
+                for a in range(NU):
+                    out[k, NXA + a] += G[k, m, NXA + a] * pm
+            for a in range(NU):
+                out[k, NXA + a] += pi[k + 1, NX + a]
+        elif k < N:
+            for m in range(NXA):
+                pm = pi[k + 1, m]
+                for j in range(NV):
+                    out[k, j] += G[k, m, j] * pm
     for i in range(NXA):
         out[0, i] = 0.0
 
@@ -399,7 +419,7 @@ def _step_to_boundary(v: np.ndarray, dv: np.ndarray, has: np.ndarray, alpha: flo
 def _residuals(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.ndarray, b: np.ndarray,
                r_stage: np.ndarray, r_ptr: np.ndarray, e_var: np.ndarray, e_val: np.ndarray, w: np.ndarray,
                s: np.ndarray, pi: np.ndarray, y: np.ndarray, cz: np.ndarray, rd: np.ndarray, rds: np.ndarray,
-               re: np.ndarray) -> float:
+               re: np.ndarray, aug: bool) -> float:
     """The KKT residuals of the point ``(w, s, pi)`` with row multipliers ``y``, in place; ``max |re|``.
 
     The rows' values ``cz``, the stationarity residuals ``rd, rds`` and the dynamics residuals ``re``.
@@ -408,7 +428,7 @@ def _residuals(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: n
     N = G.shape[0]
     ns = len(s)
     _rows_dot(w, s, r_stage, r_ptr, e_var, e_val, cz)
-    _stage_gradient(dims, H, g, G, w, pi, rd)
+    _stage_gradient(dims, H, g, G, w, pi, rd, aug)
     for j in range(ns):
         v = gs[j]
         for i in range(ns):
@@ -417,12 +437,26 @@ def _residuals(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: n
     _rows_transpose_add(y, r_stage, r_ptr, e_var, e_val, rd, rds)
     res = 0.0
     for k in range(N):
-        for i in range(NXA):
-            v = b[k, i] - w[k + 1, i]
-            for j in range(NV):
-                v += G[k, i, j] * w[k, j]
-            re[k, i] = v
-            res = max(res, abs(v))
+        if aug:  # G_k w_k by blocks: [A w_x + B w_u; w_u]
+            for i in range(NX):
+                v = b[k, i] - w[k + 1, i]
+                for j in range(NX):
+                    v += G[k, i, j] * w[k, j]
+                for a in range(NU):
+                    v += G[k, i, NXA + a] * w[k, NXA + a]
+                re[k, i] = v
+                res = max(res, abs(v))
+            for a in range(NU):
+                v = b[k, NX + a] - w[k + 1, NX + a] + w[k, NXA + a]
+                re[k, NX + a] = v
+                res = max(res, abs(v))
+        else:
+            for i in range(NXA):
+                v = b[k, i] - w[k + 1, i]
+                for j in range(NV):
+                    v += G[k, i, j] * w[k, j]
+                re[k, i] = v
+                res = max(res, abs(v))
     return res
 
 
@@ -440,7 +474,7 @@ def ipm(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarr
         sig: np.ndarray, rho: np.ndarray, gw: np.ndarray, gss: np.ndarray, dw: np.ndarray, ds: np.ndarray,
         dpi: np.ndarray, dcz: np.ndarray, dtl: np.ndarray, dtu: np.ndarray, dll: np.ndarray, dlu: np.ndarray,
         atw: np.ndarray, ats: np.ndarray, yr: np.ndarray, ind_l: np.ndarray, ind_u: np.ndarray,
-        info: np.ndarray, sl: np.ndarray) -> int:
+        info: np.ndarray, sl: np.ndarray, aug: bool = False) -> int:
     """Mehrotra predictor-corrector interior point method on the stage QP (see the module docstring).
 
     Rows ``lo <= c'z <= hi`` with slacks ``tl = c'z - lo``, ``tu = hi - c'z`` on their finite sides
@@ -488,7 +522,8 @@ def ipm(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarr
         # -- residuals -----------------------------------------------------------------------
         for r in range(nr):
             yr[r] = lamu[r] - laml[r]
-        res_p = _residuals(dims, H, g, Hss, gs, G, b, r_stage, r_ptr, e_var, e_val, w, s, pi, yr, cz, rd, rds, re)
+        res_p = _residuals(dims, H, g, Hss, gs, G, b, r_stage, r_ptr, e_var, e_val, w, s, pi, yr, cz, rd, rds, re,
+                            aug)
         gap = 0.0
         for r in range(nr):
             rl[r] = cz[r] - lo[r] - tl[r] if has_l[r] else 0.0
@@ -557,7 +592,7 @@ def ipm(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarr
             gw[:] = rd
             gss[:] = rds
             _rows_transpose_add(rho, r_stage, r_ptr, e_var, e_val, gw, gss)
-            _newton_solve(dims, gw, gss, re, G, Ps, Ls, Ks, Gam, KS, LS, dw, ds, dpi, p, kk, t, gt, sl)
+            _newton_solve(dims, gw, gss, re, G, Ps, Ls, Ks, Gam, KS, LS, dw, ds, dpi, p, kk, t, gt, sl, aug)
             _rows_dot(dw, ds, r_stage, r_ptr, e_var, e_val, dcz)
             for r in range(nr):
                 if has_l[r]:
@@ -797,7 +832,7 @@ def _newton_matrix(dims: tuple, H: np.ndarray, Hss: np.ndarray, r_stage: np.ndar
 def _newton_solve(dims: tuple, gw: np.ndarray, gss: np.ndarray, re: np.ndarray, G: np.ndarray, Ps: np.ndarray,
                   Ls: np.ndarray, Ks: np.ndarray, Gam: np.ndarray, KS: np.ndarray, LS: np.ndarray, dw: np.ndarray,
                   ds: np.ndarray, dpi: np.ndarray, p: np.ndarray, kk: np.ndarray, t: np.ndarray,
-                  gt: np.ndarray, sl: np.ndarray) -> None:
+                  gt: np.ndarray, sl: np.ndarray, aug: bool) -> None:
     """The step of the system :func:`_newton_matrix` factored, for the residuals ``gw``, ``gss``, ``re``.
 
     ``gw``, ``gss``: the stage and slack gradients; ``re``: the dynamics residuals. The backward
@@ -824,12 +859,22 @@ def _newton_solve(dims: tuple, gw: np.ndarray, gss: np.ndarray, re: np.ndarray, 
             t[i] = v
         for j in range(NV):
             gt[j] = gw[k, j]
-        for m in range(NXA):
-            tm = t[m]
-            for j in range(NV):
-                gm = Gk[m, j]
-                if gm != 0.0:
-                    gt[j] += gm * tm
+        if aug:  # G_k' t by blocks: [A' t_x; 0; B' t_x + t_v]
+            for m in range(NX):
+                tm = t[m]
+                for j in range(NX):
+                    gt[j] += Gk[m, j] * tm
+                for a in range(NU):
+                    gt[NXA + a] += Gk[m, NXA + a] * tm
+            for a in range(NU):
+                gt[NXA + a] += t[NX + a]
+        else:
+            for m in range(NXA):
+                tm = t[m]
+                for j in range(NV):
+                    gm = Gk[m, j]
+                    if gm != 0.0:
+                        gt[j] += gm * tm
         for a in range(NU):
             kk[k, a] = gt[NXA + a]
         if k > 0:
@@ -867,13 +912,24 @@ def _newton_solve(dims: tuple, gw: np.ndarray, gss: np.ndarray, re: np.ndarray, 
             for c in range(nc):
                 v += KS[k, a, sl[1 + c]] * ds[sl[1 + c]]
             dw[k, NXA + a] = v
-        for i in range(NXA):
-            v = re[k, i]
-            for j in range(NV):
-                gij = Gk[i, j]
-                if gij != 0.0:
-                    v += gij * dw[k, j]
-            dw[k + 1, i] = v
+        if aug:  # G_k dw_k by blocks: [A dw_x + B dw_u; dw_u]
+            for i in range(NX):
+                v = re[k, i]
+                for j in range(NX):
+                    v += Gk[i, j] * dw[k, j]
+                for a in range(NU):
+                    v += Gk[i, NXA + a] * dw[k, NXA + a]
+                dw[k + 1, i] = v
+            for a in range(NU):
+                dw[k + 1, NX + a] = re[k, NX + a] + dw[k, NXA + a]
+        else:
+            for i in range(NXA):
+                v = re[k, i]
+                for j in range(NV):
+                    gij = Gk[i, j]
+                    if gij != 0.0:
+                        v += gij * dw[k, j]
+                dw[k + 1, i] = v
         P = Ps[k + 1]
         for i in range(NXA):
             v = p[k + 1, i]
@@ -901,7 +957,7 @@ def polish(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.nd
            gt: np.ndarray, Gam: np.ndarray, KS: np.ndarray, Fw: np.ndarray, S: np.ndarray, LS: np.ndarray,
            rd: np.ndarray, rds: np.ndarray, re: np.ndarray, cz: np.ndarray, sig: np.ndarray, rho_r: np.ndarray,
            gw: np.ndarray, gss: np.ndarray, dw: np.ndarray, ds: np.ndarray, dpi: np.ndarray, dcz: np.ndarray,
-           sl: np.ndarray, stats: np.ndarray, greedy: bool = False) -> int:
+           sl: np.ndarray, stats: np.ndarray, greedy: bool = False, aug: bool = False) -> int:
     """The exact solution on the interior point solution's active set, if it is the optimum.
 
     Rows of equal bounds (``eqr``) are always held (``side = 2``, a multiplier of either sign).
@@ -955,7 +1011,7 @@ def polish(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.nd
         stats[0] += 1
         outcome = _polish_on(dims, H, g, Hss, gs, G, b, r_stage, r_ptr, e_var, e_val, tol, rho, refine, wp, sp,
                              pip, yp, side, bnd, Ht, Hws, Hsst, Ps, Ls, Ks, PG, Mk, col, p, kk, t, gt, Gam, KS, Fw,
-                             S, LS, rd, rds, re, cz, sig, rho_r, gw, gss, dw, ds, dpi, dcz, sl, stats)
+                             S, LS, rd, rds, re, cz, sig, rho_r, gw, gss, dw, ds, dpi, dcz, sl, stats, aug)
         if outcome != POLISHED:
             return outcome
         _rows_dot(wp, sp, r_stage, r_ptr, e_var, e_val, cz)
@@ -1041,7 +1097,7 @@ def _polish_on(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: n
                t: np.ndarray, gt: np.ndarray, Gam: np.ndarray, KS: np.ndarray, Fw: np.ndarray, S: np.ndarray,
                LS: np.ndarray, rd: np.ndarray, rds: np.ndarray, re: np.ndarray, cz: np.ndarray, sig: np.ndarray,
                rho_r: np.ndarray, gw: np.ndarray, gss: np.ndarray, dw: np.ndarray, ds: np.ndarray, dpi: np.ndarray,
-               dcz: np.ndarray, sl: np.ndarray, stats: np.ndarray) -> int:
+               dcz: np.ndarray, sl: np.ndarray, stats: np.ndarray, aug: bool) -> int:
     """Solve the QP with the rows ``side != 0`` held at ``bnd`` by refinement from ``wp, sp, pip, yp``."""
     NU, NX, NXA, NV = _sizes(dims)  # the stage sizes: constants of this specialisation (module docstring)
     N = G.shape[0]
@@ -1052,7 +1108,8 @@ def _polish_on(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: n
         return POLISH_SINGULAR
     res = np.inf
     for _ in range(refine + 1):
-        res = _residuals(dims, H, g, Hss, gs, G, b, r_stage, r_ptr, e_var, e_val, wp, sp, pip, yp, cz, rd, rds, re)
+        res = _residuals(dims, H, g, Hss, gs, G, b, r_stage, r_ptr, e_var, e_val, wp, sp, pip, yp, cz, rd, rds, re,
+                         aug)
         for k in range(N + 1):
             for i in range(NV):
                 res = max(res, abs(rd[k, i]))
@@ -1072,7 +1129,7 @@ def _polish_on(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: n
         gw[:] = rd
         gss[:] = rds
         _rows_transpose_add(rho_r, r_stage, r_ptr, e_var, e_val, gw, gss)
-        _newton_solve(dims, gw, gss, re, G, Ps, Ls, Ks, Gam, KS, LS, dw, ds, dpi, p, kk, t, gt, sl)
+        _newton_solve(dims, gw, gss, re, G, Ps, Ls, Ks, Gam, KS, LS, dw, ds, dpi, p, kk, t, gt, sl, aug)
         _rows_dot(dw, ds, r_stage, r_ptr, e_var, e_val, dcz)
         for k in range(N + 1):
             for m in range(NV):

@@ -464,6 +464,7 @@ class RiccatiBackend(Backend):
             mp.d_alpha, mp.d_ptr, mp.d_var, mp.d_src, mp.e_src, mp.r_qp,
             d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], d["e_val"], d["lo"], d["hi"])
         _k.sides(d["lo"], d["hi"], self._has_l, self._has_u, self._eq)  # equalities: no barrier
+        self._aug = bool(_k.augmented_all(mp.dims, d["G"]))  # G_k = [[A, 0, B], [0, 0, I]]: products by blocks
         self._setup_time = time.perf_counter() - t0
 
     def _ipm(self, eps_abs: float, eps_rel: float, max_iter: int) -> int:
@@ -471,7 +472,7 @@ class RiccatiBackend(Backend):
         d, mp = self._data, self._map
         return _k.ipm(mp.dims, d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr, mp.e_var,
                       d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, self._eq, RHO_EQ, eps_abs, eps_rel,
-                      max_iter, **self._iterate, **self._work)
+                      max_iter, **self._iterate, **self._work, aug=self._aug)
 
     def _project(self, z: np.ndarray) -> tuple[float, float]:
         """``z`` (its inputs set) made feasible in place (:func:`~mpcarm.solvers._feasible.feasible_point`)."""
@@ -591,7 +592,8 @@ class RiccatiBackend(Backend):
             for ratio in GUESSES:  # the Tapia indicators' set, then lam > t if that one is inconsistent
                 outcome = _k.polish(mp.dims, d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr,
                                     mp.e_var, d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, self._eq, eps,
-                                    RHO, REFINE, ROUNDS, ratio, **it, **self._polish, **self._polish_work)
+                                    RHO, REFINE, ROUNDS, ratio, **it, **self._polish, **self._polish_work,
+                                    aug=self._aug)
                 outcomes.append(int(outcome))
                 if outcome != _k.POLISH_RESIDUAL:
                     break
@@ -646,7 +648,8 @@ class RiccatiBackend(Backend):
                       it["s"], it["pi"], it["tl"], it["tu"], it["laml"], it["lamu"])
         outcome = _k.polish(mp.dims, d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr, mp.e_var,
                             d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, self._eq, eps, RHO, REFINE,
-                            ROUNDS, 1.0, **it, **self._polish, **self._polish_work, greedy=WARM_GREEDY)
+                            ROUNDS, 1.0, **it, **self._polish, **self._polish_work, greedy=WARM_GREEDY,
+                            aug=self._aug)
         if outcome != _k.POLISHED:
             return None
         pol = self._polish
