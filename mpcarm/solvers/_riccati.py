@@ -317,12 +317,22 @@ def factor(dims: tuple, Ht: np.ndarray, G: np.ndarray, Ps: np.ndarray, Ls: np.nd
         if k == 0:
             break
         K = Ks[k]
-        for j in range(NXA):  # K = -R^-1 S, column by column
-            for a in range(NU):
-                col[a] = Mk[NXA + a, j]
-            _cho_solve(L, NU, col)
-            for a in range(NU):
-                K[a, j] = -col[a]
+        for i in range(NU):  # K = -(L L')^-1 S by rows (all columns at once): forward substitution
+            for j in range(NXA):
+                K[i, j] = -Mk[NXA + i, j]
+            for m in range(i):
+                c = L[i, m]
+                for j in range(NXA):
+                    K[i, j] -= c * K[m, j]
+            for j in range(NXA):
+                K[i, j] /= L[i, i]
+        for i in range(NU - 1, -1, -1):  # back substitution
+            for m in range(i + 1, NU):
+                c = L[m, i]
+                for j in range(NXA):
+                    K[i, j] -= c * K[m, j]
+            for j in range(NXA):
+                K[i, j] /= L[i, i]
         Pk = Ps[k]
         for i in range(NXA):  # P_k = Q + S'K, along rows; its lower triangle is kept
             for j in range(NXA):
