@@ -120,11 +120,22 @@ def load(dims: tuple, P_data: np.ndarray, q: np.ndarray, A_data: np.ndarray, l: 
     ``r_qp``: the QP row of each inequality row. Returns False if a dynamics row has ``alpha = 0``.
     """
     NU, NX, NXA, NV = _sizes(dims)  # the stage sizes: constants of this specialisation (module docstring)
-    H[:] = 0.0
+    # H and G are zero but where the pattern maps an entry (the set-up allocates them zero, only this kernel writes
+    # them, and a QP of another pattern is set up afresh): those entries alone are cleared before they are summed
+    for p in range(len(P_data)):
+        k, i, j = p_stage[p], p_i[p], p_j[p]
+        if k < 0:
+            Hss[i, j] = 0.0
+            Hss[j, i] = 0.0
+        else:
+            H[k, i, j] = 0.0
+            H[k, j, i] = 0.0
     g[:] = 0.0
-    Hss[:] = 0.0
-    G[:] = 0.0
     b[:] = 0.0
+    for d in range(len(d_alpha)):
+        k, a = d // NX, d % NX
+        for e in range(d_ptr[d], d_ptr[d + 1]):
+            G[k, a, d_var[e]] = 0.0
     for p in range(len(P_data)):
         k, i, j, v = p_stage[p], p_i[p], p_j[p], P_data[p]
         if k < 0:
@@ -1208,6 +1219,41 @@ def cold_start(lo: np.ndarray, hi: np.ndarray, has_l: np.ndarray, has_u: np.ndar
         tu[r] = max(hi[r] if has_u[r] else 0.0, t0)
         laml[r] = (mu0 if has_l[r] else 0.0) / tl[r]
         lamu[r] = (mu0 if has_u[r] else 0.0) / tu[r]
+
+
+@njit(cache=True)
+def assemble(dims: tuple, w: np.ndarray, s: np.ndarray, pi: np.ndarray, yrow: np.ndarray, A_data: np.ndarray,
+             d_alpha: np.ndarray, P_indptr: np.ndarray, P_indices: np.ndarray, P_data: np.ndarray, q: np.ndarray,
+             x: np.ndarray, y: np.ndarray) -> float:
+    """The sparse QP's ``x``, ``y`` (the package's convention) from a stage point, in place; returns ``z'Pz/2 + q'z``.
+
+    ``x = [e_1..e_N, V, s]`` from ``w`` and ``s``; ``y``: the dynamics rows' multipliers from ``pi``
+    (row ``d`` of stage k holds ``alpha e_{k+1}[a]``: ``y_d = -pi_{k+1}[a] / alpha``), then the
+    limit rows' ``yrow``. The objective from P's stored upper triangle (``P_indptr``, ...: CSC).
+    """
+    NU, NX, NXA, NV = _sizes(dims)  # the stage sizes: constants of this specialisation (module docstring)
+    N = w.shape[0] - 1
+    u_off, s_off = N * NX, N * NX + N * NU
+    for k in range(N):
+        for i in range(NX):
+            x[k * NX + i] = w[k + 1, i]
+            y[k * NX + i] = -pi[k + 1, i] / A_data[d_alpha[k * NX + i]]
+        for a in range(NU):
+            x[u_off + k * NU + a] = w[k, NXA + a]
+    for j in range(len(s)):
+        x[s_off + j] = s[j]
+    nd = N * NX
+    for r in range(len(yrow)):
+        y[nd + r] = yrow[r]
+    obj = 0.0
+    for c in range(len(x)):
+        xc = x[c]
+        v = 0.0
+        for p in range(P_indptr[c], P_indptr[c + 1]):
+            i = P_indices[p]
+            v += P_data[p] * x[i] * (0.5 if i == c else 1.0)
+        obj += v * xc + q[c] * xc
+    return obj
 
 
 @njit(cache=True)

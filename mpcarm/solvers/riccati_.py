@@ -621,15 +621,10 @@ class RiccatiBackend(Backend):
     def _solution(self, w: np.ndarray, s: np.ndarray, pi: np.ndarray, yrow: np.ndarray, status: Status, used: int,
                   raw: dict, t0: float) -> Solution:
         """The QP's ``x``, ``y`` (the package's convention) and objective from a stage point and its multipliers."""
-        mp = self._map
+        mp, qp = self._map, self.qp
         x, y = np.empty(mp.n), np.empty(mp.m)
-        N = mp.N
-        x[: mp.u_off] = w[1:, :mp.nx].ravel()
-        x[mp.u_off: mp.s_off] = w[:N, mp.nxa:].ravel()
-        x[mp.s_off:] = s
-        y[: self._nd] = -pi[1:, :mp.nx].ravel() / self.qp.A.data[mp.d_alpha]
-        y[self._nd:] = yrow
-        obj = float(0.5 * x @ self.qp.hess_dot(x) + self.qp.q @ x)
+        obj = float(_k.assemble(mp.dims, w, s, pi, yrow, qp.A.data, mp.d_alpha, qp.P.indptr, qp.P.indices, qp.P.data,
+                                qp.q, x, y))
         return Solution(status=status, x=x, y=y, obj=obj, iterations=used, setup_time=self._setup_time,
                         solve_time=time.perf_counter() - t0, raw=raw)
 
