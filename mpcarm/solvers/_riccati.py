@@ -588,7 +588,7 @@ def ipm(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarr
                 v = rho_eq
             sig[r] = v
         if not _newton_matrix(dims, H, Hss, r_stage, r_ptr, e_var, e_val, sig, G, Ht, Hws, Hsst, Ps, Ls, Ks, PG, Mk,
-                              col, p, kk, t, gt, Gam, KS, Fw, S, LS, sl):
+                              col, p, kk, t, gt, Gam, KS, Fw, S, LS, sl, aug):
             status = NUMERICAL
             break
         # -- predictor (affine) and corrector -----------------------------------------------------
@@ -745,7 +745,7 @@ def _newton_matrix(dims: tuple, H: np.ndarray, Hss: np.ndarray, r_stage: np.ndar
                    Hws: np.ndarray, Hsst: np.ndarray, Ps: np.ndarray, Ls: np.ndarray, Ks: np.ndarray, PG: np.ndarray,
                    Mk: np.ndarray, col: np.ndarray, p: np.ndarray, kk: np.ndarray, t: np.ndarray, gt: np.ndarray,
                    Gam: np.ndarray, KS: np.ndarray, Fw: np.ndarray, S: np.ndarray, LS: np.ndarray,
-                   sl: np.ndarray) -> bool:
+                   sl: np.ndarray, aug: bool) -> bool:
     """Factor ``H + C' diag(sig) C``: the stages by Riccati, the slacks by their Schur complement.
 
     The slacks' columns ``F`` (``Hws``: how the rows couple the slacks with each stage) are carried
@@ -755,9 +755,11 @@ def _newton_matrix(dims: tuple, H: np.ndarray, Hss: np.ndarray, r_stage: np.ndar
     sum ``S = Hss - F'K^-1 F`` (the Schur complement of the stage system, what ``ns`` back-solves
     would give) is factored by Cholesky into ``LS``. ``Fw`` is a workspace. Only the slacks that a
     row of ``sig != 0`` couples with a stage variable go through the recursion (their columns
-    ``sl[1: 1 + sl[0]]``; :func:`_newton_solve` reads the list): the others' columns of ``Gam``, ``KS``
-    are zero and are neither computed nor read (an active-set polish with no soft row held couples
-    none, and its factorisation is the stages' alone).
+    ``sl[1: 1 + sl[0]]``; :func:`_newton_solve` reads the list): ``Fw``, ``Gam`` and ``KS`` hold
+    their columns compactly (column c: slack ``sl[1 + c]``), the others' are zero and neither
+    computed nor read (an active-set polish with no soft row held couples none, and its
+    factorisation is the stages' alone). ``aug``: every ``G_k = [[A, 0, B], [0, 0, I]]``
+    (:func:`augmented_all`), multiplied by blocks.
     """
     NU, NX, NXA, NV = _sizes(dims)  # the stage sizes: constants of this specialisation (module docstring)
     N = G.shape[0]
@@ -794,11 +796,10 @@ def _newton_matrix(dims: tuple, H: np.ndarray, Hss: np.ndarray, r_stage: np.ndar
     if ns == 0:
         return True
     S[:] = Hsst
-    if nc:
-        for i in range(NXA):
-            for c in range(nc):
-                j = sl[1 + c]
-                Gam[N, i, j] = Hws[j, N, i]
+    # the coupled slacks' columns of Fw, Gam and KS are compact: column c is the slack sl[1 + c]
+    for i in range(NXA):
+        for c in range(nc):
+            Gam[N, i, c] = Hws[sl[1 + c], N, i]
     for k in range(N - 1, -1, -1):
         if nc == 0:
             break
@@ -806,39 +807,48 @@ def _newton_matrix(dims: tuple, H: np.ndarray, Hss: np.ndarray, r_stage: np.ndar
         Gn = Gam[k + 1]
         for v in range(NV):  # Fw = F_k + G_k' Gam_{k+1}
             for c in range(nc):
-                j = sl[1 + c]
-                Fw[v, j] = Hws[j, k, v]
-        for m in range(NXA):
-            for v in range(NV):
-                gmv = Gk[m, v]
-                if gmv != 0.0:
+                Fw[v, c] = Hws[sl[1 + c], k, v]
+        if aug:  # by blocks: [A' Gam_x; 0; B' Gam_x + Gam_v]
+            for m in range(NX):
+                for v in range(NX):
+                    gmv = Gk[m, v]
                     for c in range(nc):
-                        j = sl[1 + c]
-                        Fw[v, j] += gmv * Gn[m, j]
-        for c in range(nc):
-            j = sl[1 + c]
+                        Fw[v, c] += gmv * Gn[m, c]
+                for a in range(NU):
+                    gmv = Gk[m, NXA + a]
+                    for c in range(nc):
+                        Fw[NXA + a, c] += gmv * Gn[m, c]
             for a in range(NU):
-                col[a] = Fw[NXA + a, j]
+                for c in range(nc):
+                    Fw[NXA + a, c] += Gn[NX + a, c]
+        else:
+            for m in range(NXA):
+                for v in range(NV):
+                    gmv = Gk[m, v]
+                    if gmv != 0.0:
+                        for c in range(nc):
+                            Fw[v, c] += gmv * Gn[m, c]
+        for c in range(nc):
+            for a in range(NU):
+                col[a] = Fw[NXA + a, c]
             _cho_solve(Ls[k], NU, col)
             for a in range(NU):
-                KS[k, a, j] = -col[a]
+                KS[k, a, c] = -col[a]
         for ci in range(nc):
             i = sl[1 + ci]
             for c in range(nc):
-                j = sl[1 + c]
                 v = 0.0
                 for a in range(NU):
-                    v += Fw[NXA + a, i] * KS[k, a, j]
-                S[i, j] += v
+                    v += Fw[NXA + a, ci] * KS[k, a, c]
+                S[i, sl[1 + c]] += v
         if k > 0:
             K = Ks[k]
             for i in range(NXA):
                 for c in range(nc):
-                    j = sl[1 + c]
-                    v = Fw[i, j]
+                    v = Fw[i, c]
                     for a in range(NU):
-                        v += K[a, i] * Fw[NXA + a, j]
-                    Gam[k, i, j] = v
+                        v += K[a, i] * Fw[NXA + a, c]
+                    Gam[k, i, c] = v
     for c in range(nc):  # Hws back to zero for the next call (only the coupled slacks' columns were written)
         Hws[sl[1 + c]] = 0.0
     for i in range(ns):  # symmetric up to round-off
@@ -860,7 +870,7 @@ def _newton_solve(dims: tuple, gw: np.ndarray, gss: np.ndarray, re: np.ndarray, 
     pass also gathers the slacks' gradient of the cost to go (``Gam' b`` and ``KS' r``), the
     slacks' step is solved with ``LS``, and the forward pass adds their response (``KS``, ``Gam``).
     Returns the step ``dw``, ``ds`` and the dynamics multipliers' ``dpi``. ``sl``: the coupled slacks
-    of the factorisation (:func:`_newton_matrix`); the others' columns of ``Gam``, ``KS`` are zero.
+    of the factorisation (:func:`_newton_matrix`; their columns of ``Gam``, ``KS`` compact), the others' zero.
     """
     NU, NX, NXA, NV = _sizes(dims)  # the stage sizes: constants of this specialisation (module docstring)
     N = G.shape[0]
@@ -905,14 +915,13 @@ def _newton_solve(dims: tuple, gw: np.ndarray, gss: np.ndarray, re: np.ndarray, 
                 for a in range(NU):
                     v += K[a, i] * kk[k, a]
                 p[k, i] = v
-        for c in range(nc):  # the slacks' gradient of the cost to go (the coupled ones; 0 for the others)
-            j = sl[1 + c]
+        for c in range(nc):  # the slacks' gradient of the cost to go (the coupled ones, compact; 0 for the others)
             v = 0.0
             for i in range(NXA):
-                v += Gam[k + 1, i, j] * re[k, i]
+                v += Gam[k + 1, i, c] * re[k, i]
             for a in range(NU):
-                v += KS[k, a, j] * kk[k, a]
-            ds[j] += v
+                v += KS[k, a, c] * kk[k, a]
+            ds[sl[1 + c]] += v
         _cho_solve(Ls[k], NU, kk[k])
         for a in range(NU):
             kk[k, a] = -kk[k, a]
@@ -931,7 +940,7 @@ def _newton_solve(dims: tuple, gw: np.ndarray, gss: np.ndarray, re: np.ndarray, 
                 for j in range(NXA):
                     v += K[a, j] * dw[k, j]
             for c in range(nc):
-                v += KS[k, a, sl[1 + c]] * ds[sl[1 + c]]
+                v += KS[k, a, c] * ds[sl[1 + c]]
             dw[k, NXA + a] = v
         if aug:  # G_k dw_k by blocks: [A dw_x + B dw_u; dw_u]
             for i in range(NX):
@@ -957,7 +966,7 @@ def _newton_solve(dims: tuple, gw: np.ndarray, gss: np.ndarray, re: np.ndarray, 
             for j in range(NXA):
                 v += P[i, j] * dw[k + 1, j]
             for c in range(nc):
-                v += Gam[k + 1, i, sl[1 + c]] * ds[sl[1 + c]]
+                v += Gam[k + 1, i, c] * ds[sl[1 + c]]
             dpi[k + 1, i] = v
     for a in range(NU):
         dw[N, NXA + a] = 0.0
@@ -1125,7 +1134,7 @@ def _polish_on(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: n
     ns = len(sp)
     nr = len(side)
     if not _newton_matrix(dims, H, Hss, r_stage, r_ptr, e_var, e_val, sig, G, Ht, Hws, Hsst, Ps, Ls, Ks, PG, Mk, col,
-                          p, kk, t, gt, Gam, KS, Fw, S, LS, sl):
+                          p, kk, t, gt, Gam, KS, Fw, S, LS, sl, aug):
         return POLISH_SINGULAR
     res = np.inf
     for _ in range(refine + 1):

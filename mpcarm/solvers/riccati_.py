@@ -606,7 +606,8 @@ class RiccatiBackend(Backend):
         info = wk["info"]
         raw = {"primal_residual": float(info[1]), "dual_residual": float(info[2]), "mu": float(info[3]),
                "polished": polished, "polish_outcomes": outcomes, "polish_skipped": polish_skipped,
-               "path": "interior point" + (" after a failed warm check" if warm is not None else "")}
+               "path": "interior point" + (" after a failed warm check" if warm is not None else ""),
+               **(self._warm_work if warm is not None else {})}
         if stopped:
             return self._stopped(stopped, seconds, cap, used, raw, t0)
         status = _STATUS[int(code)]
@@ -645,11 +646,14 @@ class RiccatiBackend(Backend):
                             d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, self._eq, eps, RHO, REFINE,
                             ROUNDS, 1.0, **it, **self._polish, **self._polish_work, greedy=WARM_GREEDY,
                             aug=self._aug)
+        stats = self._polish["stats"]
+        self._warm_work = {"warm_sets": int(stats[0]), "warm_refinements": int(stats[1])}
         if outcome != _k.POLISHED:
             return None
         pol = self._polish
         raw = {"primal_residual": float("nan"), "dual_residual": float("nan"), "mu": 0.0, "polished": True,
-               "polish_outcomes": [int(outcome)], "polish_skipped": False, "warm": True, "path": "active set check"}
+               "polish_outcomes": [int(outcome)], "polish_skipped": False, "warm": True, "path": "active set check",
+               **self._warm_work}
         return self._solution(pol["wp"], pol["sp"], pol["pip"], pol["yp"], Status.SOLVED, 0, raw, t0)
 
     def _stopped(self, what: str, seconds: float | None, cap: int | None, used: int, raw: dict,
