@@ -24,25 +24,31 @@ _RECORDING = {"on": True}
 """Off while ``MPC.prepare`` runs its twin's steps before the loop (they are not the run's calls)."""
 
 
-def _timed(fn: Callable, sink: list[float], paths: Counter | None = None) -> Callable:
+def _timed(fn: Callable, sink: list[float], paths: Counter | None = None, sets: Counter | None = None) -> Callable:
     def wrapper(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
         if not _RECORDING["on"]:
             return fn(*args, **kwargs)
         t0 = time.perf_counter()
         out = fn(*args, **kwargs)
         sink.append(time.perf_counter() - t0)
-        if paths is not None and isinstance(getattr(out, "raw", None), dict):
-            paths[out.raw.get("path", "-")] += 1
+        raw = getattr(out, "raw", None)
+        if paths is not None and isinstance(raw, dict):
+            paths[raw.get("path", "-")] += 1
+        if sets is not None and isinstance(raw, dict) and "warm_sets" in raw:  # riccati's warm check
+            sets[(raw["warm_sets"], raw["warm_refinements"], raw.get("path") == "active set check")] += 1
         return out
     return wrapper
 
 
 def run(problem_path: str, backend: str, formulation: str, horizon: int, warmup: int,
-        paths: Counter | None = None) -> list[tuple[str, float, float]]:
+        paths: Counter | None = None, sets: Counter | None = None) -> list[tuple[str, float, float]]:
     """(call, median ms, p99 ms) for each timed call, then the step parts of the simulation.
 
     ``paths``, if given, counts the solves by ``Solution.raw["path"]`` (the daqp backend's
-    "active set check" or "daqp"; "-" for backends that do not say).
+    "active set check" or "daqp"; "-" for backends that do not say). ``sets``, if given, counts
+    the riccati backend's warm checks by ``(active sets solved, refinement steps, accepted)``
+    (``raw["warm_sets"]``, ``raw["warm_refinements"]``: each set is one factorisation, each
+    refinement step one back-solve).
     """
     from mpcarm.control import safeguard
     from mpcarm.qp import Builder
@@ -76,7 +82,8 @@ def run(problem_path: str, backend: str, formulation: str, horizon: int, warmup:
     originals = [(owner, name, getattr(owner, name)) for owner, name, _ in patched] + [(MPC, "prepare", prepare)]
     try:
         for owner, name, label in patched:
-            setattr(owner, name, _timed(getattr(owner, name), times[label], paths if name == "solve" else None))
+            setattr(owner, name, _timed(getattr(owner, name), times[label], paths if name == "solve" else None,
+                                        sets if name == "solve" else None))
         MPC.prepare = unrecorded_prepare  # type: ignore[method-assign]
         result = simulate(bench_problem(problem_path), solver=backend, formulation=formulation, horizon=horizon)
     finally:
@@ -111,27 +118,37 @@ def main(argv: list[str] | None = None) -> int:
     add_results_options(parser, "breakdown")
     args = parser.parse_args(argv)
     paths: Counter = Counter()
+    sets: Counter = Counter()
     with threadpool_limits(limits=1):
-        rows = run(args.problem, args.backend, args.formulation, args.horizon, args.warmup, paths)
+        rows = run(args.problem, args.backend, args.formulation, args.horizon, args.warmup, paths, sets)
     date = time.strftime("%Y-%m-%d %H:%M:%S %Z")
     print(f"{args.backend}, {args.formulation}, N = {args.horizon}, {date}\n")
-    print(markdown(rows, paths))
+    print(markdown(rows, paths, sets))
     if args.results:
         title = (f"Where a step spends its time: {args.backend}, {args.formulation}, N = {args.horizon}, "
                  f"{Path(args.problem).stem}")
         body = (f"The first {args.warmup} steps left out; each call timed with `perf_counter` (the wrappers add "
-                "about a microsecond per call).\n\n" + markdown(rows, paths))
+                "about a microsecond per call).\n\n" + markdown(rows, paths, sets))
         path = write_result(args.results_name, title, command_line("solvers_bench.breakdown", argv), body,
                             out_dir=args.results, date=date)
         print(f"written {path}")
     return 0
 
 
-def markdown(rows: list[tuple[str, float, float]], paths: Counter) -> str:
-    """The rows of :func:`run` as a markdown table, and the solves by path."""
+def markdown(rows: list[tuple[str, float, float]], paths: Counter, sets: Counter | None = None) -> str:
+    """The rows of :func:`run` as a markdown table, the solves by path and the warm checks by their work."""
     lines = ["| call | median (ms) | p99 (ms) |", "|---|---|---|"]
     lines += [f"| {label} | {med:.3f} | {p99:.3f} |" for label, med, p99 in rows]
     lines += ["", "Solves by path (Solution.raw['path']): " + ", ".join(f"{k} {v}" for k, v in paths.most_common())]
+    if sets:
+        by_sets: Counter = Counter()
+        for (n, _, ok), c in sets.items():
+            by_sets[(n, ok)] += c
+        refine = sum(r * c for (_, r, _), c in sets.items()) / max(sum(n * c for (n, _, _), c in sets.items()), 1)
+        lines += ["", "Warm checks by the active sets they solved (one factorisation each; accepted / failed): "
+                  + ", ".join(f"{n}: {by_sets[(n, True)]} / {by_sets[(n, False)]}"
+                              for n in sorted({n for n, _ in by_sets}))
+                  + f"; refinement steps (back-solves) per set: {refine:.2f} on average"]
     return "\n".join(lines)
 
 

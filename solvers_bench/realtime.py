@@ -4,23 +4,23 @@ What an embedded user asks before choosing a backend: not the median step time b
 distribution, how often a step misses its sampling period, and how many misses come in a row
 (one late step is absorbed by holding the torque; a run of them is not).
 
-The process is pinned to one core (``os.sched_setaffinity``) and runs with one BLAS thread
-(the thread variables set by ``solvers_bench.__main__`` and ``threadpoolctl``), serially, and
-records the machine load (``os.getloadavg``) before and after, since other work on the machine
-shows up in the tail. Each (backend, horizon, time budget) is one closed-loop
-:func:`mpcarm.simulation.simulate` run, or ``--repeats`` of them interleaved with the other cells'
-(per horizon the backends in turn, the whole sequence repeated: a slow spell of the shared machine
-falls on every backend alike); the per-step ``total`` time (model + build + solve + torque) of its
-runs after ``warmup`` discarded steps is the sample, and each run's median is also given over the
-median of ``lqr`` (the unconstrained Riccati step, the floor) at the same horizon. Deadlines are checked at Ts = 10, 5 and 2 ms and at
-the problem's own Ts (the step's work does not depend on Ts, the controller's model does: a 2 ms
-column answers "could this backend run at 500 Hz", on this problem's QP sizes). The reference has
-the benchmarks' time law (:data:`solvers_bench.grid.BENCH_TIME_LAW`) unless the grid keeps the
-problem's own (``time_law=None``, ``--time-law problem``); each run's time budget is the problem's
-``[mpc] time_budget`` or none (``budgets``: a backend with deadlines keeps to it, the others fall
-back when a solve takes longer; the unconstrained ones run once, without). Beside the distribution,
-each run reports its tracking (Cartesian RMS and max), its deadline stops and fallbacks, and the
-model + build part of the step (what a solve's time budget must leave room for).
+The process is pinned to one core (``os.sched_setaffinity``) and runs with one BLAS thread (the
+thread variables set by ``solvers_bench.__main__`` and ``threadpoolctl``), serially, and records the
+machine load (``os.getloadavg``) before and after, since other work on the machine shows up in the
+tail. Each (backend, horizon, time budget) is one closed-loop :func:`mpcarm.simulation.simulate`
+run, or ``--repeats`` of them interleaved with the other cells' (per horizon the backends in turn,
+the whole sequence repeated: a slow spell of the shared machine falls on every backend alike); the
+per-step ``total`` time (model + build + solve + torque) of its runs after ``warmup`` discarded
+steps is the sample, and each run's median is also given over the median of ``lqr`` (the
+unconstrained Riccati step, the floor) at the same horizon. Deadlines are checked at Ts = 10, 5 and
+2 ms and at the problem's own Ts (the step's work does not depend on Ts, the controller's model
+does: a 2 ms column answers "could this backend run at 500 Hz", on this problem's QP sizes). The
+reference has the benchmarks' time law (:data:`solvers_bench.grid.BENCH_TIME_LAW`) unless the grid
+keeps the problem's own (``time_law=None``, ``--time-law problem``); each run's time budget is the
+problem's ``[mpc] time_budget`` or none (``budgets``: a backend with deadlines keeps to it, the
+others fall back when a solve takes longer; the unconstrained ones run once, without). Beside the
+distribution, each run reports its tracking (Cartesian RMS and max), its deadline stops and
+fallbacks, and the model + build part of the step (what a solve's time budget must leave room for).
 
 Output in ``--out``: ``realtime.json`` (every number), ``realtime.md`` (tables), ``realtime_hist.png``
 (histograms) and ``realtime_cdf.png`` (empirical CDFs with the deadlines), ``realtime_steps/*.npz``

@@ -124,6 +124,7 @@ def test_export_readable_with_numpy_scipy(results: Path, tmp_path: Path) -> None
     ["realtime", "--core", "9999"],
     ["realtime", "--budgets", "problem,some"],
     ["realtime", "--time-law", "fast"],
+    ["realtime", "--repeats", "0"],
 ])
 def test_user_errors_one_line_exit_2(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
     assert main(argv) == 2
@@ -220,11 +221,16 @@ def test_breakdown_of_riccati_times_its_inner_calls_and_counts_its_paths():
 
     from solvers_bench import breakdown
 
-    paths = Counter()
+    paths, sets = Counter(), Counter()
     rows = {label: (med, p99) for label, med, p99 in breakdown.run(
         str(Path(__file__).resolve().parents[1] / "problems" / "limits_fast_move.toml"), "riccati", "sparse", 5, 10,
-        paths)}
+        paths, sets)}
     assert set(paths) <= {"active set check", "interior point", "interior point after a failed warm check"}
+    # every warm check counted by its sets (>= 1 factorisation) and whether it was accepted, as the paths say
+    assert sum(c for (_, _, ok), c in sets.items() if ok) == paths["active set check"]
+    assert sum(c for (_, _, ok), c in sets.items() if not ok) == paths["interior point after a failed warm check"]
+    assert all(n >= 1 and refine >= 0 for n, refine, _ in sets)
+    assert "Warm checks by the active sets they solved" in breakdown.markdown([], paths, sets)
     assert paths["active set check"] > paths["interior point after a failed warm check"]  # the warm check holds
     assert 1 <= paths["interior point"] <= 3  # the first step (and a set-up again): no warm start yet
     for label in ("riccati, in update: stage gather (load)", "riccati, in solve: warm active-set check",
@@ -351,6 +357,28 @@ def test_realtime_quick_run_structure(tmp_path: Path, capsys: pytest.CaptureFixt
     for png in ("realtime_hist.png", "realtime_cdf.png"):
         assert (tmp_path / png).read_bytes().startswith(b"\x89PNG") and (tmp_path / png).stat().st_size > 5000
     assert str(tmp_path / "realtime.md") in capsys.readouterr().out
+
+
+def test_realtime_repeats_interleave_the_cells_and_divide_by_the_reference(tmp_path: Path) -> None:
+    """``repeats``: every cell's runs pooled (steps = runs x timed steps); its median over the reference's at its N."""
+    from solvers_bench.realtime import RealtimeGrid, run_realtime
+
+    grid = RealtimeGrid(problem="paper_demo", backends=("qr", "daqp"), horizons=(5,), max_steps=30, warmup=5,
+                        repeats=2, reference="qr")
+    data = run_realtime(grid, tmp_path, progress=False)
+    by = {r["backend"]: r for r in data["runs"]}
+    assert set(by) == {"qr", "daqp"}
+    for r in by.values():
+        with np.load(tmp_path / "realtime_steps" / r["samples"]) as d:
+            t = d["total_ms"]
+        assert r["runs"] == 2 and r["steps"] == len(t) == 2 * (30 - 5) and r["median_ms"] == pytest.approx(np.median(t))
+    assert by["qr"]["median_over_reference"] == 1.0
+    assert by["daqp"]["median_over_reference"] == pytest.approx(by["daqp"]["median_ms"] / by["qr"]["median_ms"])
+    md = (tmp_path / "realtime.md").read_text()
+    assert "÷ qr" in md and "p99 ÷ median" in md and "2 closed-loop run(s) of each" in md and "interleaved" in md
+    with pytest.raises(ValueError, match="repeats"):
+        run_realtime(RealtimeGrid(problem="paper_demo", backends=("qr",), horizons=(5,), repeats=0), tmp_path,
+                     progress=False)
 
 
 def test_realtime_takes_the_1khz_problem_with_its_budget_and_its_own_time_law(tmp_path: Path) -> None:

@@ -317,6 +317,43 @@ def test_a_warm_start_from_the_last_step_gives_the_optimum_without_iterations(co
     assert warm >= 0.8 * (len(consecutive) - 1)  # the previous rows are this step's on most steps
 
 
+def test_the_warm_guess_is_the_same_kind_of_row_one_stage_later(consecutive):
+    """The warm check's active set is the previous one shifted by a stage (``_StageMap.shift``), as the plan is."""
+    be = get_backend("riccati", SolverSettings.tight("riccati"))
+    be.setup(consecutive[0])
+    mp = be._map
+    nxa, N = mp.nxa, mp.N
+
+    def pattern(r: int, drop_state: bool = False) -> tuple:
+        var = mp.e_var[mp.r_ptr[r]: mp.r_ptr[r + 1]]
+        return tuple(int(v) for v in var if not drop_state or v < 0 or v >= nxa)
+
+    moved = 0
+    for r, target in enumerate(mp.shift):
+        k = mp.r_stage[r]
+        slacks_only = all(v < 0 for v in pattern(r))
+        if target == r:  # kept: the slacks' own rows, the last stage's, or a kind the next stage lacks
+            assert slacks_only or k == N or not any(mp.r_stage[q] == k + 1 and pattern(q, k == 0) == pattern(r, k == 0)
+                                                    for q in range(len(mp.shift)))
+            continue
+        moved += 1
+        assert not slacks_only and mp.r_stage[target] == k + 1
+        assert pattern(target, k == 0) == pattern(r, k == 0)  # stage 0 has no state: its rows' other variables
+    assert len(set(mp.shift[mp.shift != np.arange(len(mp.shift))].tolist())) == moved  # one row each
+    assert moved > 0.8 * len(mp.shift)
+
+
+def test_a_warm_check_reports_its_factorisations(consecutive):
+    be = get_backend("riccati", SolverSettings.tight("riccati"))
+    be.setup(consecutive[0])
+    last = be.solve()
+    assert "warm_sets" not in last.raw  # no warm start: no check
+    be.update(consecutive[1])
+    be.warm_start(last.x, last.y)
+    sol = be.solve()
+    assert sol.raw["warm_sets"] >= 1 and sol.raw["warm_refinements"] >= 0
+
+
 def test_a_wrong_warm_start_falls_back_to_the_cold_solve(consecutive):
     rng = np.random.default_rng(3)
     for qp in consecutive[5::20]:
@@ -325,7 +362,7 @@ def test_a_wrong_warm_start_falls_back_to_the_cold_solve(consecutive):
         be.warm_start(rng.normal(size=qp.n), 10 * rng.choice([-1.0, 1.0], size=qp.m))  # every row "active"
         sol = be.solve()
         _check_against(qp, sol, qp, _daqp(qp))
-        assert not sol.raw.get("warm") and sol.iterations > 0
+        assert not sol.raw.get("warm") and sol.iterations > 0 and sol.raw["warm_sets"] >= 1  # checked, then cold
 
 
 def test_warm_start_inputs(consecutive):
