@@ -392,18 +392,25 @@ def _rows_transpose_add(y: np.ndarray, r_stage: np.ndarray, r_ptr: np.ndarray, e
 
 @njit(cache=True)
 def _stage_gradient(dims: tuple, H: np.ndarray, g: np.ndarray, G: np.ndarray, w: np.ndarray, pi: np.ndarray,
-                    out: np.ndarray, aug: bool) -> None:
-    """``out = H w + g + G' pi_{k+1} - [pi_k; 0]`` per stage (stage 0's state part zero; ``aug``: by blocks)."""
+                    out: np.ndarray, aug: bool, hd: np.ndarray) -> None:
+    """``out = H w + g + G' pi_{k+1} - [pi_k; 0]`` per stage (stage 0's state part zero; ``aug``: by blocks).
+
+    ``hd[k]``: stage k's Hessian block is diagonal (its pattern; :attr:`_StageMap.hd`), multiplied as one.
+    """
     NU, NX, NXA, NV = _sizes(dims)  # the stage sizes: constants of this specialisation (module docstring)
     N = G.shape[0]
     for k in range(N + 1):
         nv = NXA if k == N else NV
+        diagonal = hd[k] != 0
         for i in range(NV):
             v = 0.0
             if i < nv:
                 v = g[k, i]
-                for j in range(nv):
-                    v += H[k, i, j] * w[k, j]
+                if diagonal:
+                    v += H[k, i, i] * w[k, i]
+                else:
+                    for j in range(nv):
+                        v += H[k, i, j] * w[k, j]
                 if i < NXA:
                     v -= pi[k, i]
             out[k, i] = v
@@ -440,7 +447,7 @@ def _step_to_boundary(v: np.ndarray, dv: np.ndarray, has: np.ndarray, alpha: flo
 def _residuals(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.ndarray, b: np.ndarray,
                r_stage: np.ndarray, r_ptr: np.ndarray, e_var: np.ndarray, e_val: np.ndarray, w: np.ndarray,
                s: np.ndarray, pi: np.ndarray, y: np.ndarray, cz: np.ndarray, rd: np.ndarray, rds: np.ndarray,
-               re: np.ndarray, aug: bool) -> float:
+               re: np.ndarray, aug: bool, hd: np.ndarray) -> float:
     """The KKT residuals of the point ``(w, s, pi)`` with row multipliers ``y``, in place; ``max |re|``.
 
     The rows' values ``cz``, the stationarity residuals ``rd, rds`` and the dynamics residuals ``re``.
@@ -449,7 +456,7 @@ def _residuals(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: n
     N = G.shape[0]
     ns = len(s)
     _rows_dot(w, s, r_stage, r_ptr, e_var, e_val, cz)
-    _stage_gradient(dims, H, g, G, w, pi, rd, aug)
+    _stage_gradient(dims, H, g, G, w, pi, rd, aug, hd)
     for j in range(ns):
         v = gs[j]
         for i in range(ns):
@@ -495,7 +502,7 @@ def ipm(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarr
         sig: np.ndarray, rho: np.ndarray, gw: np.ndarray, gss: np.ndarray, dw: np.ndarray, ds: np.ndarray,
         dpi: np.ndarray, dcz: np.ndarray, dtl: np.ndarray, dtu: np.ndarray, dll: np.ndarray, dlu: np.ndarray,
         atw: np.ndarray, ats: np.ndarray, yr: np.ndarray, ind_l: np.ndarray, ind_u: np.ndarray,
-        info: np.ndarray, sl: np.ndarray, aug: bool = False) -> int:
+        info: np.ndarray, sl: np.ndarray, hd: np.ndarray, aug: bool = False) -> int:
     """Mehrotra predictor-corrector interior point method on the stage QP (see the module docstring).
 
     Rows ``lo <= c'z <= hi`` with slacks ``tl = c'z - lo``, ``tu = hi - c'z`` on their finite sides
@@ -544,7 +551,7 @@ def ipm(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarr
         for r in range(nr):
             yr[r] = lamu[r] - laml[r]
         res_p = _residuals(dims, H, g, Hss, gs, G, b, r_stage, r_ptr, e_var, e_val, w, s, pi, yr, cz, rd, rds, re,
-                            aug)
+                            aug, hd)
         gap = 0.0
         for r in range(nr):
             rl[r] = cz[r] - lo[r] - tl[r] if has_l[r] else 0.0
@@ -987,7 +994,7 @@ def polish(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.nd
            gt: np.ndarray, Gam: np.ndarray, KS: np.ndarray, Fw: np.ndarray, S: np.ndarray, LS: np.ndarray,
            rd: np.ndarray, rds: np.ndarray, re: np.ndarray, cz: np.ndarray, sig: np.ndarray, rho_r: np.ndarray,
            gw: np.ndarray, gss: np.ndarray, dw: np.ndarray, ds: np.ndarray, dpi: np.ndarray, dcz: np.ndarray,
-           sl: np.ndarray, stats: np.ndarray, greedy: bool = False, aug: bool = False) -> int:
+           sl: np.ndarray, stats: np.ndarray, hd: np.ndarray, greedy: bool = False, aug: bool = False) -> int:
     """The exact solution on the interior point solution's active set, if it is the optimum.
 
     Rows of equal bounds (``eqr``) are always held (``side = 2``, a multiplier of either sign).
@@ -1041,7 +1048,8 @@ def polish(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.nd
         stats[0] += 1
         outcome = _polish_on(dims, H, g, Hss, gs, G, b, r_stage, r_ptr, e_var, e_val, tol, rho, refine, wp, sp,
                              pip, yp, side, bnd, Ht, Hws, Hsst, Ps, Ls, Ks, PG, Mk, col, p, kk, t, gt, Gam, KS, Fw,
-                             S, LS, rd, rds, re, cz, sig, rho_r, gw, gss, dw, ds, dpi, dcz, sl, stats, aug)
+                             S, LS, rd, rds, re, cz, sig, rho_r, gw, gss, dw, ds, dpi, dcz, sl, stats, aug,
+                             hd)
         if outcome != POLISHED:
             return outcome
         _rows_dot(wp, sp, r_stage, r_ptr, e_var, e_val, cz)
@@ -1127,7 +1135,7 @@ def _polish_on(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: n
                t: np.ndarray, gt: np.ndarray, Gam: np.ndarray, KS: np.ndarray, Fw: np.ndarray, S: np.ndarray,
                LS: np.ndarray, rd: np.ndarray, rds: np.ndarray, re: np.ndarray, cz: np.ndarray, sig: np.ndarray,
                rho_r: np.ndarray, gw: np.ndarray, gss: np.ndarray, dw: np.ndarray, ds: np.ndarray, dpi: np.ndarray,
-               dcz: np.ndarray, sl: np.ndarray, stats: np.ndarray, aug: bool) -> int:
+               dcz: np.ndarray, sl: np.ndarray, stats: np.ndarray, aug: bool, hd: np.ndarray) -> int:
     """Solve the QP with the rows ``side != 0`` held at ``bnd`` by refinement from ``wp, sp, pip, yp``."""
     NU, NX, NXA, NV = _sizes(dims)  # the stage sizes: constants of this specialisation (module docstring)
     N = G.shape[0]
@@ -1139,7 +1147,7 @@ def _polish_on(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: n
     res = np.inf
     for _ in range(refine + 1):
         res = _residuals(dims, H, g, Hss, gs, G, b, r_stage, r_ptr, e_var, e_val, wp, sp, pip, yp, cz, rd, rds, re,
-                         aug)
+                         aug, hd)
         for k in range(N + 1):
             for i in range(NV):
                 res = max(res, abs(rd[k, i]))

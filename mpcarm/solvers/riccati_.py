@@ -149,6 +149,7 @@ class _StageMap:
         self.ns = n - self.s_off
         self.n, self.m = n, qp.m
         self._map_hessian(qp)
+        self.hd = self._diagonal_stages()
         self._map_rows(qp)
 
     def sizes(self, qp: QP) -> tuple[int, int, int]:
@@ -221,6 +222,13 @@ class _StageMap:
                 self.q_stage[c], self.q_var[c] = -1, c - self.s_off
             else:
                 self.q_stage[c], self.q_var[c] = self.homes(c)[0]
+
+    def _diagonal_stages(self) -> np.ndarray:
+        """``hd[k]`` = 1 where stage k's Hessian block is diagonal by the pattern (no stored entry off it), else 0."""
+        hd = np.ones(self.N + 1, dtype=np.int64)
+        off = (self.p_stage >= 0) & (self.p_i != self.p_j)
+        hd[self.p_stage[off]] = 0
+        return hd
 
     def _map_rows(self, qp: QP) -> None:
         A, N = qp.A, self.N
@@ -472,7 +480,7 @@ class RiccatiBackend(Backend):
         d, mp = self._data, self._map
         return _k.ipm(mp.dims, d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr, mp.e_var,
                       d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, self._eq, RHO_EQ, eps_abs, eps_rel,
-                      max_iter, **self._iterate, **self._work, aug=self._aug)
+                      max_iter, **self._iterate, **self._work, hd=mp.hd, aug=self._aug)
 
     def _project(self, z: np.ndarray) -> tuple[float, float]:
         """``z`` (its inputs set) made feasible in place (:func:`~mpcarm.solvers._feasible.feasible_point`)."""
@@ -593,7 +601,7 @@ class RiccatiBackend(Backend):
                 outcome = _k.polish(mp.dims, d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr,
                                     mp.e_var, d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, self._eq, eps,
                                     RHO, REFINE, ROUNDS, ratio, **it, **self._polish, **self._polish_work,
-                                    aug=self._aug)
+                                    hd=mp.hd, aug=self._aug)
                 outcomes.append(int(outcome))
                 if outcome != _k.POLISH_RESIDUAL:
                     break
@@ -644,8 +652,8 @@ class RiccatiBackend(Backend):
                       it["s"], it["pi"], it["tl"], it["tu"], it["laml"], it["lamu"])
         outcome = _k.polish(mp.dims, d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr, mp.e_var,
                             d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, self._eq, eps, RHO, REFINE,
-                            ROUNDS, 1.0, **it, **self._polish, **self._polish_work, greedy=WARM_GREEDY,
-                            aug=self._aug)
+                            ROUNDS, 1.0, **it, **self._polish, **self._polish_work, hd=mp.hd,
+                            greedy=WARM_GREEDY, aug=self._aug)
         stats = self._polish["stats"]
         self._warm_work = {"warm_sets": int(stats[0]), "warm_refinements": int(stats[1])}
         if outcome != _k.POLISHED:
