@@ -1193,8 +1193,8 @@ def warm_guess(dims: tuple, x: np.ndarray, y: np.ndarray, shift: np.ndarray, u_o
     The stage point of the sparse QP's ``x = [e_1..e_N, V, s]`` (``w[k] = [e_k; v_{k-1}; v_k]``,
     ``s``; ``pi = 0``), and each limit row's side from the previous multipliers ``y[nd:]`` of the
     row ``shift[r]`` (the same kind of row one stage later: the previous step's plan shifted by one
-    stage, as ``x`` is): upper when ``y > eps``, lower when ``y < -eps`` (``lam = 1``, ``t = 0`` on
-    that side), else none.
+    stage, as ``x`` is): upper when ``y > eps``, lower when ``y < -eps`` (``lam = |y|``, ``t = 0``
+    on that side: the polish starts its multiplier there), else none.
     """
     NU, NX, NXA, NV = _sizes(dims)  # the stage sizes: constants of this specialisation (module docstring)
     N = w.shape[0] - 1
@@ -1213,8 +1213,8 @@ def warm_guess(dims: tuple, x: np.ndarray, y: np.ndarray, shift: np.ndarray, u_o
         prev = y[nd + shift[r]]
         up = has_u[r] and prev > eps
         lo = has_l[r] and prev < -eps
-        lamu[r] = 1.0 if up else 0.0
-        laml[r] = 1.0 if lo else 0.0
+        lamu[r] = prev if up else 0.0  # the previous multiplier: the polish's first estimate of the row's
+        laml[r] = -prev if lo else 0.0  # (its refinement then starts close: one back-solve fewer than from 1)
         tu[r] = 0.0 if up else 1.0
         tl[r] = 0.0 if lo else 1.0
 
