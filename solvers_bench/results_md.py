@@ -140,6 +140,11 @@ REALTIME_1KHZ = ("--problem", "paper_1khz", "--backends", "riccati,lqr", "--hori
 """The real-time study of the paper's path at 1 kHz (``docs/results/realtime_1khz.md``): riccati with the file's
 time budget and without, lqr (the unconstrained solution) beside them, the problem's own time law."""
 
+REALTIME_RICCATI = ("--backends", "lqr,riccati,daqp", "--horizons", "20,80,160", "--budgets", "none", "--repeats", "3",
+                    "--results-name", "realtime_riccati")
+"""Issue 25's targets (``docs/results/realtime_riccati.md``): the full step of riccati on the fast move beside lqr
+(the unconstrained floor) and daqp at N = 20, 80 and 160, the methods interleaved, three runs of each."""
+
 
 def _jobs(quick: bool) -> list[tuple[str, list[str]]]:
     """Every measuring command: (module, arguments without --results)."""
@@ -186,6 +191,9 @@ def _jobs(quick: bool) -> list[tuple[str, list[str]]]:
         ("solvers_bench.view", []),
         ("solvers_bench", ["realtime", "--out", "realtime_results"]),
         ("solvers_bench", ["realtime", *REALTIME_1KHZ, "--out", "realtime_1khz_results"]),
+        ("solvers_bench", ["realtime", *REALTIME_RICCATI, "--out", "realtime_riccati_results"]),
+        *(("solvers_bench.breakdown", ["--backend", "riccati", "--formulation", "sparse", "--horizon", str(n),
+                                       "--results-name", f"breakdown_riccati_N{n}"]) for n in (20, 80, 160)),
         ("solvers_bench", ["study", "constrained-vs-unconstrained", "--out", "study_results"]),
         ("solvers_bench", ["study", "estimator-class", "--out", "estimator_class_results"]),
         ("solvers_bench", ["study", "soft-limits", "--out", "soft_results"]),

@@ -54,18 +54,33 @@ backend solves it as one (after HPIPM, Frison and Diehl 2020):
   bounds and makes a poor start for them (tried: starting the interior point method from the
   shifted plan with its row slacks took as many iterations on the fast move's closed loop). The
   warm start is therefore an active-set one, as the daqp backend's: the rows the previous step's
-  multipliers call active (the same rows, ``|y| > eps_abs``) are held at their bounds and the
-  polish (below) is solved on them from the shifted plan, its primal active-set steps correcting
-  the set (:data:`ROUNDS` sets at most). When its answer satisfies the KKT conditions of the whole
-  QP it is the optimum, exact to round-off, and the interior point method is not run
-  (``iterations`` 0, ``raw["warm"]``); else the solve is the cold one: from ``z = 0`` with the row
-  slacks of ``z = 0`` (at least :data:`T0`) and multipliers that centre them (:data:`MU0`). (The
-  guess "the same row one stage later", the shift of the primal, was tried: the polish succeeded
-  on far fewer of the fast move's steps than with the same rows. Starting the interior point method
-  from the warm start's point made feasible, with its row slacks and centred multipliers, was tried
-  for deadline stops: on the fast move it took more iterations to converge than the cold start, and
-  its first iterates were worse, so that a stopped solve's iterate lost to the shifted plan on most
-  steps, which then ran open loop.)
+  multipliers call active (``|y| > eps_abs``) **shifted by one stage**, as the plan is (each row
+  takes the multiplier of the same kind of row one stage later, :attr:`_StageMap.shift`; the
+  terminal stage's rows, a kind the next stage lacks and the slacks' own rows keep their own),
+  are held at their bounds, their multipliers starting at the previous ones, and the polish
+  (below) is solved on them from the shifted plan, its primal active-set steps correcting the set
+  (:data:`ROUNDS` sets at most). When its answer satisfies the KKT conditions of the whole QP it
+  is the optimum, exact to round-off, and the interior point method is not run (``iterations``
+  0, ``raw["warm"]``; ``raw["warm_sets"]``, ``raw["warm_refinements"]``: the sets solved, one
+  factorisation each, and the refinement back-solves); else the solve is the cold one: from
+  ``z = 0`` with the row slacks of ``z = 0`` (at least :data:`T0`) and multipliers that centre
+  them (:data:`MU0`). (The previous guess, the same rows unshifted, needed two or more sets on
+  most of the fast move's steps under the current terminal weight and failed on more of them;
+  the shift finds most steps' set at once: ``python -m solvers_bench.breakdown --backend riccati
+  --formulation sparse`` counts the checks by their sets. Starting the interior point method from
+  the warm start's point made feasible, with its row slacks and centred multipliers, was tried
+  for deadline stops: on the fast move it took more iterations to converge than the cold start,
+  and its first iterates were worse, so that a stopped solve's iterate lost to the shifted plan
+  on most steps, which then ran open loop. Adding the rows one at a time after a set the greedy
+  steps made inconsistent, and a second guess of the strongly active rows alone, were tried on
+  the checks that fail: neither found those steps' sets within :data:`ROUNDS`.)
+* **the kernels' cost** (the warm check is one factorisation and about two back-solves on most
+  steps): the stage blocks ``G_k = [[A, 0, B], [0, 0, I]]`` of the sparse QP (checked once per
+  update, :func:`mpcarm.solvers._riccati.augmented_all`) are multiplied by blocks in the
+  residuals and the Newton solve, the stage Hessians that the pattern makes diagonal as
+  diagonals (:attr:`_StageMap.hd`), the Riccati stage products run along rows, and the slacks'
+  Schur recursion carries only the slacks that a held row couples with the stages (none or a
+  few in an active-set check, every soft one in the interior point method).
 
 * **deadlines** (:attr:`RiccatiBackend.supports_deadline`): with a wall-time deadline
   (:meth:`~mpcarm.solvers.base.Backend.set_deadline`, the controller's ``time_budget``) or the
@@ -79,9 +94,9 @@ backend solves it as one (after HPIPM, Frison and Diehl 2020):
 The multipliers are returned in the package's convention for every row of the QP (dynamics rows
 included), so that :meth:`QP.residuals` and the safeguard apply unchanged; ``obj`` is
 ``z'Pz/2 + q'z``. Every workspace is allocated at set-up; an iteration allocates nothing. The
-update's gather and the rows' sides, the cold start and the warm guess are compiled calls in place;
-what a solve allocates is its returned solution (``x``, ``y`` and the objective's product; a
-deadline's bookkeeping aside).
+update's gather and the rows' sides, the cold start, the warm guess and the solution's assembly
+(``x``, ``y`` and the objective in one call) are compiled calls in place; what a solve allocates is
+its returned solution (``x``, ``y``; a deadline's bookkeeping aside).
 """
 
 from __future__ import annotations
@@ -132,7 +147,12 @@ _POLISH_WORK = ("Ht", "Hws", "Hsst", "Ps", "Ls", "Ks", "PG", "Mk", "col", "p", "
 
 
 class _StageMap:
-    """Where each column, P entry and A entry of a sparse QP lies in the stage problem (built once)."""
+    """Where each column, P entry and A entry of a sparse QP lies in the stage problem (built once).
+
+    Besides the maps of the entries: ``shift`` (per inequality row, the row whose previous multiplier
+    guesses it in the warm check: :meth:`_shift_rows`) and ``hd`` (per stage, 1 where its Hessian
+    block is diagonal by the pattern: :meth:`_diagonal_stages`).
+    """
 
     def __init__(self, qp: QP, per_size: bool = True) -> None:
         if qp.formulation != "sparse":
