@@ -343,6 +343,21 @@ def test_the_warm_guess_is_the_same_kind_of_row_one_stage_later(consecutive):
     assert moved > 0.8 * len(mp.shift)
 
 
+def test_the_stage_structure_read_from_the_pattern_matches_the_loaded_stages(consecutive):
+    """``_StageMap.aug`` (every G_k = [[A, 0, B], [0, 0, I]]) and ``hd`` (diagonal stage Hessians) as the values say."""
+    from mpcarm.solvers import _riccati
+
+    be = get_backend("riccati", SolverSettings.tight("riccati"))
+    for qp in consecutive[::20]:
+        be.update(qp)
+        mp, H = be._map, be._data["H"]
+        assert mp.aug and _riccati.augmented_all(mp.dims, be._data["G"])
+        for k in range(mp.N + 1):
+            off = H[k] - np.diag(np.diag(H[k]))
+            assert not mp.hd[k] or not np.any(off)
+        assert mp.hd.sum() >= mp.N - 1  # only the first and the terminal stages couple their variables here
+
+
 def test_a_warm_check_reports_its_factorisations(consecutive):
     be = get_backend("riccati", SolverSettings.tight("riccati"))
     be.setup(consecutive[0])

@@ -766,7 +766,8 @@ def _newton_matrix(dims: tuple, H: np.ndarray, Hss: np.ndarray, r_stage: np.ndar
     their columns compactly (column c: slack ``sl[1 + c]``), the others' are zero and neither
     computed nor read (an active-set polish with no soft row held couples none, and its
     factorisation is the stages' alone). ``aug``: every ``G_k = [[A, 0, B], [0, 0, I]]``
-    (:func:`augmented_all`), multiplied by blocks.
+    (the backend's ``_StageMap.aug``, from the pattern; :func:`augmented_all` checks the values), multiplied by
+    blocks.
     """
     NU, NX, NXA, NV = _sizes(dims)  # the stage sizes: constants of this specialisation (module docstring)
     N = G.shape[0]

@@ -75,8 +75,8 @@ backend solves it as one (after HPIPM, Frison and Diehl 2020):
   steps made inconsistent, and a second guess of the strongly active rows alone, were tried on
   the checks that fail: neither found those steps' sets within :data:`ROUNDS`.)
 * **the kernels' cost** (the warm check is one factorisation and about two back-solves on most
-  steps): the stage blocks ``G_k = [[A, 0, B], [0, 0, I]]`` of the sparse QP (checked once per
-  update, :func:`mpcarm.solvers._riccati.augmented_all`) are multiplied by blocks in the
+  steps): the stage blocks ``G_k = [[A, 0, B], [0, 0, I]]`` of the sparse QP (read from its
+  pattern, :attr:`_StageMap.aug`) are multiplied by blocks in the
   residuals and the Newton solve, the stage Hessians that the pattern makes diagonal as
   diagonals (:attr:`_StageMap.hd`), the Riccati stage products run along rows, and the slacks'
   Schur recursion carries only the slacks that a held row couples with the stages (none or a
@@ -151,7 +151,8 @@ class _StageMap:
 
     Besides the maps of the entries: ``shift`` (per inequality row, the row whose previous multiplier
     guesses it in the warm check: :meth:`_shift_rows`) and ``hd`` (per stage, 1 where its Hessian
-    block is diagonal by the pattern: :meth:`_diagonal_stages`).
+    block is diagonal by the pattern: :meth:`_diagonal_stages`) and ``aug`` (the dynamics rows read
+    no previous move: every ``G_k = [[A, 0, B], [0, 0, I]]``, multiplied by blocks).
     """
 
     def __init__(self, qp: QP, per_size: bool = True) -> None:
@@ -297,6 +298,9 @@ class _StageMap:
         self.e_var = np.array(e_var, dtype=np.int64)
         self.e_src = np.array(e_src, dtype=np.int64)
         self.shift = self._shift_rows()
+        # the dynamics rows read no previous move (x_k[nx:]): every G_k = [[A, 0, B], [0, 0, I]] (the gather
+        # writes the identity and the mapped entries only), multiplied by blocks
+        self.aug = bool(not np.any((self.d_var >= self.nx) & (self.d_var < self.nxa)))
 
     def _shift_rows(self) -> np.ndarray:
         """Per inequality row, the row whose previous multiplier guesses it: the same kind of row one stage later.
@@ -492,7 +496,7 @@ class RiccatiBackend(Backend):
             mp.d_alpha, mp.d_ptr, mp.d_var, mp.d_src, mp.e_src, mp.r_qp,
             d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], d["e_val"], d["lo"], d["hi"])
         _k.sides(d["lo"], d["hi"], self._has_l, self._has_u, self._eq)  # equalities: no barrier
-        self._aug = bool(_k.augmented_all(mp.dims, d["G"]))  # G_k = [[A, 0, B], [0, 0, I]]: products by blocks
+        self._aug = mp.aug  # G_k = [[A, 0, B], [0, 0, I]]: products by blocks
         self._setup_time = time.perf_counter() - t0
 
     def _ipm(self, eps_abs: float, eps_rel: float, max_iter: int) -> int:
