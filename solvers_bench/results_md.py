@@ -142,8 +142,8 @@ time budget and without, lqr (the unconstrained solution) beside them, the probl
 
 REALTIME_RICCATI = ("--backends", "lqr,riccati,daqp", "--horizons", "20,80,160", "--budgets", "none", "--repeats", "3",
                     "--results-name", "realtime_riccati")
-"""Issue 25's targets (``docs/results/realtime_riccati.md``): the full step of riccati on the fast move beside lqr
-(the unconstrained floor) and daqp at N = 20, 80 and 160, the methods interleaved, three runs of each."""
+"""The riccati backend's speed targets (``docs/results/realtime_riccati.md``): the full step of riccati on the fast
+move beside lqr (the unconstrained floor) and daqp at N = 20, 80 and 160, the methods interleaved, three runs each."""
 
 
 def _jobs(quick: bool) -> list[tuple[str, list[str]]]:

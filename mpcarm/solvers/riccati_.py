@@ -664,11 +664,12 @@ class RiccatiBackend(Backend):
     def _warm_polish(self, x: np.ndarray, y: np.ndarray, t0: float) -> Solution | None:
         """The polish on the warm start's active set; its exact solution, or None (then a cold solve).
 
-        The rows the previous step's multipliers call active (``|y| > eps_abs``, the same rows: as
-        the daqp backend's active-set check) are held at their bounds, from the shifted plan as the
-        point of the active-set steps
+        The rows the previous step's multipliers call active (``|y| > eps_abs``), shifted by one
+        stage as the plan is (:attr:`_StageMap.shift`), are held at their bounds, their multipliers
+        starting at the previous ones, from the shifted plan as the point of the active-set steps
         (:func:`mpcarm.solvers._riccati.polish`); the answer is used only when it satisfies the KKT
-        conditions of the whole QP (then it is this QP's optimum, exact to round-off).
+        conditions of the whole QP (then it is this QP's optimum, exact to round-off). The sets it
+        solved and their refinement steps are kept for the solution's ``raw``.
         """
         d, it, mp = self._data, self._iterate, self._map
         eps = float(self.settings.eps_abs)  # (an interior point solution's inactive multipliers are not 0)
