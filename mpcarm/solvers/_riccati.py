@@ -160,6 +160,11 @@ def load(dims: tuple, P_data: np.ndarray, q: np.ndarray, A_data: np.ndarray, l: 
         alpha = A_data[d_alpha[d]]
         if alpha == 0.0:
             return False
+        if alpha == 1.0:  # the sparse formulation's (e_{k+1} - A e_k - B u_k = c): no division per entry
+            for e in range(d_ptr[d], d_ptr[d + 1]):
+                G[k, a, d_var[e]] -= A_data[d_src[e]]
+            b[k, a] = l[d]
+            continue
         for e in range(d_ptr[d], d_ptr[d + 1]):
             G[k, a, d_var[e]] -= A_data[d_src[e]] / alpha
         b[k, a] = l[d] / alpha
