@@ -1058,7 +1058,8 @@ def polish(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.nd
                              hd)
         if outcome != POLISHED:
             return outcome
-        _rows_dot(wp, sp, r_stage, r_ptr, e_var, e_val, cz)
+        if not stats[2]:  # (the refinement's last residual was not at this point: the rows' values again)
+            _rows_dot(wp, sp, r_stage, r_ptr, e_var, e_val, cz)
         if greedy:
             changed = False
             for r in range(nr):  # every violated row joins
@@ -1151,6 +1152,7 @@ def _polish_on(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: n
                           p, kk, t, gt, Gam, KS, Fw, S, LS, sl, aug):
         return POLISH_SINGULAR
     res = np.inf
+    stats[2] = 0  # 1 when the loop ends on the residuals of the final point (cz: its rows' values)
     for _ in range(refine + 1):
         res = _residuals(dims, H, g, Hss, gs, G, b, r_stage, r_ptr, e_var, e_val, wp, sp, pip, yp, cz, rd, rds, re,
                          aug, hd)
@@ -1168,6 +1170,7 @@ def _polish_on(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: n
         if not np.isfinite(res):
             return POLISH_RESIDUAL
         if res <= 1e-3 * tol:
+            stats[2] = 1
             break
         stats[1] += 1
         gw[:] = rd
