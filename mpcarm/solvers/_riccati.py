@@ -120,11 +120,22 @@ def load(dims: tuple, P_data: np.ndarray, q: np.ndarray, A_data: np.ndarray, l: 
     ``r_qp``: the QP row of each inequality row. Returns False if a dynamics row has ``alpha = 0``.
     """
     NU, NX, NXA, NV = _sizes(dims)  # the stage sizes: constants of this specialisation (module docstring)
-    H[:] = 0.0
+    # H and G are zero but where the pattern maps an entry (the set-up allocates them zero, only this kernel writes
+    # them, and a QP of another pattern is set up afresh): those entries alone are cleared before they are summed
+    for p in range(len(P_data)):
+        k, i, j = p_stage[p], p_i[p], p_j[p]
+        if k < 0:
+            Hss[i, j] = 0.0
+            Hss[j, i] = 0.0
+        else:
+            H[k, i, j] = 0.0
+            H[k, j, i] = 0.0
     g[:] = 0.0
-    Hss[:] = 0.0
-    G[:] = 0.0
     b[:] = 0.0
+    for d in range(len(d_alpha)):
+        k, a = d // NX, d % NX
+        for e in range(d_ptr[d], d_ptr[d + 1]):
+            G[k, a, d_var[e]] = 0.0
     for p in range(len(P_data)):
         k, i, j, v = p_stage[p], p_i[p], p_j[p], P_data[p]
         if k < 0:
@@ -149,6 +160,11 @@ def load(dims: tuple, P_data: np.ndarray, q: np.ndarray, A_data: np.ndarray, l: 
         alpha = A_data[d_alpha[d]]
         if alpha == 0.0:
             return False
+        if alpha == 1.0:  # the sparse formulation's (e_{k+1} - A e_k - B u_k = c): no division per entry
+            for e in range(d_ptr[d], d_ptr[d + 1]):
+                G[k, a, d_var[e]] -= A_data[d_src[e]]
+            b[k, a] = l[d]
+            continue
         for e in range(d_ptr[d], d_ptr[d + 1]):
             G[k, a, d_var[e]] -= A_data[d_src[e]] / alpha
         b[k, a] = l[d] / alpha
@@ -212,6 +228,15 @@ def _augmented(dims: tuple, Gk: np.ndarray) -> bool:
 
 
 @njit(cache=True)
+def augmented_all(dims: tuple, G: np.ndarray) -> bool:
+    """Every stage's ``G_k`` is ``[[A, 0, B], [0, 0, I]]`` (:func:`_augmented`): the structured products apply."""
+    for k in range(G.shape[0]):
+        if not _augmented(dims, G[k]):
+            return False
+    return True
+
+
+@njit(cache=True)
 def _stage_matrix_augmented(dims: tuple, Hk: np.ndarray, Gk: np.ndarray, P: np.ndarray, PG: np.ndarray, Mk: np.ndarray,
                             inputs_only: bool) -> None:
     """``Mk = H_k + G_k' P G_k`` for ``G_k = [[A, 0, B], [0, 0, I]]`` by its nx x nx and nx x nj blocks.
@@ -222,12 +247,13 @@ def _stage_matrix_augmented(dims: tuple, Hk: np.ndarray, Gk: np.ndarray, P: np.n
     stage 0 (``inputs_only``).
     """
     NU, NX, NXA, NV = _sizes(dims)  # the stage sizes: constants of this specialisation (module docstring)
-    for a in range(NU):  # U = B'P11 + P21 (nj x nx)
+    for a in range(NU):  # U = B'P11 + P21 (nj x nx); the inner loops run along rows (contiguous, vectorised)
         for j in range(NX):
-            v = P[NX + a, j]
-            for m in range(NX):
-                v += Gk[m, NXA + a] * P[m, j]
-            PG[NX + a, j] = v
+            PG[NX + a, j] = P[NX + a, j]
+        for m in range(NX):
+            bma = Gk[m, NXA + a]
+            for j in range(NX):
+                PG[NX + a, j] += bma * P[m, j]
     for a in range(NU):  # the input block
         for b in range(a + 1):
             v = Hk[NXA + a, NXA + b] + P[NX + a, NX + b]
@@ -239,26 +265,28 @@ def _stage_matrix_augmented(dims: tuple, Hk: np.ndarray, Gk: np.ndarray, P: np.n
         return
     for i in range(NX):  # P11 A
         for j in range(NX):
-            v = 0.0
-            for m in range(NX):
-                v += P[i, m] * Gk[m, j]
-            PG[i, j] = v
-    for i in range(NXA):  # the state block: A'P11 A in its top left
-        for j in range(i + 1):
-            v = Hk[i, j]
-            if i < NX:
-                for m in range(NX):
-                    v += Gk[m, i] * PG[m, j]
-            Mk[i, j] = v
-            Mk[j, i] = v
+            PG[i, j] = 0.0
+        for m in range(NX):
+            pim = P[i, m]
+            for j in range(NX):
+                PG[i, j] += pim * Gk[m, j]
+    for i in range(NXA):  # the state block: A'P11 A in its top left (both triangles; the lower one is read)
+        for j in range(NXA):
+            Mk[i, j] = Hk[i, j]
+    for m in range(NX):
+        for i in range(NX):
+            ami = Gk[m, i]
+            for j in range(NX):
+                Mk[i, j] += ami * PG[m, j]
     for a in range(NU):  # the cross block [U A, 0]
         for j in range(NXA):
-            v = Hk[NXA + a, j]
-            if j < NX:
-                for m in range(NX):
-                    v += PG[NX + a, m] * Gk[m, j]
-            Mk[NXA + a, j] = v
-            Mk[j, NXA + a] = v
+            Mk[NXA + a, j] = Hk[NXA + a, j]
+        for m in range(NX):
+            uam = PG[NX + a, m]
+            for j in range(NX):
+                Mk[NXA + a, j] += uam * Gk[m, j]
+        for j in range(NXA):
+            Mk[j, NXA + a] = Mk[NXA + a, j]
 
 
 @njit(cache=True)
@@ -305,19 +333,30 @@ def factor(dims: tuple, Ht: np.ndarray, G: np.ndarray, Ps: np.ndarray, Ls: np.nd
         if k == 0:
             break
         K = Ks[k]
-        for j in range(NXA):  # K = -R^-1 S, column by column
-            for a in range(NU):
-                col[a] = Mk[NXA + a, j]
-            _cho_solve(L, NU, col)
-            for a in range(NU):
-                K[a, j] = -col[a]
+        for i in range(NU):  # K = -(L L')^-1 S by rows (all columns at once): forward substitution
+            for j in range(NXA):
+                K[i, j] = -Mk[NXA + i, j]
+            for m in range(i):
+                c = L[i, m]
+                for j in range(NXA):
+                    K[i, j] -= c * K[m, j]
+            for j in range(NXA):
+                K[i, j] /= L[i, i]
+        for i in range(NU - 1, -1, -1):  # back substitution
+            for m in range(i + 1, NU):
+                c = L[m, i]
+                for j in range(NXA):
+                    K[i, j] -= c * K[m, j]
+            for j in range(NXA):
+                K[i, j] /= L[i, i]
         Pk = Ps[k]
-        for i in range(NXA):
-            for j in range(i + 1):
-                v = Mk[i, j]
-                for a in range(NU):
-                    v += Mk[NXA + a, i] * K[a, j]
-                Pk[i, j] = v
+        for i in range(NXA):  # P_k = Q + S'K, along rows; its lower triangle is kept
+            for j in range(NXA):
+                Pk[i, j] = Mk[i, j]
+            for a in range(NU):
+                c = Mk[NXA + a, i]
+                for j in range(NXA):
+                    Pk[i, j] += c * K[a, j]
         for i in range(NXA):  # symmetric from the lower triangle
             for j in range(i + 1, NXA):
                 Pk[i, j] = Pk[j, i]
@@ -358,24 +397,42 @@ def _rows_transpose_add(y: np.ndarray, r_stage: np.ndarray, r_ptr: np.ndarray, e
 
 @njit(cache=True)
 def _stage_gradient(dims: tuple, H: np.ndarray, g: np.ndarray, G: np.ndarray, w: np.ndarray, pi: np.ndarray,
-                    out: np.ndarray) -> None:
-    """``out = H w + g + G' pi_{k+1} - [pi_k; 0]`` per stage (stage 0's state part zero)."""
+                    out: np.ndarray, aug: bool, hd: np.ndarray) -> None:
+    """``out = H w + g + G' pi_{k+1} - [pi_k; 0]`` per stage (stage 0's state part zero; ``aug``: by blocks).
+
+    ``hd[k]``: stage k's Hessian block is diagonal (its pattern; :attr:`_StageMap.hd`), multiplied as one.
+    """
     NU, NX, NXA, NV = _sizes(dims)  # the stage sizes: constants of this specialisation (module docstring)
     N = G.shape[0]
     for k in range(N + 1):
         nv = NXA if k == N else NV
+        diagonal = hd[k] != 0
         for i in range(NV):
             v = 0.0
             if i < nv:
                 v = g[k, i]
-                for j in range(nv):
-                    v += H[k, i, j] * w[k, j]
-                if k < N:
-                    for m in range(NXA):
-                        v += G[k, m, i] * pi[k + 1, m]
+                if diagonal:
+                    v += H[k, i, i] * w[k, i]
+                else:
+                    for j in range(nv):
+                        v += H[k, i, j] * w[k, j]
                 if i < NXA:
                     v -= pi[k, i]
             out[k, i] = v
+        if k < N and aug:  # G_k' pi_{k+1} by blocks: [A' pi_x; 0; B' pi_x + pi_v]
+            for m in range(NX):
+                pm = pi[k + 1, m]
+                for j in range(NX):
+                    out[k, j] += G[k, m, j] * pm
+                for a in range(NU):
+                    out[k, NXA + a] += G[k, m, NXA + a] * pm
+            for a in range(NU):
+                out[k, NXA + a] += pi[k + 1, NX + a]
+        elif k < N:
+            for m in range(NXA):
+                pm = pi[k + 1, m]
+                for j in range(NV):
+                    out[k, j] += G[k, m, j] * pm
     for i in range(NXA):
         out[0, i] = 0.0
 
@@ -395,7 +452,7 @@ def _step_to_boundary(v: np.ndarray, dv: np.ndarray, has: np.ndarray, alpha: flo
 def _residuals(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarray, G: np.ndarray, b: np.ndarray,
                r_stage: np.ndarray, r_ptr: np.ndarray, e_var: np.ndarray, e_val: np.ndarray, w: np.ndarray,
                s: np.ndarray, pi: np.ndarray, y: np.ndarray, cz: np.ndarray, rd: np.ndarray, rds: np.ndarray,
-               re: np.ndarray) -> float:
+               re: np.ndarray, aug: bool, hd: np.ndarray) -> float:
     """The KKT residuals of the point ``(w, s, pi)`` with row multipliers ``y``, in place; ``max |re|``.
 
     The rows' values ``cz``, the stationarity residuals ``rd, rds`` and the dynamics residuals ``re``.
@@ -404,7 +461,7 @@ def _residuals(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: n
     N = G.shape[0]
     ns = len(s)
     _rows_dot(w, s, r_stage, r_ptr, e_var, e_val, cz)
-    _stage_gradient(dims, H, g, G, w, pi, rd)
+    _stage_gradient(dims, H, g, G, w, pi, rd, aug, hd)
     for j in range(ns):
         v = gs[j]
         for i in range(ns):
@@ -413,12 +470,26 @@ def _residuals(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: n
     _rows_transpose_add(y, r_stage, r_ptr, e_var, e_val, rd, rds)
     res = 0.0
     for k in range(N):
-        for i in range(NXA):
-            v = b[k, i] - w[k + 1, i]
-            for j in range(NV):
-                v += G[k, i, j] * w[k, j]
-            re[k, i] = v
-            res = max(res, abs(v))
+        if aug:  # G_k w_k by blocks: [A w_x + B w_u; w_u]
+            for i in range(NX):
+                v = b[k, i] - w[k + 1, i]
+                for j in range(NX):
+                    v += G[k, i, j] * w[k, j]
+                for a in range(NU):
+                    v += G[k, i, NXA + a] * w[k, NXA + a]
+                re[k, i] = v
+                res = max(res, abs(v))
+            for a in range(NU):
+                v = b[k, NX + a] - w[k + 1, NX + a] + w[k, NXA + a]
+                re[k, NX + a] = v
+                res = max(res, abs(v))
+        else:
+            for i in range(NXA):
+                v = b[k, i] - w[k + 1, i]
+                for j in range(NV):
+                    v += G[k, i, j] * w[k, j]
+                re[k, i] = v
+                res = max(res, abs(v))
     return res
 
 
@@ -436,7 +507,7 @@ def ipm(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarr
         sig: np.ndarray, rho: np.ndarray, gw: np.ndarray, gss: np.ndarray, dw: np.ndarray, ds: np.ndarray,
         dpi: np.ndarray, dcz: np.ndarray, dtl: np.ndarray, dtu: np.ndarray, dll: np.ndarray, dlu: np.ndarray,
         atw: np.ndarray, ats: np.ndarray, yr: np.ndarray, ind_l: np.ndarray, ind_u: np.ndarray,
-        info: np.ndarray) -> int:
+        info: np.ndarray, sl: np.ndarray, hd: np.ndarray, aug: bool = False) -> int:
     """Mehrotra predictor-corrector interior point method on the stage QP (see the module docstring).
 
     Rows ``lo <= c'z <= hi`` with slacks ``tl = c'z - lo``, ``tu = hi - c'z`` on their finite sides
@@ -484,7 +555,8 @@ def ipm(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarr
         # -- residuals -----------------------------------------------------------------------
         for r in range(nr):
             yr[r] = lamu[r] - laml[r]
-        res_p = _residuals(dims, H, g, Hss, gs, G, b, r_stage, r_ptr, e_var, e_val, w, s, pi, yr, cz, rd, rds, re)
+        res_p = _residuals(dims, H, g, Hss, gs, G, b, r_stage, r_ptr, e_var, e_val, w, s, pi, yr, cz, rd, rds, re,
+                            aug, hd)
         gap = 0.0
         for r in range(nr):
             rl[r] = cz[r] - lo[r] - tl[r] if has_l[r] else 0.0
@@ -528,7 +600,7 @@ def ipm(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarr
                 v = rho_eq
             sig[r] = v
         if not _newton_matrix(dims, H, Hss, r_stage, r_ptr, e_var, e_val, sig, G, Ht, Hws, Hsst, Ps, Ls, Ks, PG, Mk,
-                              col, p, kk, t, gt, Gam, KS, Fw, S, LS):
+                              col, p, kk, t, gt, Gam, KS, Fw, S, LS, sl, aug):
             status = NUMERICAL
             break
         # -- predictor (affine) and corrector -----------------------------------------------------
@@ -553,7 +625,7 @@ def ipm(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.ndarr
             gw[:] = rd
             gss[:] = rds
             _rows_transpose_add(rho, r_stage, r_ptr, e_var, e_val, gw, gss)
-            _newton_solve(dims, gw, gss, re, G, Ps, Ls, Ks, Gam, KS, LS, dw, ds, dpi, p, kk, t, gt)
+            _newton_solve(dims, gw, gss, re, G, Ps, Ls, Ks, Gam, KS, LS, dw, ds, dpi, p, kk, t, gt, sl, aug)
             _rows_dot(dw, ds, r_stage, r_ptr, e_var, e_val, dcz)
             for r in range(nr):
                 if has_l[r]:
@@ -684,7 +756,8 @@ def _newton_matrix(dims: tuple, H: np.ndarray, Hss: np.ndarray, r_stage: np.ndar
                    e_var: np.ndarray, e_val: np.ndarray, sig: np.ndarray, G: np.ndarray, Ht: np.ndarray,
                    Hws: np.ndarray, Hsst: np.ndarray, Ps: np.ndarray, Ls: np.ndarray, Ks: np.ndarray, PG: np.ndarray,
                    Mk: np.ndarray, col: np.ndarray, p: np.ndarray, kk: np.ndarray, t: np.ndarray, gt: np.ndarray,
-                   Gam: np.ndarray, KS: np.ndarray, Fw: np.ndarray, S: np.ndarray, LS: np.ndarray) -> bool:
+                   Gam: np.ndarray, KS: np.ndarray, Fw: np.ndarray, S: np.ndarray, LS: np.ndarray,
+                   sl: np.ndarray, aug: bool) -> bool:
     """Factor ``H + C' diag(sig) C``: the stages by Riccati, the slacks by their Schur complement.
 
     The slacks' columns ``F`` (``Hws``: how the rows couple the slacks with each stage) are carried
@@ -692,14 +765,22 @@ def _newton_matrix(dims: tuple, H: np.ndarray, Hss: np.ndarray, r_stage: np.ndar
     ``V_k(x, s) = x'P_k x/2 + x'Gam_k s + ...``: ``KS_k = -(R + B'PB)^-1 (F_u + B'Gam_{k+1})`` (the
     moves' response to the slacks) and ``Gam_k = F_x + A'Gam_{k+1} + K_k'(F_u + B'Gam_{k+1})``. Their
     sum ``S = Hss - F'K^-1 F`` (the Schur complement of the stage system, what ``ns`` back-solves
-    would give) is factored by Cholesky into ``LS``. ``Fw`` is a workspace.
+    would give) is factored by Cholesky into ``LS``. ``Fw`` is a workspace. Only the slacks that a
+    row of ``sig != 0`` couples with a stage variable go through the recursion (their columns
+    ``sl[1: 1 + sl[0]]``; :func:`_newton_solve` reads the list): ``Fw``, ``Gam`` and ``KS`` hold
+    their columns compactly (column c: slack ``sl[1 + c]``), the others' are zero and neither
+    computed nor read (an active-set polish with no soft row held couples none, and its
+    factorisation is the stages' alone). ``aug``: every ``G_k = [[A, 0, B], [0, 0, I]]``
+    (the backend's ``_StageMap.aug``, from the pattern; :func:`augmented_all` checks the values), multiplied by
+    blocks.
     """
     NU, NX, NXA, NV = _sizes(dims)  # the stage sizes: constants of this specialisation (module docstring)
     N = G.shape[0]
     ns = Hss.shape[0]
     Ht[:] = H
-    Hws[:] = 0.0
-    Hsst[:] = Hss
+    Hsst[:] = Hss  # (Hws is zero on entry: its columns are cleared after use, below)
+    for j in range(ns + 1):
+        sl[j] = 0
     for r in range(len(r_stage)):
         k, sr = r_stage[r], sig[r]
         if sr == 0.0:
@@ -714,46 +795,75 @@ def _newton_matrix(dims: tuple, H: np.ndarray, Hss: np.ndarray, r_stage: np.ndar
                     Hsst[-1 - j1, -1 - j2] += c
                 elif j1 >= 0:
                     Hws[-1 - j2, k, j1] += c
+                    sl[-j2] = 1  # slack -1 - j2 is coupled (its flag at 1 + its index)
+    nc = 0
+    for j in range(ns):  # the coupled slacks' list, in place of the flags
+        if sl[1 + j]:
+            sl[1 + nc] = j
+            nc += 1
+    sl[0] = nc
     if not factor(dims, Ht, G, Ps, Ls, Ks, PG, Mk, col):
+        for c in range(nc):
+            Hws[sl[1 + c]] = 0.0
         return False
     if ns == 0:
         return True
-    for i in range(NXA):
-        for j in range(ns):
-            Gam[N, i, j] = Hws[j, N, i]
     S[:] = Hsst
+    # the coupled slacks' columns of Fw, Gam and KS are compact: column c is the slack sl[1 + c]
+    for i in range(NXA):
+        for c in range(nc):
+            Gam[N, i, c] = Hws[sl[1 + c], N, i]
     for k in range(N - 1, -1, -1):
+        if nc == 0:
+            break
         Gk = G[k]
         Gn = Gam[k + 1]
         for v in range(NV):  # Fw = F_k + G_k' Gam_{k+1}
-            for j in range(ns):
-                Fw[v, j] = Hws[j, k, v]
-        for m in range(NXA):
-            for v in range(NV):
-                gmv = Gk[m, v]
-                if gmv != 0.0:
-                    for j in range(ns):
-                        Fw[v, j] += gmv * Gn[m, j]
-        for j in range(ns):
+            for c in range(nc):
+                Fw[v, c] = Hws[sl[1 + c], k, v]
+        if aug:  # by blocks: [A' Gam_x; 0; B' Gam_x + Gam_v]
+            for m in range(NX):
+                for v in range(NX):
+                    gmv = Gk[m, v]
+                    for c in range(nc):
+                        Fw[v, c] += gmv * Gn[m, c]
+                for a in range(NU):
+                    gmv = Gk[m, NXA + a]
+                    for c in range(nc):
+                        Fw[NXA + a, c] += gmv * Gn[m, c]
             for a in range(NU):
-                col[a] = Fw[NXA + a, j]
+                for c in range(nc):
+                    Fw[NXA + a, c] += Gn[NX + a, c]
+        else:
+            for m in range(NXA):
+                for v in range(NV):
+                    gmv = Gk[m, v]
+                    if gmv != 0.0:
+                        for c in range(nc):
+                            Fw[v, c] += gmv * Gn[m, c]
+        for c in range(nc):
+            for a in range(NU):
+                col[a] = Fw[NXA + a, c]
             _cho_solve(Ls[k], NU, col)
             for a in range(NU):
-                KS[k, a, j] = -col[a]
-        for i in range(ns):
-            for j in range(ns):
+                KS[k, a, c] = -col[a]
+        for ci in range(nc):
+            i = sl[1 + ci]
+            for c in range(nc):
                 v = 0.0
                 for a in range(NU):
-                    v += Fw[NXA + a, i] * KS[k, a, j]
-                S[i, j] += v
+                    v += Fw[NXA + a, ci] * KS[k, a, c]
+                S[i, sl[1 + c]] += v
         if k > 0:
             K = Ks[k]
             for i in range(NXA):
-                for j in range(ns):
-                    v = Fw[i, j]
+                for c in range(nc):
+                    v = Fw[i, c]
                     for a in range(NU):
-                        v += K[a, i] * Fw[NXA + a, j]
-                    Gam[k, i, j] = v
+                        v += K[a, i] * Fw[NXA + a, c]
+                    Gam[k, i, c] = v
+    for c in range(nc):  # Hws back to zero for the next call (only the coupled slacks' columns were written)
+        Hws[sl[1 + c]] = 0.0
     for i in range(ns):  # symmetric up to round-off
         for j in range(i):
             v = 0.5 * (S[i, j] + S[j, i])
@@ -766,17 +876,19 @@ def _newton_matrix(dims: tuple, H: np.ndarray, Hss: np.ndarray, r_stage: np.ndar
 def _newton_solve(dims: tuple, gw: np.ndarray, gss: np.ndarray, re: np.ndarray, G: np.ndarray, Ps: np.ndarray,
                   Ls: np.ndarray, Ks: np.ndarray, Gam: np.ndarray, KS: np.ndarray, LS: np.ndarray, dw: np.ndarray,
                   ds: np.ndarray, dpi: np.ndarray, p: np.ndarray, kk: np.ndarray, t: np.ndarray,
-                  gt: np.ndarray) -> None:
+                  gt: np.ndarray, sl: np.ndarray, aug: bool) -> None:
     """The step of the system :func:`_newton_matrix` factored, for the residuals ``gw``, ``gss``, ``re``.
 
     ``gw``, ``gss``: the stage and slack gradients; ``re``: the dynamics residuals. The backward
     pass also gathers the slacks' gradient of the cost to go (``Gam' b`` and ``KS' r``), the
     slacks' step is solved with ``LS``, and the forward pass adds their response (``KS``, ``Gam``).
-    Returns the step ``dw``, ``ds`` and the dynamics multipliers' ``dpi``.
+    Returns the step ``dw``, ``ds`` and the dynamics multipliers' ``dpi``. ``sl``: the coupled slacks
+    of the factorisation (:func:`_newton_matrix`; their columns of ``Gam``, ``KS`` compact), the others' zero.
     """
     NU, NX, NXA, NV = _sizes(dims)  # the stage sizes: constants of this specialisation (module docstring)
     N = G.shape[0]
     ns = len(ds)
+    nc = sl[0] if ns else 0
     for j in range(ns):
         ds[j] = 0.0
     for i in range(NXA):
@@ -791,12 +903,22 @@ def _newton_solve(dims: tuple, gw: np.ndarray, gss: np.ndarray, re: np.ndarray, 
             t[i] = v
         for j in range(NV):
             gt[j] = gw[k, j]
-        for m in range(NXA):
-            tm = t[m]
-            for j in range(NV):
-                gm = Gk[m, j]
-                if gm != 0.0:
-                    gt[j] += gm * tm
+        if aug:  # G_k' t by blocks: [A' t_x; 0; B' t_x + t_v]
+            for m in range(NX):
+                tm = t[m]
+                for j in range(NX):
+                    gt[j] += Gk[m, j] * tm
+                for a in range(NU):
+                    gt[NXA + a] += Gk[m, NXA + a] * tm
+            for a in range(NU):
+                gt[NXA + a] += t[NX + a]
+        else:
+            for m in range(NXA):
+                tm = t[m]
+                for j in range(NV):
+                    gm = Gk[m, j]
+                    if gm != 0.0:
+                        gt[j] += gm * tm
         for a in range(NU):
             kk[k, a] = gt[NXA + a]
         if k > 0:
@@ -806,13 +928,13 @@ def _newton_solve(dims: tuple, gw: np.ndarray, gss: np.ndarray, re: np.ndarray, 
                 for a in range(NU):
                     v += K[a, i] * kk[k, a]
                 p[k, i] = v
-        for j in range(ns):  # the slacks' gradient of the cost to go
+        for c in range(nc):  # the slacks' gradient of the cost to go (the coupled ones, compact; 0 for the others)
             v = 0.0
             for i in range(NXA):
-                v += Gam[k + 1, i, j] * re[k, i]
+                v += Gam[k + 1, i, c] * re[k, i]
             for a in range(NU):
-                v += KS[k, a, j] * kk[k, a]
-            ds[j] += v
+                v += KS[k, a, c] * kk[k, a]
+            ds[sl[1 + c]] += v
         _cho_solve(Ls[k], NU, kk[k])
         for a in range(NU):
             kk[k, a] = -kk[k, a]
@@ -830,23 +952,34 @@ def _newton_solve(dims: tuple, gw: np.ndarray, gss: np.ndarray, re: np.ndarray, 
             if k > 0:
                 for j in range(NXA):
                     v += K[a, j] * dw[k, j]
-            for j in range(ns):
-                v += KS[k, a, j] * ds[j]
+            for c in range(nc):
+                v += KS[k, a, c] * ds[sl[1 + c]]
             dw[k, NXA + a] = v
-        for i in range(NXA):
-            v = re[k, i]
-            for j in range(NV):
-                gij = Gk[i, j]
-                if gij != 0.0:
-                    v += gij * dw[k, j]
-            dw[k + 1, i] = v
+        if aug:  # G_k dw_k by blocks: [A dw_x + B dw_u; dw_u]
+            for i in range(NX):
+                v = re[k, i]
+                for j in range(NX):
+                    v += Gk[i, j] * dw[k, j]
+                for a in range(NU):
+                    v += Gk[i, NXA + a] * dw[k, NXA + a]
+                dw[k + 1, i] = v
+            for a in range(NU):
+                dw[k + 1, NX + a] = re[k, NX + a] + dw[k, NXA + a]
+        else:
+            for i in range(NXA):
+                v = re[k, i]
+                for j in range(NV):
+                    gij = Gk[i, j]
+                    if gij != 0.0:
+                        v += gij * dw[k, j]
+                dw[k + 1, i] = v
         P = Ps[k + 1]
         for i in range(NXA):
             v = p[k + 1, i]
             for j in range(NXA):
                 v += P[i, j] * dw[k + 1, j]
-            for j in range(ns):
-                v += Gam[k + 1, i, j] * ds[j]
+            for c in range(nc):
+                v += Gam[k + 1, i, c] * ds[sl[1 + c]]
             dpi[k + 1, i] = v
     for a in range(NU):
         dw[N, NXA + a] = 0.0
@@ -867,7 +1000,7 @@ def polish(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.nd
            gt: np.ndarray, Gam: np.ndarray, KS: np.ndarray, Fw: np.ndarray, S: np.ndarray, LS: np.ndarray,
            rd: np.ndarray, rds: np.ndarray, re: np.ndarray, cz: np.ndarray, sig: np.ndarray, rho_r: np.ndarray,
            gw: np.ndarray, gss: np.ndarray, dw: np.ndarray, ds: np.ndarray, dpi: np.ndarray, dcz: np.ndarray,
-           greedy: bool = False) -> int:
+           sl: np.ndarray, stats: np.ndarray, hd: np.ndarray, greedy: bool = False, aug: bool = False) -> int:
     """The exact solution on the interior point solution's active set, if it is the optimum.
 
     Rows of equal bounds (``eqr``) are always held (``side = 2``, a multiplier of either sign).
@@ -916,13 +1049,17 @@ def polish(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: np.nd
     pip[:] = pi
     outcome = POLISH_VIOLATED
     dropped_once = False
+    stats[:] = 0
     for _ in range(rounds):
-        outcome = _polish_on(dims, H, g, Hss, gs, G, b, r_stage, r_ptr, e_var, e_val, tol, rho, refine, wp, sp, pip, yp,
-                             side, bnd, Ht, Hws, Hsst, Ps, Ls, Ks, PG, Mk, col, p, kk, t, gt, Gam, KS, Fw, S, LS,
-                             rd, rds, re, cz, sig, rho_r, gw, gss, dw, ds, dpi, dcz)
+        stats[0] += 1
+        outcome = _polish_on(dims, H, g, Hss, gs, G, b, r_stage, r_ptr, e_var, e_val, tol, rho, refine, wp, sp,
+                             pip, yp, side, bnd, Ht, Hws, Hsst, Ps, Ls, Ks, PG, Mk, col, p, kk, t, gt, Gam, KS, Fw,
+                             S, LS, rd, rds, re, cz, sig, rho_r, gw, gss, dw, ds, dpi, dcz, sl, stats, aug,
+                             hd)
         if outcome != POLISHED:
             return outcome
-        _rows_dot(wp, sp, r_stage, r_ptr, e_var, e_val, cz)
+        if not stats[2]:  # (the refinement's last residual was not at this point: the rows' values again)
+            _rows_dot(wp, sp, r_stage, r_ptr, e_var, e_val, cz)
         if greedy:
             changed = False
             for r in range(nr):  # every violated row joins
@@ -1005,18 +1142,20 @@ def _polish_on(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: n
                t: np.ndarray, gt: np.ndarray, Gam: np.ndarray, KS: np.ndarray, Fw: np.ndarray, S: np.ndarray,
                LS: np.ndarray, rd: np.ndarray, rds: np.ndarray, re: np.ndarray, cz: np.ndarray, sig: np.ndarray,
                rho_r: np.ndarray, gw: np.ndarray, gss: np.ndarray, dw: np.ndarray, ds: np.ndarray, dpi: np.ndarray,
-               dcz: np.ndarray) -> int:
+               dcz: np.ndarray, sl: np.ndarray, stats: np.ndarray, aug: bool, hd: np.ndarray) -> int:
     """Solve the QP with the rows ``side != 0`` held at ``bnd`` by refinement from ``wp, sp, pip, yp``."""
     NU, NX, NXA, NV = _sizes(dims)  # the stage sizes: constants of this specialisation (module docstring)
     N = G.shape[0]
     ns = len(sp)
     nr = len(side)
     if not _newton_matrix(dims, H, Hss, r_stage, r_ptr, e_var, e_val, sig, G, Ht, Hws, Hsst, Ps, Ls, Ks, PG, Mk, col,
-                          p, kk, t, gt, Gam, KS, Fw, S, LS):
+                          p, kk, t, gt, Gam, KS, Fw, S, LS, sl, aug):
         return POLISH_SINGULAR
     res = np.inf
+    stats[2] = 0  # 1 when the loop ends on the residuals of the final point (cz: its rows' values)
     for _ in range(refine + 1):
-        res = _residuals(dims, H, g, Hss, gs, G, b, r_stage, r_ptr, e_var, e_val, wp, sp, pip, yp, cz, rd, rds, re)
+        res = _residuals(dims, H, g, Hss, gs, G, b, r_stage, r_ptr, e_var, e_val, wp, sp, pip, yp, cz, rd, rds, re,
+                         aug, hd)
         for k in range(N + 1):
             for i in range(NV):
                 res = max(res, abs(rd[k, i]))
@@ -1031,11 +1170,13 @@ def _polish_on(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: n
         if not np.isfinite(res):
             return POLISH_RESIDUAL
         if res <= 1e-3 * tol:
+            stats[2] = 1
             break
+        stats[1] += 1
         gw[:] = rd
         gss[:] = rds
         _rows_transpose_add(rho_r, r_stage, r_ptr, e_var, e_val, gw, gss)
-        _newton_solve(dims, gw, gss, re, G, Ps, Ls, Ks, Gam, KS, LS, dw, ds, dpi, p, kk, t, gt)
+        _newton_solve(dims, gw, gss, re, G, Ps, Ls, Ks, Gam, KS, LS, dw, ds, dpi, p, kk, t, gt, sl, aug)
         _rows_dot(dw, ds, r_stage, r_ptr, e_var, e_val, dcz)
         for k in range(N + 1):
             for m in range(NV):
@@ -1053,14 +1194,16 @@ def _polish_on(dims: tuple, H: np.ndarray, g: np.ndarray, Hss: np.ndarray, gs: n
 
 
 @njit(cache=True)
-def warm_guess(dims: tuple, x: np.ndarray, y: np.ndarray, u_off: int, s_off: int, nd: int, eps: float,
-               has_l: np.ndarray, has_u: np.ndarray, w: np.ndarray, s: np.ndarray, pi: np.ndarray, tl: np.ndarray,
-               tu: np.ndarray, laml: np.ndarray, lamu: np.ndarray) -> None:
+def warm_guess(dims: tuple, x: np.ndarray, y: np.ndarray, shift: np.ndarray, u_off: int, s_off: int, nd: int,
+               eps: float, has_l: np.ndarray, has_u: np.ndarray, w: np.ndarray, s: np.ndarray, pi: np.ndarray,
+               tl: np.ndarray, tu: np.ndarray, laml: np.ndarray, lamu: np.ndarray) -> None:
     """The warm start's point and active set for :func:`polish` (``ratio > 0``), in place.
 
     The stage point of the sparse QP's ``x = [e_1..e_N, V, s]`` (``w[k] = [e_k; v_{k-1}; v_k]``,
-    ``s``; ``pi = 0``), and each limit row's side from the previous multipliers ``y[nd:]``: upper
-    when ``y > eps``, lower when ``y < -eps`` (``lam = 1``, ``t = 0`` on that side), else none.
+    ``s``; ``pi = 0``), and each limit row's side from the previous multipliers ``y[nd:]`` of the
+    row ``shift[r]`` (the same kind of row one stage later: the previous step's plan shifted by one
+    stage, as ``x`` is): upper when ``y > eps``, lower when ``y < -eps`` (``lam = |y|``, ``t = 0``
+    on that side: the polish starts its multiplier there), else none.
     """
     NU, NX, NXA, NV = _sizes(dims)  # the stage sizes: constants of this specialisation (module docstring)
     N = w.shape[0] - 1
@@ -1076,11 +1219,11 @@ def warm_guess(dims: tuple, x: np.ndarray, y: np.ndarray, u_off: int, s_off: int
         s[j] = x[s_off + j]
     pi[:] = 0.0
     for r in range(len(tl)):
-        prev = y[nd + r]
+        prev = y[nd + shift[r]]
         up = has_u[r] and prev > eps
         lo = has_l[r] and prev < -eps
-        lamu[r] = 1.0 if up else 0.0
-        laml[r] = 1.0 if lo else 0.0
+        lamu[r] = prev if up else 0.0  # the previous multiplier: the polish's first estimate of the row's
+        laml[r] = -prev if lo else 0.0  # (its refinement then starts close: one back-solve fewer than from 1)
         tu[r] = 0.0 if up else 1.0
         tl[r] = 0.0 if lo else 1.0
 
@@ -1102,6 +1245,41 @@ def cold_start(lo: np.ndarray, hi: np.ndarray, has_l: np.ndarray, has_u: np.ndar
         tu[r] = max(hi[r] if has_u[r] else 0.0, t0)
         laml[r] = (mu0 if has_l[r] else 0.0) / tl[r]
         lamu[r] = (mu0 if has_u[r] else 0.0) / tu[r]
+
+
+@njit(cache=True)
+def assemble(dims: tuple, w: np.ndarray, s: np.ndarray, pi: np.ndarray, yrow: np.ndarray, A_data: np.ndarray,
+             d_alpha: np.ndarray, P_indptr: np.ndarray, P_indices: np.ndarray, P_data: np.ndarray, q: np.ndarray,
+             x: np.ndarray, y: np.ndarray) -> float:
+    """The sparse QP's ``x``, ``y`` (the package's convention) from a stage point, in place; returns ``z'Pz/2 + q'z``.
+
+    ``x = [e_1..e_N, V, s]`` from ``w`` and ``s``; ``y``: the dynamics rows' multipliers from ``pi``
+    (row ``d`` of stage k holds ``alpha e_{k+1}[a]``: ``y_d = -pi_{k+1}[a] / alpha``), then the
+    limit rows' ``yrow``. The objective from P's stored upper triangle (``P_indptr``, ...: CSC).
+    """
+    NU, NX, NXA, NV = _sizes(dims)  # the stage sizes: constants of this specialisation (module docstring)
+    N = w.shape[0] - 1
+    u_off, s_off = N * NX, N * NX + N * NU
+    for k in range(N):
+        for i in range(NX):
+            x[k * NX + i] = w[k + 1, i]
+            y[k * NX + i] = -pi[k + 1, i] / A_data[d_alpha[k * NX + i]]
+        for a in range(NU):
+            x[u_off + k * NU + a] = w[k, NXA + a]
+    for j in range(len(s)):
+        x[s_off + j] = s[j]
+    nd = N * NX
+    for r in range(len(yrow)):
+        y[nd + r] = yrow[r]
+    obj = 0.0
+    for c in range(len(x)):
+        xc = x[c]
+        v = 0.0
+        for p in range(P_indptr[c], P_indptr[c + 1]):
+            i = P_indices[p]
+            v += P_data[p] * x[i] * (0.5 if i == c else 1.0)
+        obj += v * xc + q[c] * xc
+    return obj
 
 
 @njit(cache=True)

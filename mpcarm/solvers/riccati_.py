@@ -54,18 +54,33 @@ backend solves it as one (after HPIPM, Frison and Diehl 2020):
   bounds and makes a poor start for them (tried: starting the interior point method from the
   shifted plan with its row slacks took as many iterations on the fast move's closed loop). The
   warm start is therefore an active-set one, as the daqp backend's: the rows the previous step's
-  multipliers call active (the same rows, ``|y| > eps_abs``) are held at their bounds and the
-  polish (below) is solved on them from the shifted plan, its primal active-set steps correcting
-  the set (:data:`ROUNDS` sets at most). When its answer satisfies the KKT conditions of the whole
-  QP it is the optimum, exact to round-off, and the interior point method is not run
-  (``iterations`` 0, ``raw["warm"]``); else the solve is the cold one: from ``z = 0`` with the row
-  slacks of ``z = 0`` (at least :data:`T0`) and multipliers that centre them (:data:`MU0`). (The
-  guess "the same row one stage later", the shift of the primal, was tried: the polish succeeded
-  on far fewer of the fast move's steps than with the same rows. Starting the interior point method
-  from the warm start's point made feasible, with its row slacks and centred multipliers, was tried
-  for deadline stops: on the fast move it took more iterations to converge than the cold start, and
-  its first iterates were worse, so that a stopped solve's iterate lost to the shifted plan on most
-  steps, which then ran open loop.)
+  multipliers call active (``|y| > eps_abs``) **shifted by one stage**, as the plan is (each row
+  takes the multiplier of the same kind of row one stage later, :attr:`_StageMap.shift`; the
+  terminal stage's rows, a kind the next stage lacks and the slacks' own rows keep their own),
+  are held at their bounds, their multipliers starting at the previous ones, and the polish
+  (below) is solved on them from the shifted plan, its primal active-set steps correcting the set
+  (:data:`ROUNDS` sets at most). When its answer satisfies the KKT conditions of the whole QP it
+  is the optimum, exact to round-off, and the interior point method is not run (``iterations``
+  0, ``raw["warm"]``; ``raw["warm_sets"]``, ``raw["warm_refinements"]``: the sets solved, one
+  factorisation each, and the refinement back-solves); else the solve is the cold one: from
+  ``z = 0`` with the row slacks of ``z = 0`` (at least :data:`T0`) and multipliers that centre
+  them (:data:`MU0`). (The previous guess, the same rows unshifted, needed two or more sets on
+  most of the fast move's steps under the current terminal weight and failed on more of them;
+  the shift finds most steps' set at once: ``python -m solvers_bench.breakdown --backend riccati
+  --formulation sparse`` counts the checks by their sets. Starting the interior point method from
+  the warm start's point made feasible, with its row slacks and centred multipliers, was tried
+  for deadline stops: on the fast move it took more iterations to converge than the cold start,
+  and its first iterates were worse, so that a stopped solve's iterate lost to the shifted plan
+  on most steps, which then ran open loop. Adding the rows one at a time after a set the greedy
+  steps made inconsistent, and a second guess of the strongly active rows alone, were tried on
+  the checks that fail: neither found those steps' sets within :data:`ROUNDS`.)
+* **the kernels' cost** (the warm check is one factorisation and about two back-solves on most
+  steps): the stage blocks ``G_k = [[A, 0, B], [0, 0, I]]`` of the sparse QP (read from its
+  pattern, :attr:`_StageMap.aug`) are multiplied by blocks in the
+  residuals and the Newton solve, the stage Hessians that the pattern makes diagonal as
+  diagonals (:attr:`_StageMap.hd`), the Riccati stage products run along rows, and the slacks'
+  Schur recursion carries only the slacks that a held row couples with the stages (none or a
+  few in an active-set check, every soft one in the interior point method).
 
 * **deadlines** (:attr:`RiccatiBackend.supports_deadline`): with a wall-time deadline
   (:meth:`~mpcarm.solvers.base.Backend.set_deadline`, the controller's ``time_budget``) or the
@@ -79,9 +94,9 @@ backend solves it as one (after HPIPM, Frison and Diehl 2020):
 The multipliers are returned in the package's convention for every row of the QP (dynamics rows
 included), so that :meth:`QP.residuals` and the safeguard apply unchanged; ``obj`` is
 ``z'Pz/2 + q'z``. Every workspace is allocated at set-up; an iteration allocates nothing. The
-update's gather and the rows' sides, the cold start and the warm guess are compiled calls in place;
-what a solve allocates is its returned solution (``x``, ``y`` and the objective's product; a
-deadline's bookkeeping aside).
+update's gather and the rows' sides, the cold start, the warm guess and the solution's assembly
+(``x``, ``y`` and the objective in one call) are compiled calls in place; what a solve allocates is
+its returned solution (``x``, ``y``; a deadline's bookkeeping aside).
 """
 
 from __future__ import annotations
@@ -128,11 +143,17 @@ FEASIBILITY_TOL = 1e-6
 scaled units; the acceptance check's primal test, :data:`mpcarm.control.safeguard.KKT_TOLERANCE`, is looser)."""
 _POLISH_WORK = ("Ht", "Hws", "Hsst", "Ps", "Ls", "Ks", "PG", "Mk", "col", "p", "kk", "t", "gt", "Gam", "KS", "Fw",
                 "S", "LS", "rd", "rds", "re", "cz", "sig", "rho_r", "gw", "gss", "dw", "ds", "dpi", "dcz", "ind_l",
-                "ind_u")
+                "ind_u", "sl")
 
 
 class _StageMap:
-    """Where each column, P entry and A entry of a sparse QP lies in the stage problem (built once)."""
+    """Where each column, P entry and A entry of a sparse QP lies in the stage problem (built once).
+
+    Besides the maps of the entries: ``shift`` (per inequality row, the row whose previous multiplier
+    guesses it in the warm check: :meth:`_shift_rows`) and ``hd`` (per stage, 1 where its Hessian
+    block is diagonal by the pattern: :meth:`_diagonal_stages`) and ``aug`` (the dynamics rows read
+    no previous move: every ``G_k = [[A, 0, B], [0, 0, I]]``, multiplied by blocks).
+    """
 
     def __init__(self, qp: QP, per_size: bool = True) -> None:
         if qp.formulation != "sparse":
@@ -149,6 +170,7 @@ class _StageMap:
         self.ns = n - self.s_off
         self.n, self.m = n, qp.m
         self._map_hessian(qp)
+        self.hd = self._diagonal_stages()
         self._map_rows(qp)
 
     def sizes(self, qp: QP) -> tuple[int, int, int]:
@@ -222,6 +244,13 @@ class _StageMap:
             else:
                 self.q_stage[c], self.q_var[c] = self.homes(c)[0]
 
+    def _diagonal_stages(self) -> np.ndarray:
+        """``hd[k]`` = 1 where stage k's Hessian block is diagonal by the pattern (no stored entry off it), else 0."""
+        hd = np.ones(self.N + 1, dtype=np.int64)
+        off = (self.p_stage >= 0) & (self.p_i != self.p_j)
+        hd[self.p_stage[off]] = 0
+        return hd
+
     def _map_rows(self, qp: QP) -> None:
         A, N = qp.A, self.N
         cols = np.repeat(np.arange(self.n), np.diff(A.indptr))
@@ -268,6 +297,48 @@ class _StageMap:
         self.r_ptr = np.array(r_ptr, dtype=np.int64)
         self.e_var = np.array(e_var, dtype=np.int64)
         self.e_src = np.array(e_src, dtype=np.int64)
+        self.shift = self._shift_rows()
+        # the dynamics rows read no previous move (x_k[nx:]): every G_k = [[A, 0, B], [0, 0, I]] (the gather
+        # writes the identity and the mapped entries only), multiplied by blocks
+        self.aug = bool(not np.any((self.d_var >= self.nx) & (self.d_var < self.nxa)))
+
+    def _shift_rows(self) -> np.ndarray:
+        """Per inequality row, the row whose previous multiplier guesses it: the same kind of row one stage later.
+
+        Rows of one kind are the rows of a stage with the same variable pattern (``e_var``), told
+        apart by their order in the stage; stage 0 has no state, so its rows are matched with
+        those of stage 1 on their non-state variables. A row with no such row one stage later
+        (the terminal stage's, a kind that stage N lacks) and a row on the slacks alone keeps its
+        own multiplier.
+        """
+        nxa, nr = self.nxa, len(self.r_stage)
+        shift = np.arange(nr, dtype=np.int64)
+        rows: dict[tuple, int] = {}  # (form, pattern, stage, order) -> row
+        seen: dict[tuple, int] = {}
+        keys: list[tuple | None] = [None] * nr
+
+        def add(form: str, pattern: tuple, k: int, r: int) -> tuple:
+            c = seen.get((form, pattern, k), 0)
+            seen[(form, pattern, k)] = c + 1
+            rows[(form, pattern, k, c)] = r
+            return pattern, c
+
+        for r in range(nr):
+            var = tuple(int(v) for v in self.e_var[self.r_ptr[r]: self.r_ptr[r + 1]])
+            k = int(self.r_stage[r])
+            if all(v < 0 for v in var):
+                continue  # the slacks alone
+            full = add("full", var, k, r)
+            if k <= 1:  # stage 0 (no state) against stage 1, on the non-state variables
+                reduced = add("reduced", tuple(v for v in var if v < 0 or v >= nxa), k, r)
+            keys[r] = reduced if k == 0 else full
+        for r in range(nr):
+            if keys[r] is not None:
+                k = int(self.r_stage[r])
+                target = rows.get(("reduced" if k == 0 else "full", *keys[r][:1], k + 1, keys[r][1]))
+                if target is not None:
+                    shift[r] = target
+        return shift
 
 
 _MAPS: dict[tuple, _StageMap] = {}
@@ -390,11 +461,12 @@ class RiccatiBackend(Backend):
             S=z((ns, ns)), LS=z((ns, ns)), rd=z((N + 1, NV)), rds=z(ns), re=z((N, NXA)), rl=z(nr), ru=z(nr),
             cz=z(nr), sig=z(nr), rho=z(nr), gw=z((N + 1, NV)), gss=z(ns), dw=z((N + 1, NV)), ds=z(ns),
             dpi=z((N + 1, NXA)), dcz=z(nr), dtl=z(nr), dtu=z(nr), dll=z(nr), dlu=z(nr), atw=z((N + 1, NV)),
-            ats=z(ns), yr=z(nr), ind_l=z(nr), ind_u=z(nr), info=z(4))
+            ats=z(ns), yr=z(nr), ind_l=z(nr), ind_u=z(nr), info=z(4),
+            sl=np.zeros(ns + 1, dtype=np.int64))
         self._polish_work = {k: self._work['rho' if k == 'rho_r' else k] for k in _POLISH_WORK}
         self._polish = dict(wp=z((N + 1, NV)), sp=z(ns), pip=z((N + 1, NXA)), yp=z(nr),
                             side=np.zeros(nr, dtype=np.int64), bnd=z(nr), wc=z((N + 1, NV)),
-                            sc=z(ns), czc=z(nr))
+                            sc=z(ns), czc=z(nr), stats=np.zeros(4, dtype=np.int64))
         self._has_l = np.zeros(nr, dtype=np.bool_)
         self._has_u = np.zeros(nr, dtype=np.bool_)
         self._eq = np.zeros(nr, dtype=np.bool_)
@@ -424,6 +496,7 @@ class RiccatiBackend(Backend):
             mp.d_alpha, mp.d_ptr, mp.d_var, mp.d_src, mp.e_src, mp.r_qp,
             d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], d["e_val"], d["lo"], d["hi"])
         _k.sides(d["lo"], d["hi"], self._has_l, self._has_u, self._eq)  # equalities: no barrier
+        self._aug = mp.aug  # G_k = [[A, 0, B], [0, 0, I]]: products by blocks
         self._setup_time = time.perf_counter() - t0
 
     def _ipm(self, eps_abs: float, eps_rel: float, max_iter: int) -> int:
@@ -431,7 +504,7 @@ class RiccatiBackend(Backend):
         d, mp = self._data, self._map
         return _k.ipm(mp.dims, d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr, mp.e_var,
                       d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, self._eq, RHO_EQ, eps_abs, eps_rel,
-                      max_iter, **self._iterate, **self._work)
+                      max_iter, **self._iterate, **self._work, hd=mp.hd, aug=self._aug)
 
     def _project(self, z: np.ndarray) -> tuple[float, float]:
         """``z`` (its inputs set) made feasible in place (:func:`~mpcarm.solvers._feasible.feasible_point`)."""
@@ -551,7 +624,8 @@ class RiccatiBackend(Backend):
             for ratio in GUESSES:  # the Tapia indicators' set, then lam > t if that one is inconsistent
                 outcome = _k.polish(mp.dims, d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr,
                                     mp.e_var, d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, self._eq, eps,
-                                    RHO, REFINE, ROUNDS, ratio, **it, **self._polish, **self._polish_work)
+                                    RHO, REFINE, ROUNDS, ratio, **it, **self._polish, **self._polish_work,
+                                    hd=mp.hd, aug=self._aug)
                 outcomes.append(int(outcome))
                 if outcome != _k.POLISH_RESIDUAL:
                     break
@@ -564,7 +638,8 @@ class RiccatiBackend(Backend):
         info = wk["info"]
         raw = {"primal_residual": float(info[1]), "dual_residual": float(info[2]), "mu": float(info[3]),
                "polished": polished, "polish_outcomes": outcomes, "polish_skipped": polish_skipped,
-               "path": "interior point" + (" after a failed warm check" if warm is not None else "")}
+               "path": "interior point" + (" after a failed warm check" if warm is not None else ""),
+               **(self._warm_work if warm is not None else {})}
         if stopped:
             return self._stopped(stopped, seconds, cap, used, raw, t0)
         status = _STATUS[int(code)]
@@ -579,39 +654,39 @@ class RiccatiBackend(Backend):
     def _solution(self, w: np.ndarray, s: np.ndarray, pi: np.ndarray, yrow: np.ndarray, status: Status, used: int,
                   raw: dict, t0: float) -> Solution:
         """The QP's ``x``, ``y`` (the package's convention) and objective from a stage point and its multipliers."""
-        mp = self._map
+        mp, qp = self._map, self.qp
         x, y = np.empty(mp.n), np.empty(mp.m)
-        N = mp.N
-        x[: mp.u_off] = w[1:, :mp.nx].ravel()
-        x[mp.u_off: mp.s_off] = w[:N, mp.nxa:].ravel()
-        x[mp.s_off:] = s
-        y[: self._nd] = -pi[1:, :mp.nx].ravel() / self.qp.A.data[mp.d_alpha]
-        y[self._nd:] = yrow
-        obj = float(0.5 * x @ self.qp.hess_dot(x) + self.qp.q @ x)
+        obj = float(_k.assemble(mp.dims, w, s, pi, yrow, qp.A.data, mp.d_alpha, qp.P.indptr, qp.P.indices, qp.P.data,
+                                qp.q, x, y))
         return Solution(status=status, x=x, y=y, obj=obj, iterations=used, setup_time=self._setup_time,
                         solve_time=time.perf_counter() - t0, raw=raw)
 
     def _warm_polish(self, x: np.ndarray, y: np.ndarray, t0: float) -> Solution | None:
         """The polish on the warm start's active set; its exact solution, or None (then a cold solve).
 
-        The rows the previous step's multipliers call active (``|y| > eps_abs``, the same rows: as
-        the daqp backend's active-set check) are held at their bounds, from the shifted plan as the
-        point of the active-set steps
+        The rows the previous step's multipliers call active (``|y| > eps_abs``), shifted by one
+        stage as the plan is (:attr:`_StageMap.shift`), are held at their bounds, their multipliers
+        starting at the previous ones, from the shifted plan as the point of the active-set steps
         (:func:`mpcarm.solvers._riccati.polish`); the answer is used only when it satisfies the KKT
-        conditions of the whole QP (then it is this QP's optimum, exact to round-off).
+        conditions of the whole QP (then it is this QP's optimum, exact to round-off). The sets it
+        solved and their refinement steps are kept for the solution's ``raw``.
         """
         d, it, mp = self._data, self._iterate, self._map
         eps = float(self.settings.eps_abs)  # (an interior point solution's inactive multipliers are not 0)
-        _k.warm_guess(mp.dims, x, y, mp.u_off, mp.s_off, self._nd, eps, self._has_l, self._has_u, it["w"], it["s"],
-                      it["pi"], it["tl"], it["tu"], it["laml"], it["lamu"])
+        _k.warm_guess(mp.dims, x, y, mp.shift, mp.u_off, mp.s_off, self._nd, eps, self._has_l, self._has_u, it["w"],
+                      it["s"], it["pi"], it["tl"], it["tu"], it["laml"], it["lamu"])
         outcome = _k.polish(mp.dims, d["H"], d["g"], d["Hss"], d["gs"], d["G"], d["b"], mp.r_stage, mp.r_ptr, mp.e_var,
                             d["e_val"], d["lo"], d["hi"], self._has_l, self._has_u, self._eq, eps, RHO, REFINE,
-                            ROUNDS, 1.0, **it, **self._polish, **self._polish_work, greedy=WARM_GREEDY)
+                            ROUNDS, 1.0, **it, **self._polish, **self._polish_work, hd=mp.hd,
+                            greedy=WARM_GREEDY, aug=self._aug)
+        stats = self._polish["stats"]
+        self._warm_work = {"warm_sets": int(stats[0]), "warm_refinements": int(stats[1])}
         if outcome != _k.POLISHED:
             return None
         pol = self._polish
         raw = {"primal_residual": float("nan"), "dual_residual": float("nan"), "mu": 0.0, "polished": True,
-               "polish_outcomes": [int(outcome)], "polish_skipped": False, "warm": True, "path": "active set check"}
+               "polish_outcomes": [int(outcome)], "polish_skipped": False, "warm": True, "path": "active set check",
+               **self._warm_work}
         return self._solution(pol["wp"], pol["sp"], pol["pip"], pol["yp"], Status.SOLVED, 0, raw, t0)
 
     def _stopped(self, what: str, seconds: float | None, cap: int | None, used: int, raw: dict,
