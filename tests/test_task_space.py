@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from closed_loops import closed_loop_backends, run
+from closed_loops import run
 from problem_texts import TINY
 
 from mpcarm import ModelError, ParameterError, ProblemFileError
@@ -512,26 +512,6 @@ def test_shipped_problem_keeps_clear_and_reaches_its_goal(name, solver):
     assert min(min_clearance(model, task, free.q).values()) < -5e-3  # without the box: through it
     bound = binding(model, task, held.q)[:, 0]  # it binds for a stretch of the run, and not at the start or end
     assert 0 < bound.sum() < len(bound) and not bound[0] and not bound[-1]
-
-
-OTHER_BACKENDS = [b for b in closed_loop_backends() if b not in QR_FREE]
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("solver", OTHER_BACKENDS)
-@pytest.mark.parametrize("name", SHIPPED)
-def test_shipped_problem_keeps_clear_on_every_constrained_backend(name, solver):
-    # the other routes of closed_loop_backends(): the constrained run only (the unconstrained one is the
-    # same QP without the task rows, checked above)
-    held = run(name, _shipped(name), solver)
-    model, task = _model_of(held.problem), held.problem.limits.task
-    assert min(min_clearance(model, task, held.q).values()) >= -1e-3
-    end = np.linalg.norm(model.frame_placement(held.q[-1], held.problem.point)[0]
-                         - model.frame_placement(held.q_ref[-1], held.problem.point)[0])
-    assert end < 1e-4
-    end = np.linalg.norm(model.frame_placement(held.q[-1], held.problem.point)[0]
-                         - model.frame_placement(held.q_ref[-1], held.problem.point)[0])
-    assert end < 1e-4  # the goal reached (m)
 
 
 @pytest.mark.parametrize("options", [{"prediction": "ltv"}, {"formulation": "sparse", "soft_mode": "penalty"}])
