@@ -21,6 +21,7 @@ import base64
 import html
 import re
 from collections.abc import Sequence
+from pathlib import Path
 
 STYLE = """
 *, *::before, *::after { box-sizing: border-box; }
@@ -163,3 +164,15 @@ def page(title: str, body: str, *, script: bool = True) -> str:
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
             "<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">"
             f"<title>{html.escape(title)}</title><style>{STYLE}</style></head>\n<body>\n{body}\n{js}</body></html>\n")
+
+
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` through a temporary file beside it: no half-written page is left."""
+    out = Path(path)
+    tmp = out.with_name(out.name + ".tmp")
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        tmp.replace(out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return out

@@ -23,7 +23,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from mpcarm.report.page import data_uri, page, table
+from mpcarm.report.page import data_uri, page, table, write_text_atomic
 
 REPORT_FILE = "report.html"
 """The file name ``mpcarm run --report`` writes."""
@@ -109,14 +109,7 @@ def write_run_report(path: str | Path, summary: Mapping[str, Any], rows: Sequenc
     view_html = Path(view).read_text(encoding="utf-8") if view is not None else None
     text = run_report_html(summary, rows, figure=figure, figure_mime=figure_mime, view_html=view_html,
                            view_note=view_note, files=files)
-    out = Path(path)
-    tmp = out.with_name(out.name + ".tmp")
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        tmp.replace(out)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return out
+    return write_text_atomic(path, text)
 
 
 def folder_figure(folder: Path) -> tuple[bytes | None, str]:

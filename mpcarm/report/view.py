@@ -62,6 +62,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from mpcarm.exceptions import MpcarmError, ParameterError
+from mpcarm.report.page import write_text_atomic
 
 if TYPE_CHECKING:
     from mpcarm.arm.parameters import ArmParameters
@@ -1087,11 +1088,4 @@ def write_view(run: RunData | SimulationResult, path: str | Path, *, fps: int = 
     if not isinstance(run, RunData):
         run = RunData.of(run)
     text = build_view(run, fps=fps, decorate=decorate).html(viewer_src)
-    out = Path(path)
-    tmp = out.with_name(out.name + ".tmp")
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        tmp.replace(out)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return out
+    return write_text_atomic(path, text)
