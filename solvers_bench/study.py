@@ -99,6 +99,7 @@ def run_case(case: dict) -> dict[str, Any]:
             p = load_problem(problem_path(case["problem"]))
         else:
             p = bench_problem(case["problem"])
+        task = p.limits.task  # the file's constraints: the run without them is measured against them too
         if case.get("task") == "without":
             p = dataclasses.replace(p, limits=dataclasses.replace(p.limits, task=()))
         p = dataclasses.replace(p, simulation=dataclasses.replace(
@@ -128,7 +129,6 @@ def run_case(case: dict) -> dict[str, Any]:
     if case.get("task"):  # the clearance of the file's constraints, also in the run without them
         from mpcarm.control.task_space import clearances
 
-        task = file_task(case)
         row |= {"task": case["task"],
                 "task_clearance_mm": float(np.min(clearances(p.controller_model(), task, r.q)) * 1e3)}
     row |= {"problem": p.name, "status": "ok", "error": "", "steps": s["steps"],
@@ -146,15 +146,10 @@ def run_case(case: dict) -> dict[str, Any]:
 
 def _has_task(problem: str) -> bool:
     """Whether a problem file has task-space constraints."""
-    return bool(file_task({"problem": problem}))
-
-
-def file_task(case: dict) -> tuple:
-    """The task-space constraints of a case's problem file (the run without them still reports against them)."""
     from mpcarm.problem import load_problem
     from solvers_bench.grid import problem_path
 
-    return load_problem(problem_path(case["problem"])).limits.task
+    return bool(load_problem(problem_path(problem)).limits.task)
 
 
 def run_study(out: Path, cases: list[dict], scheduler: str | None = None, workers: int = 2,

@@ -179,7 +179,7 @@ from scipy.linalg import lapack
 
 from mpcarm import _validate
 from mpcarm.control import _kernel
-from mpcarm.control.terminal import Q_REGULARISATION, dare
+from mpcarm.control.terminal import dare, lq_solution
 from mpcarm.exceptions import ParameterError
 
 DISTURBANCES = ("input", "output", "none")
@@ -325,14 +325,14 @@ class EstimatorSettings:
             raise ParameterError("frame", f"must be a frame name (str) or None, got {self.frame!r}", self.frame)
 
 
-def static_offset(E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray, qy: np.ndarray, qu: np.ndarray,
-                  d: np.ndarray) -> np.ndarray:
-    """The steady state (nx,) a constant input disturbance d leaves under the controller that ignores it.
+def static_offset_map(E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray, qy: np.ndarray, qu: np.ndarray
+                      ) -> np.ndarray:
+    """The map S (nx, nj) from a constant input disturbance d to the steady state ``x = S d`` it leaves.
 
-    The controller is the infinite-horizon LQ law of the frozen model (16) with the criterion's
-    weights, ``u = -K x`` with ``K = (R + B'PB)^-1 B'PA``, ``P`` of :func:`~mpcarm.control.terminal.dare`
-    (``Q = diag(qy^2)`` on the angles, ``R = diag(qu^2)``): the MPC's unconstrained law when it
-    has the DARE terminal cost, and close to it with a horizon that settles. The plant
+    The controller that ignores d is the infinite-horizon LQ law of the frozen model (16) with the
+    criterion's weights, ``u = -K x`` with ``K = (R + B'PB)^-1 B'PA``
+    (:func:`~mpcarm.control.terminal.lq_solution`): the MPC's unconstrained law when it has the
+    DARE terminal cost, and close to it with a horizon that settles. The plant
     ``x+ = A x + B (u + d)`` then rests at ``x = (I - A + B K)^-1 B d``: the angles' offset
     ``x[:nj]`` (rad) and no speed.
 
@@ -342,19 +342,17 @@ def static_offset(E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray, qy: np.ndar
         Blocks of the model (16): ``A = [[I, Phi1], [0, E]]``, ``B = [[Phi2], [Phi1]]``.
     qy, qu : numpy.ndarray, shape (nj,)
         Square-root weights of the criterion (18).
-    d : numpy.ndarray, shape (nj,)
-        The input disturbance (rad/s^2, in the units of u).
     """
-    nj = len(qy)
-    A, B = _kernel.model_matrices(E, phi1, phi2)
-    Q = np.zeros((2 * nj, 2 * nj))
-    Q[:nj, :nj] = np.diag(qy**2)
-    Q[np.diag_indices(2 * nj)] += Q_REGULARISATION * max(float(np.max(qy**2)), 1.0)
-    R = np.diag(qu**2)
-    P = dare(A, B, Q, R)
+    P, _, A, B, R = lq_solution(E, phi1, phi2, qy, qu)
     BtP = B.T @ P
     K = np.linalg.solve(R + BtP @ B, BtP @ A)
-    return np.linalg.solve(np.eye(2 * nj) - A + B @ K, B @ d)
+    return np.linalg.solve(np.eye(A.shape[0]) - A + B @ K, B)
+
+
+def static_offset(E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray, qy: np.ndarray, qu: np.ndarray,
+                  d: np.ndarray) -> np.ndarray:
+    """The steady state (nx,) a constant input disturbance d (nj,) in rad/s^2 leaves: :func:`static_offset_map` @ d."""
+    return static_offset_map(E, phi1, phi2, qy, qu) @ d
 
 
 def step_model(M: np.ndarray, N: np.ndarray, Ts: float) -> tuple[np.ndarray, np.ndarray]:

@@ -34,7 +34,7 @@ from mpcarm.arm.arm import Arm
 from mpcarm.control import _kernel, safeguard, soft
 from mpcarm.control import terminal as terminal_mod
 from mpcarm.control.constraints import limit_groups, task_order
-from mpcarm.control.estimation import EstimatorSettings, KalmanEstimator, static_offset
+from mpcarm.control.estimation import EstimatorSettings, KalmanEstimator, static_offset_map
 from mpcarm.control.ltv import check_prediction, model_stage_models, stage_models
 from mpcarm.control.safeguard import FALLBACK_CLIPPED, FALLBACK_SHIFTED, Kind, Rejection
 from mpcarm.control.settings import LimitSettings, Weights
@@ -424,6 +424,7 @@ class MPC:
         """The static offset (m) of the controlled point the estimated disturbance would leave if ignored
         (:meth:`_material`; None before the significance test first engaged or without the test)."""
         self._disturbance_material = False
+        self._offset_map: np.ndarray | None = None  # (nj, nj): d to the rest angles, while the gate is engaged
         self._zero_shift = np.zeros(self.nj)
         if self.layout.terminal_cost:  # (with r_du: the plain weight until the rate limit is tight)
             self._terminal = TerminalWeight(self.weights.qy, self.weights.qu, self._r_du, self._terminal_tol,
@@ -587,18 +588,19 @@ class MPC:
 
         Called while the significance test has the input disturbance engaged: True once the static
         offset of the controlled point that ``d`` would leave under the controller that ignores it
-        (:func:`~mpcarm.control.estimation.static_offset`, through the frame's Jacobian at the
-        measured angles) reaches ``offset_tol``; it then stays True until the significance test
-        releases the disturbance. True at once for the other disturbance models, ``offset_tol = 0``
-        or no frame.
+        (:func:`~mpcarm.control.estimation.static_offset_map`, of the model at the step the gate
+        engaged, through the frame's Jacobian at the measured angles) reaches ``offset_tol``; it
+        then stays True until the significance test releases the disturbance. True at once for the
+        other disturbance models, ``offset_tol = 0`` or no frame.
         """
         s = self.estimator_settings
         if self._disturbance_material or s.disturbance != "input" or s.offset_tol == 0.0 or s.frame is None:
             return True
         nj = self.nj
-        xs = static_offset(E, phi1, phi2, self.weights.qy, self.weights.qu, d)
+        if self._offset_map is None:  # the model's rest-state map, solved once per engagement of the gate
+            self._offset_map = static_offset_map(E, phi1, phi2, self.weights.qy, self.weights.qu)[:nj]
         J = self.model.frame_jacobian(x[:nj], s.frame)[:3]
-        self.disturbance_offset = float(np.linalg.norm(J @ xs[:nj]))
+        self.disturbance_offset = float(np.linalg.norm(J @ (self._offset_map @ d)))
         self._disturbance_material = self.disturbance_offset >= s.offset_tol
         return self._disturbance_material
 
@@ -656,6 +658,7 @@ class MPC:
             self.d_hat = d  # (a read-only view of this step's estimate)
             if not self.estimator.engaged:  # released (or not yet engaged): the materiality test starts again
                 self._disturbance_material = False
+                self._offset_map = None
             if self.estimator.engaged and self._material(x, d, E, phi1, phi2):  # (else the measurement, as
                 x, g_plan = x_hat, g_hat                                          # without the estimator)
                 if self.estimator_settings.disturbance == "input":

@@ -160,14 +160,26 @@ def terminal_weight(E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray, qy: np.nd
     qy, qu : numpy.ndarray, shape (nj,)
         Square-root weights of the criterion (18).
     """
+    P, Qy, _, _, _ = lq_solution(E, phi1, phi2, qy, qu)
+    return P - Qy
+
+
+def lq_solution(E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray, qy: np.ndarray, qu: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The infinite-horizon LQ problem of the frozen model with the criterion's weights.
+
+    Returns ``(P, Qy, A, B, R)``: the DARE's stabilising solution (nx, nx) for the state weight
+    ``Qy = diag(qy^2)`` on the angles (regularised by :data:`Q_REGULARISATION`) and ``R = diag(qu^2)``,
+    with the model's ``A`` (nx, nx) and ``B`` (nx, nj) (eq. 16).
+    """
     nj = len(qy)
     A, B = model_matrices(E, phi1, phi2)
     Qy = np.zeros((2 * nj, 2 * nj))
     Qy[:nj, :nj] = np.diag(qy**2)
     Q = Qy.copy()
     Q[np.diag_indices(2 * nj)] += Q_REGULARISATION * max(float(np.max(qy**2)), 1.0)
-    P = dare(A, B, Q, np.diag(qu**2))
-    return P - Qy
+    R = np.diag(qu**2)
+    return dare(A, B, Q, R), Qy, A, B, R
 
 
 def rate_terminal_weight(E: np.ndarray, phi1: np.ndarray, phi2: np.ndarray, qy: np.ndarray, qu: np.ndarray,
