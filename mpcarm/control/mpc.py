@@ -598,7 +598,11 @@ class MPC:
             return True
         nj = self.nj
         if self._offset_map is None:  # the model's rest-state map, solved once per engagement of the gate
-            self._offset_map = static_offset_map(E, phi1, phi2, self.weights.qy, self.weights.qu)[:nj]
+            try:
+                self._offset_map = static_offset_map(E, phi1, phi2, self.weights.qy, self.weights.qu)[:nj]
+            except np.linalg.LinAlgError:  # no LQ law for these weights (qu = 0, ...): no test, d is used
+                self._disturbance_material = True
+                return True
         J = self.model.frame_jacobian(x[:nj], s.frame)[:3]
         self.disturbance_offset = float(np.linalg.norm(J @ (self._offset_map @ d)))
         self._disturbance_material = self.disturbance_offset >= s.offset_tol
